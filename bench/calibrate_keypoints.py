@@ -1,0 +1,72 @@
+"""Calibrate where the model's 21 keypoints sit relative to its joints.
+
+A rig's rotation centres are not the landmarks that keypoint detectors and
+hand datasets mark (Anny's wrist bone starts ~14 mm before MediaPipe's wrist,
+its finger bones ~9 mm past the knuckle MediaPipe marks). This renders a
+calibration sequence (its own shape, skin and seed, never the demo sample's),
+runs MediaPipe on it, and solves, per keypoint, the offset in its attached
+bone's frame that best explains the detections in 2D over all frames.
+Prints the table that vrmi.hand.anny_hand.KEYPOINT_OFFSETS_MM holds.
+
+    .venv/bin/python bench/calibrate_keypoints.py [--side right]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from vrmi.hand import KEYPOINT_NAMES, lbs, load_hand_model
+from vrmi.pose.detector import HandDetector
+from vrmi.synth import synthesize
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--side", default="right")
+    ap.add_argument("--seed", type=int, default=101)
+    args = ap.parse_args()
+    model = load_hand_model(args.side)
+    model = dataclasses.replace(model, keypoint_offsets=np.zeros((21, 3)))
+    with tempfile.TemporaryDirectory() as tmp:
+        synthesize(tmp, seconds=6.0, side=args.side, seed=args.seed, model=model)
+        truth = dict(np.load(f"{tmp}/truth.npz"))
+        cap = cv2.VideoCapture(f"{tmp}/video.mp4")
+        detections = []
+        with HandDetector(video=True) as det:
+            while True:
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                detections.append(det.detect(frame))
+    from vrmi.hand import HandShape
+
+    shape = HandShape(truth["betas"], float(truth["scale"]))
+    rest = model.rest(shape)
+    rots, _ = lbs.forward_kinematics(lbs.quat_to_rotmat(truth["quats"]), rest.joints, model.parents)
+    K = np.array([[560.0, 0, 320], [0, 560.0, 240], [0, 0, 1]])
+    found = [i for i, d in enumerate(detections) if d is not None]
+    attach = model._keypoint_joint
+    print(f"{len(found)} of {len(detections)} frames detected")
+    print("KEYPOINT_OFFSETS_MM = np.array([")
+    for k in range(21):
+        r_att = rots[found][:, attach[k]]  # (N, 3, 3)
+        base = truth["keypoints3d"][found, k]
+        target = np.array([detections[i].keypoints2d[k] for i in found])
+
+        def residual(o: np.ndarray) -> np.ndarray:
+            moved = base + np.einsum("nab,b->na", r_att, o * shape.scale)
+            return (lbs.project(moved, K) - target).ravel()
+
+        o = least_squares(residual, np.zeros(3), loss="soft_l1", f_scale=3.0).x
+        print(f"    [{o[0]*1000:6.1f}, {o[1]*1000:6.1f}, {o[2]*1000:6.1f}],  # {KEYPOINT_NAMES[k]}")
+    print("])")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,12 @@
+"""Where frames come from: video files, image folders, single images, webcams,
+and the camera intrinsics that go with them.
+
+Entry points: ``open_source(spec) -> FrameSource`` and
+``load_intrinsics(path, width, height) -> Intrinsics``.
+"""
+
+from vrmi.capture.intrinsics import DEFAULT_HFOV_DEG, default_intrinsics, load_intrinsics
+from vrmi.capture.source import Frame, FrameSource, open_source
+
+__all__ = ["open_source", "Frame", "FrameSource", "load_intrinsics", "default_intrinsics",
+           "DEFAULT_HFOV_DEG"]

@@ -1,0 +1,110 @@
+"""Frame sources: a video file, a folder of images, one image, a webcam index."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from vrmi.errors import VrmiError
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+
+
+@dataclass(frozen=True)
+class Frame:
+    index: int
+    time_s: float  # from the first frame
+    image: np.ndarray  # (H, W, 3) uint8 BGR
+
+
+class FrameSource:
+    """An iterable of Frames with a known size; fps is 0 for still images."""
+
+    def __init__(self, name: str, frames: Iterator[Frame], width: int, height: int,
+                 fps: float, count: int | None):
+        self.name, self._frames = name, frames
+        self.width, self.height, self.fps, self.count = width, height, fps, count
+
+    def __iter__(self) -> Iterator[Frame]:
+        return self._frames
+
+
+def _video(path: Path) -> FrameSource:
+    cap = cv2.VideoCapture(str(path))
+    ok, first = cap.read() if cap.isOpened() else (False, None)
+    if not ok:
+        raise VrmiError(f"{path}: not a video or image OpenCV can read")
+    fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+
+    def frames() -> Iterator[Frame]:
+        image, i = first, 0
+        while image is not None:
+            yield Frame(i, i / fps, image)
+            ok, image = cap.read()
+            i += 1
+            if not ok:
+                break
+        cap.release()
+
+    return FrameSource(path.name, frames(), first.shape[1], first.shape[0], fps, count)
+
+
+def _images(paths: list[Path], name: str) -> FrameSource:
+    first = cv2.imread(str(paths[0]))
+    if first is None:
+        raise VrmiError(f"{paths[0]}: not an image OpenCV can read")
+
+    def frames() -> Iterator[Frame]:
+        for i, p in enumerate(paths):
+            image = first if i == 0 else cv2.imread(str(p))
+            if image is None:
+                raise VrmiError(f"{p}: not an image OpenCV can read")
+            if image.shape != first.shape:
+                raise VrmiError(f"{p}: size {image.shape[1]}x{image.shape[0]} differs from "
+                                f"the first image's {first.shape[1]}x{first.shape[0]}")
+            yield Frame(i, float(i), image)
+
+    return FrameSource(name, frames(), first.shape[1], first.shape[0], 0.0, len(paths))
+
+
+def _webcam(index: int) -> FrameSource:
+    cap = cv2.VideoCapture(index)
+    ok, first = cap.read() if cap.isOpened() else (False, None)
+    if not ok:
+        raise VrmiError(f"webcam {index}: not connected or cannot be opened")
+    fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+
+    def frames() -> Iterator[Frame]:
+        start, image, i = time.monotonic(), first, 0
+        while image is not None:
+            yield Frame(i, time.monotonic() - start, image)
+            ok, image = cap.read()
+            i += 1
+            if not ok:
+                break
+        cap.release()
+
+    return FrameSource(f"webcam {index}", frames(), first.shape[1], first.shape[0], fps, None)
+
+
+def open_source(spec: str | int) -> FrameSource:
+    """A webcam index ("0"), an image folder, one image, or a video file."""
+    if isinstance(spec, int) or str(spec).isdigit():
+        return _webcam(int(spec))
+    path = Path(spec)
+    if not path.exists():
+        raise VrmiError(f"{path}: no such file or folder")
+    if path.is_dir():
+        images = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not images:
+            raise VrmiError(f"{path}: folder holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+        return _images(images, path.name)
+    if path.suffix.lower() in IMAGE_SUFFIXES:
+        return _images([path], path.name)
+    return _video(path)

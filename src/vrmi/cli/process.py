@@ -1,0 +1,90 @@
+"""vrmi process: a hand video in, a session of fitted poses out."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from vrmi.cli.progress import Progress
+from vrmi.errors import VrmiError
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("process", help="fit the hand model to a video, images or a webcam",
+                       description="Detect the hand in every frame, fit one shape and per-frame "
+                                   "poses, and write a session file (MCAP).")
+    p.add_argument("input", help="video file, image folder, single image, or webcam index")
+    p.add_argument("-o", "--output", required=True, help="session file to write (.mcap)")
+    p.add_argument("--intrinsics", help="camera intrinsics JSON (fx, fy, cx, cy or K); "
+                                        "default: a 60 degree horizontal field of view")
+    p.add_argument("--hand-length-mm", type=float,
+                   help="the patient's wrist-to-middle-fingertip length; default: the model's "
+                        "average adult hand")
+    p.add_argument("--mano", help="your own MANO_RIGHT.pkl / MANO_LEFT.pkl instead of the Anny hand")
+    p.add_argument("--mirrored", action="store_true", help="the input is selfie-mirrored")
+    p.add_argument("--keep-video", action="store_true", help="store the frames (JPEG) in the session")
+    p.add_argument("--no-smoothing", action="store_true", help="turn the One Euro filter off")
+    p.add_argument("--min-cutoff", type=float, default=1.5, help="One Euro min cut-off, Hz")
+    p.add_argument("--beta", type=float, default=0.05, help="One Euro speed coefficient")
+    p.add_argument("--report", help="write a JSON report of the run here")
+
+
+def pose_bytes_per_frame(track) -> int:
+    """Size of one encoded pose frame as the live stream sends it."""
+    from vrmi.hand.articulation import build_articulation
+    from vrmi.streaming.wire import WirePose, encode_pose
+
+    moving = build_articulation(track.model).moving_joints
+    frame = next(f for f in track.frames if f.tracked)
+    return len(encode_pose(WirePose(frame.index, int(frame.time_s * 1e6), True, frame.confidence,
+                                    frame.translation, frame.quats[moving])))
+
+
+def run(args) -> int:
+    from vrmi.capture import load_intrinsics, open_source
+    from vrmi.pose import TrackOptions, track
+    from vrmi.pose.smoothing import OneEuroSettings
+    from vrmi.recording import SessionWriter, check_writable
+
+    check_writable(args.output)
+    if args.hand_length_mm is not None and not 80 <= args.hand_length_mm <= 300:
+        raise VrmiError(f"--hand-length-mm {args.hand_length_mm}: not a hand length (80-300 mm)")
+    source = open_source(args.input)
+    intr = load_intrinsics(args.intrinsics, source.width, source.height) if args.intrinsics else None
+    options = TrackOptions(
+        hand_length_mm=args.hand_length_mm, intrinsics=intr, mano_path=args.mano,
+        mirrored=args.mirrored, keep_video=args.keep_video,
+        smoothing=None if args.no_smoothing else OneEuroSettings(args.min_cutoff, args.beta),
+    )
+    t = track(source, options, Progress())
+    if t.header.intrinsics.source == "default-fov":
+        print("intrinsics: none given, assuming a 60 degree horizontal field of view")
+    tracked = sum(f.tracked for f in t.frames)
+    report = {
+        "frames": len(t.frames),
+        "frames_tracked": tracked,
+        "fps": t.fps,
+        "fps_detector_only": len(t.frames) / t.seconds_detect,
+        "pose_bytes_per_frame": pose_bytes_per_frame(t),
+        "reprojection_px_mean": float(np.nanmean(t.reprojection_px)),
+        "hand": t.header.side,
+        "scale_source": t.header.scale_source,
+        "hand_length_mm": 1000 * t.model.hand_length(t.shape),
+        "intrinsics_source": t.header.intrinsics.source,
+    }
+    with SessionWriter(args.output, t.header) as w:
+        for f in t.frames:
+            w.write_pose(f)
+        for f, jpeg in zip(t.frames, t.video_jpegs):
+            w.write_blob("/vrmi/video", f.time_s, jpeg, {"index": f.index, "format": "jpeg"})
+        w.write_summary({"report": report, "created_unix": time.time()})
+    if args.report:
+        from vrmi.export import write_atomic
+
+        write_atomic(args.report, (json.dumps(report, indent=2) + "\n").encode())
+    print(f"{args.output}: {tracked}/{len(t.frames)} frames tracked, {t.header.side} hand, "
+          f"{report['fps']:.1f} fps, reprojection {report['reprojection_px_mean']:.2f} px, "
+          f"{report['pose_bytes_per_frame']} bytes per pose frame")
+    return 0

@@ -1,0 +1,69 @@
+"""Keypoint error metrics, as the hand-pose literature defines them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from vrmi.errors import VrmiError
+from vrmi.hand import HandShape, lbs, load_hand_model
+from vrmi.recording import Session
+
+
+def procrustes_align(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Similarity-align pred (K, 3) to truth (K, 3): rotation, scale, translation."""
+    mp, mt = pred.mean(0), truth.mean(0)
+    p, t = pred - mp, truth - mt
+    u, s, vt = np.linalg.svd(p.T @ t)
+    d = np.sign(np.linalg.det(u @ vt))
+    s[-1] *= d
+    u[:, -1] *= d
+    r = u @ vt
+    scale = s.sum() / (p**2).sum()
+    return scale * p @ r + mt
+
+
+def mpjpe(pred: np.ndarray, truth: np.ndarray) -> float:
+    """Mean per-joint position error: (N, K, 3) x 2 -> same unit as input."""
+    return float(np.linalg.norm(pred - truth, axis=-1).mean())
+
+
+def pa_mpjpe(pred: np.ndarray, truth: np.ndarray) -> float:
+    aligned = np.stack([procrustes_align(p, t) for p, t in zip(pred, truth)])
+    return mpjpe(aligned, truth)
+
+
+def session_keypoints(session: Session, mano_path: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The fitted model's keypoints: (N, 21, 3) camera space and (N, 21, 2) pixels, NaN where lost."""
+    h = session.header
+    model = load_hand_model(h.side, mano_path)
+    rest = model.rest(HandShape(h.betas, h.scale))
+    n = len(session)
+    kp3d = np.full((n, 21, 3), np.nan)
+    for i, f in enumerate(session.frames):
+        if f.tracked:
+            kp3d[i] = model.pose(rest, f.quats, f.translation)[1]
+    return kp3d, lbs.project(kp3d, h.intrinsics.K)
+
+
+def evaluate(session: Session, truth_dir: str | Path) -> dict:
+    """mpjpe_mm, pa_mpjpe_mm, keypoints2d_px_mean (tracked frames) and frames_tracked_ratio."""
+    path = Path(truth_dir) / "truth.npz"
+    try:
+        truth = np.load(path)
+    except (OSError, ValueError) as e:
+        raise VrmiError(f"{path}: cannot read ground truth ({e})") from None
+    if len(truth["times"]) != len(session):
+        raise VrmiError(f"{path}: {len(truth['times'])} frames of truth, session has {len(session)}")
+    kp3d, kp2d = session_keypoints(session)
+    ok = session.tracked
+    if not ok.any():
+        raise VrmiError(f"{session.path}: no tracked frame to evaluate")
+    return {
+        "mpjpe_mm": 1000 * mpjpe(kp3d[ok], truth["keypoints3d"][ok]),
+        "pa_mpjpe_mm": 1000 * pa_mpjpe(kp3d[ok], truth["keypoints3d"][ok]),
+        "keypoints2d_px_mean": float(np.linalg.norm(kp2d[ok] - truth["keypoints2d"][ok], axis=-1).mean()),
+        "frames_tracked_ratio": float(ok.mean()),
+        "frames": int(len(ok)),
+    }

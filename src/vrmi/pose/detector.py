@@ -1,0 +1,72 @@
+"""21 hand keypoints per frame with MediaPipe Hands (legacy solution, 0.10.21).
+
+0.10.21 is the last release whose wheel carries the palm-detection and
+landmark models; later ones download them at run time, which vrmi cannot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Detection:
+    keypoints2d: np.ndarray  # (21, 2) pixels
+    world: np.ndarray  # (21, 3) metres, hand-centred, camera-aligned axes
+    side: str  # "right" or "left", for an unmirrored camera image
+    score: float  # handedness confidence in [0, 1]
+
+
+class HandDetector:
+    """Wraps mediapipe.solutions.hands for one hand.
+
+    video=True uses MediaPipe's tracking mode (landmarks seed the next frame's
+    search), as a recording or a webcam stream should; False treats every
+    image on its own. mirrored: the images are selfie-mirrored (MediaPipe's
+    own assumption for its handedness label).
+    """
+
+    def __init__(self, video: bool = True, mirrored: bool = False,
+                 min_detection_confidence: float = 0.5, min_tracking_confidence: float = 0.5):
+        import mediapipe as mp
+
+        self._hands = mp.solutions.hands.Hands(
+            static_image_mode=not video,
+            max_num_hands=1,
+            model_complexity=1,
+            min_detection_confidence=min_detection_confidence,
+            min_tracking_confidence=min_tracking_confidence,
+        )
+        self._mirrored = mirrored
+
+    def detect(self, bgr: np.ndarray) -> Detection | None:
+        """bgr: (H, W, 3) uint8 -> the most confident hand, or None."""
+        h, w = bgr.shape[:2]
+        result = self._hands.process(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        if not result.multi_hand_landmarks:
+            return None
+        lm = result.multi_hand_landmarks[0].landmark
+        wl = result.multi_hand_world_landmarks[0].landmark
+        cls = result.multi_handedness[0].classification[0]
+        # MediaPipe labels as if the image were mirrored; a plain camera sees the opposite hand.
+        label = cls.label.lower()
+        if not self._mirrored:
+            label = {"left": "right", "right": "left"}[label]
+        return Detection(
+            keypoints2d=np.array([[p.x * w, p.y * h] for p in lm]),
+            world=np.array([[p.x, p.y, p.z] for p in wl]),
+            side=label,
+            score=float(cls.score),
+        )
+
+    def close(self) -> None:
+        self._hands.close()
+
+    def __enter__(self) -> "HandDetector":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

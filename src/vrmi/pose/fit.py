@@ -1,0 +1,189 @@
+"""Model fitting to detected keypoints: per-frame pose and per-recording shape.
+
+Each frame solves, within anatomical limits (articulation.py),
+
+    min_p  sum |project(kp(p)) - kp2d|^2 / 1 px^2            (reprojection)
+         + w_world^2 sum |rel(kp(p)) - s * rel(world)|^2     (depth cue)
+         + w_prior^2 |angles(p)|^2                           (rest-pose prior)
+
+where rel() is relative to the wrist and world are MediaPipe's metric
+landmarks: a monocular 2D fit alone cannot tell a finger bending towards the
+camera from one bending away. The solver is Levenberg-Marquardt with
+finite-difference Jacobians evaluated as one batch (the skeleton is posed for
+all 29 perturbed parameter vectors at once), which keeps a frame around a
+millisecond in numpy; bounds are enforced by projection.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from vrmi.hand import HandModel, HandShape, RestHand, lbs
+from vrmi.hand.articulation import NUM_PARAMS, Articulation
+
+PALM = [0, 5, 9, 13, 17]  # wrist and the four finger MCPs: a rigid-ish base
+
+
+@dataclass(frozen=True)
+class FitWeights:
+    world: float = 100.0  # per metre: 1 cm of 3D disagreement costs as much as 1 px
+    prior: float = 0.5  # per radian of joint angle
+    shape_prior: float = 5.0  # per unit shape coefficient, against ~500 residuals
+
+
+def _lm(residual_fn, x0: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+        iterations: int, eps: float = 1e-5, tol: float = 1e-2) -> tuple[np.ndarray, float]:
+    """Projected Levenberg-Marquardt. residual_fn: (B, P) -> (B, R). Returns (x, cost).
+
+    Each call evaluates a point and its forward-difference probes in one batch,
+    so a step costs one call; a rejected step keeps the last Jacobian. Stops
+    when a step gains less than tol of the cost.
+    """
+    n = len(x0)
+
+    def evaluate(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        probes = np.clip(x + np.eye(n) * eps, lower, upper)
+        # At an upper bound the forward step is zero: probe backwards instead.
+        stuck = (probes - x).diagonal() < eps / 2
+        probes[stuck] = np.clip(x - np.eye(n) * eps, lower, upper)[stuck]
+        out = residual_fn(np.vstack([x[None], probes]))
+        r = out[0]
+        jac = (out[1:] - r) / (probes - x).diagonal()[:, None]  # (P, R)
+        return r, jac, float(r @ r)
+
+    x = np.clip(x0, lower, upper)
+    r, jac, cost = evaluate(x)
+    lam = 1e-3
+    for _ in range(iterations):
+        h = jac @ jac.T
+        g = jac @ r
+        a = h + lam * np.diag(np.diag(h) + 1e-9)
+        x_new = np.clip(x - np.linalg.solve(a, g), lower, upper)
+        r_new, jac_new, c_new = evaluate(x_new)
+        if c_new < cost:
+            gain = cost - c_new
+            x, r, jac, cost = x_new, r_new, jac_new, c_new
+            lam = max(lam / 3, 1e-7)
+            if gain < tol * cost:
+                break
+        else:
+            lam *= 8
+    return x, cost
+
+
+class PoseFitter:
+    """Fits one shaped hand to per-frame detections through one camera."""
+
+    def __init__(self, model: HandModel, articulation: Articulation, shape: HandShape,
+                 K: np.ndarray, weights: FitWeights = FitWeights()):
+        self.model, self.art, self.K, self.w = model, articulation, K, weights
+        self.set_shape(shape)
+
+    def set_shape(self, shape: HandShape) -> None:
+        self.shape = shape
+        self.rest: RestHand = self.model.rest(shape)
+        kp = self.rest.keypoints
+        self._bone_sum = _bone_length_sum(kp)
+
+    def keypoints_camera(self, params: np.ndarray) -> np.ndarray:
+        """(..., P) -> (..., 21, 3) keypoints in camera space."""
+        kp = self.model.keypoints(self.rest, self.art.local_rotmats(params))
+        return kp + params[..., None, 3:6]
+
+    def _residuals(self, params: np.ndarray, kp2d: np.ndarray, world_rel: np.ndarray | None):
+        cam = self.keypoints_camera(params)
+        res = [(lbs.project(cam, self.K) - kp2d).reshape(len(params), -1)]
+        if world_rel is not None:
+            rel = cam - cam[:, :1]
+            res.append(self.w.world * (rel - world_rel).reshape(len(params), -1))
+        res.append(self.w.prior * params[:, 6:])
+        return np.concatenate(res, axis=1)
+
+    def _world_rel(self, world: np.ndarray | None) -> np.ndarray | None:
+        if world is None:
+            return None
+        rel = world - world[0]
+        return rel * (self._bone_sum / _bone_length_sum(world))
+
+    def initial_params(self, kp2d: np.ndarray, world: np.ndarray) -> np.ndarray:
+        """A starting pose from one detection: rigid palm alignment, open fingers."""
+        p = np.zeros(NUM_PARAMS)
+        src = self.rest.keypoints[PALM] - self.rest.keypoints[0]
+        dst = self._world_rel(world)[PALM]
+        rot, _ = Rotation.align_vectors(dst, src)
+        p[:3] = rot.as_rotvec()
+        # Depth from the palm's metric size against its size in pixels.
+        palm3d = np.linalg.norm(src[1:], axis=1).mean()
+        palm2d = np.linalg.norm(kp2d[PALM[1:]] - kp2d[0], axis=1).mean()
+        z = self.K[0, 0] * palm3d / max(palm2d, 1e-6)
+        p[3:6] = np.linalg.solve(self.K, np.array([kp2d[0, 0], kp2d[0, 1], 1.0])) * z
+        return p
+
+    def fit(self, kp2d: np.ndarray, world: np.ndarray | None = None,
+            init: np.ndarray | None = None, iterations: int = 4,
+            restart_px: float = 3.0) -> np.ndarray:
+        """One frame: kp2d (21, 2) pixels, world (21, 3) metres -> params (P,).
+
+        init: the previous frame's parameters when tracking; otherwise a fresh
+        start from the palm alignment with more iterations. A tracked fit that
+        ends more than restart_px off the detections may sit in a wrong basin
+        (a thumb folded the other way): it is also solved fresh, and the lower
+        cost wins, so tracking cannot drift away for good.
+        """
+        world_rel = self._world_rel(world)
+
+        def solve(start: np.ndarray, n: int) -> tuple[np.ndarray, float]:
+            return _lm(lambda p: self._residuals(p, kp2d, world_rel), start,
+                       self.art.lower, self.art.upper, n)
+
+        if init is None:
+            return solve(self.initial_params(kp2d, world), max(iterations, 25))[0]
+        p, cost = solve(init, iterations)
+        if self.reprojection_px(p, kp2d).mean() > restart_px:
+            fresh, fresh_cost = solve(self.initial_params(kp2d, world), max(iterations, 25))
+            if fresh_cost < cost:
+                return fresh
+        return p
+
+    def reprojection_px(self, params: np.ndarray, kp2d: np.ndarray) -> np.ndarray:
+        """(P,), (21, 2) -> (21,) pixel distance of each fitted keypoint to the detection."""
+        return np.linalg.norm(lbs.project(self.keypoints_camera(params), self.K) - kp2d, axis=-1)
+
+
+def _bone_length_sum(kp: np.ndarray) -> float:
+    from vrmi.hand import KEYPOINT_BONES
+
+    a, b = np.array(KEYPOINT_BONES).T
+    return float(np.linalg.norm(kp[b] - kp[a], axis=-1).sum())
+
+
+def fit_shape(fitter: PoseFitter, detections: list[tuple[np.ndarray, np.ndarray]],
+              hand_length_m: float, rounds: int = 3) -> tuple[HandShape, list[np.ndarray]]:
+    """One shape for a recording, fitted over key frames.
+
+    detections: [(kp2d (21, 2), world (21, 3))] of well-detected frames.
+    Alternates per-frame poses with the shared shape coefficients; the metric
+    scale is pinned to hand_length_m, which monocular images cannot observe.
+    Returns (shape, per-key-frame params).
+    """
+    model = fitter.model
+    betas = np.zeros(model.num_betas)
+    poses = [fitter.fit(kp, w) for kp, w in detections]
+    for _ in range(rounds):
+        def residual(batch: np.ndarray) -> np.ndarray:
+            out = []
+            for b in batch:
+                fitter.set_shape(model.with_length(HandShape(b), hand_length_m))
+                r = [fitter._residuals(p[None], kp, fitter._world_rel(w))[0, :-22]
+                     for p, (kp, w) in zip(poses, detections)]
+                out.append(np.concatenate(r + [fitter.w.shape_prior * b]))
+            return np.asarray(out)
+
+        lim = np.full(model.num_betas, 3.0)
+        betas, _ = _lm(residual, betas, -lim, lim, iterations=4, eps=1e-3)
+        fitter.set_shape(model.with_length(HandShape(betas), hand_length_m))
+        poses = [fitter.fit(kp, w, init=p) for p, (kp, w) in zip(poses, detections)]
+    return fitter.shape, poses

@@ -1,0 +1,143 @@
+"""From frames to a fitted, personalised hand: detect, choose side and shape, fit, smooth.
+
+An offline recording runs in two passes: MediaPipe over every frame, then
+the shape over key frames and the pose of every frame. The second pass is
+cheap (the skeleton only), so the whole pipeline costs little more than the
+detector alone.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from vrmi.capture import FrameSource, default_intrinsics
+from vrmi.errors import VrmiError
+from vrmi.hand import HandModel, HandShape, load_hand_model
+from vrmi.hand.articulation import build_articulation
+from vrmi.pose.detector import Detection, HandDetector
+from vrmi.pose.fit import FitWeights, PoseFitter, fit_shape
+from vrmi.pose.smoothing import OneEuroFilter, OneEuroSettings
+from vrmi.recording.frames import Intrinsics, PoseFrame, SessionHeader
+
+KEY_FRAMES = 12
+
+
+@dataclass
+class TrackOptions:
+    hand_length_mm: float | None = None  # the patient's wrist-to-middle-tip length
+    intrinsics: Intrinsics | None = None  # else the default field of view
+    mano_path: str | None = None  # the user's own MANO model instead of Anny
+    mirrored: bool = False  # selfie-mirrored input
+    smoothing: OneEuroSettings | None = field(default_factory=OneEuroSettings)
+    keep_video: bool = False  # keep JPEG frames to store with the session
+    weights: FitWeights = field(default_factory=FitWeights)
+
+
+@dataclass
+class Track:
+    """Everything a session needs, plus the figures for the report."""
+
+    header: SessionHeader
+    frames: list[PoseFrame]
+    model: HandModel
+    shape: HandShape
+    params: np.ndarray  # (N, 28) fitted parameters, NaN where lost
+    reprojection_px: np.ndarray  # (N,) mean over keypoints vs detections, NaN where lost
+    seconds: float  # wall time of the whole pipeline
+    seconds_detect: float
+    video_jpegs: list[bytes]
+
+    @property
+    def fps(self) -> float:
+        return len(self.frames) / self.seconds if self.seconds else 0.0
+
+
+def _key_frames(detections: list[Detection | None], count: int) -> list[int]:
+    """The most confident detections, spread over the recording."""
+    found = [i for i, d in enumerate(detections) if d is not None]
+    if len(found) <= count:
+        return found
+    bins = np.array_split(np.array(found), count)
+    return [int(b[np.argmax([detections[i].score for i in b])]) for b in bins]
+
+
+def detect_all(source: FrameSource, detector: HandDetector, keep_video: bool,
+               progress: Callable[[str, int, int | None], None] | None = None):
+    times, detections, jpegs = [], [], []
+    for frame in source:
+        detections.append(detector.detect(frame.image))
+        times.append(frame.time_s)
+        if keep_video:
+            jpegs.append(cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, 85])[1].tobytes())
+        if progress:
+            progress("detect", len(times), source.count)
+    return np.array(times), detections, jpegs
+
+
+def track(source: FrameSource, options: TrackOptions = TrackOptions(),
+          progress: Callable[[str, int, int | None], None] | None = None) -> Track:
+    """Run the whole pose pipeline over one source.
+
+    Raises VrmiError when no frame shows a hand.
+    """
+    start = time.perf_counter()
+    with HandDetector(video=source.fps > 0, mirrored=options.mirrored) as detector:
+        times, detections, jpegs = detect_all(source, detector, options.keep_video, progress)
+    seconds_detect = time.perf_counter() - start
+    found = [d for d in detections if d is not None]
+    if not found:
+        raise VrmiError(f"{source.name}: no hand found in any of its {len(detections)} frames")
+    side = Counter(d.side for d in found).most_common(1)[0][0]
+    model = load_hand_model(side, options.mano_path)
+    intr = options.intrinsics or default_intrinsics(source.width, source.height)
+    if options.hand_length_mm:
+        length, scale_source = options.hand_length_mm / 1000, "user-hand-length"
+    else:
+        length, scale_source = model.hand_length(model.mean_shape()), "model-average"
+
+    fitter = PoseFitter(model, build_articulation(model), model.with_length(model.mean_shape(), length),
+                        intr.K, options.weights)
+    keys = _key_frames(detections, KEY_FRAMES)
+    shape, _ = fit_shape(fitter, [(detections[i].keypoints2d, detections[i].world) for i in keys], length)
+
+    n = len(detections)
+    params = np.full((n, 28), np.nan)
+    reproj = np.full(n, np.nan)
+    frames: list[PoseFrame] = []
+    smooth2d = OneEuroFilter(options.smoothing) if options.smoothing else None
+    smooth3d = OneEuroFilter(options.smoothing) if options.smoothing else None
+    prev = None
+    for i, (t, d) in enumerate(zip(times, detections)):
+        if d is None:
+            # Lost: marked, never invented; tracking restarts cold. (A detection whose
+            # handedness label flips for a frame is kept: the side is the recording's.)
+            prev = None
+            if smooth2d:
+                smooth2d.reset()
+                smooth3d.reset()
+            frames.append(PoseFrame(i, float(t), False, 0.0))
+            continue
+        kp2d, world = d.keypoints2d, d.world
+        if smooth2d:
+            kp2d = smooth2d(t, kp2d)
+            world = smooth3d(t, world * 1000) / 1000  # mm, so one beta suits both
+        p = fitter.fit(kp2d, world, init=prev)
+        prev = params[i] = p
+        reproj[i] = fitter.reprojection_px(p, d.keypoints2d).mean()
+        frames.append(PoseFrame(i, float(t), True, d.score, fitter.art.quats(p), p[3:6].copy(),
+                                d.keypoints2d))
+        if progress:
+            progress("fit", i + 1, n)
+    header = SessionHeader(
+        hand_model=model.name, side=side, betas=shape.betas, scale=shape.scale,
+        scale_source=scale_source, joint_names=model.joint_names, parents=model.parents,
+        intrinsics=intr, source_fps=source.fps,
+    )
+    return Track(header, frames, model, shape, params, reproj, time.perf_counter() - start,
+                 seconds_detect, jpegs)

@@ -1,0 +1,287 @@
+"""The JSON form of each session message, and the JSON Schemas that describe it.
+
+Encoders raise ValueError naming the offending field; session.py adds the path.
+Arrays travel as nested lists of floats, None as JSON null.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from vrmi.recording.frames import Intrinsics, PoseFrame, SessionHeader
+
+FORMAT = "vrmi.session/1"
+FORMAT_PREFIX = "vrmi.session/"
+FORMAT_MAJOR = 1
+
+HEADER_TOPIC = "/vrmi/header"
+POSE_TOPIC = "/vrmi/pose"
+SUMMARY_TOPIC = "/vrmi/summary"
+RESERVED_TOPICS = frozenset({HEADER_TOPIC, POSE_TOPIC, SUMMARY_TOPIC})
+N_KEYPOINTS = 21
+# Blob channels whose first blob has one of these formats are named foxglove.CompressedImage,
+# so Foxglove's Image panel shows them as they are.
+IMAGE_FORMATS = frozenset({"jpeg", "png", "webp", "avif"})
+
+_DRAFT = "https://json-schema.org/draft/2020-12/schema"
+# Every object schema lists "properties", even empty: Foxglove's schema reader iterates it
+# unguarded and fails the whole channel when it is missing.
+
+
+def _number_array(description: str, *dims: int | None, nullable: bool = False) -> dict:
+    """JSON Schema of a nested list of numbers; dims are sizes from the outside in, None = any."""
+    schema: dict[str, Any] = {"type": "number"}
+    for size in reversed(dims):
+        schema = {"type": "array", "items": schema}
+        if size is not None:
+            schema |= {"minItems": size, "maxItems": size}
+    if nullable:
+        schema["type"] = ["array", "null"]
+    return schema | {"description": description}
+
+
+HEADER_SCHEMA: dict = {
+    "$schema": _DRAFT,
+    "title": "vrmi.SessionHeader",
+    "type": "object",
+    "required": ["format", "hand_model", "side", "betas", "scale", "scale_source",
+                 "joint_names", "parents", "intrinsics", "source_fps"],
+    "properties": {
+        "format": {"type": "string", "description": "vrmi.session/<major>[.<minor>]"},
+        "hand_model": {"type": "string", "description": "anny or mano"},
+        "side": {"type": "string", "description": "right or left"},
+        "betas": _number_array("(B,) shape coefficients", None),
+        "scale": {"type": "number", "description": "uniform metric scale of the shape"},
+        "scale_source": {"type": "string", "description": "user-hand-length or model-average"},
+        "joint_names": {"type": "array", "items": {"type": "string"}, "description": "(J,)"},
+        "parents": {"type": "array", "items": {"type": "integer"},
+                    "description": "(J,) parent joint index, -1 for the root"},
+        "intrinsics": {
+            "type": "object",
+            "required": ["fx", "fy", "cx", "cy", "width", "height", "source"],
+            "properties": {
+                "fx": {"type": "number", "description": "pixels"},
+                "fy": {"type": "number", "description": "pixels"},
+                "cx": {"type": "number", "description": "pixels"},
+                "cy": {"type": "number", "description": "pixels"},
+                "width": {"type": "integer", "minimum": 0, "description": "pixels"},
+                "height": {"type": "integer", "minimum": 0, "description": "pixels"},
+                "source": {"type": "string", "description": "file or default-fov"},
+            },
+        },
+        "source_fps": {"type": "number", "description": "input frame rate, 0 if unknown"},
+    },
+}
+
+POSE_SCHEMA: dict = {
+    "$schema": _DRAFT,
+    "title": "vrmi.PoseFrame",
+    "type": "object",
+    "required": ["index", "time_s", "tracked", "confidence", "quats", "translation",
+                 "keypoints2d"],
+    "properties": {
+        "index": {"type": "integer", "minimum": 0, "description": "input frame number"},
+        "time_s": {"type": "number", "description": "capture time from the start, seconds"},
+        "tracked": {"type": "boolean"},
+        "confidence": {"type": "number", "description": "hand score in [0, 1], 0 when lost"},
+        "quats": _number_array("(J, 4) local joint rotations (x, y, z, w)", None, 4,
+                               nullable=True),
+        "translation": _number_array("(3,) wrist position, camera space, metres", 3,
+                                     nullable=True),
+        "keypoints2d": _number_array("(21, 2) detected keypoints, pixels", N_KEYPOINTS, 2,
+                                     nullable=True),
+    },
+}
+
+
+def blob_schema(title: str) -> dict:
+    """Schema of a blob message; the field names match foxglove.CompressedImage."""
+    return {
+        "$schema": _DRAFT,
+        "title": title,
+        "type": "object",
+        "required": ["time_s", "timestamp", "format", "meta", "data"],
+        "properties": {
+            "time_s": {"type": "number", "description": "seconds from the start (exact)"},
+            "timestamp": {
+                "type": "object",
+                "description": "time_s as sec + nsec",
+                "properties": {"sec": {"type": "integer", "minimum": 0},
+                               "nsec": {"type": "integer", "minimum": 0,
+                                        "maximum": 999_999_999}},
+            },
+            "format": {"type": "string", "description": "meta['format'], or empty"},
+            "meta": {"type": "object", "properties": {},
+                     "description": "the writer's meta dict, verbatim"},
+            "data": {"type": "string", "contentEncoding": "base64"},
+        },
+    }
+
+
+SUMMARY_SCHEMA: dict = {
+    "$schema": _DRAFT,
+    "title": "vrmi.Summary",
+    "type": "object",
+    "properties": {},
+    "description": "free-form report written once at the end",
+}
+
+
+def dumps(message: dict) -> bytes:
+    """Compact UTF-8 JSON; NaN and infinity are refused because JSON has no such numbers."""
+    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+
+
+def to_ns(time_s: float, name: str) -> int:
+    """Seconds to MCAP log time (ns); MCAP times are unsigned, so negatives are refused."""
+    try:
+        t = float(time_s)
+    except (TypeError, ValueError):
+        t = math.nan
+    if not math.isfinite(t) or t < 0:
+        raise ValueError(f"{name}: expected a finite time >= 0 s, got {time_s!r}")
+    return round(t * 1e9)
+
+
+def _array(value: Any, shape: tuple[int | None, ...], name: str) -> np.ndarray:
+    """value as a finite float64 array of the given shape (None = any size)."""
+    array = np.asarray(value, dtype=np.float64)
+    fits = array.ndim == len(shape) and all(s in (None, n) for s, n in zip(shape, array.shape))
+    if not fits:
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name}: holds NaN or infinity")
+    return array
+
+
+def header_to_json(header: SessionHeader) -> dict:
+    """The /vrmi/header message of a header."""
+    n_joints = len(header.joint_names)
+    if n_joints == 0:
+        raise ValueError("header.joint_names: empty")
+    parents = np.asarray(header.parents)
+    if parents.shape != (n_joints,) or not np.issubdtype(parents.dtype, np.integer):
+        raise ValueError(f"header.parents: expected ({n_joints},) integers, "
+                         f"got {parents.shape} {parents.dtype}")
+    k = header.intrinsics
+    return {
+        "format": FORMAT,
+        "hand_model": str(header.hand_model),
+        "side": str(header.side),
+        "betas": _array(header.betas, (None,), "header.betas").tolist(),
+        "scale": float(header.scale),
+        "scale_source": str(header.scale_source),
+        "joint_names": [str(name) for name in header.joint_names],
+        "parents": parents.astype(int).tolist(),
+        "intrinsics": {"fx": float(k.fx), "fy": float(k.fy), "cx": float(k.cx),
+                       "cy": float(k.cy), "width": int(k.width), "height": int(k.height),
+                       "source": str(k.source)},
+        "source_fps": float(header.source_fps),
+    }
+
+
+def check_format(message: dict) -> str:
+    """The header's format string, if this reader understands its major version."""
+    fmt = message.get("format")
+    if not isinstance(fmt, str) or not fmt.startswith(FORMAT_PREFIX):
+        raise ValueError(f"header format is {fmt!r}, expected {FORMAT}")
+    major = fmt[len(FORMAT_PREFIX):].split(".")[0]
+    if major != str(FORMAT_MAJOR):
+        raise ValueError(f"unsupported format {fmt}; this reader reads {FORMAT}")
+    return fmt
+
+
+def header_from_json(message: dict) -> SessionHeader:
+    """The SessionHeader of a /vrmi/header message whose format check_format accepted."""
+    k = message["intrinsics"]
+    joint_names = tuple(str(name) for name in message["joint_names"])
+    parents = np.asarray(message["parents"], dtype=np.int64)
+    if parents.shape != (len(joint_names),):
+        raise ValueError(f"parents has shape {parents.shape}, expected ({len(joint_names)},)")
+    return SessionHeader(
+        hand_model=message["hand_model"],
+        side=message["side"],
+        betas=np.asarray(message["betas"], dtype=np.float64).reshape(-1),
+        scale=float(message["scale"]),
+        scale_source=message["scale_source"],
+        joint_names=joint_names,
+        parents=parents,
+        intrinsics=Intrinsics(fx=float(k["fx"]), fy=float(k["fy"]), cx=float(k["cx"]),
+                              cy=float(k["cy"]), width=int(k["width"]),
+                              height=int(k["height"]), source=str(k["source"])),
+        source_fps=float(message["source_fps"]),
+    )
+
+
+def _optional(value: Any, shape: tuple[int | None, ...], name: str) -> list | None:
+    return None if value is None else _array(value, shape, name).tolist()
+
+
+def frame_to_json(frame: PoseFrame, n_joints: int) -> dict:
+    """The /vrmi/pose message of a frame; an untracked frame must carry no pose."""
+    name = f"frame {frame.index}"
+    if not frame.tracked and any(v is not None for v in
+                                 (frame.quats, frame.translation, frame.keypoints2d)):
+        raise ValueError(f"{name}: tracked is False but pose fields are set")
+    confidence = float(frame.confidence)
+    if not 0.0 <= confidence <= 1.0:
+        raise ValueError(f"{name}: confidence {confidence} is outside [0, 1]")
+    return {
+        "index": int(frame.index),
+        "time_s": float(frame.time_s),
+        "tracked": bool(frame.tracked),
+        "confidence": confidence,
+        "quats": _optional(frame.quats, (n_joints, 4), f"{name}.quats"),
+        "translation": _optional(frame.translation, (3,), f"{name}.translation"),
+        "keypoints2d": _optional(frame.keypoints2d, (N_KEYPOINTS, 2), f"{name}.keypoints2d"),
+    }
+
+
+def _restore(value: list | None, shape: tuple[int, ...], name: str) -> np.ndarray | None:
+    if value is None:
+        return None
+    array = np.asarray(value, dtype=np.float64)
+    if array.shape != shape:
+        raise ValueError(f"{name} has shape {array.shape}, expected {shape}")
+    return array
+
+
+def frame_from_json(message: dict, n_joints: int) -> PoseFrame:
+    """The PoseFrame of a /vrmi/pose message."""
+    return PoseFrame(
+        index=int(message["index"]),
+        time_s=float(message["time_s"]),
+        tracked=bool(message["tracked"]),
+        confidence=float(message["confidence"]),
+        quats=_restore(message.get("quats"), (n_joints, 4), "quats"),
+        translation=_restore(message.get("translation"), (3,), "translation"),
+        keypoints2d=_restore(message.get("keypoints2d"), (N_KEYPOINTS, 2), "keypoints2d"),
+    )
+
+
+def blob_to_json(time_s: float, data: bytes, meta: dict) -> dict:
+    """The message of one blob."""
+    ns = to_ns(time_s, "blob time_s")
+    if not isinstance(meta, dict):
+        raise ValueError(f"blob meta: expected a dict, got {type(meta).__name__}")
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ValueError(f"blob data: expected bytes, got {type(data).__name__}")
+    return {
+        "time_s": float(time_s),
+        "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
+        "format": str(meta.get("format", "")),
+        "meta": meta,
+        "data": base64.b64encode(data).decode("ascii"),
+    }
+
+
+def blob_from_json(message: dict) -> tuple[float, dict, bytes]:
+    """(time_s, meta, data) of a blob message."""
+    return (float(message["time_s"]), dict(message["meta"]),
+            base64.b64decode(message["data"], validate=True))

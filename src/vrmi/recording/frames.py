@@ -1,0 +1,52 @@
+"""The plain data a session holds: one header, then one PoseFrame per video frame."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole camera. source: "file" (given by the user) or "default-fov"."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    source: str = "file"
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+
+@dataclass(frozen=True)
+class SessionHeader:
+    """What holds for the whole recording."""
+
+    hand_model: str  # "anny" or "mano"
+    side: str  # "right" or "left"
+    betas: np.ndarray  # (B,) shape coefficients
+    scale: float  # uniform metric scale of the shape
+    scale_source: str  # "user-hand-length" or "model-average"
+    joint_names: tuple[str, ...]
+    parents: np.ndarray  # (J,) int
+    intrinsics: Intrinsics
+    source_fps: float  # frame rate of the input, 0 if unknown (image folder)
+
+
+@dataclass(frozen=True)
+class PoseFrame:
+    """One input frame. When tracked is False the pose fields are None."""
+
+    index: int
+    time_s: float  # capture time from the start of the recording
+    tracked: bool
+    confidence: float  # detector's hand score in [0, 1], 0 when lost
+    quats: np.ndarray | None = None  # (J, 4) local joint rotations (x, y, z, w)
+    translation: np.ndarray | None = None  # (3,) wrist position, camera space, metres
+    keypoints2d: np.ndarray | None = None  # (21, 2) detected keypoints, pixels

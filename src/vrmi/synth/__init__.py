@@ -1,0 +1,5 @@
+"""The embedded sample with ground truth. Entry point: ``synthesize(out_dir)``."""
+
+from vrmi.synth.sample import synthesize
+
+__all__ = ["synthesize"]
