@@ -15,7 +15,7 @@ import sys
 from vrmi import __version__
 from vrmi.errors import VrmiError
 
-COMMANDS = ["synth", "process", "evaluate", "export", "overlay"]
+COMMANDS = ["synth", "process", "evaluate", "export", "overlay", "reconstruct"]
 
 
 def main(argv: list[str] | None = None) -> int:

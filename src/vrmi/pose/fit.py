@@ -161,7 +161,7 @@ def _bone_length_sum(kp: np.ndarray) -> float:
 
 
 def fit_shape(fitter: PoseFitter, detections: list[tuple[np.ndarray, np.ndarray]],
-              hand_length_m: float, rounds: int = 3) -> tuple[HandShape, list[np.ndarray]]:
+              hand_length_m: float, rounds: int = 2) -> tuple[HandShape, list[np.ndarray]]:
     """One shape for a recording, fitted over key frames.
 
     detections: [(kp2d (21, 2), world (21, 3))] of well-detected frames.
@@ -172,14 +172,17 @@ def fit_shape(fitter: PoseFitter, detections: list[tuple[np.ndarray, np.ndarray]
     model = fitter.model
     betas = np.zeros(model.num_betas)
     poses = [fitter.fit(kp, w) for kp, w in detections]
+    kp2d = np.stack([kp for kp, _ in detections])
     for _ in range(rounds):
+        frames = np.stack(poses)
+
         def residual(batch: np.ndarray) -> np.ndarray:
             out = []
             for b in batch:
                 fitter.set_shape(model.with_length(HandShape(b), hand_length_m))
-                r = [fitter._residuals(p[None], kp, fitter._world_rel(w))[0, :-22]
-                     for p, (kp, w) in zip(poses, detections)]
-                out.append(np.concatenate(r + [fitter.w.shape_prior * b]))
+                world_rel = np.stack([fitter._world_rel(w) for _, w in detections])
+                r = fitter._residuals(frames, kp2d, world_rel)[:, :-(NUM_PARAMS - 6)]
+                out.append(np.concatenate([r.ravel(), fitter.w.shape_prior * b]))
             return np.asarray(out)
 
         lim = np.full(model.num_betas, 3.0)
