@@ -27,7 +27,7 @@ def add_parser(sub) -> None:
     p.add_argument("--keep-video", action="store_true", help="store the frames (JPEG) in the session")
     p.add_argument("--no-smoothing", action="store_true", help="turn the One Euro filter off")
     p.add_argument("--min-cutoff", type=float, default=1.0, help="One Euro min cut-off, Hz")
-    p.add_argument("--beta", type=float, default=0.5, help="One Euro speed coefficient")
+    p.add_argument("--beta", type=float, default=0.1, help="One Euro speed coefficient")
     p.add_argument("--report", help="write a JSON report of the run here")
 
 

@@ -85,8 +85,7 @@ class PoseFitter:
     def set_shape(self, shape: HandShape) -> None:
         self.shape = shape
         self.rest: RestHand = self.model.rest(shape)
-        kp = self.rest.keypoints
-        self._bone_sum = _bone_length_sum(kp)
+        self._palm_size = _palm_size(self.rest.keypoints)
 
     def keypoints_camera(self, params: np.ndarray) -> np.ndarray:
         """(..., P) -> (..., 21, 3) keypoints in camera space."""
@@ -106,7 +105,7 @@ class PoseFitter:
         if world is None:
             return None
         rel = world - world[0]
-        return rel * (self._bone_sum / _bone_length_sum(world))
+        return rel * (self._palm_size / _palm_size(world))
 
     def initial_params(self, kp2d: np.ndarray, world: np.ndarray) -> np.ndarray:
         """A starting pose from one detection: rigid palm alignment, open fingers."""
@@ -135,15 +134,28 @@ class PoseFitter:
         """
         world_rel = self._world_rel(world)
 
-        def solve(start: np.ndarray, n: int) -> tuple[np.ndarray, float]:
+        def solve(start: np.ndarray, n: int, tol: float) -> tuple[np.ndarray, float]:
             return _lm(lambda p: self._residuals(p, kp2d, world_rel), start,
-                       self.art.lower, self.art.upper, n)
+                       self.art.lower, self.art.upper, n, tol=tol)
+
+        # A cold start has far to go and must not stop on a slow stretch. Fingers
+        # start a third flexed (fewer joints fold the wrong way than from straight);
+        # if that ends off the detections, straight fingers get a try as well.
+        def cold() -> tuple[np.ndarray, float]:
+            start = self.initial_params(kp2d, world)
+            bent = start.copy()
+            bent[6:] = self.art.clip(0.3 * np.nan_to_num(self.art.upper))[6:]
+            best = solve(bent, max(iterations, 40), 1e-4)
+            if self.reprojection_px(best[0], kp2d).mean() > 1.0:
+                straight = solve(start, max(iterations, 40), 1e-4)
+                best = min(best, straight, key=lambda r: r[1])
+            return best
 
         if init is None:
-            return solve(self.initial_params(kp2d, world), max(iterations, 25))[0]
-        p, cost = solve(init, iterations)
+            return cold()[0]
+        p, cost = solve(init, iterations, 1e-2)
         if self.reprojection_px(p, kp2d).mean() > restart_px:
-            fresh, fresh_cost = solve(self.initial_params(kp2d, world), max(iterations, 25))
+            fresh, fresh_cost = cold()
             if fresh_cost < cost:
                 return fresh
         return p
@@ -153,11 +165,10 @@ class PoseFitter:
         return np.linalg.norm(lbs.project(self.keypoints_camera(params), self.K) - kp2d, axis=-1)
 
 
-def _bone_length_sum(kp: np.ndarray) -> float:
-    from vrmi.hand import KEYPOINT_BONES
-
-    a, b = np.array(KEYPOINT_BONES).T
-    return float(np.linalg.norm(kp[b] - kp[a], axis=-1).sum())
+def _palm_size(kp: np.ndarray) -> float:
+    """Wrist-to-knuckle distances: rigid in every pose, so they fix the scale of
+    MediaPipe's world landmarks against the model's."""
+    return float(np.linalg.norm(kp[PALM[1:]] - kp[0], axis=-1).sum())
 
 
 def fit_shape(fitter: PoseFitter, detections: list[tuple[np.ndarray, np.ndarray]],
