@@ -52,7 +52,7 @@ def _video(path: Path) -> FrameSource:
                 break
         cap.release()
 
-    return FrameSource(path.name, frames(), first.shape[1], first.shape[0], fps, count)
+    return FrameSource(str(path), frames(), first.shape[1], first.shape[0], fps, count)
 
 
 def _images(paths: list[Path], name: str) -> FrameSource:
@@ -104,7 +104,7 @@ def open_source(spec: str | int) -> FrameSource:
         images = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if not images:
             raise VrmiError(f"{path}: folder holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
-        return _images(images, path.name)
+        return _images(images, str(path))
     if path.suffix.lower() in IMAGE_SUFFIXES:
-        return _images([path], path.name)
+        return _images([path], str(path))
     return _video(path)

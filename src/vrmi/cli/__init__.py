@@ -21,6 +21,8 @@ COMMANDS = ["synth", "process", "evaluate", "export", "overlay", "reconstruct"]
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("GLOG_minloglevel", "2")  # MediaPipe's C++ start-up chatter
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # errors are ours to word
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     parser = argparse.ArgumentParser(prog="vrmi", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"vrmi {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

@@ -1,4 +1,5 @@
-"""Progress of long work on stderr: a live line on a terminal, a few lines in logs."""
+"""Progress of long work: a live line on stderr when it is a terminal, silence otherwise
+(logs and pipes get the result lines, not a stream of counters)."""
 
 from __future__ import annotations
 
@@ -12,24 +13,15 @@ class Progress:
     def __init__(self) -> None:
         self._tty = sys.stderr.isatty()
         self._last = 0.0
-        self._stage: str | None = None
-        self._quarter = -1
 
     def __call__(self, stage: str, done: int, total: int | None = None) -> None:
+        if not self._tty:
+            return
         finished = total is not None and done >= total
-        if stage != self._stage:
-            self._stage, self._quarter = stage, -1
-        if self._tty:
-            now = time.monotonic()
-            if now - self._last < 0.1 and not finished:
-                return
-            self._last = now
-            text = f"{stage}: {done}/{total}" if total else f"{stage}: {done}"
-            sys.stderr.write(f"\r{text:<40}" + ("\n" if finished else ""))
-        elif total:
-            quarter = 4 * done // total
-            if quarter == self._quarter:
-                return
-            self._quarter = quarter
-            sys.stderr.write(f"{stage}: {done}/{total}\n")
+        now = time.monotonic()
+        if now - self._last < 0.1 and not finished:
+            return
+        self._last = now
+        text = f"{stage}: {done}/{total}" if total else f"{stage}: {done}"
+        sys.stderr.write(f"\r{text:<40}" + ("\n" if finished else ""))
         sys.stderr.flush()

@@ -6,10 +6,27 @@ landmark models; later ones download them at run time, which vrmi cannot.
 
 from __future__ import annotations
 
+import contextlib
+import os
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+
+@contextlib.contextmanager
+def _quiet_native_stderr():
+    """Silence what MediaPipe's C++ and TFLite print at start-up (absl and printf
+    lines on fd 2 that no logging setting reaches), so errors stay readable."""
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
 
 
 @dataclass(frozen=True)
@@ -31,21 +48,29 @@ class HandDetector:
 
     def __init__(self, video: bool = True, mirrored: bool = False,
                  min_detection_confidence: float = 0.5, min_tracking_confidence: float = 0.5):
-        import mediapipe as mp
+        with _quiet_native_stderr():
+            import mediapipe as mp
 
-        self._hands = mp.solutions.hands.Hands(
-            static_image_mode=not video,
-            max_num_hands=1,
-            model_complexity=1,
-            min_detection_confidence=min_detection_confidence,
-            min_tracking_confidence=min_tracking_confidence,
-        )
+            self._hands = mp.solutions.hands.Hands(
+                static_image_mode=not video,
+                max_num_hands=1,
+                model_complexity=1,
+                min_detection_confidence=min_detection_confidence,
+                min_tracking_confidence=min_tracking_confidence,
+            )
         self._mirrored = mirrored
+        self._started = False
 
     def detect(self, bgr: np.ndarray) -> Detection | None:
         """bgr: (H, W, 3) uint8 -> the most confident hand, or None."""
         h, w = bgr.shape[:2]
-        result = self._hands.process(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        if self._started:
+            result = self._hands.process(rgb)
+        else:  # the inference delegates announce themselves on the first frame
+            with _quiet_native_stderr():
+                result = self._hands.process(rgb)
+            self._started = True
         if not result.multi_hand_landmarks:
             return None
         lm = result.multi_hand_landmarks[0].landmark

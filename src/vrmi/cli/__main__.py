@@ -1,0 +1,5 @@
+import sys
+
+from vrmi.cli import main
+
+sys.exit(main())
