@@ -122,8 +122,8 @@ class PoseFitter:
         return p
 
     def fit(self, kp2d: np.ndarray, world: np.ndarray | None = None,
-            init: np.ndarray | None = None, iterations: int = 4,
-            restart_px: float = 3.0) -> np.ndarray:
+            init: np.ndarray | None = None, iterations: int = 3,
+            restart_px: float = 4.0) -> np.ndarray:
         """One frame: kp2d (21, 2) pixels, world (21, 3) metres -> params (P,).
 
         init: the previous frame's parameters when tracking; otherwise a fresh

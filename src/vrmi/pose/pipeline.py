@@ -25,7 +25,7 @@ from vrmi.pose.fit import FitWeights, PoseFitter, fit_shape
 from vrmi.pose.smoothing import OneEuroFilter, OneEuroSettings
 from vrmi.recording.frames import Intrinsics, PoseFrame, SessionHeader
 
-KEY_FRAMES = 12
+KEY_FRAMES = 8
 
 
 @dataclass
