@@ -75,3 +75,18 @@ def test_one_euro_smooths_still_input_and_follows_a_step():
     assert abs(y[after[5]] - 200) < 5
     f.reset()
     assert f(10.0, np.array([7.0]))[0] == 7.0
+
+
+def test_compiled_keypoints_and_jacobian_match_the_numpy_skeleton(right_hand, left_hand):
+    from vrmi.pose import solver
+
+    for model in (right_hand, left_hand):
+        art = build_articulation(model)
+        fitter = PoseFitter(model, art, model.with_length(HandShape(np.full(10, 0.5)), 0.2), K)
+        for p in _random_poses(art, 3, 5):
+            kp, jac = solver.keypoints_jacobian(p, *fitter._kernel)
+            np.testing.assert_allclose(kp, fitter.keypoints_camera(p), atol=1e-12)
+            eps = 1e-6
+            numeric = np.stack([(fitter.keypoints_camera(p + eps * e) - fitter.keypoints_camera(p - eps * e))
+                                / (2 * eps) for e in np.eye(NUM_PARAMS)])
+            np.testing.assert_allclose(jac, numeric, atol=1e-7)

@@ -8,10 +8,10 @@ Each frame solves, within anatomical limits (articulation.py),
 
 where rel() is relative to the wrist and world are MediaPipe's metric
 landmarks: a monocular 2D fit alone cannot tell a finger bending towards the
-camera from one bending away. The solver is Levenberg-Marquardt with
-finite-difference Jacobians evaluated as one batch (the skeleton is posed for
-all 29 perturbed parameter vectors at once), which keeps a frame around a
-millisecond in numpy; bounds are enforced by projection.
+camera from one bending away. Per frame, the solver (pose/solver.py) is a
+compiled projected Levenberg-Marquardt with the exact Jacobian: about a
+millisecond a frame. The shape, once per recording, is fitted here in numpy
+with finite differences over the batched skeleton.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from vrmi.hand import HandModel, HandShape, RestHand, lbs
 from vrmi.hand.articulation import NUM_PARAMS, Articulation
+from vrmi.pose import solver
 
 PALM = [0, 5, 9, 13, 17]  # wrist and the four finger MCPs: a rigid-ish base
 
@@ -86,6 +87,18 @@ class PoseFitter:
         self.shape = shape
         self.rest: RestHand = self.model.rest(shape)
         self._palm_size = _palm_size(self.rest.keypoints)
+        m, art = self.model, self.art
+        attach = m._keypoint_joint
+        below = np.eye(m.num_joints, dtype=bool)  # below[a, j]: a is j or above it
+        for j, p in enumerate(m.parents):
+            if p >= 0:
+                below[:, j] |= below[:, p]
+        self._kernel = (
+            np.asarray(m.parents, np.int64), self.rest.joints,
+            self.rest.keypoints - self.rest.joints[attach], np.asarray(attach, np.int64),
+            np.asarray(art.dof_joint, np.int64), art.dof_axis,
+            below[art.dof_joint][:, attach], int(art.root_joint),
+        )
 
     def keypoints_camera(self, params: np.ndarray) -> np.ndarray:
         """(..., P) -> (..., 21, 3) keypoints in camera space."""
@@ -122,8 +135,8 @@ class PoseFitter:
         return p
 
     def fit(self, kp2d: np.ndarray, world: np.ndarray | None = None,
-            init: np.ndarray | None = None, iterations: int = 3,
-            restart_px: float = 4.0) -> np.ndarray:
+            init: np.ndarray | None = None, iterations: int = 10,
+            restart_px: float = 3.0) -> np.ndarray:
         """One frame: kp2d (21, 2) pixels, world (21, 3) metres -> params (P,).
 
         init: the previous frame's parameters when tracking; otherwise a fresh
@@ -133,10 +146,14 @@ class PoseFitter:
         cost wins, so tracking cannot drift away for good.
         """
         world_rel = self._world_rel(world)
+        use_world = world_rel is not None
+        world_rel = world_rel if use_world else np.zeros((21, 3))
 
         def solve(start: np.ndarray, n: int, tol: float) -> tuple[np.ndarray, float]:
-            return _lm(lambda p: self._residuals(p, kp2d, world_rel), start,
-                       self.art.lower, self.art.upper, n, tol=tol)
+            return solver.levenberg_marquardt(
+                np.asarray(start, dtype=float), self.art.lower, self.art.upper, n, tol,
+                np.asarray(kp2d, dtype=float), world_rel, use_world, self.K, self.w.world,
+                self.w.prior, *self._kernel)
 
         # A cold start has far to go and must not stop on a slow stretch. Fingers
         # start a third flexed (fewer joints fold the wrong way than from straight);
@@ -162,7 +179,8 @@ class PoseFitter:
 
     def reprojection_px(self, params: np.ndarray, kp2d: np.ndarray) -> np.ndarray:
         """(P,), (21, 2) -> (21,) pixel distance of each fitted keypoint to the detection."""
-        return np.linalg.norm(lbs.project(self.keypoints_camera(params), self.K) - kp2d, axis=-1)
+        kp, _ = solver.keypoints_jacobian(np.asarray(params, dtype=float), *self._kernel)
+        return np.linalg.norm(lbs.project(kp, self.K) - kp2d, axis=-1)
 
 
 def _palm_size(kp: np.ndarray) -> float:

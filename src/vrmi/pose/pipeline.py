@@ -109,7 +109,6 @@ def track(source: FrameSource, options: TrackOptions = TrackOptions(),
     n = len(detections)
     params = np.full((n, 28), np.nan)
     reproj = np.full(n, np.nan)
-    frames: list[PoseFrame] = []
     smooth2d = OneEuroFilter(options.smoothing) if options.smoothing else None
     smooth3d = OneEuroFilter(options.smoothing) if options.smoothing else None
     prev = None
@@ -121,19 +120,21 @@ def track(source: FrameSource, options: TrackOptions = TrackOptions(),
             if smooth2d:
                 smooth2d.reset()
                 smooth3d.reset()
-            frames.append(PoseFrame(i, float(t), False, 0.0))
             continue
         kp2d, world = d.keypoints2d, d.world
         if smooth2d:
             kp2d = smooth2d(t, kp2d)
             world = smooth3d(t, world * 1000) / 1000  # mm, so one beta suits both
-        p = fitter.fit(kp2d, world, init=prev)
-        prev = params[i] = p
-        reproj[i] = fitter.reprojection_px(p, d.keypoints2d).mean()
-        frames.append(PoseFrame(i, float(t), True, d.score, fitter.art.quats(p), p[3:6].copy(),
-                                d.keypoints2d))
+        prev = params[i] = fitter.fit(kp2d, world, init=prev)
+        reproj[i] = fitter.reprojection_px(prev, d.keypoints2d).mean()
         if progress:
             progress("fit", i + 1, n)
+    tracked = ~np.isnan(params[:, 0])
+    quats = np.zeros((n, model.num_joints, 4))
+    quats[tracked] = fitter.art.quats(params[tracked])  # one batched conversion
+    frames = [PoseFrame(i, float(t), True, d.score, quats[i], params[i, 3:6].copy(), d.keypoints2d)
+              if tracked[i] else PoseFrame(i, float(t), False, 0.0)
+              for i, (t, d) in enumerate(zip(times, detections))]
     header = SessionHeader(
         hand_model=model.name, side=side, betas=shape.betas, scale=shape.scale,
         scale_source=scale_source, joint_names=model.joint_names, parents=model.parents,
