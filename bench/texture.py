@@ -1,0 +1,282 @@
+"""Texture benchmark (issue 3): writes out/bench/texture.json and side-by-side pictures.
+
+  .venv/bin/python bench/texture.py [--quick]
+
+1. Synthetic sample (known texture and poses, out/bench/texture_sample, made
+   here): online fusion with ground-truth poses and with the pose pipeline's
+   estimated poses (with and without the silhouette refinement); PSNR, MSE,
+   SSIM over the texels seen, coverage of palm and back; JPEG size.
+   PSNR is given as measured ("abs", the albedo convention of shading.py) and
+   after one exposure gain per channel (the unknowable light level, see
+   quality.exposure_matched): the headline figures are the latter.
+2. Detail: a texture with 2.5 mm dark spots and thin lines, rendered along the
+   sample's ground-truth poses, fused, and the spots' contrast kept measured.
+3. Two photos (a palm and a back frame of the sample): seconds (median of 3)
+   and PSNR.
+4. Real video (../shared/testdata): texture from even key frames, re-rendered
+   into held-out frames; PSNR / SSIM inside the hand's mask; pictures saved.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "src"))
+
+from vrmi.hand import HandShape, load_hand_model  # noqa: E402
+from vrmi.texture import FusionOptions, TextureFuser  # noqa: E402
+from vrmi.texture import quality as Q  # noqa: E402
+from vrmi.texture.formats import compact_jpeg  # noqa: E402
+
+OUT = REPO / "out" / "bench"
+TESTDATA = REPO.parent / "shared" / "testdata"
+
+
+def read_frames(path: Path) -> list[np.ndarray]:
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    return frames
+
+
+def fuse(model, rest, K, frames, quats, translations, times, **opts):
+    h, w = frames[0].shape[:2]
+    fu = TextureFuser(model, rest, K, w, h, options=FusionOptions(keep_keyframes=False, **opts))
+    start = time.perf_counter()
+    keys = 0
+    for f, q, t, s in zip(frames, quats, translations, times):
+        if q is None or not np.all(np.isfinite(q)):
+            continue
+        keys += fu.add(f, q, t, s)
+    tex = fu.texture()
+    seconds = time.perf_counter() - start
+    return fu, tex, seconds, keys
+
+
+def scores(tex, truth, seen):
+    matched = Q.exposure_matched(tex, truth, seen)
+    return {"psnr_abs_db": Q.psnr(tex, truth, seen), "psnr_db": Q.psnr(matched, truth, seen),
+            "mse": Q.mse(matched, truth, seen), "ssim": Q.ssim(matched, truth, seen)}
+
+
+def detail_texture(base: np.ndarray, atlas, rng) -> tuple[np.ndarray, np.ndarray, float]:
+    """Dark 2.5 mm spots and 0.5 mm lines on the sample's skin; (texture, spot centres, radius)."""
+    tex = base.copy()
+    mm_per_texel = float(np.sqrt(np.median(atlas.area))) * 1000
+    radius = 1.25 / mm_per_texel
+    mask = cv2.erode(atlas.mask.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0
+    ys, xs = np.nonzero(mask)
+    pick = rng.choice(len(xs), 400, replace=False)
+    centres = []
+    for i in pick:
+        c = np.array([xs[i], ys[i]], float)
+        if all(np.hypot(*(c - d)) > 8 * radius for d in centres):
+            centres.append(c)
+        if len(centres) == 80:
+            break
+    for c in centres:
+        cv2.circle(tex, (int(c[0] * 16), int(c[1] * 16)), int(radius * 16), (60, 70, 100), -1,
+                   cv2.LINE_AA, shift=4)
+    for _ in range(20):
+        i = rng.integers(len(xs))
+        p = np.array([xs[i], ys[i]])
+        q = p + rng.integers(-60, 60, 2)
+        cv2.line(tex, tuple(int(v) for v in p), tuple(int(v) for v in q), (70, 80, 110),
+                 max(1, int(round(0.5 / mm_per_texel))), cv2.LINE_AA)
+    return tex, np.array(centres), radius
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="fewer frames and runs (a smoke test)")
+    args = ap.parse_args()
+    OUT.mkdir(parents=True, exist_ok=True)
+    from vrmi.synth.sample import synthesize
+
+    sample = OUT / "texture_sample"
+    if not (sample / "truth.npz").exists():
+        synthesize(sample, seconds=4.0, fps=30.0)
+    truth_npz = np.load(sample / "truth.npz")
+    intr = json.loads((sample / "intrinsics.json").read_text())
+    K = np.array([[intr["fx"], 0, intr["cx"]], [0, intr["fy"], intr["cy"]], [0, 0, 1.0]])
+    truth = cv2.imread(str(sample / "texture.png"))
+    frames = read_frames(sample / "video.mp4")
+    model = load_hand_model("right")
+    rest = model.rest(HandShape(truth_npz["betas"], float(truth_npz["scale"])))
+    n = len(frames)
+    res: dict = {}
+
+    # 1a. ground-truth poses
+    fu, tex, sec, keys = fuse(model, rest, K, frames, truth_npz["quats"], truth_npz["translations"],
+                              truth_npz["times"])
+    seen = fu.atlas.scatter(fu.state.seen())
+    gt = scores(tex, truth, seen)
+    cov = fu.coverage()
+    jpeg, jq = compact_jpeg(tex)
+    res.update(psnr_gt_pose_db=gt["psnr_db"], psnr_gt_pose_abs_db=gt["psnr_abs_db"],
+               mse_gt_pose=gt["mse"], ssim_gt_pose=gt["ssim"],
+               coverage_back=cov["back"], coverage_palm=cov["palm"],
+               texture_bytes_jpeg=len(jpeg), texture_jpeg_quality=jq,
+               texture_bytes_png=len(cv2.imencode(".png", tex)[1]),
+               fusion_ms_per_frame=1000 * sec / n, fusion_ms_per_key_frame=1000 * sec / max(keys, 1),
+               key_frames=keys, frames=n)
+    cv2.imwrite(str(OUT / "texture_gt_pose.png"), np.hstack([tex, truth]))
+    print(f"GT poses: {keys} key frames of {n}, PSNR {gt['psnr_db']:.2f} dB "
+          f"(abs {gt['psnr_abs_db']:.2f}), SSIM {gt['ssim']:.3f}, coverage palm "
+          f"{cov['palm']:.3f} back {cov['back']:.3f}, {1000 * sec / n:.1f} ms/frame, "
+          f"JPEG {len(jpeg)} B")
+
+    # 1b. estimated poses (the pose pipeline on the same video)
+    from vrmi.capture import open_source
+    from vrmi.pose import TrackOptions, track
+    from vrmi.recording.frames import Intrinsics
+
+    tr = track(open_source(str(sample / "video.mp4")),
+               TrackOptions(hand_length_mm=182.0, intrinsics=Intrinsics(
+                   intr["fx"], intr["fy"], intr["cx"], intr["cy"], intr["width"], intr["height"])))
+    est_rest = tr.model.rest(tr.shape)
+    q = [f.quats if f.tracked else None for f in tr.frames]
+    t = [f.translation if f.tracked else None for f in tr.frames]
+    times = [f.time_s for f in tr.frames]
+    est = {}
+    for refine in (False, True):
+        fu_e, tex_e, sec_e, keys_e = fuse(tr.model, est_rest, K, frames, q, t, times, refine=refine)
+        seen_e = fu_e.atlas.scatter(fu_e.state.seen())
+        est[refine] = (scores(tex_e, truth, seen_e), fu_e.coverage(), sec_e, tex_e)
+    e0, e1 = est[False][0], est[True][0]
+    res.update(psnr_est_pose_db=e1["psnr_db"], psnr_est_pose_abs_db=e1["psnr_abs_db"],
+               mse_est_pose=e1["mse"], ssim_est_pose=e1["ssim"],
+               psnr_est_pose_unrefined_db=e0["psnr_db"], ssim_est_pose_unrefined=e0["ssim"],
+               coverage_back_est=est[True][1]["back"], coverage_palm_est=est[True][1]["palm"],
+               pipeline_fps=tr.fps, mediapipe_fps=n / tr.seconds_detect,
+               fps_ratio_with_fusion=(n / (tr.seconds + est[False][2])) / (n / tr.seconds_detect),
+               fusion_ms_per_frame_refined=1000 * est[True][2] / n)
+    cv2.imwrite(str(OUT / "texture_est_pose.png"), np.hstack([est[True][3], truth]))
+    print(f"estimated poses: PSNR {e1['psnr_db']:.2f} dB refined, {e0['psnr_db']:.2f} unrefined; "
+          f"SSIM {e1['ssim']:.3f} / {e0['ssim']:.3f}; MSE {e1['mse']:.1f}; pipeline+fusion at "
+          f"{res['fps_ratio_with_fusion']:.2f} of MediaPipe-alone fps")
+
+    # 2. detail contrast
+    from vrmi.render import RayCaster, shade
+
+    rng = np.random.default_rng(3)
+    dtex, centres, radius = detail_texture(truth, fu.atlas, rng)
+    caster = RayCaster(K, intr["width"], intr["height"])
+    bg = frames[0] * 0 + 110
+    step = 4 if args.quick else 2
+    dframes, idx = [], range(0, n, step)
+    for i in idx:
+        v, _ = model.pose(rest, truth_npz["quats"][i], truth_npz["translations"][i])
+        img = shade(caster.cast(v, model.faces), v, model.faces, model.uvs, dtex, bg)
+        img = cv2.GaussianBlur(img, (3, 3), 0.6)
+        dframes.append(np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8))
+    fu_d, tex_d, _, _ = fuse(model, rest, K, dframes, truth_npz["quats"][::step],
+                             truth_npz["translations"][::step], truth_npz["times"][::step])
+    seen_d = fu_d.atlas.scatter(fu_d.state.seen())
+    ok = np.array([seen_d[int(c[1]), int(c[0])] for c in centres])
+    kept = Q.detail_contrast(Q.exposure_matched(tex_d, dtex, seen_d).astype(np.uint8), dtex,
+                             centres[ok], radius)
+    res.update(detail_contrast_kept=float(np.median(kept)), detail_spots=int(ok.sum()),
+               detail_spot_radius_texels=float(radius),
+               detail_spots_visible_share=float(np.mean(kept > 0.5)))
+    print(f"detail: {ok.sum()} spots of 2.5 mm seen, median contrast kept "
+          f"{np.median(kept):.2f}, {100 * np.mean(kept > 0.5):.0f} % keep more than half")
+
+    # 3. two photos
+    from vrmi.texture.photos import texture_from_photos
+
+    cam = Intrinsics(intr["fx"], intr["fy"], intr["cx"], intr["cy"], intr["width"], intr["height"])
+    runs = []
+    for _ in range(1 if args.quick else 3):
+        r = texture_from_photos(frames[0], frames[105], intrinsics=(cam, cam), hand_length_mm=182)
+        runs.append(r)
+    seen_p = r.confidence > 0
+    sp = scores(r.texture, truth, seen_p)
+    res.update(seconds_two_photos=float(np.median([x.seconds for x in runs])),
+               seconds_two_photos_after_fit=float(np.median([x.seconds - x.seconds_fit
+                                                             for x in runs])),
+               psnr_two_photos_db=sp["psnr_db"], coverage_two_photos=r.coverage)
+    print(f"two photos: {res['seconds_two_photos']:.2f} s (after detection+fit "
+          f"{res['seconds_two_photos_after_fit']:.2f} s), PSNR {sp['psnr_db']:.2f} dB, "
+          f"coverage {r.coverage}")
+
+    # 4. real video: re-render error on held-out frames
+    video = TESTDATA / "video" / "mediapipe_samples" / "hand_landmarker_test_video.mp4"
+    if video.exists():
+        res.update(rerender_real(video, quick=args.quick))
+    else:
+        res["rerender_psnr_real_db"] = None
+        print(f"real video: {video} absent, skipped")
+
+    (OUT / "texture.json").write_text(json.dumps(res, indent=2) + "\n")
+    print(f"wrote {OUT / 'texture.json'}")
+    return 0
+
+
+def rerender_real(video: Path, quick: bool) -> dict:
+    """Build the texture from even frames' key frames, re-render odd frames, compare in the mask."""
+    from vrmi.capture import open_source
+    from vrmi.pose import TrackOptions, track
+    from vrmi.texture.shading import Lighting
+
+    tr = track(open_source(str(video)), TrackOptions())
+    frames = read_frames(video)
+    K = tr.header.intrinsics.K
+    h, w = frames[0].shape[:2]
+    rest = tr.model.rest(tr.shape)
+    fu = TextureFuser(tr.model, rest, K, w, h, options=FusionOptions(keep_keyframes=False,
+                                                                     refine=True))
+    for f in tr.frames[::2]:
+        if f.tracked:
+            fu.add(frames[f.index], f.quats, f.translation, f.time_s)
+    tex = fu.texture()
+    held = [f for f in tr.frames[1::2] if f.tracked]
+    held = held[:: max(1, len(held) // (4 if quick else 12))]
+    ps, ss, pics = [], [], []
+    for f in held:
+        v, _ = tr.model.pose(rest, f.quats, f.translation)
+        photo = frames[f.index]
+        # The held-out frame's own light level (27 numbers) is fitted: the texture is not.
+        light = Lighting()
+        from vrmi.texture.view import extract_view
+
+        view = extract_view(fu.atlas, v, K, photo)
+        if len(view.texels) < 100:
+            continue
+        light.add(view.colour, view.normal, view.weight)
+        img, mask = Q.render(K, w, h, v, tr.model.faces, tr.model.uvs, tex, light)
+        mask = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        if mask.sum() < 500:
+            continue
+        ps.append(Q.psnr(img, photo, mask))
+        ss.append(Q.ssim(img, photo, mask))
+        if len(pics) < 3:
+            diff = np.clip(np.abs(img.astype(int) - photo.astype(int)) * 3, 0, 255).astype(np.uint8)
+            diff[~mask] = 0
+            comp = photo.copy()
+            comp[mask] = img[mask]
+            pics.append(np.hstack([photo, comp, diff]))
+    for i, p in enumerate(pics):
+        cv2.imwrite(str(OUT / f"texture_rerender_{i}.png"), p)
+    out = {"rerender_psnr_real_db": float(np.median(ps)) if ps else None,
+           "rerender_ssim_real": float(np.median(ss)) if ss else None,
+           "rerender_frames": len(ps), "coverage_real": fu.coverage()}
+    print(f"real video: re-render PSNR {out['rerender_psnr_real_db']} dB, SSIM "
+          f"{out['rerender_ssim_real']} over {len(ps)} held-out frames")
+    return out
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

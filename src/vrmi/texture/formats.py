@@ -1,0 +1,95 @@
+"""Texture files and session channels.
+
+Channels (docs/texture.md):
+  /vrmi/texture             the fused texture, PNG (lossless), BGR in the model's UV layout;
+                            meta {format, size, coverage {palm, back, total}, method, ...}
+  /vrmi/texture_confidence  PNG, 8-bit grey, same layout: 0 = filled in, 255 = seen well
+  /vrmi/texture_keyframe    one per key frame: what that frame saw, WebP with alpha
+                            (alpha = confidence, 0 = not seen), at the key frame's time
+The GLB exporter embeds the last /vrmi/texture blob.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vrmi.errors import VrmiError
+
+TEXTURE = "/vrmi/texture"
+CONFIDENCE = "/vrmi/texture_confidence"
+KEYFRAME = "/vrmi/texture_keyframe"
+
+
+def encode(image: np.ndarray, fmt: str, quality: int = 90) -> bytes:
+    """(H, W, 3|4) or (H, W) uint8 -> PNG, JPEG or WebP bytes."""
+    params = {"png": [cv2.IMWRITE_PNG_COMPRESSION, 6],
+              "jpeg": [cv2.IMWRITE_JPEG_QUALITY, quality, cv2.IMWRITE_JPEG_OPTIMIZE, 1],
+              "webp": [cv2.IMWRITE_WEBP_QUALITY, quality]}[fmt]
+    ok, buf = cv2.imencode({"png": ".png", "jpeg": ".jpg", "webp": ".webp"}[fmt], image, params)
+    if not ok:
+        raise VrmiError(f"cannot encode a {image.shape} texture as {fmt}")
+    return buf.tobytes()
+
+
+def compact_jpeg(texture: np.ndarray, max_bytes: int = 300_000) -> tuple[bytes, int]:
+    """The best-quality JPEG of texture within max_bytes, for transmission. Returns (bytes, quality)."""
+    data, q = b"", 95
+    for q in (95, 92, 90, 85, 80, 75, 70, 60, 50):
+        data = encode(texture, "jpeg", q)
+        if len(data) <= max_bytes:
+            break
+    return data, q
+
+
+def decode(data: bytes) -> np.ndarray:
+    """PNG / JPEG / WebP bytes -> uint8 image with its channels (BGR, BGRA or grey)."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise VrmiError("not an image OpenCV can decode")
+    return img
+
+
+def write_session_blobs(writer, texture: np.ndarray, confidence: np.ndarray, meta: dict,
+                        keyframes: list[tuple[float, np.ndarray, dict]], time_s: float) -> None:
+    """Write the texture channels to an open SessionWriter.
+
+    keyframes: [(time_s, (T, T, 4) BGRA partial texture, meta)].
+    """
+    for t, img, m in keyframes:
+        writer.write_blob(KEYFRAME, t, encode(img, "webp", 90),
+                          {"format": "webp", "size": img.shape[0], **m})
+    writer.write_blob(CONFIDENCE, time_s, encode(confidence, "png"),
+                      {"format": "png", "size": confidence.shape[0]})
+    writer.write_blob(TEXTURE, time_s, encode(texture, "png"),
+                      {"format": "png", "size": texture.shape[0], **meta})
+
+
+def write_folder(folder: str | Path, texture: np.ndarray, confidence: np.ndarray,
+                 report: dict) -> dict[str, Path]:
+    """texture.png, texture_confidence.png, texture.jpg (compact) and texture.json in folder.
+
+    Everything is encoded before the first file is written, and each file
+    appears whole (write_atomic) or not at all.
+    """
+    import json
+
+    from vrmi.export import write_atomic
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise VrmiError(f"{folder}: not a folder")
+    jpeg, q = compact_jpeg(texture)
+    report = {**report, "jpeg_bytes": len(jpeg), "jpeg_quality": q}
+    files = {"texture.png": encode(texture, "png"),
+             "texture_confidence.png": encode(confidence, "png"),
+             "texture.jpg": jpeg,
+             "texture.json": (json.dumps(report, indent=2) + "\n").encode()}
+    folder.mkdir(parents=True, exist_ok=True)
+    out = {}
+    for name, data in files.items():
+        write_atomic(folder / name, data)
+        out[name] = folder / name
+    return out

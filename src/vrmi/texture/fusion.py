@@ -1,0 +1,331 @@
+"""Views into one texture: best view per texel, blended only at the seams.
+
+Averaging every view that saw a texel blurs the skin (poses are never
+exact, so the views disagree by a pixel or two); taking only the best view
+leaves hard seams where the best view changes. The fusion keeps, per texel,
+the two best views' albedo and weight, and outputs the best one, mixing in
+the runner-up only where the two weights are within `seam` of each other.
+Weights vary smoothly over the surface, so that band is a smooth seam a few
+texels wide, and everywhere else the texel is one photo's pixel, crisp.
+
+TextureFuser does this online over a video: key frames are chosen by
+motion and sharpness, each is extracted (view.py), its lighting removed
+(shading.py) and merged; coverage is known at any time, and texture() fills
+what no frame saw (fill.py).
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from vrmi.hand import HandModel, RestHand
+from vrmi.texture.atlas import Atlas, build_atlas
+from vrmi.texture.fill import push_pull
+from vrmi.texture.shading import Lighting
+from vrmi.texture.view import ViewSample, extract_view
+
+SEEN_WEIGHT = 0.1  # a texel counts as seen from this weight up (view.py's units)
+FULL_CONFIDENCE = 1.0  # weight of confidence 255: 1 px per mm head-on, away from the outline
+
+
+class TextureState:
+    """The best `slots` views of every texel: raw colour, normal and weight, best first.
+
+    Colours are kept as the camera saw them and delit when the texture is
+    asked for, with the session's lighting as fitted over all views so far.
+    """
+
+    def __init__(self, atlas: Atlas, slots: int = 4, agree: float = 14.0, sharpen: float = 4.0):
+        n = len(atlas.index)
+        self.atlas, self.agree, self.sharpen = atlas, agree, sharpen
+        self.colour = np.zeros((slots, n, 3), np.float32)
+        self.normal = np.zeros((slots, n, 3), np.float16)
+        self.weight = np.zeros((slots, n), np.float32)
+        self.lighting = Lighting()
+        self.views = 0
+
+    @property
+    def w1(self) -> np.ndarray:
+        """(N,) the best weight each texel was seen with, 0 if never."""
+        return self.weight[0]
+
+    def add(self, texels: np.ndarray, colour: np.ndarray, normal: np.ndarray,
+            weight: np.ndarray) -> None:
+        """Merge one view: texels (M,) atlas indices, colour (M, 3) as seen, normal (M, 3), weight (M,)."""
+        k = len(self.weight)
+        w = np.concatenate([self.weight[:, texels], weight[None]], 0)  # (K + 1, M)
+        order = np.argsort(-w, axis=0, kind="stable")[:k]
+        c = np.concatenate([self.colour[:, texels], colour[None]], 0)
+        nrm = np.concatenate([self.normal[:, texels], normal[None].astype(np.float16)], 0)
+        self.weight[:, texels] = np.take_along_axis(w, order, 0)
+        self.colour[:, texels] = np.take_along_axis(c, order[..., None], 0)
+        self.normal[:, texels] = np.take_along_axis(nrm, order[..., None], 0)
+        self.lighting.add(colour, normal, weight)
+        self.views += 1
+
+    def albedo(self) -> np.ndarray:
+        """(N, 3) float32: per texel, the views that agree with the best one, averaged.
+
+        Weights are (w / w_best)^sharpen, so the best view dominates and a view
+        much worse than it barely counts; a view whose albedo differs from the
+        best one's by more than `agree` grey levels (a misaligned freckle, a
+        highlight) is left out, so detail is never blurred by a bad view, while
+        agreeing views average away the camera's noise. Where the best view
+        changes (a seam) the neighbouring views have near-equal weights and
+        are blended.
+        """
+        n = self.weight.shape[1]
+        if self.views == 0:
+            return np.zeros((n, 3), np.float32)
+        seen = self.weight > 0
+        alb = np.zeros_like(self.colour)
+        for k in range(len(self.weight)):
+            idx = np.flatnonzero(seen[k])
+            alb[k, idx] = self.colour[k, idx] / self.lighting.shading(
+                self.normal[k, idx].astype(np.float32))
+        lum = alb @ np.array([0.114, 0.587, 0.299], np.float32)
+        w = (self.weight / np.maximum(self.weight[:1], 1e-9)) ** self.sharpen
+        w *= seen & (np.abs(lum - lum[:1]) <= self.agree)
+        w[0] = seen[0]
+        return (np.einsum("kn,knc->nc", w, alb) / np.maximum(w.sum(0), 1e-9)[:, None]).astype(
+            np.float32)
+
+    def seen(self) -> np.ndarray:
+        return self.w1 >= SEEN_WEIGHT
+
+    def texture(self) -> np.ndarray:
+        """(T, T, 3) uint8 BGR, unseen texels and the gutter filled."""
+        a = self.atlas
+        seen = self.seen()
+        colour = a.scatter(np.where(seen[:, None], self.albedo(), 0).astype(np.float32))
+        filled = push_pull(colour, a.scatter(seen.astype(np.float32)))
+        return np.clip(np.rint(filled), 0, 255).astype(np.uint8)
+
+    def confidence(self) -> np.ndarray:
+        """(T, T) uint8: 0 never seen (filled in), 255 seen at >= FULL_CONFIDENCE weight."""
+        c = np.clip(self.w1 / FULL_CONFIDENCE, 0, 1) * self.seen()
+        return self.atlas.scatter(np.rint(c * 255).astype(np.uint8))
+
+    def coverage(self) -> dict[str, float]:
+        """Share of the palm's and the back's surface area seen, 0-1."""
+        a, seen = self.atlas, self.seen()
+        out = {}
+        for name, side in (("palm", a.palm), ("back", ~a.palm)):
+            area = a.area[side]
+            out[name] = float(area[seen[side]].sum() / max(area.sum(), 1e-12))
+        out["total"] = float(a.area[seen].sum() / max(a.area.sum(), 1e-12))
+        return out
+
+
+def sharpness(image: np.ndarray, box: tuple[int, int, int, int]) -> float:
+    """Variance of the Laplacian of the grey image inside box (x0, y0, x1, y1): blur lowers it."""
+    x0, y0, x1, y1 = box
+    crop = image[y0:y1, x0:x1]
+    if crop.size == 0:
+        return 0.0
+    grey = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY) if crop.ndim == 3 else crop
+    return float(cv2.Laplacian(grey, cv2.CV_32F).var())
+
+
+def _rotation_deg(q1: np.ndarray, q2: np.ndarray) -> float:
+    """Angle between two unit quaternions (x, y, z, w), degrees."""
+    d = abs(float(np.dot(q1 / np.linalg.norm(q1), q2 / np.linalg.norm(q2))))
+    return float(np.degrees(2 * np.arccos(min(d, 1.0))))
+
+
+@dataclass
+class KeyFrame:
+    """One key frame's partial texture, kept compact for texture over time."""
+
+    time_s: float
+    texels: np.ndarray  # (M,) int32 atlas texel indices
+    albedo: np.ndarray  # (M, 3) uint8 BGR
+    weight: np.ndarray  # (M,) float32
+    sharpness: float
+    coverage: dict = field(default_factory=dict)
+
+    def image(self, atlas: Atlas) -> np.ndarray:
+        """(T, T, 4) uint8 BGRA: the albedo this key frame saw, alpha = confidence, 0 unseen."""
+        out = np.zeros((len(atlas.index), 4), np.uint8)
+        out[self.texels, :3] = self.albedo
+        out[self.texels, 3] = np.rint(np.clip(self.weight / FULL_CONFIDENCE, 0, 1) * 255)
+        return atlas.scatter(out)
+
+
+@dataclass(frozen=True)
+class FusionOptions:
+    size: int = 1024  # texture resolution (T x T)
+    min_gap_s: float = 0.1  # at most 10 key frames per second
+    max_gap_s: float = 1.0  # at least one key frame per second while the hand is tracked
+    min_turn_deg: float = 7.0  # a new key frame once the hand turned or bent this much
+    min_shift_m: float = 0.02  # ... or moved this far
+    blur_ratio: float = 0.45  # reject frames less sharp than this share of the recent median
+    edge_px: float = 6.0  # see view.py
+    slots: int = 4  # views kept per texel (see TextureState)
+    agree: float = 14.0  # grey levels
+    sharpen: float = 4.0
+    keep_keyframes: bool = True  # keep per-key-frame partial textures (texture over time)
+    background: bool = False  # extract in a worker thread; add() never waits for it
+    refine: bool = False  # tighten each key frame's pose on its silhouette (alignment.py)
+
+
+class TextureFuser:
+    """Online texture fusion for the pose pipeline.
+
+    fuser = TextureFuser(model, rest, K, width, height)
+    for each tracked frame: fuser.add(bgr, quats, translation, time_s)
+    fuser.texture(), fuser.confidence(), fuser.coverage(), fuser.keyframes()
+    """
+
+    def __init__(self, model: HandModel, rest: RestHand, K: np.ndarray, width: int,
+                 height: int, size: int = 1024, options: FusionOptions | None = None):
+        self.options = options or FusionOptions(size=size)
+        self.model, self.rest, self.K = model, rest, np.asarray(K, np.float64)
+        self.width, self.height = int(width), int(height)
+        self.atlas = build_atlas(model, self.options.size)
+        o = self.options
+        self.state = TextureState(self.atlas, o.slots, o.agree, o.sharpen)
+        self._keys: list[KeyFrame] = []
+        self._last: tuple[float, np.ndarray, np.ndarray] | None = None
+        self._sharp: list[float] = []
+        self._lock = threading.Lock()
+        self._queue: queue.Queue | None = None
+        self.frames_seen = 0
+        self.frames_rejected_blur = 0
+        self.seconds_extracting = 0.0
+        if self.options.background:
+            self._queue = queue.Queue(maxsize=1)
+            self._worker = threading.Thread(target=self._work, daemon=True)
+            self._worker.start()
+
+    # ---------------------------------------------------------------- key frames
+
+    def _changed(self, time_s: float, quats: np.ndarray, translation: np.ndarray) -> bool:
+        if self._last is None:
+            return True
+        t0, q0, tr0 = self._last
+        dt = time_s - t0
+        if dt < self.options.min_gap_s:
+            return False
+        if dt >= self.options.max_gap_s:
+            return True
+        turn = max(_rotation_deg(a, b) for a, b in zip(q0, quats))
+        shift = float(np.linalg.norm(np.asarray(translation) - tr0))
+        return turn >= self.options.min_turn_deg or shift >= self.options.min_shift_m
+
+    def _box(self, vertices: np.ndarray) -> tuple[int, int, int, int]:
+        px = vertices[:, :2] / np.maximum(vertices[:, 2:3], 1e-6) * np.diag(self.K)[:2] + self.K[:2, 2]
+        x0, y0 = np.clip(np.floor(px.min(0)).astype(int), 0, [self.width, self.height])
+        x1, y1 = np.clip(np.ceil(px.max(0)).astype(int), 0, [self.width, self.height])
+        return int(x0), int(y0), int(x1), int(y1)
+
+    def add(self, frame_bgr: np.ndarray, quats: np.ndarray, translation: np.ndarray,
+            time_s: float) -> bool:
+        """Offer one tracked frame. Returns True when it is used as a key frame.
+
+        frame_bgr: (H, W, 3) uint8; quats: (J, 4) (x, y, z, w); translation: (3,) m.
+        Cheap for a frame that is not a key frame (one posing, one Laplacian).
+        In background mode a key frame is handed to the worker, and dropped
+        (False) while the worker is still busy with the previous one.
+        """
+        self.frames_seen += 1
+        if not self._changed(time_s, quats, translation):
+            return False
+        verts, _ = self.model.pose(self.rest, quats, translation)
+        box = self._box(verts)
+        s = sharpness(frame_bgr, box)
+        self._sharp.append(s)
+        recent = float(np.median(self._sharp[-30:]))
+        if s < self.options.blur_ratio * recent:
+            self.frames_rejected_blur += 1
+            return False
+        job = (frame_bgr, verts, time_s, s / max(recent, 1e-9))
+        if self._queue is not None:
+            try:
+                self._queue.put_nowait(job)
+            except queue.Full:
+                return False
+        else:
+            self._extract(*job)
+        self._last = (time_s, np.array(quats, np.float64), np.array(translation, np.float64))
+        return True
+
+    def add_view(self, image: np.ndarray, vertices: np.ndarray, time_s: float = 0.0,
+                 mask: np.ndarray | None = None) -> ViewSample:
+        """Merge one posed view unconditionally (the two-photo method, tests). Returns its sample."""
+        return self._extract(image, vertices, time_s, 1.0, mask)
+
+    def _extract(self, image, vertices, time_s, rel_sharp, mask=None) -> ViewSample:
+        import time
+
+        start = time.perf_counter()
+        if self.options.refine and mask is None:
+            from vrmi.texture.alignment import refine_vertices
+
+            vertices, mask = refine_vertices(vertices, self.model.faces, self.K, image)
+        view = extract_view(self.atlas, vertices, self.K, image, self.options.edge_px, mask)
+        if len(view.texels) < 50:
+            return view
+        # A sharper-than-usual frame wins ties against a softer one.
+        weight = view.weight * float(np.clip(rel_sharp, 0.7, 1.3))
+        with self._lock:
+            self.state.add(view.texels, view.colour, view.normal, weight)
+            if self.options.keep_keyframes:
+                albedo = view.colour / self.state.lighting.shading(view.normal)
+                self._keys.append(KeyFrame(
+                    float(time_s), view.texels.astype(np.int32),
+                    np.clip(np.rint(albedo), 0, 255).astype(np.uint8), weight,
+                    float(rel_sharp), self.state.coverage()))
+        self.seconds_extracting += time.perf_counter() - start
+        return view
+
+    def _work(self) -> None:
+        while True:
+            job = self._queue.get()
+            if job is None:
+                return
+            try:
+                self._extract(*job)
+            finally:
+                self._queue.task_done()
+
+    def flush(self) -> None:
+        """Wait until the worker has merged every key frame handed to it."""
+        if self._queue is not None:
+            self._queue.join()
+
+    def close(self) -> None:
+        if self._queue is not None:
+            self.flush()
+            self._queue.put(None)
+            self._worker.join()
+            self._queue = None
+
+    # ---------------------------------------------------------------- results
+
+    def texture(self) -> np.ndarray:
+        """(T, T, 3) uint8 BGR albedo in the model's UV layout."""
+        self.flush()
+        with self._lock:
+            return self.state.texture()
+
+    def confidence(self) -> np.ndarray:
+        """(T, T) uint8, 0 where filled in (see TextureState.confidence)."""
+        self.flush()
+        with self._lock:
+            return self.state.confidence()
+
+    def coverage(self) -> dict[str, float]:
+        """{'palm', 'back', 'total'}: share of that surface seen so far, 0-1."""
+        with self._lock:
+            return self.state.coverage()
+
+    def keyframes(self) -> list[KeyFrame]:
+        self.flush()
+        with self._lock:
+            return list(self._keys)

@@ -1,0 +1,186 @@
+"""The complete texture from two photos: the palm and the back of one hand.
+
+Each photo is fitted on its own (MediaPipe in still-image mode, then the
+reprojection fit), the hand's shape over both; each photo is projected onto
+the UV map through its fitted mesh (view.py) and the two are fused
+(fusion.py); what neither photo sees (the sides of the fingers between
+them, mostly) is filled in and marked in the confidence map.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vrmi.errors import VrmiError
+from vrmi.hand import HandModel, HandShape
+
+MIN_SIDE_PX = 128  # shorter photo side: below this a hand has too few pixels to texture
+MIN_SHARPNESS = 2.3  # Laplacian variance inside the hand at 256 px: below, extreme blur
+# (calibrated: real test photos score 2.6-200, the sample blurred by sigma 4 px 2.2)
+MIN_HAND_PX = 80  # the hand's box, longer side, pixels
+
+
+@dataclass
+class PhotoTexture:
+    """What texture_from_photos returns."""
+
+    texture: np.ndarray  # (T, T, 3) uint8 BGR albedo, model UV layout
+    confidence: np.ndarray  # (T, T) uint8, 0 = filled in
+    coverage: dict  # {'palm', 'back', 'total'} share of surface seen
+    model: HandModel
+    shape: HandShape
+    params: list[np.ndarray]  # (28,) fitted pose of each photo, palm first
+    intrinsics: list  # Intrinsics of each photo
+    keyframes: list  # the two partial textures, (T, T, 4) BGRA
+    seconds: float
+    seconds_fit: float
+    timings: dict = field(default_factory=dict)
+
+
+def load_photo(path: str | Path) -> np.ndarray:
+    p = Path(path)
+    if not p.exists():
+        raise VrmiError(f"{p}: no such file")
+    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if img is None:
+        raise VrmiError(f"{p}: not an image OpenCV can read")
+    return img
+
+
+def _sharpness_at_256(image: np.ndarray, kp2d: np.ndarray) -> float:
+    """Laplacian variance inside the hand's box, resampled so the box is 256 px long."""
+    x0, y0 = np.floor(kp2d.min(0)).astype(int)
+    x1, y1 = np.ceil(kp2d.max(0)).astype(int)
+    h, w = image.shape[:2]
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    crop = cv2.cvtColor(image[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
+    if crop.size == 0:
+        return 0.0
+    s = 256 / max(crop.shape)
+    crop = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+    return float(cv2.Laplacian(crop, cv2.CV_32F).var())
+
+
+def palm_facing(model: HandModel, quats: np.ndarray) -> float:
+    """How much the palm faces the camera, -1 (back to it) to 1, from the root rotation."""
+    from vrmi.hand import lbs
+
+    r = lbs.quat_to_rotmat(quats[0])
+    palm_normal = r @ np.array([0.0, 0.0, -1.0])  # model +z leaves the back of the hand
+    return float(-palm_normal[2])  # the camera looks along +z
+
+
+def texture_from_photos(palm: np.ndarray, back: np.ndarray, names: tuple[str, str] = ("palm", "back"),
+                        intrinsics: tuple | None = None, hand_length_mm: float | None = None,
+                        size: int = 1024, mano_path: str | None = None,
+                        refine: bool = True) -> PhotoTexture:
+    """palm, back: (H, W, 3) uint8 BGR photos of one hand -> PhotoTexture.
+
+    names label the photos in error messages (their paths, from the CLI).
+    intrinsics: (Intrinsics, Intrinsics) or None for the default field of view.
+    Raises VrmiError naming the photo: too small, no hand, extreme blur,
+    photos of two different hands, or both photos of the same side.
+    """
+    from vrmi.capture import default_intrinsics
+    from vrmi.hand import load_hand_model
+    from vrmi.hand.articulation import build_articulation
+    from vrmi.pose.detector import HandDetector
+    from vrmi.pose.fit import PoseFitter, fit_shape
+    from vrmi.texture.atlas import build_atlas
+    from vrmi.texture.fusion import KeyFrame, TextureState
+    from vrmi.texture.view import extract_view
+
+    start = time.perf_counter()
+    images = [palm, back]
+    for img, name in zip(images, names):
+        if img is None or img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise VrmiError(f"{name}: not an 8-bit colour image")
+        if min(img.shape[:2]) < MIN_SIDE_PX:
+            raise VrmiError(f"{name}: image too small ({img.shape[1]}x{img.shape[0]}; the "
+                            f"shorter side needs at least {MIN_SIDE_PX} px)")
+    with HandDetector(video=False) as det:
+        dets = [det.detect(img) for img in images]
+    for d, name in zip(dets, names):
+        if d is None:
+            raise VrmiError(f"{name}: no hand found in the photo")
+    for d, img, name in zip(dets, images, names):
+        extent = float((d.keypoints2d.max(0) - d.keypoints2d.min(0)).max())
+        if extent < MIN_HAND_PX:
+            raise VrmiError(f"{name}: the hand is too small in the photo ({extent:.0f} px; "
+                            f"at least {MIN_HAND_PX} px)")
+        s = _sharpness_at_256(img, d.keypoints2d)
+        if s < MIN_SHARPNESS:
+            raise VrmiError(f"{name}: too blurred to texture (sharpness {s:.1f}, need "
+                            f"{MIN_SHARPNESS}); hold the camera still and focus on the hand")
+    if dets[0].side != dets[1].side:
+        raise VrmiError(f"{names[1]}: shows a {dets[1].side} hand, {names[0]} a {dets[0].side} "
+                        f"hand; photograph the palm and the back of the same hand")
+    side = dets[0].side
+    model = load_hand_model(side, mano_path)
+    intr = list(intrinsics) if intrinsics else [default_intrinsics(i.shape[1], i.shape[0])
+                                                for i in images]
+    Ks = [i.K for i in intr]
+    # One fitter, in the palm photo's camera: the back photo's keypoints are moved into it
+    # (a pure change of intrinsics is exact for a pinhole), so the shape is fitted over both.
+    kp = [dets[0].keypoints2d,
+          _reproject(dets[1].keypoints2d, Ks[1], Ks[0])]
+    length = hand_length_mm / 1000 if hand_length_mm else model.hand_length(model.mean_shape())
+    art = build_articulation(model)
+    fitter = PoseFitter(model, art, model.with_length(model.mean_shape(), length), Ks[0])
+    shape, params = fit_shape(fitter, [(k, d.world) for k, d in zip(kp, dets)], length)
+    params = [fitter.fit(k, d.world, init=p, iterations=10) for k, d, p in zip(kp, dets, params)]
+    rest = model.rest(shape)
+    seconds_fit = time.perf_counter() - start
+
+    facing = [palm_facing(model, art.quats(p)) for p in params]
+    if facing[0] < 0 and facing[1] > 0:  # given the other way round: use them as they are
+        facing = facing[::-1]
+        order = [1, 0]
+    else:
+        order = [0, 1]
+    if facing[0] * facing[1] > 0 or min(abs(f) for f in facing) < 0.15:
+        what = "palm" if facing[1] > 0 else "back"
+        raise VrmiError(f"{names[1]}: shows the {what} of the hand, like {names[0]}; "
+                        f"photograph the palm and the back")
+
+    atlas = build_atlas(model, size)
+    state = TextureState(atlas)
+    keys = []
+    timings = {"fit": seconds_fit}
+    for i in order:
+        t0 = time.perf_counter()
+        verts, _ = model.pose(rest, art.quats(params[i]), params[i][3:6])
+        # The back photo's fit lives in the palm photo's camera; its camera-space mesh is the same.
+        mask = None
+        if refine:
+            from vrmi.texture.alignment import refine_vertices
+
+            verts, mask = refine_vertices(verts, model.faces, Ks[i], images[i])
+        view = extract_view(atlas, verts, Ks[i], images[i], mask=mask)
+        if len(view.texels) < 100:
+            raise VrmiError(f"{names[i]}: the fitted hand falls outside the photo")
+        state.add(view.texels, view.colour, view.normal, view.weight)
+        keys.append((i, view))
+        timings[f"view_{i}"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    texture, confidence, coverage = state.texture(), state.confidence(), state.coverage()
+    partials = []
+    for i, view in sorted(keys):
+        albedo = view.colour / state.lighting.shading(view.normal)
+        kf = KeyFrame(float(i), view.texels.astype(np.int32),
+                      np.clip(np.rint(albedo), 0, 255).astype(np.uint8), view.weight, 1.0)
+        partials.append(kf.image(atlas))
+    timings["fuse"] = time.perf_counter() - t0
+    return PhotoTexture(texture, confidence, coverage, model, shape, params, intr, partials,
+                        time.perf_counter() - start, seconds_fit, timings)
+
+
+def _reproject(kp2d: np.ndarray, K_from: np.ndarray, K_to: np.ndarray) -> np.ndarray:
+    """Pixels in one pinhole camera -> the same rays' pixels in another (same centre and axes)."""
+    h = np.column_stack([kp2d, np.ones(len(kp2d))]) @ np.linalg.inv(K_from).T @ K_to.T
+    return h[:, :2] / h[:, 2:]
