@@ -15,7 +15,8 @@ import sys
 from vrmi import __version__
 from vrmi.errors import VrmiError
 
-COMMANDS = ["synth", "process", "evaluate", "export", "overlay", "reconstruct"]
+COMMANDS = ["synth", "process", "evaluate", "export", "overlay", "texture", "reconstruct", "serve",
+            "patient", "upload"]
 
 
 def main(argv: list[str] | None = None) -> int:

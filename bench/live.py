@@ -1,0 +1,237 @@
+"""Live streaming figures: wire size, quantisation error, capture-to-display latency.
+
+    .venv/bin/python bench/live.py [--seconds 12] [-o out/bench/live.json]
+
+Latency is the real chain: `vrmi patient` tracks the synthetic sample video
+live (capture time = when a frame is grabbed, paced at the video's rate) and
+publishes over WSS or QUIC to a `vrmi serve` subprocess, and the doctor's page
+in headless Chromium measures capture-to-display (the animation-frame callback
+after the render that first showed the pose), on the server's clock. Under
+netem (5 % loss, 50 ms delay) the patient runs in its own network namespace
+behind a veth pair; where the kernel has no netem the figures are null and the
+reason is recorded. rooms_concurrent_tested: rooms relayed at once by one
+server (30 Hz synthetic poses each, Python doctors), all checked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import re
+import ssl
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "src"))
+
+from vrmi.streaming import wire  # noqa: E402
+
+CLI = ("import argparse, sys; from vrmi.cli import {0} as c; p = argparse.ArgumentParser(prog='vrmi'); "
+       "s = p.add_subparsers(dest='command'); c.add_parser(s); sys.exit(c.run(p.parse_args(sys.argv[1:])))")
+NS, VETH_HOST, VETH_NS = "vrmi-bench", "vrmib0", "vrmib1"
+HOST_IP, NS_IP = "10.77.0.1", "10.77.0.2"
+
+
+def vrmi(command, *args, prefix=(), **kw):
+    return subprocess.Popen([*prefix, sys.executable, "-c", CLI.format(command), command, *args], **kw)
+
+
+class Server:
+    """`vrmi serve` as a subprocess; rooms made through its API."""
+
+    def __init__(self, host: str, config: Path):
+        env = {"VRMI_CONFIG_DIR": str(config), "PATH": "/usr/bin:/bin"}
+        self.proc = vrmi("serve", "--host", host, "--port", "0" if host == "127.0.0.1" else "8443",
+                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+        line = self.proc.stdout.readline()
+        m = re.match(r"doctor key: (https://[^/]+)/#key=(\S+)", line)
+        if not m:
+            raise RuntimeError(f"vrmi serve did not start: {line!r}")
+        self.base, self.key = m.groups()
+        self.ca = ssl.create_default_context(cafile=str(config / "tls" / "cert.pem"))
+        self.ca.check_hostname = False
+
+    def room(self) -> dict:
+        req = urllib.request.Request(f"{self.base}/api/rooms", method="POST",
+                                     headers={"Authorization": f"Bearer {self.key}"})
+        with urllib.request.urlopen(req, context=self.ca, timeout=10) as r:
+            return json.load(r)
+
+    def close(self):
+        self.proc.terminate()
+        self.proc.wait(10)
+
+
+def browser_latency(server: Server, video: Path, transport: str, seconds: float,
+                    invite_host: str | None = None, prefix=()) -> dict:
+    room = server.room()
+    invite = room["invite"]
+    if invite_host:
+        invite = re.sub(r"https://[^/]+", f"https://{invite_host}", invite)
+    patient = vrmi("patient", "--source", str(video), "--join", invite, "--transport", transport,
+                   "--loop", "--duration", str(seconds + 40), prefix=prefix,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        r = subprocess.run(["node", str(REPO / "tests/js/doctor_page.mjs"), room["doctor_link"], "/tmp",
+                            "--wait-frames", "30", "--gap-ms", str(int(seconds * 1000)),
+                            "--timeout-ms", "60000"], capture_output=True, text=True, timeout=seconds + 120)
+    finally:
+        patient.terminate()
+        patient.wait(20)
+    if r.returncode != 0:
+        raise RuntimeError(r.stderr[-2000:])
+    after = json.loads(r.stdout)["after"]
+    lat = np.array(after["latencies"])
+    return {"median_ms": float(np.median(lat)), "p90_ms": float(np.percentile(lat, 90)),
+            "samples": int(len(lat)), "loss_percent": after["lossPercent"], "fps": after["fps"]}
+
+
+def netem_setup() -> str | None:
+    """A namespace for the patient behind veth with netem both ways; None, or why not."""
+    def sh(*cmd):
+        return subprocess.run(cmd, capture_output=True, text=True)
+    netem_teardown()
+    steps = [("ip", "netns", "add", NS),
+             ("ip", "link", "add", VETH_HOST, "type", "veth", "peer", "name", VETH_NS),
+             ("ip", "link", "set", VETH_NS, "netns", NS),
+             ("ip", "addr", "add", f"{HOST_IP}/24", "dev", VETH_HOST),
+             ("ip", "link", "set", VETH_HOST, "up"),
+             ("ip", "netns", "exec", NS, "ip", "addr", "add", f"{NS_IP}/24", "dev", VETH_NS),
+             ("ip", "netns", "exec", NS, "ip", "link", "set", VETH_NS, "up"),
+             ("ip", "netns", "exec", NS, "ip", "link", "set", "lo", "up"),
+             ("tc", "qdisc", "add", "dev", VETH_HOST, "root", "netem", "delay", "50ms", "loss", "5%"),
+             ("ip", "netns", "exec", NS, "tc", "qdisc", "add", "dev", VETH_NS, "root", "netem",
+              "delay", "50ms", "loss", "5%")]
+    for step in steps:
+        r = sh(*step)
+        if r.returncode != 0:
+            netem_teardown()
+            return f"`{' '.join(step)}` failed: {r.stderr.strip() or r.returncode}"
+    return None
+
+
+def netem_teardown():
+    subprocess.run(["ip", "link", "del", VETH_HOST], capture_output=True)
+    subprocess.run(["ip", "netns", "del", NS], capture_output=True)
+
+
+async def concurrent_rooms(server: Server, rooms: int, seconds: float) -> dict:
+    import aiohttp
+
+    from vrmi.streaming.uplink import Publisher, parse_invitation, tls_for
+
+    stream = {"hand_model": "anny", "side": "right", "joint_names": [f"j{i}" for i in range(21)],
+              "moving": list(range(16)), "fps": 30.0}
+    infos = [server.room() for _ in range(rooms)]
+    lat: list[int] = []
+    wrong = 0
+    async with aiohttp.ClientSession() as http:
+        pin = aiohttp.Fingerprint(bytes.fromhex(infos[0]["cert_sha256"]))
+        docs = [await http.ws_connect(f"{server.base.replace('https', 'wss')}/ws/doctor", ssl=pin,
+                                      protocols=("vrmi.1", f"bearer.{r['doctor_token']}")) for r in infos]
+        pubs = []
+        for r in infos:
+            inv = parse_invitation(r["invite"])
+            p = Publisher(inv, tls_for(inv))
+            p.set_stream(stream)
+            pubs.append((p, asyncio.create_task(p.run())))
+        await asyncio.gather(*(p.connected.wait() for p, _ in pubs))
+
+        async def publish(k, p):
+            q = np.tile([0.0, 0.0, 0.0, 1.0], (16, 1))
+            for i in range(int(seconds * 30)):
+                p.publish_pose(wire.WirePose(i, p.clock_us(), True, 1.0, np.array([k / 100, 0, 0.4]), q))
+                await asyncio.sleep(1 / 30)
+
+        async def watch(k, ws):
+            nonlocal wrong
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                try:
+                    m = await asyncio.wait_for(ws.receive(), max(0.01, end - time.monotonic()))
+                except asyncio.TimeoutError:
+                    break
+                if m.type == aiohttp.WSMsgType.BINARY and wire.message_type(m.data) == wire.POSE:
+                    f = wire.decode_pose(m.data)
+                    lat.append(time.time_ns() // 1000 - f.capture_us)
+                    wrong += abs(f.translation[0] - k / 100) > 1e-3
+
+        await asyncio.gather(*(publish(k, p) for k, (p, _) in enumerate(pubs)),
+                             *(watch(k, ws) for k, ws in enumerate(docs)))
+        for p, t in pubs:
+            p.stop()
+            await t
+        for ws in docs:
+            await ws.close()
+    return {"rooms": rooms, "frames": len(lat), "frames_in_wrong_room": int(wrong),
+            "relay_median_ms": float(np.median(lat)) / 1000}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("-o", "--output", default=str(REPO / "out/bench/live.json"))
+    ap.add_argument("--seconds", type=float, default=12.0, help="measured seconds per run")
+    ap.add_argument("--rooms", type=int, default=20)
+    args = ap.parse_args()
+    out = Path(args.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    work = out.parent / "live-work"
+    work.mkdir(exist_ok=True)
+    video = REPO / "out/demo/sample/video.mp4"
+    if not video.exists():
+        subprocess.run([sys.executable, "-c", CLI.format("synth"), "synth", "-o", str(work / "sample")], check=True)
+        video = work / "sample" / "video.mp4"
+    texture = video.parent / "texture.png"
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(200_000, 4))
+    frame = wire.encode_pose(wire.WirePose(0, 0, True, 1.0, np.zeros(3), q[:16] / np.linalg.norm(q[:16], axis=1, keepdims=True)))
+    result = {"pose_bytes_per_frame": len(frame),
+              "quaternion_error_deg_max": float(wire.quaternion_error_deg(q).max()),
+              "texture_bytes": texture.stat().st_size if texture.exists() else None,
+              "host": {"cpus": __import__("os").cpu_count(), "browser": "headless Chromium, SwiftShader WebGL"}}
+
+    server = Server("127.0.0.1", work / "config")
+    try:
+        detail = {}
+        for transport in ("wss", "quic"):
+            detail[transport] = browser_latency(server, video, transport, args.seconds)
+            result[f"latency_{transport}_median_ms"] = detail[transport]["median_ms"]
+            print(transport, detail[transport], flush=True)
+        rooms = asyncio.run(concurrent_rooms(server, args.rooms, 5.0))
+        print("rooms", rooms, flush=True)
+        result["rooms_concurrent_tested"] = rooms["rooms"] if rooms["frames_in_wrong_room"] == 0 else 0
+        detail["rooms"] = rooms
+    finally:
+        server.close()
+
+    why = netem_setup()
+    if why is None:
+        server = Server(HOST_IP, work / "config-netem")
+        try:
+            for transport in ("wss", "quic"):
+                d = browser_latency(server, video, transport, args.seconds, invite_host=f"{HOST_IP}:8443",
+                                    prefix=("ip", "netns", "exec", NS))
+                detail[f"{transport}_netem"] = d
+                result[f"latency_{transport}_netem_median_ms"] = d["median_ms"]
+        finally:
+            server.close()
+            netem_teardown()
+    else:
+        result["latency_wss_netem_median_ms"] = result["latency_quic_netem_median_ms"] = None
+        result["netem_unavailable"] = why
+    result["detail"] = detail
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps({k: v for k, v in result.items() if k != "detail"}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""vrmi patient: run the pose pipeline live and publish it to an inspection room."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("patient", help="publish a live hand stream to a doctor's room",
+                       description="Track the hand from a webcam or a video (played in real time) "
+                                   "and stream its pose, model and texture to a room.")
+    p.add_argument("--source", required=True, help="webcam index (0) or a video file")
+    p.add_argument("--join", required=True,
+                   help="the invitation link (https://HOST:PORT/join#token=...), or its short code")
+    add_connection_args(p)
+    p.add_argument("--hand-length-mm", type=float, help="wrist-to-middle-fingertip length")
+    p.add_argument("--side", choices=("right", "left"), help="default: from the first detections")
+    p.add_argument("--intrinsics", help="camera intrinsics JSON; default: 60 degree field of view")
+    p.add_argument("--mano", help="your own MANO_RIGHT.pkl / MANO_LEFT.pkl instead of Anny")
+    p.add_argument("--mirrored", action="store_true", help="the input is selfie-mirrored")
+    p.add_argument("--texture", help="a skin texture PNG (on the model's UVs) to send")
+    p.add_argument("--loop", action="store_true", help="play a video file over and over")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+
+
+def add_connection_args(p) -> None:
+    p.add_argument("--server", help="https://HOST:PORT[#fp=SHA256], with a short code")
+    p.add_argument("--cafile", help="CA bundle to trust when the link pins no fingerprint")
+    p.add_argument("--transport", choices=("wss", "quic"), default="wss",
+                   help="wss: WebSocket over TLS; quic: QUIC datagrams (UDP) for poses")
+
+
+async def connect(args):
+    """-> a Publisher for the invitation (a short code is redeemed first)."""
+    from vrmi.streaming.uplink import Publisher, parse_invitation, print_event, redeem, tls_for
+
+    inv = parse_invitation(args.join, args.server)
+    tls = tls_for(inv, args.cafile)
+    inv = await redeem(inv, tls)
+    return Publisher(inv, tls, args.transport, on_event=print_event(args.command))
+
+
+def run(args) -> int:
+    from vrmi.errors import VrmiError
+
+    if args.hand_length_mm is not None and not 80 <= args.hand_length_mm <= 300:
+        raise VrmiError(f"--hand-length-mm {args.hand_length_mm}: not a hand length (80-300 mm)")
+    return asyncio.run(_main(args))
+
+
+def _frames(args):
+    """(image, capture wall time) in real time; a video is paced to its frame rate and
+    frames that are late are skipped, as a camera would drop them."""
+    from vrmi.capture import open_source
+
+    while True:
+        source = open_source(args.source)
+        live = str(args.source).isdigit()
+        start = time.monotonic()
+        for frame in source:
+            if not live:
+                due = start + frame.time_s
+                if time.monotonic() > due + 1 / source.fps:
+                    continue
+                time.sleep(max(0.0, due - time.monotonic()))
+            yield source, frame
+        if live or not args.loop:
+            return
+
+
+def _track(args, loop, publisher, stop: threading.Event) -> None:
+    """The frame loop, on its own thread: MediaPipe and the fit block."""
+    import numpy as np
+
+    from vrmi.capture import default_intrinsics, load_intrinsics
+    from vrmi.streaming import wire
+    from vrmi.streaming.live import LiveTracker, model_glb, stream_info
+
+    tracker = None
+    seq = 0
+    try:
+        for source, frame in _frames(args):
+            captured = publisher.clock_us()
+            if tracker is None:
+                intr = (load_intrinsics(args.intrinsics, source.width, source.height)
+                        if args.intrinsics else default_intrinsics(source.width, source.height))
+                tracker = LiveTracker(intr, args.hand_length_mm, args.side, args.mano, args.mirrored)
+            pose, new_shape = tracker.step(frame.image, time.monotonic())
+            if new_shape:
+                loop.call_soon_threadsafe(publisher.set_stream,
+                                          stream_info(tracker.model, tracker.art, source.fps))
+                glb = model_glb(tracker.model, tracker.shape)
+                loop.call_soon_threadsafe(publisher.publish_blob, "model", glb)
+            if tracker.model is not None:
+                # A lost hand is sent too (no rotations), so the doctor sees it is lost.
+                loop.call_soon_threadsafe(publisher.publish_pose, wire.WirePose(
+                    seq, captured, pose.tracked, pose.confidence,
+                    pose.translation if pose.tracked else np.zeros(3),
+                    pose.quats if pose.tracked else np.zeros((0, 4))))
+                seq += 1
+            if stop.is_set():
+                break
+    finally:
+        if tracker is not None:
+            tracker.close()
+        loop.call_soon_threadsafe(publisher.stop)
+
+
+async def _main(args) -> int:
+    from pathlib import Path
+
+    from vrmi.errors import VrmiError
+
+    publisher = await connect(args)
+    if args.texture:
+        png = Path(args.texture).read_bytes() if Path(args.texture).is_file() else None
+        if png is None or png[:8] != b"\x89PNG\r\n\x1a\n":
+            raise VrmiError(f"--texture {args.texture}: not a PNG file")
+        publisher.publish_blob("texture", png)
+    stop = threading.Event()
+    loop = asyncio.get_running_loop()
+    worker = threading.Thread(target=_track, args=(args, loop, publisher, stop), daemon=True)
+    worker.start()
+    runner = asyncio.create_task(publisher.run())
+    try:
+        if args.duration:
+            await asyncio.wait({runner}, timeout=args.duration)
+        else:
+            await asyncio.wait({runner})
+        if runner.done():
+            runner.result()
+    finally:
+        stop.set()
+        publisher.stop()
+        await asyncio.gather(runner, return_exceptions=True)
+        await asyncio.to_thread(worker.join, 5)
+    print(f"patient: {publisher.stats['poses_sent']} poses sent, "
+          f"{publisher.stats['poses_replaced']} superseded before sending, "
+          f"{publisher.stats['connections']} connection(s)", flush=True)
+    return 0

@@ -1,0 +1,66 @@
+"""vrmi serve: the relay server that hosts inspection rooms (HTTPS + WSS, optional QUIC)."""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("serve", help="host inspection rooms for doctors and patients",
+                       description="Serve the doctor's page and relay live hand poses over TLS. "
+                                   "Prints a doctor link (keep it private) that creates rooms.")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8443, help="TCP port for HTTPS/WSS (and UDP for QUIC)")
+    p.add_argument("--public-host", help="host name for links, when it differs from --host")
+    p.add_argument("--cert", help="PEM certificate; default: a self-signed one made on first run")
+    p.add_argument("--key", help="PEM private key for --cert")
+    p.add_argument("--no-quic", action="store_true", help="do not open the QUIC (UDP) uplink")
+    p.add_argument("--token-ttl-h", type=float, default=12.0, help="room token lifetime, hours")
+    p.add_argument("--create-room", action="store_true",
+                   help="create one room at start and print its doctor link and invitation")
+
+
+def run(args) -> int:
+    from vrmi.errors import VrmiError
+
+    if bool(args.cert) != bool(args.key):
+        raise VrmiError("--cert and --key go together")
+    if not 0 <= args.port <= 65535:
+        raise VrmiError(f"--port {args.port}: not a port")
+    asyncio.run(_serve(args))
+    return 0
+
+
+async def _serve(args) -> None:
+    from pathlib import Path
+
+    from vrmi.streaming.rooms import Registry
+    from vrmi.streaming.server import RelayServer, setup_logging
+    from vrmi.streaming.tls import ensure_self_signed
+
+    setup_logging()
+    hosts = tuple(h for h in (args.host, args.public_host) if h and h not in ("0.0.0.0", "::"))
+    cert, key = (Path(args.cert), Path(args.key)) if args.cert else ensure_self_signed(hosts=hosts)
+    server = RelayServer(cert, key, args.host, args.port, Registry(args.token_ttl_h * 3600),
+                         public_host=args.public_host)
+    await server.start()
+    quic = None
+    if not args.no_quic:
+        from vrmi.streaming.quic import QuicRelay
+
+        quic = QuicRelay(server)
+        await quic.start()
+    # Secrets go to stdout for the operator, never into the structured log (stderr).
+    print(f"doctor key: {server.base_url}/#key={server.doctor_key}", flush=True)
+    if args.create_room:
+        room, doctor, patient, code = server.registry.create_room()
+        print(f"doctor: {server.doctor_link(doctor)}\npatient: {server.invite_link(patient)}\n"
+              f"code: {code}", flush=True)
+    try:
+        await asyncio.Event().wait()
+    finally:
+        if quic:
+            quic.stop()
+        await server.stop()
+        sys.stdout.flush()

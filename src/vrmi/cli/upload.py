@@ -1,0 +1,75 @@
+"""vrmi upload: send a finished session to a room (store-and-forward), resumable."""
+
+from __future__ import annotations
+
+import asyncio
+
+from vrmi.cli.patient import add_connection_args, connect
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("upload", help="send a recorded session to a doctor's room",
+                       description="Send a session's hand model, texture and poses to a room. "
+                                   "A broken connection is resumed where it stopped.")
+    p.add_argument("session", help="session file (.mcap) from vrmi process")
+    p.add_argument("--join", required=True, help="the invitation link, or its short code")
+    add_connection_args(p)
+    p.add_argument("--mano", help="the MANO pkl the session was made with (hand_model mano)")
+    p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+
+
+def recording_blob(session, moving) -> bytes:
+    """A session's frames as concatenated pose frames, times from its start (protocol.md)."""
+    import numpy as np
+
+    from vrmi.streaming.wire import WirePose, encode_pose
+
+    out = bytearray()
+    for k, f in enumerate(session.frames):
+        out += encode_pose(WirePose(k, int(round(f.time_s * 1e6)), f.tracked, f.confidence,
+                                    f.translation if f.tracked else np.zeros(3),
+                                    f.quats[moving] if f.tracked else np.zeros((0, 4))))
+    return bytes(out)
+
+
+def run(args) -> int:
+    return asyncio.run(_main(args))
+
+
+async def _main(args) -> int:
+    from vrmi.errors import VrmiError
+    from vrmi.hand import HandShape, load_hand_model
+    from vrmi.hand.articulation import build_articulation
+    from vrmi.recording import open_session
+    from vrmi.streaming.live import model_glb, stream_info
+
+    s = open_session(args.session)
+    h = s.header
+    if h.hand_model == "mano" and not args.mano:
+        raise VrmiError(f"{args.session}: made with MANO; pass --mano with the same pkl")
+    model = load_hand_model(h.side, args.mano if h.hand_model == "mano" else None)
+    art = build_articulation(model)
+    blobs = {"model": model_glb(model, HandShape(h.betas, h.scale)),
+             "recording": recording_blob(s, art.moving_joints)}
+    textures = s.blobs("/vrmi/texture")
+    if textures:
+        blobs["texture"] = textures[-1][2]
+    publisher = await connect(args)
+    publisher.set_stream(stream_info(model, art, h.source_fps))
+    done = [publisher.publish_blob(name, data) for name, data in blobs.items()]
+    runner = asyncio.create_task(publisher.run())
+    waiting = asyncio.gather(*(d.wait() for d in done))
+    try:
+        await asyncio.wait({runner, waiting}, timeout=args.timeout, return_when=asyncio.FIRST_COMPLETED)
+        if runner.done():
+            runner.result()
+        if not waiting.done():
+            raise VrmiError(f"{args.session}: not delivered within {args.timeout:g} s")
+    finally:
+        waiting.cancel()
+        publisher.stop()
+        await asyncio.gather(runner, return_exceptions=True)
+    sizes = ", ".join(f"{k} {len(v)} B" for k, v in blobs.items())
+    print(f"upload: {args.session} delivered ({sizes}; {len(s)} frames, "
+          f"{publisher.stats['connections']} connection(s))", flush=True)
+    return 0

@@ -1,0 +1,137 @@
+"""The pose pipeline, one frame at a time, for a live stream.
+
+vrmi.pose.pipeline.track is offline (two passes: shape from key frames of the
+whole recording first). Live there is no whole recording: the hand is fitted
+with the model's mean shape scaled to the patient's hand length from the first
+frame, key frames are collected as they come, and once enough are in, the
+shape is fitted once, off the frame loop, and swapped in (the caller then
+publishes the new model).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from vrmi.hand import HandModel, HandShape, load_hand_model
+from vrmi.hand.articulation import Articulation, build_articulation
+from vrmi.pose.detector import Detection, HandDetector
+from vrmi.pose.fit import PoseFitter, fit_shape
+from vrmi.pose.smoothing import OneEuroFilter, OneEuroSettings
+from vrmi.recording.frames import Intrinsics
+
+SIDE_VOTES = 5  # detections to decide the hand's side on
+KEY_FRAMES = 12
+KEY_SCORE = 0.8
+KEY_SPACING = 5  # frames between key frames, so they show different poses
+
+
+@dataclass(frozen=True)
+class LivePose:
+    tracked: bool
+    confidence: float
+    quats: np.ndarray | None  # (len(moving), 4) for the stream's moving joints
+    translation: np.ndarray | None  # (3,) metres, camera space
+
+
+def stream_info(model: HandModel, art: Articulation, fps: float) -> dict:
+    """The hello every pose stream starts with (see docs/protocol.md)."""
+    return {"hand_model": model.name, "side": model.side, "joint_names": list(model.joint_names),
+            "moving": [int(j) for j in art.moving_joints], "fps": float(fps)}
+
+
+def model_glb(model: HandModel, shape: HandShape) -> bytes:
+    """The shaped hand at rest as a skinned GLB, with a tiny neutral texture: the real
+    texture travels on its own, as it is large and changes on its own schedule."""
+    from vrmi.export.gltf import glb_bytes
+    from vrmi.export.skin_texture import neutral_skin_png
+
+    quats = np.tile([0.0, 0.0, 0.0, 1.0], (1, model.num_joints, 1))
+    return glb_bytes(model, shape, np.zeros(1), quats, np.zeros((1, 3)), neutral_skin_png(64))
+
+
+class LiveTracker:
+    """step(image, t) per frame. .model/.art/.shape exist once the side is known."""
+
+    def __init__(self, intrinsics: Intrinsics, hand_length_mm: float | None = None,
+                 side: str | None = None, mano_path: str | None = None, mirrored: bool = False,
+                 smoothing: OneEuroSettings | None = OneEuroSettings()) -> None:
+        self.intrinsics, self.hand_length_mm, self.mano_path = intrinsics, hand_length_mm, mano_path
+        self.detector = HandDetector(video=True, mirrored=mirrored)
+        self.model: HandModel | None = None
+        self.shape: HandShape | None = None
+        self.art: Articulation | None = None
+        self._sides: Counter = Counter()
+        self._forced_side = side
+        self._smooth = [OneEuroFilter(smoothing), OneEuroFilter(smoothing)] if smoothing else None
+        self._prev: np.ndarray | None = None
+        self._keys: list[tuple[np.ndarray, np.ndarray]] = []
+        self._since_key = KEY_SPACING
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="vrmi-shape")
+        self._shape_job: Future | None = None
+        self.shape_fitted = False
+
+    def close(self) -> None:
+        self.detector.close()
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def _start(self, side: str) -> None:
+        self.model = load_hand_model(side, self.mano_path)
+        self.art = build_articulation(self.model)
+        mean = self.model.mean_shape()
+        length = (self.hand_length_mm / 1000 if self.hand_length_mm
+                  else self.model.hand_length(mean))
+        self._length = length
+        self.shape = self.model.with_length(mean, length)
+        self.fitter = PoseFitter(self.model, self.art, self.shape, self.intrinsics.K)
+
+    def step(self, image: np.ndarray, t: float) -> tuple[LivePose, bool]:
+        """One frame -> (pose, whether the shape changed since the last step)."""
+        d = self.detector.detect(image)
+        new_shape = self._collect_shape()
+        if d is not None and self.model is None:
+            self._sides[d.side] += 1
+            if self._forced_side or sum(self._sides.values()) >= SIDE_VOTES:
+                self._start(self._forced_side or self._sides.most_common(1)[0][0])
+                new_shape = True
+        if d is None or self.model is None:
+            self._prev = None
+            if self._smooth:
+                for f in self._smooth:
+                    f.reset()
+            return LivePose(False, 0.0, None, None), new_shape
+        p = self._fit(d, t)
+        self._key_frame(d)
+        return LivePose(True, d.score, self.art.quats(p)[self.art.moving_joints], p[3:6].copy()), new_shape
+
+    def _fit(self, d: Detection, t: float) -> np.ndarray:
+        kp2d, world = d.keypoints2d, d.world
+        if self._smooth:
+            kp2d = self._smooth[0](t, kp2d)
+            world = self._smooth[1](t, world * 1000) / 1000  # mm, so one beta suits both
+        self._prev = self.fitter.fit(kp2d, world, init=self._prev)
+        return self._prev
+
+    def _key_frame(self, d: Detection) -> None:
+        self._since_key += 1
+        if self.shape_fitted or self._shape_job or d.score < KEY_SCORE or self._since_key < KEY_SPACING:
+            return
+        self._since_key = 0
+        self._keys.append((d.keypoints2d, d.world))
+        if len(self._keys) == KEY_FRAMES:
+            # Its own fitter: fit_shape reshapes the fitter it is given as it goes.
+            fitter = PoseFitter(self.model, self.art, self.shape, self.intrinsics.K)
+            self._shape_job = self._pool.submit(fit_shape, fitter, self._keys, self._length)
+
+    def _collect_shape(self) -> bool:
+        if self._shape_job is None or not self._shape_job.done():
+            return False
+        shape, _ = self._shape_job.result()
+        self._shape_job = None
+        self.shape, self.shape_fitted = shape, True
+        self.fitter.set_shape(shape)
+        self._prev = None  # the old pose belongs to the old skeleton
+        return True

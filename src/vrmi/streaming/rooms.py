@@ -1,0 +1,363 @@
+"""Inspection rooms: who may enter (tokens), and what a room holds and relays.
+
+Transport-free: the WebSocket and QUIC handlers in server.py and quic.py
+feed raw messages in and send out what comes back, so both legs share one
+set of rules. Tokens are stored only as SHA-256 hashes; a leaked registry
+dump (or a log line) cannot be replayed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import secrets
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+from vrmi.streaming import wire
+
+PATIENT, DOCTOR = "patient", "doctor"
+# Short codes: no 0/O, 1/I/L, U (it reads as V); 8 of them is ~39 bits, and a
+# code is single-use, short-lived and throttled.
+CODE_ALPHABET = "ABCDEFGHJKMNPQRSTVWXYZ23456789"
+CODE_FAILURES_PER_MINUTE = 20
+STREAM_FIELDS = ("hand_model", "side", "joint_names", "moving", "fps")
+
+
+def now_us() -> int:
+    """The server's clock, which every capture timestamp is expressed in."""
+    return time.time_ns() // 1000
+
+
+class AuthError(Exception):
+    """status: 401 (no valid token) or 403 (a token that may not do this)."""
+
+    def __init__(self, status: int, reason: str):
+        super().__init__(reason)
+        self.status, self.reason = status, reason
+
+
+def _hash(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+@dataclass
+class Grant:
+    room_id: str
+    scope: str
+    expires: float  # time.time()
+    revoked: bool = False
+
+
+class Viewer:
+    """One doctor's outbox: control messages in order, poses latest-wins.
+
+    A slow doctor never builds a queue of stale poses: a pose that has not
+    gone out yet is replaced by the next one (and counted in .replaced).
+    """
+
+    def __init__(self, control_limit: int = 256) -> None:
+        self._pose: bytes | None = None
+        self._controls: deque[bytes] = deque(maxlen=control_limit)
+        self._ready = asyncio.Event()
+        self.replaced = 0
+
+    def push_pose(self, data: bytes) -> None:
+        if self._pose is not None:
+            self.replaced += 1
+        self._pose = data
+        self._ready.set()
+
+    def push_control(self, data: bytes) -> None:
+        self._controls.append(data)
+        self._ready.set()
+
+    async def next(self) -> bytes:
+        while True:
+            if self._controls:
+                return self._controls.popleft()
+            if self._pose is not None:
+                data, self._pose = self._pose, None
+                return data
+            self._ready.clear()
+            await self._ready.wait()
+
+
+@dataclass
+class _Partial:
+    size: int
+    count: int
+    chunks: dict[int, bytes] = field(default_factory=dict)
+
+    def missing(self) -> list[int]:
+        return [i for i in range(self.count) if i not in self.chunks]
+
+
+@dataclass
+class Blob:
+    digest: str  # hex SHA-256
+    data: bytes
+
+
+class Room:
+    """The latest stream header, pose and blobs of one patient, and its doctors."""
+
+    def __init__(self, room_id: str) -> None:
+        self.id = room_id
+        self.created = time.time()
+        self.stream: dict | None = None
+        self.latest_pose: bytes | None = None
+        self.blobs: dict[str, Blob] = {}
+        self._partial: dict[tuple[str, bytes], _Partial] = {}
+        self.viewers: set[Viewer] = set()
+        self.patient: object | None = None  # the live patient connection, one at a time
+        self.stats: Counter = Counter()
+        self._last_seq: int | None = None
+
+    # --- doctors -----------------------------------------------------------------------
+
+    def join(self) -> Viewer:
+        """A new doctor: gets the room's state and latest pose at once."""
+        v = Viewer()
+        self.viewers.add(v)
+        v.push_control(self.state_message())
+        if self.latest_pose is not None:
+            v.push_pose(self.latest_pose)
+        return v
+
+    def leave(self, v: Viewer) -> None:
+        self.viewers.discard(v)
+        self.stats["poses_replaced"] += v.replaced
+
+    def state_message(self) -> bytes:
+        return wire.encode_control({
+            "kind": "state",
+            "patient": "live" if self.patient is not None else
+                       ("offline" if self.stream is not None else "waiting"),
+            "stream": self.stream,
+            "blobs": {k: {"sha256": b.digest, "size": len(b.data)} for k, b in self.blobs.items()},
+        })
+
+    def broadcast(self, message: bytes) -> None:
+        for v in self.viewers:
+            v.push_control(message)
+
+    def on_doctor_message(self, data: bytes) -> list[bytes]:
+        """A doctor may only ping (for clock sync); anything else is counted and ignored."""
+        try:
+            if wire.message_type(data) == wire.CONTROL:
+                msg = wire.decode_control(data)
+                if msg["kind"] == "ping":
+                    return [pong(msg)]
+            raise wire.WireError("doctor: only pings are accepted")
+        except wire.WireError as e:
+            self.reject(e)
+            return []
+
+    # --- the patient ---------------------------------------------------------------------
+
+    def attach_patient(self, conn: object) -> object | None:
+        """conn becomes the room's publisher; returns the one it replaces, if any."""
+        old, self.patient = self.patient, conn
+        self._last_seq = None  # a new connection may restart its sequence numbers
+        self.broadcast(self.state_message())
+        return old
+
+    def detach_patient(self, conn: object) -> None:
+        if self.patient is conn:
+            self.patient = None
+            self.broadcast(self.state_message())
+
+    def reject(self, error: Exception) -> None:
+        # "pose frame: truncated ..." -> counted under "pose frame"
+        self.stats["rejected"] += 1
+        self.stats["rejected:" + str(error).split(":")[0]] += 1
+
+    def on_patient_message(self, data: bytes) -> list[bytes]:
+        """One message from the publisher -> the replies to send it. Never raises on bad input."""
+        try:
+            kind = wire.message_type(data)
+            if kind == wire.POSE:
+                self._pose(data)
+                return []
+            if kind == wire.CHUNK:
+                return self._chunk(data)
+            return self._control(wire.decode_control(data))
+        except wire.WireError as e:
+            self.reject(e)
+            return []
+
+    def _pose(self, data: bytes) -> None:
+        pose = wire.decode_pose(data)
+        if self.stream is None:
+            raise wire.WireError("pose frame: before the stream's hello")
+        if pose.tracked and len(pose.quats) != len(self.stream["moving"]):
+            raise wire.WireError(f"pose frame: {len(pose.quats)} joints, the stream sends "
+                                 f"{len(self.stream['moving'])}")
+        # Datagrams may arrive out of order: an older frame than the newest is stale.
+        if self._last_seq is not None and (self._last_seq - pose.seq) % 2**32 < 2**31:
+            self.stats["poses_stale"] += 1
+            return
+        self._last_seq = pose.seq
+        self.stats["poses_in"] += 1
+        self.latest_pose = bytes(data)
+        for v in self.viewers:
+            v.push_pose(self.latest_pose)
+
+    def _chunk(self, data: bytes) -> list[bytes]:
+        c = wire.decode_chunk(data)  # a chunk that fails its hash is discarded here
+        part = self._partial.get((c.blob, c.digest))
+        if part is None:
+            raise wire.WireError(f"chunk: {c.blob} was not offered")
+        if part.size != c.size:
+            raise wire.WireError(f"chunk: size {c.size} differs from the offer's {part.size}")
+        part.chunks[c.index] = c.data
+        if part.missing():
+            return []
+        del self._partial[(c.blob, c.digest)]
+        whole = b"".join(part.chunks[i] for i in range(part.count))
+        if hashlib.sha256(whole).digest() != c.digest:
+            raise wire.WireError(f"chunk: {c.blob} does not match its SHA-256 when whole")
+        self.blobs[c.blob] = Blob(c.digest.hex(), whole)
+        self.stats[f"blobs_stored:{c.blob}"] += 1
+        self.broadcast(wire.encode_control({"kind": "blob", "blob": c.blob,
+                                            "sha256": c.digest.hex(), "size": len(whole)}))
+        return [wire.encode_control({"kind": "stored", "blob": c.blob, "sha256": c.digest.hex()})]
+
+    def _control(self, msg: dict) -> list[bytes]:
+        kind = msg["kind"]
+        if kind == "ping":
+            return [pong(msg)]
+        if kind == "hello":
+            self.stream = _check_stream(msg.get("stream"))
+            self._last_seq = None
+            self.broadcast(self.state_message())
+            return []
+        if kind == "offer":
+            return [self._offer(msg)]
+        raise wire.WireError(f"control: unknown kind {kind!r}")
+
+    def _offer(self, msg: dict) -> bytes:
+        """A blob the patient would send: reply with the chunks still needed (resume)."""
+        name, size, digest_hex = msg.get("blob"), msg.get("size"), msg.get("sha256")
+        if name not in wire.BLOB_KINDS or not isinstance(size, int) or not 0 <= size <= wire.MAX_BLOB:
+            raise wire.WireError("control: offer needs a known blob and a size within limits")
+        try:
+            digest = bytes.fromhex(digest_hex)
+        except (TypeError, ValueError):
+            digest = b""
+        if len(digest) != 32:
+            raise wire.WireError("control: offer needs a hex SHA-256")
+        have = self.blobs.get(name)
+        if have is not None and have.digest == digest_hex:
+            missing: list[int] = []
+        else:
+            key = (name, digest)
+            if key not in self._partial:
+                # One pending version per blob: a newer texture drops an older partial one.
+                for k in [k for k in self._partial if k[0] == name]:
+                    del self._partial[k]
+                self._partial[key] = _Partial(size, wire.chunk_count(size))
+            missing = self._partial[key].missing()
+        return wire.encode_control({"kind": "need", "blob": name, "sha256": digest_hex,
+                                    "missing": missing})
+
+
+def pong(ping: dict) -> bytes:
+    t = ping.get("t")
+    return wire.encode_control({"kind": "pong", "t": t if isinstance(t, (int, float)) else None,
+                                "server_us": now_us()})
+
+
+def _check_stream(stream) -> dict:
+    if not isinstance(stream, dict) or any(k not in stream for k in STREAM_FIELDS):
+        raise wire.WireError(f"control: hello needs a stream with {', '.join(STREAM_FIELDS)}")
+    names, moving = stream["joint_names"], stream["moving"]
+    if (not isinstance(names, list) or not all(isinstance(n, str) for n in names)
+            or not isinstance(moving, list) or len(moving) > 255
+            or not all(isinstance(j, int) and 0 <= j < len(names) for j in moving)):
+        raise wire.WireError("control: hello's joint_names / moving are not consistent")
+    if stream["side"] not in ("right", "left"):
+        raise wire.WireError("control: hello's side is not right or left")
+    return {k: stream[k] for k in STREAM_FIELDS}
+
+
+class Registry:
+    """All rooms and their tokens. Tokens: 256-bit random, expiring, revocable."""
+
+    def __init__(self, token_ttl_s: float = 12 * 3600, code_ttl_s: float = 15 * 60) -> None:
+        self.token_ttl_s, self.code_ttl_s = token_ttl_s, code_ttl_s
+        self.rooms: dict[str, Room] = {}
+        self._grants: dict[str, Grant] = {}  # sha256(token) -> grant
+        self._codes: dict[str, tuple[str, float]] = {}  # code -> (room id, expires)
+        self._code_failures: deque[float] = deque()
+
+    def _issue(self, room_id: str, scope: str) -> str:
+        token = secrets.token_urlsafe(32)
+        self._grants[_hash(token)] = Grant(room_id, scope, time.time() + self.token_ttl_s)
+        return token
+
+    def _new_code(self, room_id: str) -> str:
+        raw = "".join(secrets.choice(CODE_ALPHABET) for _ in range(8))
+        code = f"{raw[:4]}-{raw[4:]}"
+        self._codes[code] = (room_id, time.time() + self.code_ttl_s)
+        return code
+
+    def create_room(self) -> tuple[Room, str, str, str]:
+        """-> (room, doctor token, patient token, patient short code)."""
+        room = Room(secrets.token_hex(8))
+        self.rooms[room.id] = room
+        return room, self._issue(room.id, DOCTOR), self._issue(room.id, PATIENT), self._new_code(room.id)
+
+    def authorize(self, token: str | None, scope: str) -> Room:
+        """The room a token opens for scope; AuthError 401 or 403 otherwise."""
+        grant = self._grants.get(_hash(token)) if token else None
+        if grant is None:
+            raise AuthError(401, "no valid token")
+        if grant.revoked:
+            raise AuthError(403, "token revoked")
+        if time.time() > grant.expires:
+            raise AuthError(401, "token expired")
+        if grant.scope != scope:
+            raise AuthError(403, f"a {grant.scope} token cannot act as {scope}")
+        room = self.rooms.get(grant.room_id)
+        if room is None:
+            raise AuthError(403, "room closed")
+        return room
+
+    def redeem(self, code: str) -> str:
+        """A short code -> a fresh patient token. Single-use; failures are throttled."""
+        now = time.time()
+        while self._code_failures and self._code_failures[0] < now - 60:
+            self._code_failures.popleft()
+        if len(self._code_failures) >= CODE_FAILURES_PER_MINUTE:
+            raise AuthError(429, "too many wrong codes; wait a minute")
+        entry = self._codes.pop(str(code).strip().upper(), None)
+        if entry is None or now > entry[1] or entry[0] not in self.rooms:
+            self._code_failures.append(now)
+            raise AuthError(401, "no valid code")
+        return self._issue(entry[0], PATIENT)
+
+    def revoke(self, room: Room, scope: str) -> None:
+        for g in self._grants.values():
+            if g.room_id == room.id and g.scope == scope:
+                g.revoked = True
+        if scope == PATIENT:
+            self._codes = {c: v for c, v in self._codes.items() if v[0] != room.id}
+
+    def reinvite(self, room: Room) -> tuple[str, str]:
+        """Revoke the patient's tokens and codes; -> (new patient token, new code)."""
+        self.revoke(room, PATIENT)
+        return self._issue(room.id, PATIENT), self._new_code(room.id)
+
+    def close_room(self, room: Room) -> None:
+        self.revoke(room, PATIENT)
+        self.revoke(room, DOCTOR)
+        self.rooms.pop(room.id, None)
+
+    def prune(self) -> None:
+        """Forget expired grants and codes (a revoked one answers 403 until it expires)."""
+        now = time.time()
+        self._grants = {h: g for h, g in self._grants.items() if g.expires > now}
+        self._codes = {c: v for c, v in self._codes.items() if v[1] > now}

@@ -1,0 +1,362 @@
+"""The relay: HTTPS for the doctor's page and the room API, WSS for both legs.
+
+Routes (every one over TLS; tokens travel in the Authorization header, or for
+a browser's WebSocket in the subprotocol list as "bearer.<token>", never in a
+URL, so no access log can hold one):
+
+    GET    /                     the doctor's page (vrmi/web), three.js at /three/
+    GET    /api/health           liveness and counters, nothing about rooms' content
+    POST   /api/rooms            new room (Bearer: the server's doctor key)
+    POST   /api/redeem           {"code"} -> a patient token (single use)
+    GET    /api/room             room state and counters (doctor)
+    POST   /api/room/invite      revoke the patient's tokens, issue new ones (doctor)
+    DELETE /api/room             close the room, revoke every token (doctor)
+    GET    /api/room/blob/NAME   the latest model / texture / recording (doctor)
+    GET    /ws/patient           the uplink (patient token)
+    GET    /ws/doctor            the downlink (doctor token)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import hashlib
+import json
+import logging
+import os
+import re
+import secrets
+import sys
+from pathlib import Path
+
+from aiohttp import WSMsgType, web
+
+from vrmi.errors import VrmiError
+from vrmi.streaming import wire
+from vrmi.streaming.rooms import DOCTOR, PATIENT, AuthError, Registry, Room
+from vrmi.streaming.tls import fingerprint, server_context
+
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+log = logging.getLogger("vrmi.serve")
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line: time, level, event and the event's fields."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        entry = {"t": round(record.created, 3), "level": record.levelname.lower(), "event": record.getMessage()}
+        entry.update(getattr(record, "fields", {}))
+        return json.dumps(entry, separators=(",", ":"))
+
+
+def setup_logging(stream=sys.stderr, level: int = logging.INFO) -> None:
+    handler = logging.StreamHandler(stream)
+    handler.setFormatter(JsonFormatter())
+    log.handlers[:] = [handler]
+    log.setLevel(level)
+    log.propagate = False
+
+
+def event(name: str, level: int = logging.INFO, **fields) -> None:
+    """A structured log line. Callers pass room ids and counts, never tokens or codes."""
+    log.log(level, name, extra={"fields": fields})
+
+
+def find_three() -> Path:
+    """node_modules/three, installed by `npm ci` (no CDN): $VRMI_THREE_DIR, the working
+    folder, or the source checkout this package runs from."""
+    env = os.environ.get("VRMI_THREE_DIR")
+    candidates = [Path(env)] if env else []
+    candidates += [Path.cwd() / "node_modules" / "three"]
+    candidates += [p / "node_modules" / "three" for p in Path(__file__).resolve().parents]
+    for c in candidates:
+        if (c / "build" / "three.module.js").is_file():
+            return c
+    raise VrmiError("three.js not found: run `npm ci` in the vrmi checkout, or set VRMI_THREE_DIR")
+
+
+def bearer(request: web.Request) -> str | None:
+    auth = request.headers.get("Authorization", "")
+    if auth.startswith("Bearer "):
+        return auth[7:].strip()
+    for proto in request.headers.get("Sec-WebSocket-Protocol", "").split(","):
+        proto = proto.strip()
+        if proto.startswith("bearer."):
+            return proto[7:]
+    return None
+
+
+_IMPORTMAP = re.compile(rb'<script type="importmap">(.*?)</script>', re.S)
+
+
+class RelayServer:
+    """One aiohttp application on one TLS port; QUIC (quic.py) may share the port number."""
+
+    def __init__(self, cert: Path, key: Path, host: str = "127.0.0.1", port: int = 8443,
+                 registry: Registry | None = None, doctor_key: str | None = None,
+                 public_host: str | None = None) -> None:
+        self.cert, self.key, self.host, self.port = Path(cert), Path(key), host, port
+        self.public_host = public_host or host
+        self.registry = registry or Registry()
+        self.doctor_key = doctor_key or secrets.token_urlsafe(32)
+        self.fingerprint = fingerprint(self.cert)
+        self.three = find_three()
+        self.counters: dict[str, int] = {"rejected": 0, "connections": 0}
+        self._runner: web.AppRunner | None = None
+        self._tasks: set[asyncio.Task] = set()
+        self._index, self._csp = self._page()
+
+    # --- lifecycle ---------------------------------------------------------------------
+
+    async def start(self) -> int:
+        """Listen; returns the port (useful with port=0)."""
+        app = web.Application(client_max_size=64 * 1024, middlewares=[self._headers])
+        app.add_routes([
+            web.get("/", self._page_handler),
+            web.get("/join", self._page_handler),
+            web.get("/favicon.ico", _no_content),
+            web.get("/web/{path:.+}", self._static(WEB_DIR)),
+            web.get("/three/{path:(build|examples/jsm)/.+}", self._static(self.three)),
+            web.get("/api/health", self._health),
+            web.post("/api/rooms", self._create_room),
+            web.post("/api/redeem", self._redeem),
+            web.get("/api/room", self._room_info),
+            web.post("/api/room/invite", self._reinvite),
+            web.delete("/api/room", self._close_room),
+            web.get("/api/room/blob/{name}", self._blob),
+            web.get("/ws/patient", self._ws_patient),
+            web.get("/ws/doctor", self._ws_doctor),
+        ])
+        self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
+        await self._runner.setup()
+        site = web.TCPSite(self._runner, self.host, self.port,
+                           ssl_context=server_context(self.cert, self.key))
+        await site.start()
+        self.port = site._server.sockets[0].getsockname()[1]
+        self._tasks.add(asyncio.create_task(self._prune_loop()))
+        event("server_started", host=self.host, port=self.port, cert_sha256=self.fingerprint)
+        return self.port
+
+    async def stop(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        if self._runner:
+            await self._runner.cleanup()
+        event("server_stopped")
+
+    async def _prune_loop(self) -> None:
+        while True:
+            await asyncio.sleep(60)
+            self.registry.prune()
+
+    @property
+    def base_url(self) -> str:
+        return f"https://{self.public_host}:{self.port}"
+
+    def invite_link(self, patient_token: str) -> str:
+        return f"{self.base_url}/join#token={patient_token}&fp={self.fingerprint}"
+
+    def doctor_link(self, doctor_token: str) -> str:
+        return f"{self.base_url}/#doctor={doctor_token}"
+
+    # --- pages ---------------------------------------------------------------------------
+
+    def _page(self) -> tuple[bytes, str]:
+        html = (WEB_DIR / "index.html").read_bytes()
+        # Import maps must be inline: allow exactly this one by its hash.
+        m = _IMPORTMAP.search(html)
+        digest = base64.b64encode(hashlib.sha256(m.group(1)).digest()).decode() if m else ""
+        csp = (f"default-src 'self'; script-src 'self' 'sha256-{digest}'; "
+               "img-src 'self' blob: data:; connect-src 'self' blob: data:; style-src 'self'; "
+               "object-src 'none'; base-uri 'none'; frame-ancestors 'none'")
+        return html, csp
+
+    @web.middleware
+    async def _headers(self, request: web.Request, handler):
+        try:
+            response = await handler(request)
+        except web.HTTPException as e:
+            self._secure(request, e)
+            raise
+        if not isinstance(response, web.WebSocketResponse):
+            self._secure(request, response)
+        return response
+
+    @staticmethod
+    def _secure(request: web.Request, response: web.StreamResponse) -> None:
+        response.headers.setdefault("X-Content-Type-Options", "nosniff")
+        response.headers.setdefault("Referrer-Policy", "no-referrer")
+        if request.path.startswith("/api/"):
+            response.headers["Cache-Control"] = "no-store"
+
+    async def _page_handler(self, request: web.Request) -> web.Response:
+        return web.Response(body=self._index, content_type="text/html",
+                            headers={"Content-Security-Policy": self._csp})
+
+    def _static(self, root: Path):
+        root = root.resolve()
+        types = {".js": "text/javascript", ".css": "text/css", ".html": "text/html",
+                 ".json": "application/json", ".png": "image/png"}
+
+        async def handler(request: web.Request) -> web.StreamResponse:
+            target = (root / request.match_info["path"]).resolve()
+            if root not in target.parents or not target.is_file():
+                raise web.HTTPNotFound()
+            # Plain bytes, not FileResponse: its sendfile fallback over TLS raises when a
+            # client hangs up mid-file.
+            return web.Response(body=target.read_bytes(),
+                                content_type=types.get(target.suffix, "application/octet-stream"))
+
+        return handler
+
+    # --- the room API --------------------------------------------------------------------
+
+    def _authorize(self, request: web.Request, scope: str) -> Room:
+        try:
+            return self.registry.authorize(bearer(request), scope)
+        except AuthError as e:
+            self._denied(request, e)
+
+    def _denied(self, request: web.Request, e: AuthError):
+        event("auth_denied", logging.WARNING, route=request.path, status=e.status, reason=e.reason)
+        raise _http_error(e)
+
+    async def _health(self, request: web.Request) -> web.Response:
+        return web.json_response({"ok": True, "rooms": len(self.registry.rooms), **self.counters})
+
+    async def _create_room(self, request: web.Request) -> web.Response:
+        if not secrets.compare_digest((bearer(request) or "").encode(), self.doctor_key.encode()):
+            self._denied(request, AuthError(401, "no valid doctor key"))
+        room, doctor, patient, code = self.registry.create_room()
+        event("room_created", room=room.id)
+        return web.json_response({
+            "room": room.id, "doctor_token": doctor, "patient_token": patient, "code": code,
+            "invite": self.invite_link(patient), "doctor_link": self.doctor_link(doctor),
+            "cert_sha256": self.fingerprint, "expires_in_s": self.registry.token_ttl_s,
+            "code_expires_in_s": self.registry.code_ttl_s,
+        }, status=201)
+
+    async def _redeem(self, request: web.Request) -> web.Response:
+        try:
+            body = await request.json()
+            code = body["code"] if isinstance(body, dict) else None
+        except (ValueError, KeyError):
+            code = None
+        if not isinstance(code, str):
+            raise web.HTTPBadRequest(text='{"error": "send {\\"code\\": \\"ABCD-EFGH\\"}"}',
+                                     content_type="application/json")
+        try:
+            token = self.registry.redeem(code)
+        except AuthError as e:
+            self._denied(request, e)
+        room = self.registry.authorize(token, PATIENT)
+        event("code_redeemed", room=room.id)
+        return web.json_response({"token": token, "room": room.id})
+
+    def _room_json(self, room: Room) -> dict:
+        return {
+            "room": room.id, "patient": "live" if room.patient is not None else "offline",
+            "stream": room.stream, "viewers": len(room.viewers), "stats": dict(room.stats),
+            "blobs": {k: {"sha256": b.digest, "size": len(b.data)} for k, b in room.blobs.items()},
+        }
+
+    async def _room_info(self, request: web.Request) -> web.Response:
+        return web.json_response(self._room_json(self._authorize(request, DOCTOR)))
+
+    async def _reinvite(self, request: web.Request) -> web.Response:
+        room = self._authorize(request, DOCTOR)
+        token, code = self.registry.reinvite(room)
+        if room.patient is not None:
+            await room.patient.close(code=4403, message=b"invitation revoked")
+        event("patient_reinvited", room=room.id)
+        return web.json_response({"patient_token": token, "code": code,
+                                  "invite": self.invite_link(token)})
+
+    async def _close_room(self, request: web.Request) -> web.Response:
+        room = self._authorize(request, DOCTOR)
+        self.registry.close_room(room)
+        if room.patient is not None:
+            await room.patient.close(code=4403, message=b"room closed")
+        room.broadcast(wire.encode_control({"kind": "closed"}))
+        event("room_closed", room=room.id)
+        return web.json_response({"closed": room.id})
+
+    async def _blob(self, request: web.Request) -> web.Response:
+        room = self._authorize(request, DOCTOR)
+        blob = room.blobs.get(request.match_info["name"])
+        if blob is None:
+            raise web.HTTPNotFound()
+        return web.Response(body=blob.data, content_type="application/octet-stream",
+                            headers={"ETag": f'"{blob.digest}"'})
+
+    # --- WebSockets ------------------------------------------------------------------------
+
+    async def _open_ws(self, request: web.Request) -> web.WebSocketResponse:
+        # Oversized messages close the socket with 1009 before they are read whole.
+        ws = web.WebSocketResponse(protocols=("vrmi.1",), max_msg_size=wire.MAX_MESSAGE + 1,  # aiohttp's limit is exclusive
+                                  
+                                   heartbeat=15, compress=False)
+        await ws.prepare(request)
+        self.counters["connections"] += 1
+        return ws
+
+    def _count_bad(self, room: Room, msg) -> None:
+        """A text frame or a broken one: counted; aiohttp closes the socket on the latter."""
+        self.counters["rejected"] += 1
+        room.reject(wire.WireError("message: " + ("text frame" if msg.type == WSMsgType.TEXT
+                                                  else "oversized or broken")))
+
+    async def _ws_patient(self, request: web.Request) -> web.WebSocketResponse:
+        room = self._authorize(request, PATIENT)
+        ws = await self._open_ws(request)
+        old = room.attach_patient(ws)
+        if old is not None:
+            await old.close(code=4409, message=b"replaced by a newer connection")
+        event("patient_connected", room=room.id, transport="wss")
+        before = room.stats["rejected"]
+        try:
+            async for msg in ws:
+                if msg.type != WSMsgType.BINARY:
+                    self._count_bad(room, msg)
+                    continue
+                for reply in room.on_patient_message(msg.data):
+                    await ws.send_bytes(reply)
+        finally:
+            room.detach_patient(ws)
+            self.counters["rejected"] += room.stats["rejected"] - before
+            event("patient_disconnected", room=room.id, transport="wss",
+                  rejected=room.stats["rejected"] - before, close_code=ws.close_code)
+        return ws
+
+    async def _ws_doctor(self, request: web.Request) -> web.WebSocketResponse:
+        room = self._authorize(request, DOCTOR)
+        ws = await self._open_ws(request)
+        viewer = room.join()
+        event("doctor_connected", room=room.id, viewers=len(room.viewers))
+
+        async def send() -> None:
+            while not ws.closed:
+                await ws.send_bytes(await viewer.next())  # awaits the socket's drain
+
+        sender = asyncio.create_task(send())
+        try:
+            async for msg in ws:
+                if msg.type != WSMsgType.BINARY:
+                    self._count_bad(room, msg)
+                    continue
+                for reply in room.on_doctor_message(msg.data):
+                    viewer.push_control(reply)
+        finally:
+            sender.cancel()
+            room.leave(viewer)
+            event("doctor_disconnected", room=room.id, poses_replaced=viewer.replaced)
+        return ws
+
+
+def _http_error(e: AuthError) -> web.HTTPException:
+    cls = {401: web.HTTPUnauthorized, 403: web.HTTPForbidden, 429: web.HTTPTooManyRequests}[e.status]
+    return cls(text=json.dumps({"error": e.reason}), content_type="application/json")
+
+
+async def _no_content(request: web.Request) -> web.Response:
+    return web.Response(status=204)

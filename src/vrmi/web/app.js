@@ -1,0 +1,524 @@
+// vrmi doctor client: joins a room over WSS, draws the patient's skinned hand (GLB)
+// and drives its bones from the streamed rotations, interpolating between frames.
+// three.js comes from the server's /three/ (node_modules, no CDN).
+import * as THREE from 'three';
+import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
+import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
+import { VRButton } from 'three/addons/webxr/VRButton.js';
+import * as wire from './wire.js';
+
+const $ = (id) => document.getElementById(id);
+const fragment = new URLSearchParams(location.hash.slice(1));
+let token = fragment.get('doctor');
+$('panel').open = window.innerWidth > 700; // leave small screens to the hand
+const HISTORY = 60 * 60 * 30; // an hour at 30 Hz
+const STATS_WINDOW = 300;
+
+// --- scene -------------------------------------------------------------------------------
+const renderer = new THREE.WebGLRenderer({ antialias: true });
+renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
+renderer.setSize(window.innerWidth, window.innerHeight);
+renderer.xr.enabled = true;
+$('view').appendChild(renderer.domElement);
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0x20242a);
+const camera = new THREE.PerspectiveCamera(50, window.innerWidth / window.innerHeight, 0.01, 20);
+camera.position.set(0, 0, 0.45);
+const controls = new OrbitControls(camera, renderer.domElement); // orbit, zoom, pan
+controls.enableDamping = true;
+
+const hemi = new THREE.HemisphereLight(0xffffff, 0x303040, 1.0);
+const key = new THREE.DirectionalLight(0xffffff, 2.0);
+const fill = new THREE.DirectionalLight(0xffffff, 0.6);
+scene.add(hemi, key, fill);
+const LIGHTING = {
+  studio: () => { hemi.intensity = 1.0; key.intensity = 2.0; key.position.set(0.5, 1, 1); fill.intensity = 0.6; fill.position.set(-1, 0.2, 0.5); },
+  soft: () => { hemi.intensity = 2.6; key.intensity = 0.3; key.position.set(0, 1, 1); fill.intensity = 0; },
+  // Light grazing the skin shows relief (swelling, nodules) that flat light hides.
+  raking: () => { hemi.intensity = 0.25; key.intensity = 3.5; key.position.set(1, 0.08, 0.1); fill.intensity = 0; },
+};
+LIGHTING.studio();
+
+// handRoot is what the doctor grabs in VR; recenter puts the hand's middle at its origin.
+const handRoot = new THREE.Group();
+const recenter = new THREE.Group();
+handRoot.add(recenter);
+scene.add(handRoot);
+
+const hand = { scene: null, mesh: null, bones: [], root: null, rootRest: new THREE.Vector3(),
+  helper: null, base: null, texture: null, confidence: null, textureSha: null, centred: false };
+let stream = null;
+
+// --- received frames, playback state ----------------------------------------------------
+const live = []; // frames as received (newest last), each with arrivalMs
+let recording = [];
+const view = { source: 'live', paused: false, speed: 1, playUs: 0, following: true };
+const stats = { received: 0, rejected: 0, rendered: 0, latencies: [], frameTimes: [], seqs: [],
+  patient: 'connecting', server: 'connecting', offsetUs: 0, rttUs: null, samples: [],
+  modelLoads: 0, lastDisplayed: null, lastBytes: 0, error: null };
+let pendingLatency = [];
+
+const nowUs = () => (performance.timeOrigin + performance.now()) * 1000;
+const serverNowUs = () => nowUs() + stats.offsetUs;
+
+function frames() { return view.source === 'live' ? live : recording; }
+
+function push(list, value, limit) { list.push(value); if (list.length > limit) list.splice(0, list.length - limit); }
+
+function median(values) {
+  if (!values.length) return null;
+  const s = [...values].sort((a, b) => a - b);
+  return s[Math.floor(s.length / 2)];
+}
+
+// --- model and texture ---------------------------------------------------------------------
+async function fetchBlob(name) {
+  const r = await fetch(`/api/room/blob/${name}`, { headers: { Authorization: `Bearer ${token}` } });
+  if (!r.ok) throw new Error(`${name}: HTTP ${r.status}`);
+  return r.arrayBuffer();
+}
+
+async function loadModel() {
+  const buffer = await fetchBlob('model');
+  const gltf = await new GLTFLoader().parseAsync(buffer, '');
+  if (hand.scene) recenter.remove(hand.scene);
+  if (hand.helper) scene.remove(hand.helper);
+  gltf.scene.traverse((o) => { if (o.isSkinnedMesh) hand.mesh = o; });
+  hand.mesh.frustumCulled = false; // its bounds are the bind pose's
+  hand.base = hand.mesh.material.map;
+  hand.scene = gltf.scene;
+  const byName = Object.fromEntries(hand.mesh.skeleton.bones.map((b) => [b.name, b]));
+  hand.bones = stream.moving.map((j) => byName[stream.joint_names[j]]);
+  hand.root = hand.mesh.skeleton.bones.find((b) => !b.parent || !b.parent.isBone);
+  hand.rootRest.copy(hand.root.position);
+  hand.helper = new THREE.SkeletonHelper(gltf.scene);
+  hand.helper.material.depthTest = false;
+  recenter.add(gltf.scene);
+  scene.add(hand.helper);
+  hand.centred = false;
+  stats.modelLoads++;
+  applyViews();
+}
+
+async function loadTexture(sha) {
+  const buffer = await fetchBlob('texture');
+  const bitmap = await createImageBitmap(new Blob([buffer], { type: 'image/png' }),
+    { premultiplyAlpha: 'none', colorSpaceConversion: 'none' });
+  const tex = new THREE.Texture(bitmap);
+  tex.flipY = false; // glTF's UV convention, as the GLB's own texture
+  tex.colorSpace = THREE.SRGBColorSpace;
+  tex.needsUpdate = true;
+  if (hand.texture) hand.texture.dispose();
+  hand.texture = tex;
+  hand.confidence = confidenceMap(bitmap);
+  hand.textureSha = sha;
+  applyViews();
+}
+
+// The texture's alpha is its per-texel confidence (protocol.md): red = unseen, green = well seen.
+function confidenceMap(bitmap) {
+  const c = document.createElement('canvas');
+  c.width = bitmap.width; c.height = bitmap.height;
+  const ctx = c.getContext('2d');
+  ctx.drawImage(bitmap, 0, 0);
+  const img = ctx.getImageData(0, 0, c.width, c.height);
+  const d = img.data;
+  for (let i = 0; i < d.length; i += 4) {
+    const a = d[i + 3] / 255;
+    d[i] = 255 * (1 - a); d[i + 1] = 255 * a; d[i + 2] = 40; d[i + 3] = 255;
+  }
+  ctx.putImageData(img, 0, 0);
+  const tex = new THREE.CanvasTexture(c);
+  tex.flipY = false;
+  tex.colorSpace = THREE.SRGBColorSpace;
+  return tex;
+}
+
+function applyViews() {
+  if (hand.mesh) {
+    const m = hand.mesh.material;
+    const surface = $('surface').value;
+    m.map = surface === 'plain' ? null : surface === 'confidence' ? (hand.confidence || null) : (hand.texture || hand.base);
+    m.color.set(surface === 'plain' ? 0xd9a38a : 0xffffff);
+    m.wireframe = $('wireframe').checked;
+    m.needsUpdate = true;
+  }
+  if (hand.helper) hand.helper.visible = $('skeleton').checked;
+  LIGHTING[$('lighting').value]();
+}
+
+// --- posing ----------------------------------------------------------------------------
+const qa = new THREE.Quaternion();
+const qb = new THREE.Quaternion();
+
+function applyPose(a, b, alpha) {
+  if (!hand.mesh || !b.tracked) return false;
+  if (!a.tracked) a = b;
+  for (let k = 0; k < hand.bones.length; k++) {
+    qa.fromArray(a.quats, 4 * k);
+    qb.fromArray(b.quats, 4 * k);
+    if (qa.dot(qb) < 0) qb.set(-qb.x, -qb.y, -qb.z, -qb.w); // the short way round
+    hand.bones[k].quaternion.slerpQuaternions(qa, qb, alpha);
+  }
+  for (let i = 0; i < 3; i++) {
+    hand.root.position.setComponent(i, hand.rootRest.getComponent(i) + a.translation[i] + (b.translation[i] - a.translation[i]) * alpha);
+  }
+  if (!hand.centred) centre();
+  return true;
+}
+
+function centre() {
+  handRoot.updateMatrixWorld(true);
+  const box = new THREE.Box3().setFromObject(hand.mesh, true);
+  const mid = box.getCenter(new THREE.Vector3());
+  recenter.position.sub(handRoot.worldToLocal(mid));
+  hand.centred = true;
+}
+
+function frameIntervalMs(list) {
+  const n = list.length;
+  if (n < 2) return 33;
+  const d = [];
+  for (let i = Math.max(1, n - 30); i < n; i++) d.push((list[i].captureUs - list[i - 1].captureUs) / 1000);
+  return Math.min(200, Math.max(5, median(d)));
+}
+
+// The frame pair and blend factor to show now.
+function choose(nowMs, dtMs) {
+  const list = frames();
+  if (!list.length) return null;
+  if (view.source === 'live' && view.following) {
+    // Live: ease from the previous frame to the newest over one frame interval after
+    // its arrival, so 30 Hz poses move smoothly at the display's 60-90 Hz.
+    const b = list[list.length - 1];
+    const a = list.length > 1 ? list[list.length - 2] : b;
+    const alpha = Math.min(1, Math.max(0, (nowMs - b.arrivalMs) / frameIntervalMs(list)));
+    view.playUs = a.captureUs + (b.captureUs - a.captureUs) * alpha;
+    return [a, b, alpha];
+  }
+  const first = list[0].captureUs;
+  const last = list[list.length - 1].captureUs;
+  if (!view.paused) view.playUs += dtMs * 1000 * view.speed;
+  if (view.playUs > last && view.source === 'recording') view.playUs = first; // loop a recording
+  view.playUs = Math.min(last, Math.max(first, view.playUs));
+  let lo = 0, hi = list.length - 1;
+  while (hi - lo > 1) { const mid = (lo + hi) >> 1; if (list[mid].captureUs <= view.playUs) lo = mid; else hi = mid; }
+  const a = list[lo], b = list[hi];
+  const span = b.captureUs - a.captureUs;
+  return [a, b, span > 0 ? Math.min(1, Math.max(0, (view.playUs - a.captureUs) / span)) : 1];
+}
+
+// --- the link to the server -----------------------------------------------------------------
+let ws = null;
+let retryMs = 250;
+
+function onControl(msg) {
+  if (msg.kind === 'pong' && typeof msg.t === 'number') {
+    const t1 = nowUs();
+    push(stats.samples, [t1 - msg.t, msg.server_us - (msg.t + t1) / 2], 8);
+    const best = stats.samples.reduce((x, y) => (y[0] < x[0] ? y : x));
+    stats.rttUs = best[0]; stats.offsetUs = best[1];
+  } else if (msg.kind === 'state') {
+    stats.patient = msg.patient;
+    if (msg.stream) stream = msg.stream;
+    const blobs = msg.blobs || {};
+    if (blobs.model && stream) loadModel().catch(fail);
+    if (blobs.texture) loadTexture(blobs.texture.sha256).catch(fail);
+    if (blobs.recording) loadRecording().catch(fail);
+  } else if (msg.kind === 'blob') {
+    if (msg.blob === 'model' && stream) loadModel().catch(fail);
+    if (msg.blob === 'texture') loadTexture(msg.sha256).catch(fail);
+    if (msg.blob === 'recording') loadRecording().catch(fail);
+  } else if (msg.kind === 'closed') {
+    stats.patient = 'room closed';
+  }
+}
+
+async function loadRecording() {
+  recording = wire.decodeRecording(await fetchBlob('recording'));
+  const opt = $('source').querySelector('option[value=recording]');
+  opt.disabled = false;
+  opt.textContent = `recording (${recording.length} frames)`;
+}
+
+function onPose(buffer) {
+  const f = wire.decodePose(buffer);
+  if (live.length && ((f.seq - live[live.length - 1].seq) >>> 0) >= 2 ** 31) return; // older
+  f.arrivalMs = performance.now();
+  f.shown = false;
+  push(live, f, HISTORY);
+  stats.received++;
+  stats.lastBytes = buffer.byteLength;
+  push(stats.seqs, f.seq, STATS_WINDOW);
+  push(stats.frameTimes, f.arrivalMs, STATS_WINDOW);
+}
+
+function connect() {
+  stats.server = 'connecting';
+  ws = new WebSocket(`wss://${location.host}/ws/doctor`, ['vrmi.1', `bearer.${token}`]);
+  ws.binaryType = 'arraybuffer';
+  let pinger = null;
+  ws.onopen = () => {
+    stats.server = 'connected';
+    retryMs = 250;
+    let n = 0;
+    const ping = () => {
+      if (ws.readyState !== WebSocket.OPEN) return;
+      ws.send(wire.encodeControl({ kind: 'ping', t: Math.round(nowUs()) }));
+      pinger = setTimeout(ping, ++n < 8 ? 100 : 2000);
+    };
+    ping();
+  };
+  ws.onmessage = (ev) => {
+    try {
+      const type = wire.messageType(ev.data);
+      if (type === wire.POSE) onPose(ev.data);
+      else if (type === wire.CONTROL) onControl(wire.decodeControl(ev.data));
+      else throw new wire.WireError(`unexpected message type ${type}`);
+    } catch (e) {
+      stats.rejected++;
+      console.warn('vrmi: rejected a message:', e.message);
+    }
+  };
+  ws.onclose = async () => {
+    clearTimeout(pinger);
+    const wasOpen = stats.server === 'connected';
+    stats.server = 'disconnected';
+    if (!wasOpen) {
+      // A refused handshake looks like any other failure: ask the API why.
+      const r = await fetch('/api/room', { headers: { Authorization: `Bearer ${token}` } }).catch(() => null);
+      if (r && (r.status === 401 || r.status === 403)) {
+        stats.server = `access denied (${r.status}): the link is invalid, expired or revoked`;
+        return;
+      }
+    }
+    setTimeout(connect, retryMs);
+    retryMs = Math.min(5000, retryMs * 2);
+  };
+}
+
+function fail(e) {
+  stats.error = String(e && e.message ? e.message : e);
+  console.error('vrmi:', stats.error);
+}
+
+// --- status line -----------------------------------------------------------------------
+function lossPercent() {
+  const s = stats.seqs;
+  if (s.length < 2) return 0;
+  const expected = ((s[s.length - 1] - s[0]) >>> 0) + 1;
+  return Math.max(0, 100 * (1 - s.length / expected));
+}
+
+function fps() {
+  const t = stats.frameTimes;
+  const now = performance.now();
+  let n = 0;
+  for (let i = t.length - 1; i >= 0 && t[i] > now - 1000; i--) n++;
+  return n;
+}
+
+function statusText() {
+  if (stats.server !== 'connected') return [stats.server === 'connecting' ? 'connecting to the server…' : `server: ${stats.server}${stats.server === 'disconnected' ? ' — reconnecting' : ''}`, 'error'];
+  const newest = live[live.length - 1];
+  const parts = [];
+  if (stats.patient === 'live') parts.push('patient live');
+  else if (stats.patient === 'offline') parts.push('PATIENT DISCONNECTED — hand frozen at the last pose received');
+  else parts.push(`patient: ${stats.patient}`);
+  if (newest && !newest.tracked && stats.patient === 'live') parts.push('hand not in view');
+  const lat = median(stats.latencies);
+  parts.push(`${fps()} fps`, `latency ${lat === null ? '–' : lat.toFixed(0)} ms`, `loss ${lossPercent().toFixed(1)} %`);
+  if (stats.rttUs !== null) parts.push(`rtt ${(stats.rttUs / 1000).toFixed(1)} ms`);
+  parts.push(stats.lastBytes ? `${stats.lastBytes} B/frame` : 'no frames yet');
+  const mode = view.source === 'recording' ? 'recording' : view.following ? 'live' : 'review';
+  parts.push(`${mode}${view.paused ? ' (paused)' : ''}${view.speed !== 1 ? ` ${view.speed}x` : ''}`);
+  if (stats.error) parts.push(`error: ${stats.error}`);
+  return [parts.join(' · '), stats.patient === 'live' ? '' : 'offline'];
+}
+
+// --- UI ----------------------------------------------------------------------------------
+for (const id of ['wireframe', 'skeleton', 'surface', 'lighting']) $(id).addEventListener('change', applyViews);
+$('pause').addEventListener('click', () => {
+  view.paused = !view.paused;
+  if (view.paused) view.following = false;
+  $('pause').textContent = view.paused ? 'play' : 'pause';
+});
+$('live').addEventListener('click', () => {
+  Object.assign(view, { source: 'live', paused: false, speed: 1, following: true });
+  $('speed').value = '1'; $('source').value = 'live'; $('pause').textContent = 'pause';
+});
+$('speed').addEventListener('change', () => {
+  view.speed = Number($('speed').value);
+  if (view.speed !== 1) view.following = false; // slow motion reviews what was received
+});
+$('source').addEventListener('change', () => {
+  view.source = $('source').value;
+  view.following = view.source === 'live' && !view.paused && view.speed === 1;
+  if (view.source === 'recording' && recording.length) view.playUs = recording[0].captureUs;
+});
+$('scrub').addEventListener('input', () => {
+  const list = frames();
+  if (!list.length) return;
+  view.following = false;
+  view.paused = true;
+  $('pause').textContent = 'play';
+  const first = list[0].captureUs, last = list[list.length - 1].captureUs;
+  view.playUs = first + (last - first) * Number($('scrub').value) / 1000;
+});
+
+async function setupRoom(key) {
+  $('setup').hidden = false;
+  $('panel').open = true;
+  $('new-room').addEventListener('click', async () => {
+    const r = await fetch('/api/rooms', { method: 'POST', headers: { Authorization: `Bearer ${key}` } });
+    if (!r.ok) { stats.server = `cannot create a room (${r.status})`; return; }
+    const room = await r.json();
+    token = room.doctor_token;
+    history.replaceState(null, '', `#doctor=${token}`);
+    $('invite').hidden = false;
+    $('invite-link').value = room.invite;
+    $('invite-code').textContent = room.code;
+    $('code-ttl').textContent = Math.round(room.code_expires_in_s / 60);
+    $('new-room').disabled = true;
+    connect();
+  });
+}
+
+// --- VR: the hand in front of the doctor, grabbed, turned and scaled with both hands ------
+document.body.appendChild(VRButton.createButton(renderer, { optionalFeatures: ['hand-tracking', 'local-floor'] }));
+const grab = { placePending: false, saved: null, holders: [], startDist: 0, startScale: 1 };
+const inputs = [0, 1].map((i) => {
+  const ray = renderer.xr.getController(i);
+  const grip = renderer.xr.getControllerGrip(i);
+  const xrHand = renderer.xr.getHand(i);
+  const anchor = new THREE.Object3D();
+  scene.add(ray, grip, xrHand, anchor);
+  const input = { ray, grip, xrHand, anchor, isHand: false };
+  ray.addEventListener('connected', (e) => { input.isHand = !!e.data.hand; });
+  // select: trigger, or a pinch with tracked hands; squeeze: the grip button.
+  for (const ev of ['selectstart', 'squeezestart']) ray.addEventListener(ev, () => startGrab(input));
+  for (const ev of ['selectend', 'squeezeend']) ray.addEventListener(ev, () => endGrab(input));
+  return input;
+});
+
+const tmpA = new THREE.Vector3();
+const tmpB = new THREE.Vector3();
+function updateAnchor(input) {
+  const j = input.xrHand.joints;
+  if (input.isHand && j && j['thumb-tip'] && j['index-finger-tip'] && j.wrist) {
+    j['thumb-tip'].getWorldPosition(tmpA);
+    j['index-finger-tip'].getWorldPosition(tmpB);
+    input.anchor.position.addVectors(tmpA, tmpB).multiplyScalar(0.5); // the pinch point
+    j.wrist.getWorldQuaternion(input.anchor.quaternion);
+  } else {
+    input.grip.getWorldPosition(input.anchor.position);
+    input.grip.getWorldQuaternion(input.anchor.quaternion);
+  }
+  input.anchor.updateMatrixWorld(true);
+}
+
+function startGrab(input) {
+  updateAnchor(input);
+  if (grab.holders.includes(input)) return;
+  grab.holders.push(input);
+  if (grab.holders.length === 1) input.anchor.attach(handRoot); // move and turn with it
+  else {
+    grab.startDist = grab.holders[0].anchor.position.distanceTo(grab.holders[1].anchor.position);
+    grab.startScale = handRoot.scale.x;
+  }
+}
+
+function endGrab(input) {
+  grab.holders = grab.holders.filter((h) => h !== input);
+  if (handRoot.parent === input.anchor) {
+    if (grab.holders.length) grab.holders[0].anchor.attach(handRoot);
+    else scene.attach(handRoot);
+  }
+}
+
+renderer.xr.addEventListener('sessionstart', () => {
+  grab.saved = { position: handRoot.position.clone(), quaternion: handRoot.quaternion.clone(), scale: handRoot.scale.clone() };
+  grab.placePending = true;
+});
+renderer.xr.addEventListener('sessionend', () => {
+  scene.attach(handRoot);
+  grab.holders = [];
+  if (grab.saved) { handRoot.position.copy(grab.saved.position); handRoot.quaternion.copy(grab.saved.quaternion); handRoot.scale.copy(grab.saved.scale); }
+});
+
+function placeInFront() {
+  const head = renderer.xr.getCamera();
+  const pos = head.getWorldPosition(new THREE.Vector3());
+  const dir = head.getWorldDirection(new THREE.Vector3());
+  dir.y = 0;
+  if (dir.lengthSq() < 1e-6) dir.set(0, 0, -1);
+  dir.normalize();
+  handRoot.position.copy(pos).addScaledVector(dir, 0.4).add(new THREE.Vector3(0, -0.1, 0));
+  handRoot.rotation.set(0, Math.atan2(-dir.x, -dir.z), 0); // seen as the patient's camera saw it
+  grab.placePending = false;
+}
+
+// --- the frame loop ------------------------------------------------------------------------
+let lastMs = performance.now();
+renderer.setAnimationLoop(() => {
+  const nowMs = performance.now();
+  // The frames drawn in the previous callback have been handed to the display by now.
+  for (const f of pendingLatency) push(stats.latencies, (serverNowUs() - f.captureUs) / 1000, STATS_WINDOW);
+  pendingLatency = [];
+  const dt = nowMs - lastMs;
+  lastMs = nowMs;
+  if (renderer.xr.isPresenting) {
+    if (grab.placePending) placeInFront();
+    inputs.forEach(updateAnchor);
+    if (grab.holders.length === 2) {
+      const d = grab.holders[0].anchor.position.distanceTo(grab.holders[1].anchor.position);
+      handRoot.scale.setScalar(Math.min(10, Math.max(0.1, grab.startScale * d / Math.max(grab.startDist, 1e-3))));
+    }
+  } else {
+    controls.update();
+  }
+  const pick = choose(nowMs, dt);
+  if (pick && applyPose(...pick)) {
+    stats.lastDisplayed = pick[1].seq;
+    if (view.source === 'live' && view.following && !pick[1].shown) {
+      pick[1].shown = true;
+      pendingLatency.push(pick[1]);
+    }
+  }
+  if (!view.following && frames().length > 1 && document.activeElement !== $('scrub')) {
+    const list = frames();
+    const first = list[0].captureUs, last = list[list.length - 1].captureUs;
+    $('scrub').value = String(Math.round(1000 * (view.playUs - first) / Math.max(1, last - first)));
+  } else if (view.following) $('scrub').value = '1000';
+  renderer.render(scene, camera);
+  stats.rendered++;
+  if (stats.rendered % 10 === 0) {
+    const [text, cls] = statusText();
+    $('status').textContent = text;
+    $('status').className = cls;
+  }
+});
+
+window.addEventListener('resize', () => {
+  camera.aspect = window.innerWidth / window.innerHeight;
+  camera.updateProjectionMatrix();
+  renderer.setSize(window.innerWidth, window.innerHeight);
+});
+
+// For tests and the benchmark: a read-only view of what the page has.
+window.vrmi = {
+  stats: () => ({
+    server: stats.server, patient: stats.patient, received: stats.received, rejected: stats.rejected,
+    rendered: stats.rendered, modelLoads: stats.modelLoads, textureSha: hand.textureSha,
+    latencies: [...stats.latencies], latencyMedianMs: median(stats.latencies), lossPercent: lossPercent(),
+    fps: fps(), lastSeq: live.length ? live[live.length - 1].seq : null, lastDisplayed: stats.lastDisplayed,
+    recordingFrames: recording.length, xrPresenting: renderer.xr.isPresenting, error: stats.error,
+    status: $('status').textContent, bones: hand.bones.length,
+    handRoot: { position: handRoot.position.toArray(), scale: handRoot.scale.x },
+  }),
+};
+
+if (token) connect();
+else if (fragment.get('key')) setupRoom(fragment.get('key'));
+else if (fragment.get('token')) stats.server = `patient invitation: on the patient's computer run  vrmi patient --source 0 --join '${location.href}'`;
+else stats.server = 'no room: open the doctor link that vrmi serve printed';

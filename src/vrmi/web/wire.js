@@ -1,0 +1,93 @@
+// vrmi wire format, version 1: the browser's mirror of vrmi/streaming/wire.py.
+// See docs/protocol.md. Every message: byte 0 version, byte 1 type.
+
+export const VERSION = 1;
+export const POSE = 1;
+export const CHUNK = 2;
+export const CONTROL = 3;
+const HEAD = 23;
+const LEVELS = 1023;
+const RANGE = Math.SQRT1_2;
+
+export class WireError extends Error {}
+
+/** The type of a message (ArrayBuffer), after checking its version. */
+export function messageType(buffer) {
+  const b = new Uint8Array(buffer);
+  if (b.length < 2) throw new WireError(`message: truncated (${b.length} bytes)`);
+  if (b[0] !== VERSION) throw new WireError(`message: unsupported version ${b[0]} (this side speaks ${VERSION})`);
+  return b[1];
+}
+
+/** One smallest-three code -> [x, y, z, w], written into out at offset o. */
+export function unpackQuat(code, out, o) {
+  const largest = code >>> 30;
+  const a = ((code >>> 20) & LEVELS) / LEVELS * 2 * RANGE - RANGE;
+  const b = ((code >>> 10) & LEVELS) / LEVELS * 2 * RANGE - RANGE;
+  const c = (code & LEVELS) / LEVELS * 2 * RANGE - RANGE;
+  const big = Math.sqrt(Math.max(0, 1 - a * a - b * b - c * c));
+  const rest = [a, b, c];
+  for (let i = 0, k = 0; i < 4; i++) out[o + i] = i === largest ? big : rest[k++];
+}
+
+/**
+ * A pose frame at byteOffset of buffer -> {seq, captureUs, tracked, confidence,
+ * translation [3] metres, quats Float32Array(4n), size}. Throws WireError.
+ * exact: the frame must fill the buffer (a live message); false inside a recording.
+ */
+export function decodePose(buffer, byteOffset = 0, exact = true) {
+  const dv = new DataView(buffer, byteOffset);
+  if (dv.byteLength < HEAD) throw new WireError(`pose frame: truncated (${dv.byteLength} bytes, header needs ${HEAD})`);
+  if (dv.getUint8(0) !== VERSION) throw new WireError(`pose frame: unsupported version ${dv.getUint8(0)}`);
+  if (dv.getUint8(1) !== POSE) throw new WireError(`pose frame: message type ${dv.getUint8(1)} is not a pose`);
+  const n = dv.getUint8(22);
+  const size = HEAD + 4 * n;
+  if (exact ? dv.byteLength !== size : dv.byteLength < size) {
+    throw new WireError(`pose frame: ${dv.byteLength} bytes, ${size} expected for ${n} joints`);
+  }
+  const quats = new Float32Array(4 * n);
+  for (let k = 0; k < n; k++) unpackQuat(dv.getUint32(HEAD + 4 * k, true), quats, 4 * k);
+  return {
+    seq: dv.getUint32(4, true),
+    captureUs: Number(dv.getBigInt64(8, true)),
+    tracked: (dv.getUint8(2) & 1) === 1,
+    confidence: dv.getUint8(3) / 255,
+    translation: [dv.getInt16(16, true) / 1e4, dv.getInt16(18, true) / 1e4, dv.getInt16(20, true) / 1e4],
+    quats,
+    size,
+  };
+}
+
+/** A recording blob: pose frames back to back -> [frame, ...]. */
+export function decodeRecording(buffer) {
+  const frames = [];
+  for (let o = 0; o < buffer.byteLength;) {
+    const f = decodePose(buffer, o, false);
+    frames.push(f);
+    o += f.size;
+  }
+  return frames;
+}
+
+export function decodeControl(buffer) {
+  if (messageType(buffer) !== CONTROL) throw new WireError('control: wrong message type');
+  let msg;
+  try {
+    msg = JSON.parse(new TextDecoder('utf-8', { fatal: true }).decode(new Uint8Array(buffer, 2)));
+  } catch (e) {
+    throw new WireError(`control: not UTF-8 JSON (${e.name})`);
+  }
+  if (typeof msg !== 'object' || msg === null || typeof msg.kind !== 'string') {
+    throw new WireError("control: not an object with a string 'kind'");
+  }
+  return msg;
+}
+
+export function encodeControl(msg) {
+  const body = new TextEncoder().encode(JSON.stringify(msg));
+  const out = new Uint8Array(2 + body.length);
+  out[0] = VERSION;
+  out[1] = CONTROL;
+  out.set(body, 2);
+  return out.buffer;
+}

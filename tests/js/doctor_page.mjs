@@ -1,0 +1,55 @@
+// Usage: node tests/js/doctor_page.mjs URL OUTDIR [--wait-frames N] [--gap-ms MS] [--xr]
+//
+// Opens the doctor page (URL, with its #doctor= token) in headless Debian Chromium
+// (/usr/bin/chromium via playwright-core; the server's self-signed certificate is
+// accepted), waits until the hand model is loaded and N live frames have arrived,
+// then writes OUTDIR/a.png and OUTDIR/b.png, GAP ms apart, and prints one JSON
+// line: {before, after} = window.vrmi.stats() at each shot, and pageErrors.
+// Exit status 0 when the page ran, 2 on failure (timeout included).
+import { createRequire } from 'node:module';
+import path from 'node:path';
+
+const require = createRequire(import.meta.url);
+const CHROMIUM = process.env.VRMI_CHROMIUM || '/usr/bin/chromium';
+const args = process.argv.slice(2);
+const [url, outDir] = args;
+const opt = (name, dflt) => { const i = args.indexOf(name); return i >= 0 ? Number(args[i + 1]) : dflt; };
+const waitFrames = opt('--wait-frames', 20);
+const gapMs = opt('--gap-ms', 600);
+const timeoutMs = opt('--timeout-ms', 60_000);
+if (!url || !outDir) { console.error('usage: doctor_page.mjs URL OUTDIR'); process.exit(2); }
+
+const timer = setTimeout(() => { console.error('doctor_page: timed out'); process.exit(2); }, timeoutMs + 10_000);
+const { chromium } = require('playwright-core');
+const browser = await chromium.launch({
+  executablePath: CHROMIUM,
+  args: ['--headless', '--no-sandbox', '--no-first-run', '--disable-background-networking',
+    '--disable-component-update', '--disable-sync', '--use-angle=swiftshader', '--enable-unsafe-swiftshader'],
+});
+try {
+  const context = await browser.newContext({ ignoreHTTPSErrors: true, viewport: { width: 480, height: 360 } });
+  const page = await context.newPage();
+  const pageErrors = [];
+  page.on('pageerror', (e) => pageErrors.push(String(e && e.message ? e.message : e)));
+  page.on('console', (m) => { if (m.type() === 'error') pageErrors.push(m.text()); });
+  page.on('requestfailed', (r) => { if (!r.url().includes('/ws/')) pageErrors.push(`request failed: ${r.url().split('#')[0]}`); });
+  await page.goto(url);
+  await page.waitForFunction((n) => window.vrmi && window.vrmi.stats().modelLoads > 0
+    && window.vrmi.stats().received >= n, waitFrames, { timeout: timeoutMs, polling: 100 });
+  if (args.includes('--texture')) {
+    await page.waitForFunction(() => window.vrmi.stats().textureSha !== null, null, { timeout: timeoutMs, polling: 100 });
+  }
+  await page.waitForTimeout(300); // a few renders with the texture and a pose in place
+  const before = await page.evaluate(() => window.vrmi.stats());
+  await page.screenshot({ path: path.join(outDir, 'a.png') });
+  await page.waitForTimeout(gapMs);
+  await page.screenshot({ path: path.join(outDir, 'b.png') });
+  const after = await page.evaluate(() => window.vrmi.stats());
+  process.stdout.write(JSON.stringify({ before, after, pageErrors, browser: browser.version() }) + '\n');
+} catch (e) {
+  console.error(`doctor_page: ${e && e.stack ? e.stack : e}`);
+  process.exitCode = 2;
+} finally {
+  clearTimeout(timer);
+  await browser.close();
+}

@@ -1,0 +1,27 @@
+// Usage: node tests/js/wire_check.mjs < messages.json
+//
+// Decodes messages with the browser's decoder (src/vrmi/web/wire.js), so the
+// tests can hold it to the Python encoder. stdin: a JSON list of
+// {"hex": "...", "as": "pose" | "recording" | "control"}; stdout: a JSON list of
+// results, each the decoded value or {"error": message}.
+import { readFileSync } from 'node:fs';
+import path from 'node:path';
+import { fileURLToPath, pathToFileURL } from 'node:url';
+
+const here = path.dirname(fileURLToPath(import.meta.url));
+const wire = await import(pathToFileURL(path.join(here, '..', '..', 'src', 'vrmi', 'web', 'wire.js')));
+const items = JSON.parse(readFileSync(0, 'utf8'));
+const out = items.map(({ hex, as }) => {
+  const bytes = Buffer.from(hex, 'hex');
+  const buffer = bytes.buffer.slice(bytes.byteOffset, bytes.byteOffset + bytes.length);
+  try {
+    if (as === 'pose') { const f = wire.decodePose(buffer); return { ...f, quats: Array.from(f.quats) }; }
+    if (as === 'recording') return wire.decodeRecording(buffer).map((f) => ({ ...f, quats: Array.from(f.quats) }));
+    if (as === 'control') return wire.decodeControl(buffer);
+    if (as === 'encode-control') return Buffer.from(wire.encodeControl(JSON.parse(bytes.toString()))).toString('hex');
+    return { error: `unknown kind ${as}` };
+  } catch (e) {
+    return { error: e.message, wireError: e instanceof wire.WireError };
+  }
+});
+process.stdout.write(JSON.stringify(out) + '\n');

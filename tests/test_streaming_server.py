@@ -1,0 +1,428 @@
+"""The relay on real sockets (127.0.0.1, TLS): tokens, relaying, bad input, resume."""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import io
+import time
+
+import aiohttp
+import numpy as np
+import pytest
+
+from vrmi.streaming import wire
+from vrmi.streaming.rooms import Registry, Room, Viewer
+from vrmi.streaming.server import RelayServer, setup_logging
+from vrmi.streaming.tls import ensure_self_signed
+from vrmi.streaming.uplink import Publisher, parse_invitation, redeem, tls_for
+
+STREAM = {"hand_model": "anny", "side": "right", "joint_names": [f"j{i}" for i in range(21)],
+          "moving": list(range(16)), "fps": 30.0}
+LOG = io.StringIO()
+
+
+@pytest.fixture(scope="module")
+def tls(tmp_path_factory):
+    return ensure_self_signed(tmp_path_factory.mktemp("tls"))
+
+
+def serve(tls, **kw):
+    """Run an async test body against a fresh server: body(server, http, pin)."""
+    def wrap(body):
+        async def main():
+            setup_logging(LOG)
+            server = RelayServer(*tls, port=0, registry=Registry(**kw))
+            await server.start()
+            pin = aiohttp.Fingerprint(bytes.fromhex(server.fingerprint))
+            try:
+                async with aiohttp.ClientSession() as http:
+                    await asyncio.wait_for(body(server, http, pin), 30)
+            finally:
+                await server.stop()
+        asyncio.run(main())
+    return wrap
+
+
+async def new_room(server, http, pin) -> dict:
+    r = await http.post(f"{server.base_url}/api/rooms", ssl=pin,
+                        headers={"Authorization": f"Bearer {server.doctor_key}"})
+    assert r.status == 201
+    return await r.json()
+
+
+def auth(token):
+    return {"Authorization": f"Bearer {token}"}
+
+
+async def doctor(server, http, pin, token):
+    return await http.ws_connect(f"wss://127.0.0.1:{server.port}/ws/doctor", ssl=pin,
+                                 protocols=("vrmi.1", f"bearer.{token}"))
+
+
+async def until(ws, pred, timeout=5.0):
+    """Read the doctor's socket until pred(kind, value) holds; returns that value."""
+    end = time.monotonic() + timeout
+    while True:
+        msg = await asyncio.wait_for(ws.receive(), max(0.01, end - time.monotonic()))
+        assert msg.type == aiohttp.WSMsgType.BINARY, msg
+        if wire.message_type(msg.data) == wire.POSE:
+            value, kind = wire.decode_pose(msg.data), "pose"
+        else:
+            value = wire.decode_control(msg.data)
+            kind = value["kind"]
+        if pred(kind, value):
+            return value
+
+
+def pose(seq, publisher=None, x=0.0):
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (16, 1))
+    t = publisher.clock_us() if publisher else time.time_ns() // 1000
+    return wire.WirePose(seq, t, True, 0.9, np.array([x, 0.0, 0.4]), q)
+
+
+def start_publisher(room, transport="wss"):
+    inv = parse_invitation(room["invite"])
+    pub = Publisher(inv, tls_for(inv), transport)
+    pub.set_stream(STREAM)
+    return pub, asyncio.create_task(pub.run())
+
+
+def test_tokens_scopes_expiry_and_revocation(tls):
+    @serve(tls)
+    async def body(server, http, pin):
+        base = server.base_url
+        assert (await http.post(f"{base}/api/rooms", ssl=pin)).status == 401
+        assert (await http.post(f"{base}/api/rooms", ssl=pin, headers=auth("x" * 43))).status == 401
+        room = await new_room(server, http, pin)
+        assert (await http.get(f"{base}/api/room", ssl=pin)).status == 401
+        assert (await http.get(f"{base}/api/room", ssl=pin, headers=auth("nope"))).status == 401
+        r = await http.get(f"{base}/api/room", ssl=pin, headers=auth(room["patient_token"]))
+        assert r.status == 403 and "room" not in await r.json()
+        assert (await http.get(f"{base}/api/room/blob/model", ssl=pin,
+                               headers=auth(room["patient_token"]))).status == 403
+        assert (await http.get(f"{base}/api/room", ssl=pin, headers=auth(room["doctor_token"]))).status == 200
+        # Scopes on the sockets: a doctor cannot publish, a patient cannot watch.
+        for path, token in (("patient", room["doctor_token"]), ("doctor", room["patient_token"]),
+                            ("doctor", None)):
+            with pytest.raises(aiohttp.WSServerHandshakeError) as e:
+                await http.ws_connect(f"wss://127.0.0.1:{server.port}/ws/{path}", ssl=pin,
+                                      protocols=("vrmi.1",) + ((f"bearer.{token}",) if token else ()))
+            assert e.value.status == (403 if token else 401)
+        # The short code: single use, then refused.
+        inv = parse_invitation(room["code"], server=f"{base}#fp={server.fingerprint}")
+        got = await redeem(inv, tls_for(inv))
+        assert got.token and got.token != room["patient_token"]
+        r = await http.post(f"{base}/api/redeem", ssl=pin, json={"code": room["code"]})
+        assert r.status == 401
+        # Re-inviting revokes the old patient token (403), and the new one works.
+        r = await http.post(f"{base}/api/room/invite", ssl=pin, headers=auth(room["doctor_token"]))
+        fresh = await r.json()
+        with pytest.raises(aiohttp.WSServerHandshakeError) as e:
+            await http.ws_connect(f"wss://127.0.0.1:{server.port}/ws/patient", ssl=pin,
+                                  headers=auth(room["patient_token"]))
+        assert e.value.status == 403
+        ws = await http.ws_connect(f"wss://127.0.0.1:{server.port}/ws/patient", ssl=pin,
+                                   headers=auth(fresh["patient_token"]))
+        await ws.close()
+        # Closing the room revokes the doctor too.
+        assert (await http.delete(f"{base}/api/room", ssl=pin, headers=auth(room["doctor_token"]))).status == 200
+        assert (await http.get(f"{base}/api/room", ssl=pin, headers=auth(room["doctor_token"]))).status == 403
+
+
+def test_tokens_expire(tls):
+    @serve(tls, token_ttl_s=0.2)
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        assert (await http.get(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["doctor_token"]))).status == 200
+        await asyncio.sleep(0.3)
+        r = await http.get(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["doctor_token"]))
+        assert r.status == 401 and (await r.json())["error"] == "token expired"
+
+
+def test_wrong_codes_are_throttled():
+    reg = Registry()
+    reg.create_room()
+    statuses = []
+    for _ in range(25):
+        try:
+            reg.redeem("AAAA-AAAA")
+        except Exception as e:  # AuthError
+            statuses.append(e.status)
+    assert statuses[:20] == [401] * 20 and set(statuses[20:]) == {429}
+
+
+def test_live_relay_late_joiner_and_patient_disconnect(tls):
+    @serve(tls)
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        pub, task = start_publisher(room)
+        await asyncio.wait_for(pub.connected.wait(), 5)
+        await asyncio.sleep(0.3)  # a few pings: the clock offset
+        done = pub.publish_blob("texture", b"\x89PNG" + bytes(200_000))
+        for i in range(10):
+            pub.publish_pose(pose(i, pub, x=i / 100))
+            await asyncio.sleep(0.02)
+        await asyncio.wait_for(done.wait(), 5)
+        # A doctor joining now sees the stream, the blobs and the newest pose at once.
+        ws = await doctor(server, http, pin, room["doctor_token"])
+        state = await until(ws, lambda k, v: k == "state")
+        assert state["patient"] == "live" and state["stream"]["moving"] == STREAM["moving"]
+        assert state["blobs"]["texture"]["size"] == 200_004
+        latest = await until(ws, lambda k, v: k == "pose")
+        assert latest.seq == 9
+        lat = []
+        for i in range(10, 40):
+            pub.publish_pose(pose(i, pub))
+            p = await until(ws, lambda k, v: k == "pose")
+            lat.append(time.time_ns() // 1000 - p.capture_us)
+            await asyncio.sleep(0.01)
+        assert np.median(lat) < 50_000  # loopback, microseconds
+        r = await http.get(f"{server.base_url}/api/room/blob/texture", ssl=pin, headers=auth(room["doctor_token"]))
+        assert hashlib.sha256(await r.read()).hexdigest() == state["blobs"]["texture"]["sha256"]
+        # The patient drops out: the doctor is told, then told again when it is back.
+        pub.stop()
+        await task
+        assert (await until(ws, lambda k, v: k == "state"))["patient"] == "offline"
+        pub2, task2 = start_publisher(room)
+        assert (await until(ws, lambda k, v: k == "state" and v["patient"] == "live"))
+        pub2.publish_pose(pose(0, pub2))  # a restarted sequence is accepted
+        assert (await until(ws, lambda k, v: k == "pose")).seq == 0
+        pub2.stop()
+        await task2
+        await ws.close()
+
+
+def test_malformed_frames_are_counted_and_the_connection_survives(tls):
+    @serve(tls)
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        url = f"wss://127.0.0.1:{server.port}/ws/patient"
+        ws = await http.ws_connect(url, ssl=pin, headers=auth(room["patient_token"]))
+        good = wire.encode_pose(pose(1))
+        await ws.send_bytes(good)  # before the hello: refused
+        await ws.send_bytes(wire.encode_control({"kind": "hello", "stream": STREAM}))
+        bad = [good[:30], good + b"x", bytes([2]) + good[1:], bytes([1, 77, 0]), b"",
+               wire.encode_pose(wire.WirePose(2, 0, True, 1, np.zeros(3), np.tile([0, 0, 0, 1.0], (3, 1)))),
+               bytes([1, 3]) + b"{]", wire.encode_control({"kind": "offer", "blob": "texture", "size": -1}),
+               wire.split_blob("model", b"never offered")[0]]
+        for b in bad:
+            await ws.send_bytes(b)
+        await ws.send_str("text is not the protocol")
+        # The offered texture with one chunk tampered: discarded, and asked for again.
+        blob = bytes(range(256)) * 1000
+        await ws.send_bytes(wire.encode_control({"kind": "offer", "blob": "texture", "size": len(blob),
+                                                 "sha256": hashlib.sha256(blob).hexdigest()}))
+        need = wire.decode_control((await ws.receive()).data)
+        assert need["missing"] == list(range(wire.chunk_count(len(blob))))
+        chunks = wire.split_blob("texture", blob)
+        tampered = bytearray(chunks[1])
+        tampered[100] ^= 0xFF
+        await ws.send_bytes(chunks[0])
+        await ws.send_bytes(bytes(tampered))
+        await ws.send_bytes(wire.encode_control({"kind": "offer", "blob": "texture", "size": len(blob),
+                                                 "sha256": hashlib.sha256(blob).hexdigest()}))
+        assert wire.decode_control((await ws.receive()).data)["missing"] == list(range(1, len(chunks)))
+        await ws.send_bytes(good)  # still connected, still relaying
+        await asyncio.sleep(0.2)
+        r = await http.get(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["doctor_token"]))
+        info = await r.json()
+        assert info["stats"]["poses_in"] == 1
+        assert info["stats"]["rejected"] == len(bad) + 3  # + the early pose, the text, the chunk
+        assert info["stats"]["rejected:chunk"] == 2 and "texture" not in info["blobs"]
+        # Oversized: the socket is closed cleanly (1009), the server carries on.
+        await ws.send_bytes(bytes([1, 2]) + bytes(wire.MAX_MESSAGE))
+        msg = await ws.receive()
+        assert msg.type == aiohttp.WSMsgType.CLOSE and msg.data == 1009
+        r = await http.get(f"{server.base_url}/api/health", ssl=pin)
+        assert (await r.json())["ok"]
+        ws2 = await http.ws_connect(url, ssl=pin, headers=auth(room["patient_token"]))
+        await ws2.close()
+
+
+def test_rooms_do_not_mix(tls):
+    @serve(tls)
+    async def body(server, http, pin):
+        rooms = [await new_room(server, http, pin) for _ in range(5)]
+        pubs = [start_publisher(r) for r in rooms]
+        docs = [await doctor(server, http, pin, r["doctor_token"]) for r in rooms]
+        for p, _ in pubs:
+            await asyncio.wait_for(p.connected.wait(), 5)
+        for k, (p, _) in enumerate(pubs):
+            p.publish_pose(pose(1, p, x=k / 10))
+        for k, ws in enumerate(docs):
+            got = await until(ws, lambda kind, v: kind == "pose")
+            assert got.translation[0] == pytest.approx(k / 10, abs=1e-3)
+        for p, t in pubs:
+            p.stop()
+            await t
+
+
+def test_upload_resumes_after_a_broken_connection(tls):
+    """Blob transfer through a proxy that cuts the first connection mid-texture."""
+    @serve(tls)
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        cut = {"left": 150_000, "connections": 0}
+
+        async def pipe(reader, writer, limit):
+            try:
+                while data := await reader.read(16384):
+                    if limit is not None:
+                        cut["left"] -= len(data)
+                        if cut["left"] < 0:
+                            break
+                    writer.write(data)
+                    await writer.drain()
+            finally:
+                writer.close()
+
+        async def handle(reader, writer):
+            cut["connections"] += 1
+            up_r, up_w = await asyncio.open_connection("127.0.0.1", server.port)
+            first = cut["connections"] == 1
+            await asyncio.gather(pipe(reader, up_w, 0 if first else None), pipe(up_r, writer, None),
+                                 return_exceptions=True)
+
+        proxy = await asyncio.start_server(handle, "127.0.0.1", 0)
+        port = proxy.sockets[0].getsockname()[1]
+        inv = parse_invitation(room["invite"].replace(f":{server.port}/", f":{port}/"))
+        pub = Publisher(inv, tls_for(inv))
+        pub.set_stream(STREAM)
+        blob = np.random.default_rng(0).bytes(600_000)
+        done = pub.publish_blob("recording", blob)
+        task = asyncio.create_task(pub.run())
+        await asyncio.wait_for(done.wait(), 20)
+        pub.stop()
+        await task
+        proxy.close()
+        assert pub.stats["connections"] >= 2
+        # Resumed, not restarted: fewer chunks than two whole sends.
+        assert pub.stats["chunks_sent"] < 2 * wire.chunk_count(len(blob))
+        r = await http.get(f"{server.base_url}/api/room/blob/recording", ssl=pin, headers=auth(room["doctor_token"]))
+        assert await r.read() == blob
+
+
+def test_viewer_is_latest_frame_wins():
+    async def main():
+        v = Viewer()
+        for i in range(10):
+            v.push_pose(bytes([i]))
+        v.push_control(b"c")
+        assert await v.next() == b"c"  # control messages first, in order
+        assert await v.next() == bytes([9])
+        assert v.replaced == 9
+    asyncio.run(main())
+
+
+def test_room_resume_offer_and_stale_datagrams():
+    room = Room("r")
+    room.on_patient_message(wire.encode_control({"kind": "hello", "stream": STREAM}))
+    blob = bytes(3 * wire.CHUNK_SIZE)
+    offer = wire.encode_control({"kind": "offer", "blob": "model", "size": len(blob),
+                                 "sha256": hashlib.sha256(blob).hexdigest()})
+    chunks = wire.split_blob("model", blob)
+    room.on_patient_message(offer)
+    room.on_patient_message(chunks[0])
+    room.on_patient_message(chunks[2])
+    assert wire.decode_control(room.on_patient_message(offer)[0])["missing"] == [1]
+    assert wire.decode_control(room.on_patient_message(chunks[1])[0])["kind"] == "stored"
+    assert wire.decode_control(room.on_patient_message(offer)[0])["missing"] == []
+    for seq in (5, 3, 6):  # 3 arrived late: stale, dropped
+        room.on_patient_message(wire.encode_pose(pose(seq)))
+    assert room.stats["poses_in"] == 2 and room.stats["poses_stale"] == 1
+    assert wire.decode_pose(room.latest_pose).seq == 6
+
+
+def test_logs_hold_no_tokens_or_codes(tls):
+    @serve(tls)
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        await http.get(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["patient_token"]))
+        pub, task = start_publisher(room)
+        await asyncio.wait_for(pub.connected.wait(), 5)
+        pub.stop()
+        await task
+        text = LOG.getvalue()
+        assert "room_created" in text and "auth_denied" in text
+        for secret in (room["doctor_token"], room["patient_token"], room["code"], server.doctor_key):
+            assert secret not in text
+
+
+def test_quic_uplink_datagrams_reach_a_wss_doctor(tls):
+    from vrmi.streaming.quic import QuicRelay
+
+    @serve(tls)
+    async def body(server, http, pin):
+        quic = QuicRelay(server)
+        await quic.start()
+        try:
+            room = await new_room(server, http, pin)
+            ws = await doctor(server, http, pin, room["doctor_token"])
+            pub, task = start_publisher(room, "quic")
+            await asyncio.wait_for(pub.connected.wait(), 5)
+            assert (await until(ws, lambda k, v: k == "state" and v["stream"]))["patient"] == "live"
+            done = pub.publish_blob("texture", bytes(150_000))  # reliable, over the stream
+            lat = []
+            for i in range(30):
+                pub.publish_pose(pose(i, pub))
+                p = await until(ws, lambda k, v: k == "pose")
+                lat.append(time.time_ns() // 1000 - p.capture_us)
+                await asyncio.sleep(0.01)
+            await asyncio.wait_for(done.wait(), 5)
+            assert np.median(lat) < 50_000
+            pub.stop()
+            await task
+            assert (await until(ws, lambda k, v: k == "state"))["patient"] == "offline"
+            # A bad token over QUIC is refused too.
+            bad = parse_invitation(room["invite"].replace(room["patient_token"], "x" * 43))
+            from vrmi.streaming.quic import QuicLink
+            from vrmi.streaming.uplink import Refused
+
+            with pytest.raises(Refused, match="401"):
+                await QuicLink.open(bad, tls_for(bad))
+            await ws.close()
+        finally:
+            quic.stop()
+
+
+def test_vrmi_upload_delivers_a_session(tls, tmp_path):
+    import subprocess
+    import sys
+
+    from vrmi.hand import load_hand_model
+    from vrmi.recording import SessionWriter
+    from vrmi.recording.frames import Intrinsics, PoseFrame, SessionHeader
+
+    model = load_hand_model("right")
+    J = model.num_joints
+    header = SessionHeader("anny", "right", np.zeros(model.num_betas), 1.0, "model-average",
+                           model.joint_names, model.parents, Intrinsics(500, 500, 320, 240, 640, 480), 30.0)
+    path = tmp_path / "s.mcap"
+    with SessionWriter(path, header) as w:
+        for i in range(40):
+            tracked = i != 7
+            w.write_pose(PoseFrame(i, i / 30, tracked, 0.9 if tracked else 0.0,
+                                   np.tile([0, 0, 0, 1.0], (J, 1)) if tracked else None,
+                                   np.array([0, 0, 0.4]) if tracked else None))
+        w.write_blob("/vrmi/texture", 0.0, b"\x89PNG\r\n\x1a\nfake", {"format": "png"})
+    cli = ("import argparse, sys; from vrmi.cli import upload as c; p = argparse.ArgumentParser(); "
+           "s = p.add_subparsers(dest='command'); c.add_parser(s); sys.exit(c.run(p.parse_args(sys.argv[1:])))")
+
+    @serve(tls)
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        proc = await asyncio.create_subprocess_exec(sys.executable, "-c", cli, "upload", str(path),
+                                                    "--join", room["invite"], stdout=subprocess.PIPE)
+        out, _ = await proc.communicate()
+        assert proc.returncode == 0, out
+        r = await http.get(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["doctor_token"]))
+        assert set((await r.json())["blobs"]) == {"model", "texture", "recording"}
+        r = await http.get(f"{server.base_url}/api/room/blob/recording", ssl=pin, headers=auth(room["doctor_token"]))
+        data = await r.read()
+        frames, offset = [], 0
+        while offset < len(data):
+            n = 23 + 4 * data[offset + 22]
+            frames.append(wire.decode_pose(data[offset:offset + n]))
+            offset += n
+        assert len(frames) == 40 and not frames[7].tracked and frames[8].capture_us == round(8 / 30 * 1e6)

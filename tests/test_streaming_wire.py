@@ -1,0 +1,151 @@
+"""The wire format: round trips, quantisation error, versioning, malformed input,
+and the JavaScript decoder (src/vrmi/web/wire.js) held to the Python encoder."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vrmi.streaming import wire
+
+JS = Path(__file__).parent / "js" / "wire_check.mjs"
+
+
+def _pose(n: int = 16, seed: int = 0, seq: int = 7, capture_us: int = 1_797_000_000_123_456) -> wire.WirePose:
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 4))
+    return wire.WirePose(seq, capture_us, True, 0.8, np.array([0.01, -0.2, 0.45]),
+                         q / np.linalg.norm(q, axis=1, keepdims=True))
+
+
+def test_pose_round_trip_and_size():
+    p = _pose()
+    data = wire.encode_pose(p)
+    assert len(data) == 87 <= 100
+    back = wire.decode_pose(data)
+    assert (back.seq, back.capture_us, back.tracked) == (p.seq, p.capture_us, True)
+    assert back.confidence == pytest.approx(0.8, abs=1 / 255)
+    assert np.allclose(back.translation, p.translation, atol=0.5e-4)
+    dots = np.abs((back.quats * p.quats).sum(axis=1))
+    assert np.all(dots > np.cos(np.radians(0.25) / 2))
+
+
+def test_quantisation_error_bound():
+    q = np.random.default_rng(1).normal(size=(50_000, 4))
+    err = wire.quaternion_error_deg(q)
+    assert err.max() < 0.25
+    assert 0.01 < np.median(err) < 0.15  # the codes are really lossy, and not by much
+
+
+def test_untracked_pose_and_sequence_wrap():
+    p = wire.WirePose(2**32 + 5, -1, False, 0.0, np.zeros(3), np.zeros((0, 4)))
+    data = wire.encode_pose(p)
+    assert len(data) == 23
+    back = wire.decode_pose(data)
+    assert back.seq == 5 and back.capture_us == -1 and not back.tracked and back.quats.shape == (0, 4)
+
+
+@pytest.mark.parametrize("kind", ["pose", "chunk", "control"])
+def test_other_versions_are_refused(kind):
+    data = bytearray({"pose": lambda: wire.encode_pose(_pose()),
+                      "chunk": lambda: wire.split_blob("texture", b"abc")[0],
+                      "control": lambda: wire.encode_control({"kind": "ping"})}[kind]())
+    data[0] = 2
+    decode = {"pose": wire.decode_pose, "chunk": wire.decode_chunk, "control": wire.decode_control}[kind]
+    with pytest.raises(wire.WireError, match="version 2"):
+        decode(bytes(data))
+    with pytest.raises(wire.WireError, match="version 2"):
+        wire.message_type(bytes(data))
+
+
+def test_truncated_and_padded_poses_are_refused():
+    data = wire.encode_pose(_pose())
+    for n in range(len(data)):
+        with pytest.raises(wire.WireError):
+            wire.decode_pose(data[:n])
+    with pytest.raises(wire.WireError, match="expected"):
+        wire.decode_pose(data + b"\0")
+    wrong = bytearray(data)
+    wrong[1] = wire.CONTROL
+    with pytest.raises(wire.WireError, match="not a pose"):
+        wire.decode_pose(bytes(wrong))
+
+
+def test_blob_chunks_round_trip_and_hash_checks():
+    blob = np.random.default_rng(2).bytes(3 * wire.CHUNK_SIZE + 1000)
+    chunks = wire.split_blob("texture", blob)
+    assert len(chunks) == 4 and max(map(len, chunks)) <= wire.MAX_MESSAGE
+    parts = [wire.decode_chunk(c) for c in chunks]
+    assert b"".join(p.data for p in parts) == blob
+    assert parts[0].digest == hashlib.sha256(blob).digest()
+    tampered = bytearray(chunks[1])
+    tampered[-1] ^= 1
+    with pytest.raises(wire.WireError, match="SHA-256"):
+        wire.decode_chunk(bytes(tampered))
+    with pytest.raises(wire.WireError, match="data bytes"):
+        wire.decode_chunk(chunks[1][:-1])
+    bad_index = bytearray(chunks[0])
+    bad_index[4] = 9  # index 9 of 4
+    with pytest.raises(wire.WireError, match="not a valid piece"):
+        wire.decode_chunk(bytes(bad_index))
+    with pytest.raises(wire.WireError, match="unknown kind"):
+        wire.split_blob("video", b"x")
+
+
+def test_control_messages():
+    assert wire.decode_control(wire.encode_control({"kind": "ping", "t": 3})) == {"kind": "ping", "t": 3}
+    for body in (b"\xff\xfe", b"[1, 2]", b'{"t": 1}', b"{not json"):
+        with pytest.raises(wire.WireError):
+            wire.decode_control(bytes([1, wire.CONTROL]) + body)
+    with pytest.raises(wire.WireError, match="at most"):
+        wire.encode_control({"kind": "x", "pad": "a" * wire.MAX_CONTROL})
+    with pytest.raises(wire.WireError, match="unknown type"):
+        wire.message_type(bytes([1, 9]))
+    with pytest.raises(wire.WireError, match="at most"):
+        wire.message_type(bytes([1, 1]) + bytes(wire.MAX_MESSAGE))
+
+
+def test_stream_framing_splits_and_refuses_oversized_lengths():
+    msgs = [wire.encode_pose(_pose(seed=i)) for i in range(3)]
+    stream = b"".join(map(wire.frame_stream, msgs))
+    d = wire.StreamDecoder()
+    got = d.feed(stream[:50]) + d.feed(stream[50:200]) + d.feed(stream[200:])
+    assert got == msgs
+    with pytest.raises(wire.WireError, match="at most"):
+        wire.StreamDecoder().feed((wire.MAX_MESSAGE + 1).to_bytes(4, "little"))
+
+
+@pytest.mark.skipif(shutil.which("node") is None, reason="node is not installed")
+def test_javascript_decoder_matches_python():
+    poses = [_pose(seed=s, seq=s) for s in range(5)] + [
+        wire.WirePose(9, 5, False, 0.0, np.zeros(3), np.zeros((0, 4)))]
+    recording = b"".join(wire.encode_pose(p) for p in poses)
+    bad = bytearray(wire.encode_pose(poses[0]))
+    bad[0] = 2
+    items = [{"hex": wire.encode_pose(p).hex(), "as": "pose"} for p in poses]
+    items += [{"hex": recording.hex(), "as": "recording"},
+              {"hex": wire.encode_control({"kind": "state", "n": [1]}).hex(), "as": "control"},
+              {"hex": bytes(bad).hex(), "as": "pose"},
+              {"hex": wire.encode_pose(poses[0])[:40].hex(), "as": "pose"},
+              {"hex": (bytes([1, 3]) + b"{oops").hex(), "as": "control"},
+              {"hex": json.dumps({"kind": "ping", "t": 5}).encode().hex(), "as": "encode-control"}]
+    r = subprocess.run(["node", str(JS)], input=json.dumps(items), capture_output=True, text=True,
+                       timeout=30, check=True)
+    out = json.loads(r.stdout)
+    for p, js in zip(poses, out[:6]):
+        py = wire.decode_pose(wire.encode_pose(p))
+        assert js["seq"] == py.seq and js["captureUs"] == py.capture_us and js["tracked"] == py.tracked
+        assert np.allclose(js["translation"], py.translation, atol=1e-9)
+        assert np.allclose(np.reshape(js["quats"], (-1, 4)), py.quats, atol=1e-6)
+    assert [f["seq"] for f in out[6]] == [p.seq for p in poses]
+    assert out[7] == {"kind": "state", "n": [1]}
+    assert out[8]["wireError"] and "version 2" in out[8]["error"]
+    assert out[9]["wireError"] and "87 expected" in out[9]["error"]
+    assert out[10]["wireError"]
+    assert wire.decode_control(bytes.fromhex(out[11])) == {"kind": "ping", "t": 5}
