@@ -37,6 +37,10 @@ def test_process_writes_a_session_and_report(processed, sample):
     assert len(s) == 60 and s.header.side == "right" and s.header.intrinsics.fx == 560
     f = s.frame_at(1.0)
     assert f.tracked and f.quats.shape == (21, 4) and f.keypoints2d.shape == (21, 2)
+    # The skin texture is fused by default: the palm shows first, then the back.
+    (_, meta, png), = s.blobs("/vrmi/texture")
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and meta["coverage"]["total"] > 0.5
+    assert report["texture_coverage"]["total"] == meta["coverage"]["total"]
 
 
 def test_evaluate_against_ground_truth(processed, sample):

@@ -27,7 +27,10 @@ def add_parser(sub) -> None:
     p.add_argument("--keep-video", action="store_true", help="store the frames (JPEG) in the session")
     p.add_argument("--no-smoothing", action="store_true", help="turn the One Euro filter off")
     p.add_argument("--min-cutoff", type=float, default=1.0, help="One Euro min cut-off, Hz")
-    p.add_argument("--beta", type=float, default=0.1, help="One Euro speed coefficient")
+    p.add_argument("--beta", type=float, default=0.5, help="One Euro speed coefficient")
+    p.add_argument("--no-texture", action="store_true",
+                   help="skip fusing the patient's skin texture from the video")
+    p.add_argument("--texture-size", type=int, default=1024, help="texture resolution (square)")
     p.add_argument("--report", help="write a JSON report of the run here")
 
 
@@ -40,6 +43,31 @@ def pose_bytes_per_frame(track) -> int:
     frame = next(f for f in track.frames if f.tracked)
     return len(encode_pose(WirePose(frame.index, int(frame.time_s * 1e6), True, frame.confidence,
                                     frame.translation, frame.quats[moving])))
+
+
+def fuse_texture(track, spec: str, size: int, progress):
+    """The skin texture fused over the tracked frames of a recording (re-read from
+    its file: the pose pass keeps no decoded frames). Returns what the session's
+    texture channels hold, or None for a live source that cannot be re-read."""
+    from vrmi.capture import open_source
+    from vrmi.texture import FusionOptions, TextureFuser
+    from vrmi.texture.formats import compact_jpeg
+
+    if str(spec).isdigit():
+        return None
+    fuser = TextureFuser(track.model, track.model.rest(track.shape), track.header.intrinsics.K,
+                         track.header.intrinsics.width, track.header.intrinsics.height,
+                         options=FusionOptions(size=size))
+    for frame, f in zip(open_source(spec), track.frames):
+        if f.tracked:
+            fuser.add(frame.image, f.quats, f.translation, f.time_s)
+        progress("texture", frame.index + 1, len(track.frames))
+    fuser.close()
+    tex = fuser.texture()
+    keys = [(k.time_s, k.image(fuser.atlas), {"index": i, "source": "video", "sharpness": k.sharpness})
+            for i, k in enumerate(fuser.keyframes())]
+    meta = {"method": "video", "coverage": fuser.coverage(), "jpeg_bytes": len(compact_jpeg(tex)[0])}
+    return tex, fuser.confidence(), meta, keys
 
 
 def run(args) -> int:
@@ -58,7 +86,11 @@ def run(args) -> int:
         mirrored=args.mirrored, keep_video=args.keep_video,
         smoothing=None if args.no_smoothing else OneEuroSettings(args.min_cutoff, args.beta),
     )
-    t = track(source, options, Progress())
+    progress = Progress()
+    t = track(source, options, progress)
+    t_texture = time.perf_counter()
+    texture = None if args.no_texture else fuse_texture(t, args.input, args.texture_size, progress)
+    seconds_texture = time.perf_counter() - t_texture
     if t.header.intrinsics.source == "default-fov":
         print("intrinsics: none given, assuming a 60 degree horizontal field of view")
     tracked = sum(f.tracked for f in t.frames)
@@ -73,12 +105,19 @@ def run(args) -> int:
         "scale_source": t.header.scale_source,
         "hand_length_mm": 1000 * t.model.hand_length(t.shape),
         "intrinsics_source": t.header.intrinsics.source,
+        # The texture pass runs after the pose pass: its cost is reported on its own.
+        "texture_seconds": seconds_texture if texture else None,
+        "texture_coverage": texture[2]["coverage"] if texture else None,
     }
     with SessionWriter(args.output, t.header) as w:
         for f in t.frames:
             w.write_pose(f)
         for f, jpeg in zip(t.frames, t.video_jpegs):
             w.write_blob("/vrmi/video", f.time_s, jpeg, {"index": f.index, "format": "jpeg"})
+        if texture:
+            from vrmi.texture.formats import write_session_blobs
+
+            write_session_blobs(w, *texture, t.frames[-1].time_s)
         w.write_summary({"report": report, "created_unix": time.time()})
     if args.report:
         from vrmi.export import write_atomic

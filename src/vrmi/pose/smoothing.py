@@ -15,7 +15,7 @@ import numpy as np
 @dataclass(frozen=True)
 class OneEuroSettings:
     min_cutoff: float = 1.0  # Hz: smoothing of a still hand (lower = smoother)
-    beta: float = 0.1  # Hz per unit/s of speed (px/s, mm/s): higher = less lag
+    beta: float = 0.5  # Hz per unit/s of speed (px/s, mm/s): higher = less lag
     d_cutoff: float = 1.0  # Hz: smoothing of the speed estimate
 
 
