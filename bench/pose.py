@@ -25,7 +25,7 @@ os.environ.setdefault("GLOG_minloglevel", "2")
 import cv2
 import numpy as np
 
-from vrmi.capture import FrameSource, default_intrinsics, load_intrinsics
+from vrmi.capture import FrameSource, default_intrinsics, load_intrinsics, open_source
 from vrmi.capture.source import Frame
 from vrmi.evaluate import pa_mpjpe
 from vrmi.hand import load_hand_model, lbs
@@ -39,16 +39,6 @@ ROOT = Path(__file__).resolve().parents[1]
 TESTDATA = ROOT.parent / "shared" / "testdata" / "hands"
 
 
-def _frames(video: Path) -> list[np.ndarray]:
-    cap = cv2.VideoCapture(str(video))
-    out = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            return out
-        out.append(f)
-
-
 def _source(images: list[np.ndarray], fps: float) -> FrameSource:
     h, w = images[0].shape[:2]
     return FrameSource("bench", (Frame(i, i / fps, im) for i, im in enumerate(images)), w, h, fps,
@@ -56,7 +46,7 @@ def _source(images: list[np.ndarray], fps: float) -> FrameSource:
 
 
 def speed_and_accuracy(sample: Path, runs: int) -> dict:
-    images = _frames(sample / "video.mp4")
+    images = [f.image for f in open_source(sample / "video.mp4")]
     truth = np.load(sample / "truth.npz")
     meta = json.loads((sample / "truth.json").read_text())
     intr = load_intrinsics(sample / "intrinsics.json", images[0].shape[1], images[0].shape[0])

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
+from vrmi.capture import open_source
 from vrmi.errors import VrmiError
 from vrmi.hand import HandShape, load_hand_model
 from vrmi.texture import FusionOptions, TextureFuser, build_atlas
@@ -31,13 +32,7 @@ def sample(tmp_path_factory):
     from vrmi.synth.sample import synthesize
 
     out = synthesize(tmp_path_factory.mktemp("tex") / "sample", seconds=4.0, fps=7.5)
-    cap = cv2.VideoCapture(str(out / "video.mp4"))
-    frames = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        frames.append(f)
+    frames = [f.image for f in open_source(out / "video.mp4")]
     truth = dict(np.load(out / "truth.npz"))
     model = load_hand_model("right")
     rest = model.rest(HandShape(truth["betas"], float(truth["scale"])))

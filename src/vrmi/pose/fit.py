@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from vrmi.hand import HandModel, HandShape, RestHand, lbs
@@ -33,46 +34,6 @@ class FitWeights:
     world: float = 100.0  # per metre: 1 cm of 3D disagreement costs as much as 1 px
     prior: float = 0.5  # per radian of joint angle
     shape_prior: float = 5.0  # per unit shape coefficient, against ~500 residuals
-
-
-def _lm(residual_fn, x0: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-        iterations: int, eps: float = 1e-5, tol: float = 1e-2) -> tuple[np.ndarray, float]:
-    """Projected Levenberg-Marquardt. residual_fn: (B, P) -> (B, R). Returns (x, cost).
-
-    Each call evaluates a point and its forward-difference probes in one batch,
-    so a step costs one call; a rejected step keeps the last Jacobian. Stops
-    when a step gains less than tol of the cost.
-    """
-    n = len(x0)
-
-    def evaluate(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        probes = np.clip(x + np.eye(n) * eps, lower, upper)
-        # At an upper bound the forward step is zero: probe backwards instead.
-        stuck = (probes - x).diagonal() < eps / 2
-        probes[stuck] = np.clip(x - np.eye(n) * eps, lower, upper)[stuck]
-        out = residual_fn(np.vstack([x[None], probes]))
-        r = out[0]
-        jac = (out[1:] - r) / (probes - x).diagonal()[:, None]  # (P, R)
-        return r, jac, float(r @ r)
-
-    x = np.clip(x0, lower, upper)
-    r, jac, cost = evaluate(x)
-    lam = 1e-3
-    for _ in range(iterations):
-        h = jac @ jac.T
-        g = jac @ r
-        a = h + lam * np.diag(np.diag(h) + 1e-9)
-        x_new = np.clip(x - np.linalg.solve(a, g), lower, upper)
-        r_new, jac_new, c_new = evaluate(x_new)
-        if c_new < cost:
-            gain = cost - c_new
-            x, r, jac, cost = x_new, r_new, jac_new, c_new
-            lam = max(lam / 3, 1e-7)
-            if gain < tol * cost:
-                break
-        else:
-            lam *= 8
-    return x, cost
 
 
 class PoseFitter:
@@ -205,17 +166,15 @@ def fit_shape(fitter: PoseFitter, detections: list[tuple[np.ndarray, np.ndarray]
     for _ in range(rounds):
         frames = np.stack(poses)
 
-        def residual(batch: np.ndarray) -> np.ndarray:
-            out = []
-            for b in batch:
-                fitter.set_shape(model.with_length(HandShape(b), hand_length_m))
-                world_rel = np.stack([fitter._world_rel(w) for _, w in detections])
-                r = fitter._residuals(frames, kp2d, world_rel)[:, :-(NUM_PARAMS - 6)]
-                out.append(np.concatenate([r.ravel(), fitter.w.shape_prior * b]))
-            return np.asarray(out)
+        def residual(b: np.ndarray) -> np.ndarray:
+            fitter.set_shape(model.with_length(HandShape(b), hand_length_m))
+            world_rel = np.stack([fitter._world_rel(w) for _, w in detections])
+            r = fitter._residuals(frames, kp2d, world_rel)[:, :-(NUM_PARAMS - 6)]
+            return np.concatenate([r.ravel(), fitter.w.shape_prior * b])
 
-        lim = np.full(model.num_betas, 3.0)
-        betas, _ = _lm(residual, betas, -lim, lim, iterations=4, eps=1e-3)
+        # Ten coefficients once per recording: scipy's trust-region solver, within
+        # +-3 standard deviations of the population the shape space was built from.
+        betas = least_squares(residual, betas, bounds=(-3.0, 3.0), diff_step=1e-3, max_nfev=20).x
         fitter.set_shape(model.with_length(HandShape(betas), hand_length_m))
         poses = [fitter.fit(kp, w, init=p) for p, (kp, w) in zip(poses, detections)]
     return fitter.shape, poses
