@@ -105,6 +105,10 @@ def test_bad_input_gives_one_line_and_no_session(tmp_path):
 
     corrupt = tmp_path / "MANO_RIGHT.pkl"
     corrupt.write_bytes(b"\x80\x02garbage")
+    r = vrmi("process", nohand, "-o", tmp_path / "s.mcap", "--mano", corrupt)
+    _one_clear_line(r, "MANO_RIGHT.pkl")
+    assert not list(tmp_path.glob("s.mcap*"))
+
     r = vrmi("export", tmp_path / "nothing.mcap", "-o", tmp_path / "h.glb")
     _one_clear_line(r, "nothing.mcap")
 

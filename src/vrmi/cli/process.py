@@ -77,6 +77,11 @@ def run(args) -> int:
     from vrmi.recording import SessionWriter, check_writable
 
     check_writable(args.output)
+    if args.mano:
+        from vrmi.hand.mano import load_mano
+
+        # A bad model file should fail now, not after the whole video is tracked.
+        load_mano(args.mano, "left" if "LEFT" in str(args.mano).upper() else "right")
     if args.hand_length_mm is not None and not 80 <= args.hand_length_mm <= 300:
         raise VrmiError(f"--hand-length-mm {args.hand_length_mm}: not a hand length (80-300 mm)")
     source = open_source(args.input)
