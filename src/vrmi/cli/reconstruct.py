@@ -33,6 +33,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--depth-unit", help="metres per depth count or a name: m, cm, mm, 0.1mm, sr305, tum")
     g.add_argument("--color", help="colour image for a single depth image INPUT")
     g.add_argument("--masks", help="folder of hand masks (one image per frame, sorted) from the pose pipeline")
+    g.add_argument("--no-hand-mask", action="store_true",
+                   help="do not find the hand in colour frames (MediaPipe + the fitted model's "
+                        "silhouette); remove the background by depth range only")
     g.add_argument("--fps", type=float, default=30.0, help="frame rate of inputs without timestamps (30)")
     g.add_argument("--frames", type=int, help="stop after this many frames")
     g.add_argument("--right", help="right image/folder/video: INPUT is the left one (stereo)")
@@ -100,7 +103,12 @@ def run(args) -> int:
     from vrmi.reconstruct import reconstruct
 
     try:
-        report = reconstruct(_source(args), args.output, _params(args), side=args.side,
+        from vrmi.reconstruct.handmask import MaskedSource
+
+        source = _source(args)
+        if not args.no_hand_mask:
+            source = MaskedSource(source)
+        report = reconstruct(source, args.output, _params(args), side=args.side,
                              max_frames=args.frames, views=args.views)
     except VrmiError as e:
         print(f"vrmi reconstruct: {e}", file=sys.stderr)
