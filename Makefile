@@ -3,7 +3,8 @@ SHELL := /bin/bash
 PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
-APT_PACKAGES := libusb-1.0-0 chromium chromium-driver
+# blender and python3-numpy: the GLB import test (Debian's Blender runs on the system Python).
+APT_PACKAGES := libusb-1.0-0 chromium chromium-driver blender python3-numpy
 export GLOG_minloglevel := 2
 export TF_CPP_MIN_LOG_LEVEL := 2
 
