@@ -117,3 +117,15 @@ def test_every_command_has_help():
     for cmd in ("synth", "process", "evaluate", "export", "overlay", "reconstruct"):
         r = vrmi(cmd, "--help")
         assert r.returncode == 0 and "usage: vrmi " + cmd in r.stdout
+
+
+def test_real_video_is_tracked(tmp_path):
+    from conftest import shared_testdata
+
+    video = shared_testdata("video", "mediapipe_samples", "hand_landmarker_test_video.mp4")
+    r = vrmi("process", video, "-o", tmp_path / "s.mcap", "--no-texture", "--report", tmp_path / "r.json")
+    assert r.returncode == 0, r.stderr
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["frames_tracked"] >= 0.9 * report["frames"]
+    assert report["intrinsics_source"] == "default-fov" and report["scale_source"] == "model-average"
+    assert report["reprojection_px_mean"] < 4.0
