@@ -9,8 +9,10 @@ in headless Chromium measures capture-to-display (the animation-frame callback
 after the render that first showed the pose), on the server's clock. Under
 netem (5 % loss, 50 ms delay) the patient runs in its own network namespace
 behind a veth pair; where the kernel has no netem the figures are null and the
-reason is recorded. rooms_concurrent_tested: rooms relayed at once by one
-server (30 Hz synthetic poses each, Python doctors), all checked.
+reason is recorded. texture_bytes: the sample's texture as it travels (WebP;
+the session keeps the PNG, texture_png_bytes). rooms_concurrent_tested: rooms
+relayed at once by one server (30 Hz synthetic poses each, Python doctors),
+all checked.
 """
 
 from __future__ import annotations
@@ -174,6 +176,17 @@ async def concurrent_rooms(server: Server, rooms: int, seconds: float) -> dict:
             "relay_median_ms": float(np.median(lat)) / 1000}
 
 
+def texture_figures(png: Path) -> dict:
+    """What `vrmi patient --texture` / `vrmi upload` send for the sample's texture PNG."""
+    from vrmi.streaming.texture import texture_from_file, transmission_texture
+
+    if not png.exists():
+        return {"texture_bytes": None}
+    data, quality = transmission_texture(*texture_from_file(png.read_bytes()))
+    return {"texture_bytes": len(data), "texture_format": f"webp q{quality}",
+            "texture_png_bytes": png.stat().st_size}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-o", "--output", default=str(REPO / "out/bench/live.json"))
@@ -195,7 +208,7 @@ def main() -> int:
     frame = wire.encode_pose(wire.WirePose(0, 0, True, 1.0, np.zeros(3), q[:16] / np.linalg.norm(q[:16], axis=1, keepdims=True)))
     result = {"pose_bytes_per_frame": len(frame),
               "quaternion_error_deg_max": float(wire.quaternion_error_deg(q).max()),
-              "texture_bytes": texture.stat().st_size if texture.exists() else None,
+              **texture_figures(texture),
               "host": {"cpus": __import__("os").cpu_count(), "browser": "headless Chromium, SwiftShader WebGL"}}
 
     server = Server("127.0.0.1", work / "config")

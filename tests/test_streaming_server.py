@@ -393,6 +393,7 @@ def test_vrmi_upload_delivers_a_session(tls, tmp_path):
     from vrmi.hand import load_hand_model
     from vrmi.recording import SessionWriter
     from vrmi.recording.frames import Intrinsics, PoseFrame, SessionHeader
+    from vrmi.texture import formats
 
     model = load_hand_model("right")
     J = model.num_joints
@@ -405,7 +406,13 @@ def test_vrmi_upload_delivers_a_session(tls, tmp_path):
             w.write_pose(PoseFrame(i, i / 30, tracked, 0.9 if tracked else 0.0,
                                    np.tile([0, 0, 0, 1.0], (J, 1)) if tracked else None,
                                    np.array([0, 0, 0.4]) if tracked else None))
-        w.write_blob("/vrmi/texture", 0.0, b"\x89PNG\r\n\x1a\nfake", {"format": "png"})
+        # A 1024² texture with grain: ~2 MB as the session's PNG.
+        rng = np.random.default_rng(0)
+        texture = np.clip(rng.normal([150, 175, 220], 6, (1024, 1024, 3)), 0, 255).astype(np.uint8)
+        confidence = np.tile(np.linspace(0, 255, 1024).astype(np.uint8), (1024, 1))
+        png = formats.encode(texture, "png")
+        w.write_blob(formats.CONFIDENCE, 0.0, formats.encode(confidence, "png"), {"format": "png"})
+        w.write_blob(formats.TEXTURE, 0.0, png, {"format": "png"})
     cli = ("import argparse, sys; from vrmi.cli import upload as c; p = argparse.ArgumentParser(); "
            "s = p.add_subparsers(dest='command'); c.add_parser(s); sys.exit(c.run(p.parse_args(sys.argv[1:])))")
 
@@ -418,6 +425,14 @@ def test_vrmi_upload_delivers_a_session(tls, tmp_path):
         assert proc.returncode == 0, out
         r = await http.get(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["doctor_token"]))
         assert set((await r.json())["blobs"]) == {"model", "texture", "recording"}
+        # The texture travels as WebP within the budget, confidence as its alpha.
+        r = await http.get(f"{server.base_url}/api/room/blob/texture", ssl=pin, headers=auth(room["doctor_token"]))
+        sent = await r.read()
+        assert len(png) > 1_500_000 and len(sent) <= 300_000 and sent[8:12] == b"WEBP"
+        got = formats.decode(sent)
+        assert got.shape == (1024, 1024, 4)
+        assert np.abs(got[..., :3].astype(int) - texture).mean() < 6
+        assert np.abs(got[..., 3].astype(int) - confidence).max() <= 2
         r = await http.get(f"{server.base_url}/api/room/blob/recording", ssl=pin, headers=auth(room["doctor_token"]))
         data = await r.read()
         frames, offset = [], 0

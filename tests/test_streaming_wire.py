@@ -149,3 +149,20 @@ def test_javascript_decoder_matches_python():
     assert out[9]["wireError"] and "87 expected" in out[9]["error"]
     assert out[10]["wireError"]
     assert wire.decode_control(bytes.fromhex(out[11])) == {"kind": "ping", "t": 5}
+
+
+@pytest.mark.skipif(shutil.which("node") is None, reason="node is not installed")
+def test_meshes_blob_round_trips_through_the_javascript_decoder():
+    meshes = [(0, b"draco-0"), (33_333, b""), (2**40, bytes(range(256)) * 3)]
+    blob = wire.pack_meshes(meshes)
+    assert len(blob) == sum(12 + len(d) for _, d in meshes)
+    items = [{"hex": blob.hex(), "as": "meshes"}, {"hex": blob[:-1].hex(), "as": "meshes"},
+             {"hex": blob[:5].hex(), "as": "meshes"}]
+    r = subprocess.run(["node", str(JS)], input=json.dumps(items), capture_output=True, text=True,
+                       timeout=30, check=True)
+    whole, cut, stub = json.loads(r.stdout)
+    assert [(m["captureUs"], bytes.fromhex(m["hex"])) for m in whole] == meshes
+    assert cut["wireError"] and "runs past the end" in cut["error"]
+    assert stub["wireError"] and "truncated" in stub["error"]
+    with pytest.raises(wire.WireError, match="at most"):
+        wire.pack_meshes([(0, bytes(wire.MAX_BLOB))])

@@ -70,34 +70,57 @@ def create_room(srv) -> dict:
         return json.load(r)
 
 
-def blue_texture(path: Path) -> bytes:
-    """A texture no skin has: blue and cyan squares, so a screenshot shows it was applied."""
-    yy, xx = np.mgrid[:256, :256]
-    check = ((yy // 32 + xx // 32) % 2).astype(bool)
-    img = np.where(check[..., None], [30, 60, 230], [20, 170, 220]).astype(np.uint8)
-    Image.fromarray(img).save(path)
-    return path.read_bytes()
+def fetch_blob(srv, room: dict, name: str) -> bytes:
+    req = urllib.request.Request(f"{srv.base_url}/api/room/blob/{name}",
+                                 headers={"Authorization": f"Bearer {room['doctor_token']}"})
+    with urllib.request.urlopen(req, context=srv.ca, timeout=10) as r:
+        return r.read()
 
 
-def test_doctor_page_draws_the_live_textured_hand_moving(server, tmp_path, tmp_path_factory):
-    room = create_room(server)
-    png = blue_texture(tmp_path / "blue.png")
+def blue_texture(path: Path) -> np.ndarray:
+    """A texture no skin has: blue and cyan squares, so a screenshot shows it was applied.
+    1024² with grain (a PNG of ~2.6 MB, like a real texture) and a confidence ramp in alpha."""
+    yy, xx = np.mgrid[:1024, :1024]
+    check = ((yy // 128 + xx // 128) % 2).astype(bool)
+    img = np.where(check[..., None], [30, 60, 230], [20, 170, 220]).astype(float)
+    img += np.random.default_rng(0).normal(0, 6, img.shape)
+    rgba = np.dstack([np.clip(img, 0, 255), xx * 255 / 1023]).astype(np.uint8)
+    Image.fromarray(rgba, "RGBA").save(path)
+    return rgba
+
+
+def watch_live(room: dict, tmp_path: Path, tmp_path_factory, url: str, *page_args: str) -> dict:
+    """`vrmi patient` streams the sample (wearing the blue texture) while the page at url
+    is shot twice; -> doctor_page.mjs's report, after checking the page had no errors."""
     patient = vrmi("patient", "--source", str(sample_video(tmp_path_factory)), "--join", room["invite"],
                    "--texture", str(tmp_path / "blue.png"), "--loop", "--duration", "60",
                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        r = subprocess.run(["node", str(PAGE_JS), room["doctor_link"], str(tmp_path), "--texture",
-                            "--wait-frames", "15", "--gap-ms", "700"],
+        r = subprocess.run(["node", str(PAGE_JS), url, str(tmp_path), "--texture",
+                            "--wait-frames", "15", "--gap-ms", "700", *page_args],
                            capture_output=True, text=True, timeout=90)
     finally:
         patient.terminate()
         log = patient.communicate(timeout=20)[0]
     assert r.returncode == 0, r.stderr + log
     out = json.loads(r.stdout)
-    before, after = out["before"], out["after"]
     assert out["pageErrors"] == []
+    return out
+
+
+def test_doctor_page_draws_the_live_textured_hand_moving(server, tmp_path, tmp_path_factory):
+    room = create_room(server)
+    rgba = blue_texture(tmp_path / "blue.png")
+    out = watch_live(room, tmp_path, tmp_path_factory, room["doctor_link"])
+    before, after = out["before"], out["after"]
     assert before["server"] == "connected" and before["patient"] == "live"
-    assert before["textureSha"] == hashlib.sha256(png).hexdigest()
+    # What travelled is the compact WebP the server holds, not the PNG.
+    sent = fetch_blob(server, room, "texture")
+    assert (tmp_path / "blue.png").stat().st_size > 2_000_000 and len(sent) <= 300_000
+    assert before["textureSha"] == hashlib.sha256(sent).hexdigest()
+    assert before["textureInfo"] == {"bytes": len(sent), "type": "image/webp", "width": 1024, "height": 1024}
+    got = np.asarray(Image.open(io.BytesIO(sent)).convert("RGBA")).astype(int)
+    assert np.abs(got - rgba).mean(axis=(0, 1)).max() < 8  # colour and confidence survive
     assert before["bones"] == 16 and after["received"] > before["received"]
     assert after["lastDisplayed"] != before["lastDisplayed"]
     assert "patient live" in after["status"] and "latency" in after["status"]
@@ -111,3 +134,70 @@ def test_doctor_page_draws_the_live_textured_hand_moving(server, tmp_path, tmp_p
     assert drawn.sum() > 2000, "no hand drawn"
     assert blue.sum() > 0.3 * drawn.sum(), "the hand is not wearing the streamed texture"
     assert moved.sum() > 200, "the hand did not move between the two screenshots"
+
+
+def test_vr_session_under_the_iwer_emulator_renders_the_live_hand(server, tmp_path, tmp_path_factory):
+    """Enter VR on the page with IWER's emulated Quest 3: XR frames are drawn with the hand
+    placed in front of the headset, posed by the live stream."""
+    room = create_room(server)
+    blue_texture(tmp_path / "blue.png")
+    out = watch_live(room, tmp_path, tmp_path_factory, room["doctor_link"] + "&xr=emulate", "--xr")
+    before, after = out["before"], out["after"]
+    assert before["xrPresenting"] and after["xrPresenting"]
+    assert after["xrFrames"] > before["xrFrames"] >= 30
+    assert after["lastDisplayed"] != before["lastDisplayed"], "no new pose shown in VR"
+    assert not np.allclose(before["boneQuats"], after["boneQuats"], atol=1e-4), "the bones did not move"
+    # Placed 0.4 m ahead of the head and 0.1 m below (placeInFront).
+    offset = np.subtract(after["handRoot"]["position"], after["head"])
+    assert np.hypot(offset[0], offset[2]) == pytest.approx(0.4, abs=0.01) and offset[1] == pytest.approx(-0.1, abs=0.01)
+
+    a, b = (np.asarray(Image.open(tmp_path / f).convert("RGB")).astype(int) for f in ("a.png", "b.png"))
+    drawn = np.abs(a - BACKGROUND).sum(axis=2) > 40
+    blue = (a[..., 2] > a[..., 0] + 40) & drawn
+    assert drawn.sum() > 1000, "no hand drawn in the XR view"  # the headset's wide view: ~2000 px
+    assert blue.sum() > 0.3 * drawn.sum(), "the hand in VR is not wearing the streamed texture"
+    assert (np.abs(a - b).sum(axis=2) > 30).sum() > 200, "the hand did not move in VR"
+    # Grabbed with the controller's grip and carried 0.2 m to the right.
+    moved = np.subtract(out["grab"]["end"], out["grab"]["start"])
+    assert moved == pytest.approx([0.2, 0, 0], abs=0.01)
+
+
+def test_reconstruction_meshes_uploaded_play_on_the_page(server, tmp_path):
+    """`vrmi upload` of a reconstruction session: its Draco meshes reach the page, which
+    decodes them with three's DRACOLoader and plays them frame by frame."""
+    import trimesh
+
+    from vrmi.reconstruct.codec import encode_mesh
+    from vrmi.reconstruct.geometry import Mesh
+    from vrmi.reconstruct.pipeline import FrameResult
+    from vrmi.reconstruct.storage import MeshSessionWriter
+    from vrmi.recording.frames import Intrinsics
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.04)
+    red = np.tile(np.array([[220, 30, 30]], np.uint8), (len(sphere.vertices), 1))
+    path = tmp_path / "scan.mcap"
+    writer = MeshSessionWriter(path, Intrinsics(500, 500, 320, 240, 640, 480), 10.0, method="realtime")
+    for k in range(20):  # a red ball moving 10 cm right over 3 s
+        mesh = Mesh((sphere.vertices + [0.005 * k, 0, 0.4]).astype(np.float32), sphere.faces.astype(np.int32), red)
+        writer.write(FrameResult(k, 0.15 * k, mesh, encode_mesh(mesh), 0.01, len(sphere.vertices)))
+    writer.close()
+
+    room = create_room(server)
+    up = vrmi("upload", str(path), "--join", room["invite"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log = up.communicate(timeout=60)[0]
+    assert up.returncode == 0 and "20 meshes" in log, log
+    r = subprocess.run(["node", str(PAGE_JS), room["doctor_link"], str(tmp_path), "--meshes", "--gap-ms", "700"],
+                       capture_output=True, text=True, timeout=90)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    before, after = out["before"], out["after"]
+    assert out["pageErrors"] == []
+    assert before["scans"] == 20 and before["scanVertices"] == len(sphere.vertices)
+    assert after["scanShownUs"] != before["scanShownUs"], "the meshes do not play"
+    assert "reconstruction" in after["status"]
+
+    a, b = (np.asarray(Image.open(tmp_path / f).convert("RGB")).astype(int) for f in ("a.png", "b.png"))
+    view = slice(0, a.shape[0] - 70)
+    red_px = (a[view, :, 0] > a[view, :, 2] + 60) & (a[view, :, 0] > 80)
+    assert red_px.sum() > 2000, "the red mesh is not drawn"
+    assert (np.abs(a[view] - b[view]).sum(axis=2) > 30).sum() > 200, "the mesh did not move"

@@ -20,7 +20,8 @@ def add_parser(sub) -> None:
     p.add_argument("--intrinsics", help="camera intrinsics JSON; default: 60 degree field of view")
     p.add_argument("--mano", help="your own MANO_RIGHT.pkl / MANO_LEFT.pkl instead of Anny")
     p.add_argument("--mirrored", action="store_true", help="the input is selfie-mirrored")
-    p.add_argument("--texture", help="a skin texture PNG (on the model's UVs) to send")
+    p.add_argument("--texture", help="a skin texture PNG (on the model's UVs; alpha = confidence) "
+                                     "to send, as compact WebP")
     p.add_argument("--loop", action="store_true", help="play a video file over and over")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
 
@@ -112,13 +113,19 @@ async def _main(args) -> int:
     from pathlib import Path
 
     from vrmi.errors import VrmiError
+    from vrmi.streaming.texture import texture_from_file, transmission_texture
 
-    publisher = await connect(args)
+    texture = None
     if args.texture:
-        png = Path(args.texture).read_bytes() if Path(args.texture).is_file() else None
-        if png is None or png[:8] != b"\x89PNG\r\n\x1a\n":
-            raise VrmiError(f"--texture {args.texture}: not a PNG file")
-        publisher.publish_blob("texture", png)
+        if not Path(args.texture).is_file():
+            raise VrmiError(f"--texture {args.texture}: no such file")
+        try:
+            texture, _ = transmission_texture(*texture_from_file(Path(args.texture).read_bytes()))
+        except VrmiError as e:
+            raise VrmiError(f"--texture {args.texture}: {e}") from None
+    publisher = await connect(args)
+    if texture is not None:
+        publisher.publish_blob("texture", texture)
     stop = threading.Event()
     loop = asyncio.get_running_loop()
     worker = threading.Thread(target=_track, args=(args, loop, publisher, stop), daemon=True)

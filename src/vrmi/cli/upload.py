@@ -9,7 +9,8 @@ from vrmi.cli.patient import add_connection_args, connect
 
 def add_parser(sub) -> None:
     p = sub.add_parser("upload", help="send a recorded session to a doctor's room",
-                       description="Send a session's hand model, texture and poses to a room. "
+                       description="Send a session's hand model, texture and poses (or, from "
+                                   "vrmi reconstruct, its per-frame meshes) to a room. "
                                    "A broken connection is resumed where it stopped.")
     p.add_argument("session", help="session file (.mcap) from vrmi process")
     p.add_argument("--join", required=True, help="the invitation link, or its short code")
@@ -41,21 +42,35 @@ async def _main(args) -> int:
     from vrmi.hand import HandShape, load_hand_model
     from vrmi.hand.articulation import build_articulation
     from vrmi.recording import open_session
+    from vrmi.reconstruct.storage import MESH_CHANNEL
     from vrmi.streaming.live import model_glb, stream_info
+    from vrmi.streaming.texture import session_texture
+    from vrmi.streaming.wire import WireError, pack_meshes
 
     s = open_session(args.session)
     h = s.header
-    if h.hand_model == "mano" and not args.mano:
-        raise VrmiError(f"{args.session}: made with MANO; pass --mano with the same pkl")
-    model = load_hand_model(h.side, args.mano if h.hand_model == "mano" else None)
-    art = build_articulation(model)
-    blobs = {"model": model_glb(model, HandShape(h.betas, h.scale)),
-             "recording": recording_blob(s, art.moving_joints)}
-    textures = s.blobs("/vrmi/texture")
-    if textures:
-        blobs["texture"] = textures[-1][2]
+    blobs = {}
+    if len(s):  # a pose session: the hand model and its poses
+        if h.hand_model == "mano" and not args.mano:
+            raise VrmiError(f"{args.session}: made with MANO; pass --mano with the same pkl")
+        model = load_hand_model(h.side, args.mano if h.hand_model == "mano" else None)
+        art = build_articulation(model)
+        blobs = {"model": model_glb(model, HandShape(h.betas, h.scale)),
+                 "recording": recording_blob(s, art.moving_joints)}
+    meshes = s.blobs(MESH_CHANNEL)
+    if meshes:  # a reconstruction session (vrmi reconstruct): its per-frame Draco meshes
+        try:
+            blobs["meshes"] = pack_meshes([(round(t * 1e6), data) for t, _, data in meshes])
+        except WireError as e:
+            raise VrmiError(f"{args.session}: {e}; reconstruct fewer frames") from None
+    texture = session_texture(s)
+    if texture is not None:
+        blobs["texture"] = texture[0]
+    if not blobs:
+        raise VrmiError(f"{args.session}: no poses, meshes or texture to send")
     publisher = await connect(args)
-    publisher.set_stream(stream_info(model, art, h.source_fps))
+    if "model" in blobs:
+        publisher.set_stream(stream_info(model, art, h.source_fps))
     done = [publisher.publish_blob(name, data) for name, data in blobs.items()]
     runner = asyncio.create_task(publisher.run())
     waiting = asyncio.gather(*(d.wait() for d in done))
@@ -70,6 +85,6 @@ async def _main(args) -> int:
         publisher.stop()
         await asyncio.gather(runner, return_exceptions=True)
     sizes = ", ".join(f"{k} {len(v)} B" for k, v in blobs.items())
-    print(f"upload: {args.session} delivered ({sizes}; {len(s)} frames, "
+    print(f"upload: {args.session} delivered ({sizes}; {len(s)} pose frames, {len(meshes)} meshes, "
           f"{publisher.stats['connections']} connection(s))", flush=True)
     return 0

@@ -4,14 +4,15 @@ Routes (every one over TLS; tokens travel in the Authorization header, or for
 a browser's WebSocket in the subprotocol list as "bearer.<token>", never in a
 URL, so no access log can hold one):
 
-    GET    /                     the doctor's page (vrmi/web), three.js at /three/
+    GET    /                     the doctor's page (vrmi/web), three.js at /three/, and the
+                                 IWER WebXR emulator at /iwer/ when node_modules has it
     GET    /api/health           liveness and counters, nothing about rooms' content
     POST   /api/rooms            new room (Bearer: the server's doctor key)
     POST   /api/redeem           {"code"} -> a patient token (single use)
     GET    /api/room             room state and counters (doctor)
     POST   /api/room/invite      revoke the patient's tokens, issue new ones (doctor)
     DELETE /api/room             close the room, revoke every token (doctor)
-    GET    /api/room/blob/NAME   the latest model / texture / recording (doctor)
+    GET    /api/room/blob/NAME   the latest model / texture / recording / meshes (doctor)
     GET    /ws/patient           the uplink (patient token)
     GET    /ws/doctor            the downlink (doctor token)
 """
@@ -37,6 +38,7 @@ from vrmi.streaming.rooms import DOCTOR, PATIENT, AuthError, Registry, Room
 from vrmi.streaming.tls import fingerprint, server_context
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+IWER_MODULE = "build/iwer.module.js"
 log = logging.getLogger("vrmi.serve")
 
 
@@ -62,17 +64,21 @@ def event(name: str, level: int = logging.INFO, **fields) -> None:
     log.log(level, name, extra={"fields": fields})
 
 
-def find_three() -> Path:
-    """node_modules/three, installed by `npm ci` (no CDN): $VRMI_THREE_DIR, the working
-    folder, or the source checkout this package runs from."""
-    env = os.environ.get("VRMI_THREE_DIR")
+def find_node_package(name: str, marker: str) -> Path | None:
+    """node_modules/NAME, installed by `npm ci` (no CDN): $VRMI_<NAME>_DIR, the working
+    folder, or the source checkout this package runs from; None when not installed."""
+    env = os.environ.get(f"VRMI_{name.upper()}_DIR")
     candidates = [Path(env)] if env else []
-    candidates += [Path.cwd() / "node_modules" / "three"]
-    candidates += [p / "node_modules" / "three" for p in Path(__file__).resolve().parents]
-    for c in candidates:
-        if (c / "build" / "three.module.js").is_file():
-            return c
-    raise VrmiError("three.js not found: run `npm ci` in the vrmi checkout, or set VRMI_THREE_DIR")
+    candidates += [Path.cwd() / "node_modules" / name]
+    candidates += [p / "node_modules" / name for p in Path(__file__).resolve().parents]
+    return next((c for c in candidates if (c / marker).is_file()), None)
+
+
+def find_three() -> Path:
+    three = find_node_package("three", "build/three.module.js")
+    if three is None:
+        raise VrmiError("three.js not found: run `npm ci` in the vrmi checkout, or set VRMI_THREE_DIR")
+    return three
 
 
 def bearer(request: web.Request) -> str | None:
@@ -101,6 +107,8 @@ class RelayServer:
         self.doctor_key = doctor_key or secrets.token_urlsafe(32)
         self.fingerprint = fingerprint(self.cert)
         self.three = find_three()
+        # IWER (a WebXR emulator) lets a desktop browser try the VR view: optional.
+        self.iwer = find_node_package("iwer", IWER_MODULE)
         self.counters: dict[str, int] = {"rejected": 0, "connections": 0}
         self._runner: web.AppRunner | None = None
         self._tasks: set[asyncio.Task] = set()
@@ -117,6 +125,7 @@ class RelayServer:
             web.get("/favicon.ico", _no_content),
             web.get("/web/{path:.+}", self._static(WEB_DIR)),
             web.get("/three/{path:(build|examples/jsm)/.+}", self._static(self.three)),
+            *([web.get(r"/iwer/{path:build/iwer\.module\.js}", self._static(self.iwer))] if self.iwer else []),
             web.get("/api/health", self._health),
             web.post("/api/rooms", self._create_room),
             web.post("/api/redeem", self._redeem),
@@ -166,7 +175,9 @@ class RelayServer:
         # Import maps must be inline: allow exactly this one by its hash.
         m = _IMPORTMAP.search(html)
         digest = base64.b64encode(hashlib.sha256(m.group(1)).digest()).decode() if m else ""
-        csp = (f"default-src 'self'; script-src 'self' 'sha256-{digest}'; "
+        # Draco's decoder (three's DRACOLoader) runs WebAssembly in a worker made from a blob: URL.
+        csp = (f"default-src 'self'; script-src 'self' 'sha256-{digest}' 'wasm-unsafe-eval'; "
+               "worker-src blob:; "
                "img-src 'self' blob: data:; connect-src 'self' blob: data:; style-src 'self'; "
                "object-src 'none'; base-uri 'none'; frame-ancestors 'none'")
         return html, csp
@@ -196,7 +207,7 @@ class RelayServer:
     def _static(self, root: Path):
         root = root.resolve()
         types = {".js": "text/javascript", ".css": "text/css", ".html": "text/html",
-                 ".json": "application/json", ".png": "image/png"}
+                 ".json": "application/json", ".png": "image/png", ".wasm": "application/wasm"}
 
         async def handler(request: web.Request) -> web.StreamResponse:
             target = (root / request.match_info["path"]).resolve()

@@ -110,7 +110,7 @@ MAX_CONTROL = 16 * 1024
 MAX_BLOB = 64 * 1024 * 1024  # a 4k texture PNG is ~20 MB; a session's poses far less
 # Largest message either transport accepts; anything longer is refused unread.
 MAX_MESSAGE = CHUNK_SIZE + 80
-BLOB_KINDS = {"model": 1, "texture": 2, "recording": 3}
+BLOB_KINDS = {"model": 1, "texture": 2, "recording": 3, "meshes": 4}
 _BLOB_NAMES = {v: k for k, v in BLOB_KINDS.items()}
 _CHUNK_HEAD = struct.Struct("<BBBBIII32s32s")
 _LEN = struct.Struct("<I")
@@ -120,7 +120,7 @@ _LEN = struct.Struct("<I")
 class Chunk:
     """One piece of a blob. digest: SHA-256 of the whole blob, which names it."""
 
-    blob: str  # "model", "texture" or "recording"
+    blob: str  # a BLOB_KINDS name
     index: int
     count: int
     size: int  # of the whole blob
@@ -214,6 +214,20 @@ def _check_head(data: bytes, kind: int, size: int, what: str) -> None:
         raise WireError(f"{what}: unsupported version {data[0]} (this side speaks {VERSION})")
     if data[1] != kind:
         raise WireError(f"{what}: message type {data[1]} is not a {what}")
+
+
+_MESH_HEAD = struct.Struct("<qI")
+
+
+def pack_meshes(meshes: list[tuple[int, bytes]]) -> bytes:
+    """A "meshes" blob: per frame, capture time (int64 µs from the session's start), the
+    Draco mesh's length (uint32) and the Draco bytes, frames back to back."""
+    out = bytearray()
+    for capture_us, draco in meshes:
+        out += _MESH_HEAD.pack(int(capture_us), len(draco)) + draco
+    if len(out) > MAX_BLOB:
+        raise WireError(f"meshes: {len(out)} bytes, a blob may hold at most {MAX_BLOB}")
+    return bytes(out)
 
 
 def frame_stream(message: bytes) -> bytes:

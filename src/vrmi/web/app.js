@@ -3,6 +3,7 @@
 // three.js comes from the server's /three/ (node_modules, no CDN).
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
+import { DRACOLoader } from 'three/addons/loaders/DRACOLoader.js';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { VRButton } from 'three/addons/webxr/VRButton.js';
 import * as wire from './wire.js';
@@ -46,8 +47,21 @@ handRoot.add(recenter);
 scene.add(handRoot);
 
 const hand = { scene: null, mesh: null, bones: [], root: null, rootRest: new THREE.Vector3(),
-  helper: null, base: null, texture: null, confidence: null, textureSha: null, centred: false };
+  helper: null, base: null, texture: null, confidence: null, textureSha: null, textureInfo: null, centred: false };
 let stream = null;
+
+// Per-frame meshes of a reconstruction session (vrmi reconstruct), in camera space
+// (x right, y down, z forward): turned 180° about X into three's y-up, as the GLB's
+// camera_space node does, and centred on the first mesh.
+const scanRoot = new THREE.Group();
+scanRoot.rotation.x = Math.PI;
+const scanMesh = new THREE.Mesh(new THREE.BufferGeometry(),
+  new THREE.MeshStandardMaterial({ vertexColors: true, side: THREE.DoubleSide }));
+scanMesh.frustumCulled = false;
+scanRoot.add(scanMesh);
+handRoot.add(scanRoot);
+let scans = []; // [{captureUs, geometry}]
+let scanShown = null;
 
 // --- received frames, playback state ----------------------------------------------------
 const live = []; // frames as received (newest last), each with arrivalMs
@@ -55,13 +69,13 @@ let recording = [];
 const view = { source: 'live', paused: false, speed: 1, playUs: 0, following: true };
 const stats = { received: 0, rejected: 0, rendered: 0, latencies: [], frameTimes: [], seqs: [],
   patient: 'connecting', server: 'connecting', offsetUs: 0, rttUs: null, samples: [],
-  modelLoads: 0, lastDisplayed: null, lastBytes: 0, error: null };
+  modelLoads: 0, lastDisplayed: null, lastBytes: 0, error: null, xrFrames: 0 };
 let pendingLatency = [];
 
 const nowUs = () => (performance.timeOrigin + performance.now()) * 1000;
 const serverNowUs = () => nowUs() + stats.offsetUs;
 
-function frames() { return view.source === 'live' ? live : recording; }
+function frames() { return { live, recording, reconstruction: scans }[view.source]; }
 
 function push(list, value, limit) { list.push(value); if (list.length > limit) list.splice(0, list.length - limit); }
 
@@ -102,7 +116,7 @@ async function loadModel() {
 
 async function loadTexture(sha) {
   const buffer = await fetchBlob('texture');
-  const bitmap = await createImageBitmap(new Blob([buffer], { type: 'image/png' }),
+  const bitmap = await createImageBitmap(new Blob([buffer], { type: imageType(buffer) }),
     { premultiplyAlpha: 'none', colorSpaceConversion: 'none' });
   const tex = new THREE.Texture(bitmap);
   tex.flipY = false; // glTF's UV convention, as the GLB's own texture
@@ -112,7 +126,18 @@ async function loadTexture(sha) {
   hand.texture = tex;
   hand.confidence = confidenceMap(bitmap);
   hand.textureSha = sha;
+  hand.textureInfo = { bytes: buffer.byteLength, type: imageType(buffer), width: bitmap.width, height: bitmap.height };
   applyViews();
+}
+
+// The texture travels as WebP (protocol.md); PNG and JPEG are taken too, by their magic bytes.
+function imageType(buffer) {
+  const b = new Uint8Array(buffer, 0, Math.min(12, buffer.byteLength));
+  const ascii = (from, to) => String.fromCharCode(...b.subarray(from, to));
+  if (ascii(0, 4) === 'RIFF' && ascii(8, 12) === 'WEBP') return 'image/webp';
+  if (b[0] === 0xff && b[1] === 0xd8) return 'image/jpeg';
+  if (b[0] === 0x89 && ascii(1, 4) === 'PNG') return 'image/png';
+  throw new Error('texture: not a WebP, JPEG or PNG image');
 }
 
 // The texture's alpha is its per-texel confidence (protocol.md): red = unseen, green = well seen.
@@ -199,7 +224,7 @@ function choose(nowMs, dtMs) {
   const first = list[0].captureUs;
   const last = list[list.length - 1].captureUs;
   if (!view.paused) view.playUs += dtMs * 1000 * view.speed;
-  if (view.playUs > last && view.source === 'recording') view.playUs = first; // loop a recording
+  if (view.playUs > last && view.source !== 'live') view.playUs = first; // loop a recording or a reconstruction
   view.playUs = Math.min(last, Math.max(first, view.playUs));
   let lo = 0, hi = list.length - 1;
   while (hi - lo > 1) { const mid = (lo + hi) >> 1; if (list[mid].captureUs <= view.playUs) lo = mid; else hi = mid; }
@@ -225,10 +250,12 @@ function onControl(msg) {
     if (blobs.model && stream) loadModel().catch(fail);
     if (blobs.texture) loadTexture(blobs.texture.sha256).catch(fail);
     if (blobs.recording) loadRecording().catch(fail);
+    if (blobs.meshes) loadMeshes().catch(fail);
   } else if (msg.kind === 'blob') {
     if (msg.blob === 'model' && stream) loadModel().catch(fail);
     if (msg.blob === 'texture') loadTexture(msg.sha256).catch(fail);
     if (msg.blob === 'recording') loadRecording().catch(fail);
+    if (msg.blob === 'meshes') loadMeshes().catch(fail);
   } else if (msg.kind === 'closed') {
     stats.patient = 'room closed';
   }
@@ -239,6 +266,42 @@ async function loadRecording() {
   const opt = $('source').querySelector('option[value=recording]');
   opt.disabled = false;
   opt.textContent = `recording (${recording.length} frames)`;
+}
+
+const draco = new DRACOLoader().setDecoderPath('/three/examples/jsm/libs/draco/');
+
+async function loadMeshes() {
+  const meshes = wire.decodeMeshes(await fetchBlob('meshes'));
+  const loaded = [];
+  for (const m of meshes) {
+    const geometry = await new Promise((resolve, reject) => draco.parse(m.draco, resolve, reject));
+    if (!geometry.attributes.normal) geometry.computeVertexNormals();
+    loaded.push({ captureUs: m.captureUs, geometry });
+  }
+  for (const s of scans) s.geometry.dispose();
+  scans = loaded;
+  if (scans.length) {
+    scans[0].geometry.computeBoundingBox();
+    scans[0].geometry.boundingBox.getCenter(scanMesh.position).negate();
+  }
+  const opt = $('source').querySelector('option[value=reconstruction]');
+  opt.disabled = false;
+  opt.textContent = `reconstruction (${scans.length} meshes)`;
+  if (!stream) { // a reconstruction session alone: nothing else to show
+    $('source').value = 'reconstruction';
+    $('source').dispatchEvent(new Event('change'));
+  }
+}
+
+function showScan(s) {
+  const colored = 'color' in s.geometry.attributes; // else a plain skin tone, not black
+  if (scanMesh.material.vertexColors !== colored) {
+    scanMesh.material.vertexColors = colored;
+    scanMesh.material.color.set(colored ? 0xffffff : 0xd9a38a);
+    scanMesh.material.needsUpdate = true;
+  }
+  scanMesh.geometry = s.geometry;
+  scanShown = s;
 }
 
 function onPose(buffer) {
@@ -330,7 +393,7 @@ function statusText() {
   parts.push(`${fps()} fps`, `latency ${lat === null ? '–' : lat.toFixed(0)} ms`, `loss ${lossPercent().toFixed(1)} %`);
   if (stats.rttUs !== null) parts.push(`rtt ${(stats.rttUs / 1000).toFixed(1)} ms`);
   parts.push(stats.lastBytes ? `${stats.lastBytes} B/frame` : 'no frames yet');
-  const mode = view.source === 'recording' ? 'recording' : view.following ? 'live' : 'review';
+  const mode = view.source !== 'live' ? view.source : view.following ? 'live' : 'review';
   parts.push(`${mode}${view.paused ? ' (paused)' : ''}${view.speed !== 1 ? ` ${view.speed}x` : ''}`);
   if (stats.error) parts.push(`error: ${stats.error}`);
   return [parts.join(' · '), stats.patient === 'live' ? '' : 'offline'];
@@ -354,7 +417,7 @@ $('speed').addEventListener('change', () => {
 $('source').addEventListener('change', () => {
   view.source = $('source').value;
   view.following = view.source === 'live' && !view.paused && view.speed === 1;
-  if (view.source === 'recording' && recording.length) view.playUs = recording[0].captureUs;
+  if (view.source !== 'live' && frames().length) view.playUs = frames()[0].captureUs;
 });
 $('scrub').addEventListener('input', () => {
   const list = frames();
@@ -385,6 +448,18 @@ async function setupRoom(key) {
 }
 
 // --- VR: the hand in front of the doctor, grabbed, turned and scaled with both hands ------
+// #...&xr=emulate: a browser without a headset gets IWER's emulated Meta Quest 3 (served
+// from node_modules, as three is) to try the VR view; the tests drive the VR path this way.
+let xrEmulator = null;
+if (fragment.get('xr') === 'emulate') {
+  try {
+    const { XRDevice, metaQuest3 } = await import('/iwer/build/iwer.module.js');
+    xrEmulator = new XRDevice(metaQuest3);
+    xrEmulator.installRuntime({ forceInstall: true }); // over the browser's own navigator.xr
+  } catch (e) {
+    fail(`VR emulator unavailable (${e.message})`);
+  }
+}
 document.body.appendChild(VRButton.createButton(renderer, { optionalFeatures: ['hand-tracking', 'local-floor'] }));
 const grab = { placePending: false, saved: null, holders: [], startDist: 0, startScale: 1 };
 const inputs = [0, 1].map((i) => {
@@ -478,7 +553,12 @@ renderer.setAnimationLoop(() => {
     controls.update();
   }
   const pick = choose(nowMs, dt);
-  if (pick && applyPose(...pick)) {
+  const scanning = view.source === 'reconstruction';
+  scanMesh.visible = scanning;
+  if (hand.scene) hand.scene.visible = !scanning;
+  if (scanning) {
+    if (pick) showScan(pick[2] < 0.5 ? pick[0] : pick[1]); // whole frames: meshes do not blend
+  } else if (pick && applyPose(...pick)) {
     stats.lastDisplayed = pick[1].seq;
     if (view.source === 'live' && view.following && !pick[1].shown) {
       pick[1].shown = true;
@@ -492,6 +572,7 @@ renderer.setAnimationLoop(() => {
   } else if (view.following) $('scrub').value = '1000';
   renderer.render(scene, camera);
   stats.rendered++;
+  if (renderer.xr.isPresenting) stats.xrFrames++;
   if (stats.rendered % 10 === 0) {
     const [text, cls] = statusText();
     $('status').textContent = text;
@@ -509,13 +590,18 @@ window.addEventListener('resize', () => {
 window.vrmi = {
   stats: () => ({
     server: stats.server, patient: stats.patient, received: stats.received, rejected: stats.rejected,
-    rendered: stats.rendered, modelLoads: stats.modelLoads, textureSha: hand.textureSha,
+    rendered: stats.rendered, modelLoads: stats.modelLoads, textureSha: hand.textureSha, textureInfo: hand.textureInfo,
     latencies: [...stats.latencies], latencyMedianMs: median(stats.latencies), lossPercent: lossPercent(),
     fps: fps(), lastSeq: live.length ? live[live.length - 1].seq : null, lastDisplayed: stats.lastDisplayed,
-    recordingFrames: recording.length, xrPresenting: renderer.xr.isPresenting, error: stats.error,
+    recordingFrames: recording.length, scans: scans.length,
+    scanShownUs: scanShown ? scanShown.captureUs : null,
+    scanVertices: scanShown ? scanShown.geometry.attributes.position.count : 0, xrPresenting: renderer.xr.isPresenting, error: stats.error,
     status: $('status').textContent, bones: hand.bones.length,
     handRoot: { position: handRoot.position.toArray(), scale: handRoot.scale.x },
+    xrFrames: stats.xrFrames, boneQuats: hand.bones.map((b) => b.quaternion.toArray()),
+    head: renderer.xr.isPresenting ? renderer.xr.getCamera().getWorldPosition(new THREE.Vector3()).toArray() : null,
   }),
+  xrEmulator,
 };
 
 if (token) connect();

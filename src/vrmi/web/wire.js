@@ -91,3 +91,17 @@ export function encodeControl(msg) {
   out.set(body, 2);
   return out.buffer;
 }
+
+/** A "meshes" blob -> [{captureUs, draco: ArrayBuffer}, ...] (protocol.md). Throws WireError. */
+export function decodeMeshes(buffer) {
+  const dv = new DataView(buffer);
+  const meshes = [];
+  for (let o = 0; o < buffer.byteLength;) {
+    if (o + 12 > buffer.byteLength) throw new WireError(`meshes: truncated header at byte ${o}`);
+    const n = dv.getUint32(o + 8, true);
+    if (o + 12 + n > buffer.byteLength) throw new WireError(`meshes: a ${n}-byte mesh at byte ${o} runs past the end`);
+    meshes.push({ captureUs: Number(dv.getBigInt64(o, true)), draco: buffer.slice(o + 12, o + 12 + n) });
+    o += 12 + n;
+  }
+  return meshes;
+}
