@@ -5,7 +5,9 @@
 1. Synthetic sample (known texture and poses, out/bench/texture_sample, made
    here): online fusion with ground-truth poses and with the pose pipeline's
    estimated poses (with and without the silhouette refinement); PSNR, MSE,
-   SSIM over the texels seen, coverage of palm and back; JPEG size.
+   SSIM over the texels seen, coverage of palm and back; JPEG size. Speed:
+   fusion in-line after the pose pass (fps_ratio_with_fusion) and in the
+   background beside MediaPipe (fps_ratio_background_fusion).
    PSNR is given as measured ("abs", the albedo convention of shading.py) and
    after one exposure gain per channel (the unknowable light level, see
    quality.exposure_matched): the headline figures are the latter.
@@ -155,6 +157,7 @@ def main() -> int:
         fu_e, tex_e, sec_e, keys_e = fuse(tr.model, est_rest, K, frames, q, t, times, refine=refine)
         seen_e = fu_e.atlas.scatter(fu_e.state.seen())
         est[refine] = (scores(tex_e, truth, seen_e), fu_e.coverage(), sec_e, tex_e)
+    bg = live_ratio(frames, tr, K, q, t, times)
     e0, e1 = est[False][0], est[True][0]
     res.update(psnr_est_pose_db=e1["psnr_db"], psnr_est_pose_abs_db=e1["psnr_abs_db"],
                mse_est_pose=e1["mse"], ssim_est_pose=e1["ssim"],
@@ -162,11 +165,13 @@ def main() -> int:
                coverage_back_est=est[True][1]["back"], coverage_palm_est=est[True][1]["palm"],
                pipeline_fps=tr.fps, mediapipe_fps=n / tr.seconds_detect,
                fps_ratio_with_fusion=(n / (tr.seconds + est[False][2])) / (n / tr.seconds_detect),
-               fusion_ms_per_frame_refined=1000 * est[True][2] / n)
+               fusion_ms_per_frame_refined=1000 * est[True][2] / n, **bg)
     cv2.imwrite(str(OUT / "texture_est_pose.png"), np.hstack([est[True][3], truth]))
     print(f"estimated poses: PSNR {e1['psnr_db']:.2f} dB refined, {e0['psnr_db']:.2f} unrefined; "
           f"SSIM {e1['ssim']:.3f} / {e0['ssim']:.3f}; MSE {e1['mse']:.1f}; pipeline+fusion at "
-          f"{res['fps_ratio_with_fusion']:.2f} of MediaPipe-alone fps")
+          f"{res['fps_ratio_with_fusion']:.2f} of MediaPipe-alone fps in-line, "
+          f"{bg['fps_ratio_background_fusion']:.2f} with fusion in the background "
+          f"({bg['key_frames_background']} key frames merged)")
 
     # 2. detail contrast
     from vrmi.render import RayCaster, shade
@@ -223,6 +228,38 @@ def main() -> int:
     (OUT / "texture.json").write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {OUT / 'texture.json'}")
     return 0
+
+
+def live_ratio(frames, tr, K, quats, translations, times) -> dict:
+    """Fusion beside a live pose pipeline: MediaPipe on every frame, each tracked frame offered
+    to a background TextureFuser as it comes. fps over MediaPipe-alone fps on the same frames,
+    measured back to back; the pipeline's non-detection time (fit, smoothing) comes from tr."""
+    from vrmi.pose.detector import HandDetector
+
+    h, w = frames[0].shape[:2]
+    with HandDetector(video=True) as det:
+        det.detect(frames[0])  # model start-up outside both timings
+        start = time.perf_counter()
+        for f in frames:
+            det.detect(f)
+        alone = time.perf_counter() - start
+    fu = TextureFuser(tr.model, tr.model.rest(tr.shape), K, w, h,
+                      options=FusionOptions(keep_keyframes=False, background=True))
+    with HandDetector(video=True) as det:
+        det.detect(frames[0])
+        start = time.perf_counter()
+        for f, qq, tt, ts in zip(frames, quats, translations, times):
+            det.detect(f)
+            if qq is not None:
+                fu.add(f, qq, tt, ts)
+        live = time.perf_counter() - start
+    fu.close()
+    fit = tr.seconds - tr.seconds_detect
+    n = len(frames)
+    return {"fps_ratio_background_fusion": (n / (live + fit)) / (n / alone),
+            # The same over the pose pipeline without fusion: what the fusion itself costs.
+            "fps_ratio_background_vs_pose": (alone + fit) / (live + fit),
+            "key_frames_background": fu.state.views}
 
 
 def rerender_real(video: Path, quick: bool) -> dict:

@@ -63,6 +63,80 @@ def test_view_sees_the_palm_not_the_back(sample):
     assert palm > 0.8, "frame 0 shows the palm: the texels seen must be palm texels"
     # Seen texels land on the hand: their colour is skin, not the grey-ish background.
     assert (view.weight > 0).all() and len(view.texels) > 0.3 * atlas.palm.sum()
+    for away in ([5.0, 0, 0], [0, 0, -1.0]):  # beside the image, behind the camera: nothing seen
+        assert len(extract_view(atlas, v + away, K, s["frames"][0]).texels) == 0
+
+
+def test_view_hides_texels_behind_a_nearer_surface():
+    from vrmi.texture.atlas import Atlas, _rasterise
+
+    # Two squares facing the camera: a small one 10 cm in front of a large one, each on its
+    # own half of the UV map.
+    quad = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float)
+    verts = np.vstack([np.column_stack([quad * 0.05, np.full(4, 0.5)]),
+                       np.column_stack([quad * 0.02, np.full(4, 0.4)])])
+    faces = np.array([[0, 2, 1], [0, 3, 2], [4, 6, 5], [4, 7, 6]])  # normals towards -z
+    uvs = np.vstack([(quad + 1) / 2 * [0.45, 0.9] + 0.05, (quad + 1) / 2 * [0.45, 0.9]
+                     + [0.5, 0.05]])
+    index, face, bary = _rasterise(uvs, faces, 128)
+    atlas = Atlas(128, index, face, bary, np.zeros(len(index), bool),
+                  np.ones(len(index)), faces)
+    image = np.full((480, 640, 3), 200, np.uint8)
+    view = extract_view(atlas, verts, K, image)
+    seen = np.zeros(len(index), bool)
+    seen[view.texels] = True
+    p = atlas.points(verts)
+    back = face >= 2
+    behind = ~back & (np.abs(p[:, :2]).max(1) < 0.024)
+    # The near square's shadow on the far one reaches 0.02 * 0.5 / 0.4 = 0.025 m from the axis.
+    clear = ~back & (np.abs(p[:, :2]).max(1) > 0.03) & (np.abs(p[:, :2]).max(1) < 0.045)
+    assert not seen[behind].any(), "the near square hides what lies behind it"
+    assert seen[clear].all() and seen[back & (np.abs(p[:, :2]) < 0.015).all(1)].all()
+
+
+def test_state_keeps_each_texels_best_views_in_order():
+    from vrmi.texture.fusion import TextureState
+
+    atlas = build_atlas(load_hand_model("right"), 64)
+    n, rng = len(atlas.index), np.random.default_rng(1)
+    state = TextureState(atlas, slots=3)
+    offered = [[] for _ in range(n)]
+    for v in range(7):
+        texels = np.sort(rng.choice(n, n // 2, replace=False))
+        weight = rng.choice([0.2, 0.5, 1.0, 1.5], len(texels)).astype(np.float32)  # with ties
+        colour = np.full((len(texels), 3), v, np.float32)
+        normal = np.tile(np.float32([0, 0, -1]), (len(texels), 1))
+        state.add(texels, colour, normal, weight)
+        for t, w in zip(texels, weight):
+            offered[t].append((-w, v))  # best weight first; the earlier view first on a tie
+    for t in range(0, n, 7):
+        best = sorted(offered[t])[:3]
+        k = len(best)
+        assert np.allclose(state.weight[:k, t], [-w for w, _ in best])
+        assert np.allclose(state.colour[:k, t, 0], [v for _, v in best])
+        assert (state.weight[k:, t] == 0).all()
+
+
+def test_albedo_follows_the_consensus_not_an_outlying_best_view():
+    from vrmi.texture.fusion import TextureState
+
+    atlas = build_atlas(load_hand_model("right"), 64)
+    n, rng = len(atlas.index), np.random.default_rng(2)
+    normal = rng.normal(size=(n, 3)).astype(np.float32)
+    normal[:, 2] = -np.abs(normal[:, 2])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    texels = np.arange(n)
+    # The best view is 60 grey levels off on half the texels (a misaligned freckle), 3 on the
+    # rest; the two views behind it agree with each other.
+    best = np.where(np.arange(n) % 2 == 0, 160.0, 103.0)
+    state = TextureState(atlas)
+    for colour, w in ((best, 1.0), (np.full(n, 100.0), 0.9), (np.full(n, 100.0), 0.8)):
+        state.add(texels, np.repeat(colour[:, None], 3, 1).astype(np.float32), normal,
+                  np.full(n, w, np.float32))
+    level = state.albedo()[:, 0] * state.lighting.shading(normal)[:, 0]  # back to camera units
+    assert np.allclose(level[::2], 100, atol=0.01), "the outlier is left out, not averaged in"
+    assert (level[1::2] > 101.0).all() and (level[1::2] < 103.0).all(), \
+        "agreeing views are averaged, the best one weighing most"
 
 
 def test_lighting_recovers_shading_despite_freckles():

@@ -122,6 +122,8 @@ def refine_vertices(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, imag
             jac = np.stack([(residual(x + np.eye(6)[i] * eps[i]) - r) / eps[i] for i in range(6)], 1)
             a = jac.T @ jac
             step = -np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-9), jac.T @ r)
+            if np.abs(step).max() < 1e-5:  # 10 micro-rad / micrometres: far below a pixel
+                break
             r_new = residual(x + step)
             if r_new @ r_new < r @ r:
                 x, r, lam = x + step, r_new, lam / 3

@@ -11,6 +11,7 @@ photo onto the map is a gather, not a render.
 from __future__ import annotations
 
 import functools
+import hashlib
 from dataclasses import dataclass
 
 import cv2
@@ -40,6 +41,16 @@ class Atlas:
         m = np.zeros(self.size * self.size, bool)
         m[self.index] = True
         return m.reshape(self.size, self.size)
+
+    @functools.cached_property
+    def corners_t(self) -> np.ndarray:
+        """(3, N): the vertices of each texel's face, corner by corner (contiguous rows)."""
+        return np.ascontiguousarray(self.faces[self.face].T.astype(np.intp))
+
+    @functools.cached_property
+    def bary_t(self) -> np.ndarray:
+        """(3, N) float32: bary, corner by corner."""
+        return np.ascontiguousarray(self.bary.T)
 
     @functools.cached_property
     def _weights(self):
@@ -93,8 +104,10 @@ def _rasterise(uvs: np.ndarray, faces: np.ndarray, size: int):
     return index, face, bary.astype(np.float32)
 
 
-@functools.lru_cache(maxsize=8)
-def _atlas_cached(model: HandModel, size: int) -> Atlas:
+_CACHE: dict[tuple[bytes, int], Atlas] = {}
+
+
+def _atlas_of(model: HandModel, size: int) -> Atlas:
     index, face, bary = _rasterise(model.uvs, model.faces, size)
     tri = model.v_template[model.faces]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -106,7 +119,14 @@ def _atlas_cached(model: HandModel, size: int) -> Atlas:
 
 
 def build_atlas(model: HandModel, size: int = 1024) -> Atlas:
-    """The atlas of model's UV layout at size x size (cached per model and size)."""
+    """The atlas of model's UV layout at size x size (cached per layout and size)."""
     if size < 64 or size > 8192:
         raise ValueError(f"texture size {size}: must be 64 to 8192 texels")
-    return _atlas_cached(model, int(size))
+    # Keyed by content, not identity: every load_hand_model call makes a new HandModel.
+    key = (hashlib.sha1(b"".join(np.ascontiguousarray(a).tobytes() for a in (
+        model.uvs, model.faces, model.v_template))).digest(), int(size))
+    if key not in _CACHE:
+        if len(_CACHE) >= 8:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = _atlas_of(model, int(size))
+    return _CACHE[key]

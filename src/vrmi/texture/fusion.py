@@ -2,11 +2,12 @@
 
 Averaging every view that saw a texel blurs the skin (poses are never
 exact, so the views disagree by a pixel or two); taking only the best view
-leaves hard seams where the best view changes. The fusion keeps, per texel,
-the two best views' albedo and weight, and outputs the best one, mixing in
-the runner-up only where the two weights are within `seam` of each other.
-Weights vary smoothly over the surface, so that band is a smooth seam a few
-texels wide, and everywhere else the texel is one photo's pixel, crisp.
+leaves hard seams where the best view changes and keeps whatever that one
+view got wrong. The fusion keeps, per texel, the `slots` best views' colour,
+normal and weight, and outputs the average of those that agree with their
+weighted median (see TextureState.albedo), weighted so the best of them
+dominates: crisp where views disagree, noise averaged where they agree,
+blended at the seams where the best view changes.
 
 TextureFuser does this online over a video: key frames are chosen by
 motion and sharpness, each is extracted (view.py), its lighting removed
@@ -31,6 +32,7 @@ from vrmi.texture.view import ViewSample, extract_view
 
 SEEN_WEIGHT = 0.1  # a texel counts as seen from this weight up (view.py's units)
 FULL_CONFIDENCE = 1.0  # weight of confidence 255: 1 px per mm head-on, away from the outline
+WORKER_NICE = 10  # background worker's priority: below the pose pipeline, above idle
 
 
 class TextureState:
@@ -58,42 +60,46 @@ class TextureState:
             weight: np.ndarray) -> None:
         """Merge one view: texels (M,) atlas indices, colour (M, 3) as seen, normal (M, 3), weight (M,)."""
         k = len(self.weight)
-        w = np.concatenate([self.weight[:, texels], weight[None]], 0)  # (K + 1, M)
-        order = np.argsort(-w, axis=0, kind="stable")[:k]
-        c = np.concatenate([self.colour[:, texels], colour[None]], 0)
-        nrm = np.concatenate([self.normal[:, texels], normal[None].astype(np.float16)], 0)
-        self.weight[:, texels] = np.take_along_axis(w, order, 0)
-        self.colour[:, texels] = np.take_along_axis(c, order[..., None], 0)
-        self.normal[:, texels] = np.take_along_axis(nrm, order[..., None], 0)
+        # The slots are sorted, so the new view goes in at its rank (after equal weights) and
+        # the worse ones move down one; texels it ranks last in (most, late in a video) stay.
+        rank = sum((self.weight[s, texels] >= weight).astype(np.int8) for s in range(k))
+        upd = np.flatnonzero(rank < k)
+        t, r = texels[upd], rank[upd]
+        for s in range(k - 1, 0, -1):
+            m = t[r < s]
+            self.weight[s, m] = self.weight[s - 1, m]
+            self.colour[s, m] = self.colour[s - 1, m]
+            self.normal[s, m] = self.normal[s - 1, m]
+        self.weight[r, t] = weight[upd]
+        self.colour[r, t] = colour[upd]
+        self.normal[r, t] = normal[upd]
         self.lighting.add(colour, normal, weight)
         self.views += 1
 
     def albedo(self) -> np.ndarray:
-        """(N, 3) float32: per texel, the views that agree with the best one, averaged.
+        """(N, 3) float32: per texel, the views that agree with the consensus, averaged.
 
-        Weights are (w / w_best)^sharpen, so the best view dominates and a view
-        much worse than it barely counts; a view whose albedo differs from the
-        best one's by more than `agree` grey levels (a misaligned freckle, a
-        highlight) is left out, so detail is never blurred by a bad view, while
-        agreeing views average away the camera's noise. Where the best view
-        changes (a seam) the neighbouring views have near-equal weights and
-        are blended.
+        The consensus is the weighted median of the views' albedo luminance, so
+        one outlying view (misaligned by a freckle's width, a highlight) cannot
+        set it, even when it is the best one. Views within `agree` grey levels of
+        it are averaged with weights (w / w_best)^sharpen, so the best of them
+        dominates and noise averages out; views outside it are left out, so
+        detail is never blurred by disagreeing views. Where the best view changes
+        (a seam) the neighbouring views have near-equal weights and are blended.
         """
         n = self.weight.shape[1]
         if self.views == 0:
             return np.zeros((n, 3), np.float32)
-        seen = self.weight > 0
-        alb = np.zeros_like(self.colour)
-        for k in range(len(self.weight)):
-            idx = np.flatnonzero(seen[k])
-            alb[k, idx] = self.colour[k, idx] / self.lighting.shading(
-                self.normal[k, idx].astype(np.float32))
+        k = min(len(self.weight), self.views)  # slots past the number of views are empty
+        weight, seen = self.weight[:k], self.weight[:k] > 0
+        # One shading pass over the slots in use (float32); an empty texel has colour 0, albedo 0.
+        shade = self.lighting.shading(self.normal[:k].reshape(-1, 3).astype(np.float32))
+        alb = self.colour[:k] / shade.reshape(k, n, 3)
         lum = alb @ np.array([0.114, 0.587, 0.299], np.float32)
-        w = (self.weight / np.maximum(self.weight[:1], 1e-9)) ** self.sharpen
-        w *= seen & (np.abs(lum - lum[:1]) <= self.agree)
-        w[0] = seen[0]
-        return (np.einsum("kn,knc->nc", w, alb) / np.maximum(w.sum(0), 1e-9)[:, None]).astype(
-            np.float32)
+        w = (weight / np.maximum(weight[:1], 1e-9)) ** np.float32(self.sharpen)
+        # The median is one of the views, so at least that one agrees wherever a view saw.
+        w *= seen & (np.abs(lum - _weighted_median(lum, weight * seen)) <= self.agree)
+        return (w[..., None] * alb).sum(0) / np.maximum(w.sum(0), 1e-9)[:, None]
 
     def seen(self) -> np.ndarray:
         return self.w1 >= SEEN_WEIGHT
@@ -120,6 +126,20 @@ class TextureState:
             out[name] = float(area[seen[side]].sum() / max(area.sum(), 1e-12))
         out["total"] = float(a.area[seen].sum() / max(a.area.sum(), 1e-12))
         return out
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Per column of (K, N) values, the weighted median (weights 0: left out; inf if none).
+
+    The smallest value with at least half the weight at or below it; K is a few slots, so
+    K^2 comparisons over N beat a sort along K.
+    """
+    half = 0.5 * weights.sum(0)
+    out = np.full(values.shape[1], np.inf, values.dtype)
+    for j in range(len(values)):
+        le = sum(weights[i] * (values[i] <= values[j]) for i in range(len(values)))
+        out = np.where((weights[j] > 0) & (le >= half), np.minimum(out, values[j]), out)
+    return out
 
 
 def sharpness(image: np.ndarray, box: tuple[int, int, int, int]) -> float:
@@ -285,6 +305,13 @@ class TextureFuser:
         return view
 
     def _work(self) -> None:
+        import os
+
+        # Linux schedules threads on their own: the pose pipeline's threads go first.
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WORKER_NICE)
+        except (AttributeError, OSError):  # not Linux, or not permitted: plain priority
+            pass
         while True:
             job = self._queue.get()
             if job is None:

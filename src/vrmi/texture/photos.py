@@ -10,6 +10,7 @@ them, mostly) is filled in and marked in the confidence map.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -150,9 +151,9 @@ def texture_from_photos(palm: np.ndarray, back: np.ndarray, names: tuple[str, st
 
     atlas = build_atlas(model, size)
     state = TextureState(atlas)
-    keys = []
     timings = {"fit": seconds_fit}
-    for i in order:
+
+    def project(i: int):
         t0 = time.perf_counter()
         verts, _ = model.pose(rest, art.quats(params[i]), params[i][3:6])
         # The back photo's fit lives in the palm photo's camera; its camera-space mesh is the same.
@@ -162,11 +163,20 @@ def texture_from_photos(palm: np.ndarray, back: np.ndarray, names: tuple[str, st
 
             verts, mask = refine_vertices(verts, model.faces, Ks[i], images[i])
         view = extract_view(atlas, verts, Ks[i], images[i], mask=mask)
+        timings[f"view_{i}"] = time.perf_counter() - t0
+        return view
+
+    # The photos are independent until they are merged, and GrabCut, the ray casts and the
+    # big array operations release the GIL: one thread per photo.
+    with ThreadPoolExecutor(2) as pool:
+        views = dict(zip(order, pool.map(project, order)))
+    keys = []
+    for i in order:
+        view = views[i]
         if len(view.texels) < 100:
             raise VrmiError(f"{names[i]}: the fitted hand falls outside the photo")
         state.add(view.texels, view.colour, view.normal, view.weight)
         keys.append((i, view))
-        timings[f"view_{i}"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     texture, confidence, coverage = state.texture(), state.confidence(), state.coverage()
     partials = []

@@ -26,12 +26,25 @@ ORDER = 2
 
 def sh_basis(normals: np.ndarray, order: int = ORDER) -> np.ndarray:
     """(M, 3) unit normals -> (M, 9) real SH basis of orders 0-2 (unnormalised); 16 for order 3."""
-    x, y, z = normals[:, 0], normals[:, 1], normals[:, 2]
-    cols = [np.ones_like(x), x, y, z, x * y, x * z, y * z, x * x - y * y, 3 * z * z - 1]
+    return _basis_rows(normals, order).T
+
+
+def _basis_rows(normals: np.ndarray, order: int = ORDER) -> np.ndarray:
+    """sh_basis as (K, M) rows, written in place: each term is one pass over contiguous memory."""
+    x, y, z = (np.ascontiguousarray(normals[:, k]) for k in range(3))
+    out = np.empty((9 if order == 2 else 16, len(x)), x.dtype)
+    out[0], out[1], out[2], out[3] = 1, x, y, z
+    np.multiply(x, y, out=out[4])
+    np.multiply(x, z, out=out[5])
+    np.multiply(y, z, out=out[6])
+    xx, yy, zz = x * x, y * y, z * z
+    np.subtract(xx, yy, out=out[7])
+    np.multiply(zz, 3, out=out[8])
+    out[8] -= 1
     if order >= 3:
-        cols += [y * (3 * x * x - y * y), x * y * z, y * (5 * z * z - 1), z * (5 * z * z - 3),
-                 x * (5 * z * z - 1), z * (x * x - y * y), x * (x * x - 3 * y * y)]
-    return np.column_stack(cols)
+        out[9:] = [y * (3 * xx - yy), x * y * z, y * (5 * zz - 1), z * (5 * zz - 3),
+                   x * (5 * zz - 1), z * (xx - yy), x * (xx - 3 * yy)]
+    return out
 
 
 def _front_normals(count: int = 2000) -> np.ndarray:
@@ -48,10 +61,9 @@ def _robust_weights(b: np.ndarray, y: np.ndarray, base: np.ndarray, iterations: 
     w = np.repeat(base[:, None], 3, 1)
     k = b.shape[1]
     for _ in range(iterations):
-        coef = np.empty((k, 3))
-        for c in range(3):
-            bw = b * w[:, c:c + 1]
-            coef[:, c] = np.linalg.solve(bw.T @ b + 1e-6 * np.eye(k), bw.T @ y[:, c])
+        # The three channels' normal equations solved as one batch.
+        a = np.stack([(b * w[:, c:c + 1]).T @ b for c in range(3)]) + 1e-6 * np.eye(k)
+        coef = np.linalg.solve(a, (b.T @ (w * y)).T[..., None])[..., 0].T
         r = y - b @ coef
         # A freckle or a highlight is an outlier, not lighting.
         sigma = 1.4826 * np.median(np.abs(r), axis=0) + 1e-6
@@ -100,8 +112,13 @@ class Lighting:
 
 
 def shading(coef: np.ndarray, normals: np.ndarray, order: int = ORDER) -> np.ndarray:
-    """(K, 3) coefficients, (M, 3) normals -> (M, 3) shading factors, floored at 0.05."""
-    return np.maximum(sh_basis(normals.astype(np.float64), order) @ coef, 0.05)
+    """(K, 3) coefficients, (M, 3) normals -> (M, 3) shading factors, floored at 0.05.
+
+    float32 normals give float32 shading (the texture path: 10^6 texels), others float64.
+    """
+    dtype = np.float32 if normals.dtype == np.float32 else np.float64
+    rows = _basis_rows(normals.astype(dtype, copy=False), order)
+    return np.maximum(coef.T.astype(dtype) @ rows, dtype(0.05)).T
 
 
 def delight(colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None,

@@ -1,10 +1,12 @@
 """One photo onto the UV map: which texels a camera sees, their colour and how well.
 
 Every texel of the atlas is placed on the posed mesh and projected into the
-image. A texel counts as seen when it faces the camera and a ray from the
-camera centre to it meets no other surface first (Open3D RaycastingScene:
-one ray per candidate texel, so the cost follows the texture, not the photo's
-size). Its weight says how much to trust it:
+image. A texel counts as seen when it faces the camera and nothing lies in
+front of it: one ray per pixel of the hand's box (Open3D RaycastingScene)
+gives a depth map, the hand's silhouette with it, and a texel is hidden when
+the first hit along its pixel's ray is nearer than its own tangent plane
+there. Only texels on faces that turn towards the camera are looked at.
+Its weight says how much to trust it:
 
     weight = sampling * facing^1.5 * edge
 
@@ -40,36 +42,59 @@ class ViewSample:
     pixels: np.ndarray  # (M, 2) float32 where each texel lands in the image, pixels
 
 
-def silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int,
-               height: int) -> np.ndarray:
-    """(H, W) uint8 mask (255 on the hand) of the posed mesh, by filling its projected triangles."""
-    z = np.maximum(vertices[:, 2:3], 1e-6)
-    px = vertices[:, :2] / z * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
-    pts = np.round((px - 0.5) * 16).astype(np.int32)  # pixel centres sit at integer + 0.5
-    mask = np.zeros((height, width), np.uint8)
-    front = vertices[faces, 2].min(1) > 1e-3
-    for tri in faces[front]:
-        cv2.fillConvexPoly(mask, pts[tri], 255, lineType=cv2.LINE_8, shift=4)
-    return mask
+def _box(vertices: np.ndarray, K: np.ndarray, width: int, height: int,
+         pad: int = 2) -> tuple[int, int, int, int]:
+    """Pixel box (x0, y0, x1, y1) around the projected mesh, pad pixels wider, inside the image."""
+    front = vertices[vertices[:, 2] > 1e-3]
+    if len(front) == 0:
+        return 0, 0, 0, 0
+    px = front[:, :2] / front[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+    x0, y0 = np.clip(np.floor(px.min(0)).astype(int) - pad, 0, [width, height])
+    x1, y1 = np.clip(np.ceil(px.max(0)).astype(int) + pad, 0, [width, height])
+    return int(x0), int(y0), int(x1), int(y1)
 
 
-def _raycast_visible(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(M, 3) points on the mesh -> (M,) bool: nothing lies between them and the camera centre."""
+def depth_map(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int,
+              height: int) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+    """Depth of the posed mesh at each pixel centre of its box: ((h, w) float32 z, inf off the
+    mesh; the box x0, y0, x1, y1).
+
+    One ray per pixel of the hand's box (Open3D RaycastingScene), not per texel: at 1024^2 the
+    seen texels outnumber the hand's pixels about 8 to 1.
+    """
     import open3d as o3d
 
+    x0, y0, x1, y1 = box = _box(vertices, K, width, height)
+    if x1 <= x0 or y1 <= y0:  # the mesh is not in the image
+        return np.full((max(y1 - y0, 1), max(x1 - x0, 1)), np.inf, np.float32), (
+            x0, y0, max(x1, x0 + 1), max(y1, y0 + 1))
+    u, v = np.meshgrid(np.arange(x0, x1, dtype=np.float32) + 0.5,
+                       np.arange(y0, y1, dtype=np.float32) + 0.5)
+    rays = np.zeros(u.shape + (6,), np.float32)
+    rays[..., 3] = (u - K[0, 2]) / K[0, 0]
+    rays[..., 4] = (v - K[1, 2]) / K[1, 1]
+    rays[..., 5] = 1
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
                         o3d.core.Tensor(faces.astype(np.uint32)))
-    rays = np.concatenate([np.zeros_like(points), points], 1).astype(np.float32)
-    t = scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)["t_hit"].numpy()
-    # The direction is the point itself, so the point is at t = 1.
-    dist = np.linalg.norm(points, axis=1)
-    return t >= 1 - OCCLUSION_TOL_M / np.maximum(dist, 1e-6)
+    # Ray directions have z = 1, so the hit distance along them is the depth.
+    return scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)["t_hit"].numpy(), box
+
+
+def silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int,
+               height: int) -> np.ndarray:
+    """(H, W) uint8 mask (255 on the hand) of the posed mesh: the pixels whose centre ray hits it."""
+    depth, (x0, y0, x1, y1) = depth_map(vertices, faces, K, width, height)
+    mask = np.zeros((height, width), np.uint8)
+    mask[y0:y1, x0:x1] = np.isfinite(depth) * np.uint8(255)
+    return mask
 
 
 def _remap(image: np.ndarray, px: np.ndarray) -> np.ndarray:
     """Bilinear samples (M, C) float32 of image at pixel positions px (M, 2) (centres at +0.5)."""
     m = len(px)
+    if m == 0:  # cv2.remap refuses an empty map
+        return np.zeros((0, image.shape[2] if image.ndim == 3 else 1), np.float32)
     cols = 1024
     rows = -(-m // cols)
     grid = np.zeros((rows * cols, 2), np.float32)
@@ -89,31 +114,50 @@ def extract_view(atlas: Atlas, vertices: np.ndarray, K: np.ndarray, image: np.nd
     """
     h, w = image.shape[:2]
     faces = atlas.faces
-    p = atlas.points(vertices).astype(np.float32)
-    n = atlas.points(vertex_normals(vertices, faces)).astype(np.float32)
-    z = p[:, 2]
-    ok = z > 1e-3
+    vn = vertex_normals(vertices, faces)
+    # Faces none of whose corners face the camera hold no seen texel: skip their texels early.
+    # (A texel's normal is a blend of its corners': with all of them below MIN_FACING - 0.05
+    # it reaches MIN_FACING only if they differ by more than ~135 degrees.)
+    v_facing = -np.einsum("vc,vc->v", vn, vertices) / np.maximum(
+        np.linalg.norm(vertices, axis=1), 1e-9)
+    face_ok = v_facing[faces].max(1) > MIN_FACING - 0.05
+    cand = np.flatnonzero(face_ok[atlas.face])
+    # Coordinate by coordinate ((3, M) rows): gathers of scalars, far faster than of 3-vectors.
+    c = np.take(atlas.corners_t, cand, axis=1)
+    b = np.take(atlas.bary_t, cand, axis=1)
+    vt = np.ascontiguousarray(vertices.T, np.float32)
+    nt = np.ascontiguousarray(vn.T, np.float32)
+    p = sum(np.take(vt, c[k], axis=1) * b[k] for k in range(3))
+    n = sum(np.take(nt, c[k], axis=1) * b[k] for k in range(3))
+    n /= np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + 1e-20)
+    z = p[2]
     fx, fy, cx, cy = (np.float32(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-    inv_z = 1 / np.where(ok, z, 1)
-    px = np.column_stack([p[:, 0] * inv_z * fx + cx, p[:, 1] * inv_z * fy + cy])
-    ok &= (px[:, 0] >= 0.5) & (px[:, 0] <= w - 0.5) & (px[:, 1] >= 0.5) & (px[:, 1] <= h - 0.5)
-    idx = np.flatnonzero(ok)
-    pi, ni = p[idx], n[idx]
-    facing = -np.einsum("nc,nc->n", ni, pi) / np.sqrt(
-        np.einsum("nc,nc->n", ni, ni) * np.einsum("nc,nc->n", pi, pi) + 1e-20)
-    front = facing > MIN_FACING
-    idx, facing = idx[front], facing[front]
-    seen = _raycast_visible(vertices, faces, p[idx])
-    idx, facing = idx[seen], facing[seen]
+    inv_z = 1 / np.where(z > 1e-3, z, 1)
+    px, py = p[0] * inv_z * fx + cx, p[1] * inv_z * fy + cy
+    n_dot_p = n[0] * p[0] + n[1] * p[1] + n[2] * p[2]
+    facing = -n_dot_p * np.sqrt(inv_z * inv_z / (1 + (p[0] * inv_z) ** 2 + (p[1] * inv_z) ** 2))
+    keep = np.flatnonzero((z > 1e-3) & (px >= 0.5) & (px <= w - 0.5) & (py >= 0.5)
+                          & (py <= h - 0.5) & (facing > MIN_FACING))
+    n = np.take(n, keep, axis=1)
+    px, py, z, facing, n_dot_p, cand = (
+        np.take(a, keep) for a in (px, py, z, facing, n_dot_p, cand))
+
+    depth, (x0, y0, x1, y1) = depth_map(vertices, faces, K, w, h)
+    ix = np.clip(px.astype(np.int32) - x0, 0, x1 - x0 - 1)
+    iy = np.clip(py.astype(np.int32) - y0, 0, y1 - y0 - 1)
+    # The texel's tangent plane met by the ray of the pixel it falls in: where the first hit
+    # along that ray would be if the texel were in front, exact up to the surface's curvature.
+    n_dot_d = (n[0] * ((ix + x0 + 0.5 - cx) / fx) + n[1] * ((iy + y0 + 0.5 - cy) / fy) + n[2])
+    z_plane = n_dot_p / np.minimum(n_dot_d, -1e-6)
+    seen = np.flatnonzero(depth[iy, ix] >= z_plane - OCCLUSION_TOL_M)
     if mask is None:
-        mask = silhouette(vertices, faces, K, w, h)
+        mask = np.zeros((h, w), np.uint8)
+        mask[y0:y1, x0:x1] = np.isfinite(depth)
     edge = cv2.distanceTransform((mask > 0).astype(np.uint8), cv2.DIST_L2, 3)
-    pxi = px[idx]
-    e = _remap(edge, pxi)[:, 0]
-    weight = (fx / z[idx] / 1000) * facing ** 1.5 * np.clip(e / edge_px, 0, 1)
-    keep = weight > 1e-4
-    idx = idx[keep]
-    normal = n[idx]
-    normal /= np.sqrt(np.einsum("nc,nc->n", normal, normal) + 1e-20)[:, None]
-    return ViewSample(idx, _remap(image, pxi[keep]), normal, weight[keep].astype(np.float32),
-                      pxi[keep])
+    pix = np.column_stack([px[seen], py[seen]])
+    e = _remap(edge, pix)[:, 0]
+    weight = (fx / z[seen] / 1000) * facing[seen] ** 1.5 * np.clip(e / edge_px, 0, 1)
+    good = weight > 1e-4
+    sel = seen[good]
+    return ViewSample(cand[sel], _remap(image, pix[good]), np.take(n, sel, axis=1).T.copy(),
+                      weight[good].astype(np.float32), pix[good])
