@@ -69,3 +69,9 @@ def test_bad_sources(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(VrmiError, match="holds no images"):
         open_source(tmp_path / "empty")
+
+
+def test_image_folders_play_in_natural_order(tmp_path):
+    for i in (10, 2, 1):
+        cv2.imwrite(str(tmp_path / f"img{i}.png"), np.full((8, 8, 3), i, np.uint8))
+    assert [f.image[0, 0, 0] for f in open_source(tmp_path)] == [1, 2, 10]

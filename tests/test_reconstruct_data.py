@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
@@ -20,12 +19,9 @@ SR305 = Intrinsics(476.007, 476.007, 313.683, 242.755, 640, 480)
 
 
 def _cli(argv: list[str]) -> int:
-    from vrmi.cli import reconstruct as cli
+    from vrmi.cli import main
 
-    parser = argparse.ArgumentParser(prog="vrmi")
-    cli.add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return cli.run(args)
+    return main(argv)
 
 
 @needs_data
@@ -90,7 +86,8 @@ def test_cli_bad_input_leaves_nothing(tmp_path, capsys):
     out = tmp_path / "none.vrmi"
     rc = _cli(["reconstruct", str(RGBD / "sr305_hand_depth_ondris" / "20210326-230536"), "-o", str(out),
                "--depth-unit", "sr305"])
-    assert rc == 2 and "missing camera intrinsics" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("vrmi reconstruct: error:") and "missing camera intrinsics" in err
     # Every frame all background (depth range in front of the hand): error, no file, no .partial.
     rc = _cli(["reconstruct", str(RGBD / "pcl_grabber_sequences"), "-o", str(out), "--depth-range", "0.1", "0.2"])
     assert rc == 2 and "no frame gave a surface" in capsys.readouterr().err

@@ -191,3 +191,14 @@ def test_camera_missing_is_a_clear_error(kind, package):
     else:  # package present: without hardware attached the camera is "not connected"
         with pytest.raises(VrmiError, match=f"{kind}: (no camera connected|cannot start)"):
             next(iter(open_camera(kind, max_frames=1)))
+
+
+def test_impossible_intrinsics_are_refused(tmp_path):
+    import json
+
+    from vrmi.reconstruct import load_intrinsics
+
+    p = tmp_path / "camera.json"
+    p.write_text(json.dumps({"fx": -500, "fy": 500, "cx": 320, "cy": 240, "width": 640, "height": 480}))
+    with pytest.raises(VrmiError, match="camera.json: bad intrinsics"):
+        load_intrinsics(p)

@@ -19,6 +19,17 @@ def default_intrinsics(width: int, height: int) -> Intrinsics:
     return Intrinsics(f, f, width / 2, height / 2, width, height, source="default-fov")
 
 
+def check_intrinsics(intr: Intrinsics, where: str | Path) -> Intrinsics:
+    """intr, if it can be a camera; else VrmiError naming `where`."""
+    values = (intr.fx, intr.fy, intr.cx, intr.cy)
+    if not all(math.isfinite(v) for v in values) or min(intr.fx, intr.fy, intr.width, intr.height) <= 0:
+        raise VrmiError(f"{where}: bad intrinsics, focal lengths and sizes must be positive")
+    if not (0 <= intr.cx <= intr.width and 0 <= intr.cy <= intr.height):
+        raise VrmiError(f"{where}: bad intrinsics, principal point ({intr.cx}, {intr.cy}) outside "
+                        f"the {intr.width}x{intr.height} image")
+    return intr
+
+
 def load_intrinsics(path: str | Path, width: int, height: int) -> Intrinsics:
     """Read {"fx", "fy", "cx", "cy"[, "width", "height"]} or {"K": 3x3}.
 
@@ -40,9 +51,6 @@ def load_intrinsics(path: str | Path, width: int, height: int) -> Intrinsics:
         w0, h0 = int(d.get("width", width)), int(d.get("height", height))
     except (KeyError, TypeError, ValueError, IndexError) as e:
         raise VrmiError(f"{p}: bad intrinsics, need fx, fy, cx, cy or K ({e})") from None
-    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0 or w0 <= 0 or h0 <= 0:
-        raise VrmiError(f"{p}: bad intrinsics, focal lengths and sizes must be positive")
-    if not (0 <= cx <= w0 and 0 <= cy <= h0):
-        raise VrmiError(f"{p}: bad intrinsics, principal point ({cx}, {cy}) outside the {w0}x{h0} image")
+    check_intrinsics(Intrinsics(fx, fy, cx, cy, w0, h0), p)
     sx, sy = width / w0, height / h0
     return Intrinsics(fx * sx, fy * sy, cx * sx, cy * sy, width, height, source="file")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +13,8 @@ import numpy as np
 
 from vrmi.errors import VrmiError
 
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+# .pgm/.ppm/.exr: the depth and colour formats RGB-D datasets use (vrmi.reconstruct).
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm", ".exr"}
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,14 @@ def _webcam(index: int) -> FrameSource:
     return FrameSource(f"webcam {index}", frames(), first.shape[1], first.shape[0], fps, None)
 
 
+def sorted_images(folder: Path) -> list[Path]:
+    """The images in a folder in natural order (img2 before img10)."""
+    def key(p: Path) -> list:
+        return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
+
+    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=key)
+
+
 def open_source(spec: str | int) -> FrameSource:
     """A webcam index ("0"), an image folder, one image, or a video file."""
     if isinstance(spec, int) or str(spec).isdigit():
@@ -101,7 +111,7 @@ def open_source(spec: str | int) -> FrameSource:
     if not path.exists():
         raise VrmiError(f"{path}: no such file or folder")
     if path.is_dir():
-        images = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        images = sorted_images(path)
         if not images:
             raise VrmiError(f"{path}: folder holds no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
         return _images(images, str(path))

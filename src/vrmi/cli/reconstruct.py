@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 from vrmi.errors import VrmiError
 
@@ -17,7 +16,7 @@ depth image), a stereo pair/video (--right, --stereo-calib), colour images or a
 video with a monocular depth model (--onnx), or a live camera: "oakd" or
 "realsense". Methods: realtime (meshes the depth image; >=10 frames/s),
 poisson and ball-pivoting (the original system's offline methods).
-Export meshes with `vrmi export SESSION out.glb` or a folder of PLY files.
+Export meshes with `vrmi export SESSION --format meshes -o out.glb` (or -o FOLDER for PLY files).
 """
 
 
@@ -56,7 +55,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="merge all frames as views of one hand (ICP) into one mesh")
     g.add_argument("--quantization-bits", type=int, default=12, help="Draco position bits (12)")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
-    p.set_defaults(func=run)
     return p
 
 
@@ -99,32 +97,15 @@ def _params(args):
 
 
 def run(args) -> int:
-    """Run `vrmi reconstruct`; bad input: one line on stderr and exit status 2."""
+    """Run `vrmi reconstruct`; bad input raises VrmiError (one line and exit 2 from vrmi.cli)."""
     from vrmi.reconstruct import reconstruct
+    from vrmi.reconstruct.handmask import MaskedSource
 
-    try:
-        from vrmi.reconstruct.handmask import MaskedSource
-
-        source = _source(args)
-        if not args.no_hand_mask:
-            source = MaskedSource(source)
-        report = reconstruct(source, args.output, _params(args), side=args.side,
-                             max_frames=args.frames, views=args.views)
-    except VrmiError as e:
-        print(f"vrmi reconstruct: {e}", file=sys.stderr)
-        return 2
+    source = _source(args)
+    if not args.no_hand_mask:
+        source = MaskedSource(source)
+    report = reconstruct(source, args.output, _params(args), side=args.side,
+                         max_frames=args.frames, views=args.views)
     if not args.quiet:
         print("\n".join(report.lines()))
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Stand-alone use before the main CLI registers the command: python -m vrmi.cli.reconstruct."""
-    parser = argparse.ArgumentParser(prog="vrmi")
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -140,18 +140,23 @@ def load_intrinsics(path: str | Path) -> Intrinsics:
     path = Path(path)
     if not path.is_file():
         raise VrmiError(f"{path}: intrinsics file not found")
+    from vrmi.capture import check_intrinsics
+
     text = path.read_text(errors="replace")
     try:
         if path.suffix.lower() == ".xml":
-            return _pcl_xml(text)
-        data = json.loads(text)
-        if "intrinsic_matrix" in data:  # Open3D: column-major 3x3
-            k = np.asarray(data["intrinsic_matrix"], dtype=float).reshape(3, 3).T
-            return Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], int(data["width"]), int(data["height"]))
-        return Intrinsics(float(data["fx"]), float(data["fy"]), float(data["cx"]), float(data["cy"]),
-                          int(data["width"]), int(data["height"]))
+            intr = _pcl_xml(text)
+        else:
+            data = json.loads(text)
+            if "intrinsic_matrix" in data:  # Open3D: column-major 3x3
+                k = np.asarray(data["intrinsic_matrix"], dtype=float).reshape(3, 3).T
+                intr = Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], int(data["width"]), int(data["height"]))
+            else:
+                intr = Intrinsics(float(data["fx"]), float(data["fy"]), float(data["cx"]),
+                                  float(data["cy"]), int(data["width"]), int(data["height"]))
     except (KeyError, ValueError, TypeError, ET.ParseError) as e:
         raise VrmiError(f"{path}: not a camera intrinsics file ({type(e).__name__}: {e})") from None
+    return check_intrinsics(intr, path)
 
 
 def _pcl_xml(text: str) -> Intrinsics:

@@ -30,11 +30,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vrmi.capture.source import open_source, sorted_images
 from vrmi.errors import VrmiError
 from vrmi.reconstruct.frames import RGBDFrame, depth_unit, load_intrinsics, make_frame
 from vrmi.recording.frames import Intrinsics
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".pgm", ".ppm", ".bmp", ".exr")
 _CAMERA_FILES = ("intrinsics.json", "camera_intrinsic.json", "camera.json", "intrinsics_frame.xml")
 _COLOR_DIRS = ("color", "colour", "image", "rgb")
 _COLOR_WORDS = ("rgb", "color", "colour", "image")
@@ -149,14 +149,10 @@ def detect_layout(path: Path) -> str:
     return "folder"
 
 
-def _natural_key(p: Path) -> list:
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
-
-
 def _sorted_images(folder: Path) -> list[Path]:
     if not folder.is_dir():
         raise VrmiError(f"{folder}: not a folder")
-    return sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES), key=_natural_key)
+    return sorted_images(folder)
 
 
 def _folder_camera(folder: Path) -> tuple[float | None, Intrinsics | None]:
@@ -258,22 +254,5 @@ def _folder_items(path: Path, fps: float, color: str | Path | None) -> list[Fram
 
 def iter_images(path: str | Path) -> Iterator[np.ndarray]:
     """(H, W, 3) uint8 RGB images of an image file, a folder (natural sort) or a video."""
-    path = Path(path)
-    if not path.exists():
-        raise VrmiError(f"{path}: no such file or folder")
-    if path.is_dir():
-        yield from (read_image(p) for p in _sorted_images(path))
-    elif path.suffix.lower() in IMAGE_SUFFIXES:
-        yield read_image(path)
-    else:
-        cap = cv2.VideoCapture(str(path))
-        if not cap.isOpened():
-            raise VrmiError(f"{path}: cannot open as a video")
-        try:
-            while True:
-                ok, bgr = cap.read()
-                if not ok:
-                    break
-                yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        finally:
-            cap.release()
+    for frame in open_source(Path(path)):
+        yield cv2.cvtColor(frame.image, cv2.COLOR_BGR2RGB)
