@@ -43,14 +43,9 @@ TESTDATA = REPO.parent / "shared" / "testdata"
 
 
 def read_frames(path: Path) -> list[np.ndarray]:
-    cap = cv2.VideoCapture(str(path))
-    frames = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        frames.append(f)
-    return frames
+    from vrmi.capture import open_source
+
+    return [f.image for f in open_source(str(path))]
 
 
 def fuse(model, rest, K, frames, quats, translations, times, **opts):

@@ -7,6 +7,8 @@ rendered along known poses. Real photos come from ../shared/testdata.
 from __future__ import annotations
 
 import argparse
+import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -19,7 +21,9 @@ from vrmi.hand import HandShape, load_hand_model
 from vrmi.texture import FusionOptions, TextureFuser, build_atlas
 from vrmi.texture import quality as Q
 from vrmi.texture.fill import push_pull
-from vrmi.texture.formats import CONFIDENCE, KEYFRAME, TEXTURE, compact_jpeg, decode
+from vrmi.texture import formats
+from vrmi.texture.formats import (CONFIDENCE, KEYFRAME, TEXTURE, best_within, compact_jpeg,
+                                  decode, encode)
 from vrmi.texture.shading import Lighting, sh_basis
 from vrmi.texture.view import extract_view
 
@@ -216,6 +220,109 @@ def test_background_fusion_matches_foreground(sample):
     assert fu.coverage()["total"] > 0.2
 
 
+def _within(fn, seconds=60.0):
+    """fn() in a thread: its result or exception, or a failure when it hangs."""
+    out = {}
+
+    def go():
+        try:
+            out["value"] = fn()
+        except BaseException as e:  # noqa: BLE001
+            out["error"] = e
+
+    t = threading.Thread(target=go, daemon=True)
+    t.start()
+    t.join(seconds)
+    assert not t.is_alive(), f"{fn.__name__} hung"
+    if "error" in out:
+        raise out["error"]
+    return out.get("value")
+
+
+def test_background_worker_failure_is_raised_and_does_not_hang(sample):
+    s, tr = sample, sample["truth"]
+    fu = TextureFuser(s["model"], s["rest"], K, 640, 480,
+                      options=FusionOptions(size=256, background=True))
+    real, calls = fu._extract, []
+
+    def failing_once(*job):
+        calls.append(job[2])
+        if len(calls) == 1:
+            raise RuntimeError("boom in key frame")
+        return real(*job)
+
+    fu._extract = failing_once
+    try:
+        assert fu.add(s["frames"][0], tr["quats"][0], tr["translations"][0], 0.0)
+        with pytest.raises(RuntimeError, match="boom in key frame"):
+            _within(fu.flush)
+        assert fu.state.views == 0
+        # The worker is still there: the next key frame is merged, flush neither hangs nor
+        # raises the old error again.
+        assert fu.add(s["frames"][3], tr["quats"][3], tr["translations"][3], 1.3)
+        _within(fu.flush)
+        assert fu.state.views == 1 and _within(fu.keyframes)
+    finally:
+        _within(fu.close)
+    assert calls == [0.0, 1.3]
+
+
+def test_background_error_still_closes_the_worker(sample):
+    s, tr = sample, sample["truth"]
+    fu = TextureFuser(s["model"], s["rest"], K, 640, 480,
+                      options=FusionOptions(size=256, background=True))
+    def failing(*job):
+        raise ValueError("bad frame")
+
+    fu._extract = failing
+    assert fu.add(s["frames"][0], tr["quats"][0], tr["translations"][0], 0.0)
+    with pytest.raises(ValueError, match="bad frame"):
+        _within(fu.close)
+    assert not fu._worker.is_alive()
+
+
+def test_background_coverage_waits_for_the_worker(sample):
+    s, tr = sample, sample["truth"]
+    fu = TextureFuser(s["model"], s["rest"], K, 640, 480,
+                      options=FusionOptions(size=256, background=True))
+    real = fu._extract
+
+    def slow(*job):
+        time.sleep(0.5)
+        return real(*job)
+
+    fu._extract = slow
+    assert fu.add(s["frames"][0], tr["quats"][0], tr["translations"][0], 0.0)
+    assert fu.coverage()["total"] > 0.1, "coverage() must include the key frame handed in"
+    fu.close()
+
+
+def test_best_within_picks_the_highest_quality_that_fits(sample):
+    tex = sample["texture"]
+    qualities = (50, 95, 80, 90)  # any order
+    sizes = {q: len(encode(tex, "jpeg", q)) for q in qualities}
+    budget = sizes[80]
+    data, q = best_within(tex, "jpeg", budget, qualities=qualities)
+    assert q == max(k for k, n in sizes.items() if n <= budget) and len(data) == sizes[q]
+    # Nothing fits: the lowest quality tried, over budget (the caller decides).
+    data, q = best_within(tex, "jpeg", 10, qualities=qualities)
+    assert q == 50 and len(data) == sizes[50]
+    data, q = best_within(tex, "webp", 10**9, qualities=(60, 70))
+    assert q == 70 and decode(data).shape == tex.shape
+    with pytest.raises(VrmiError):
+        best_within(tex, "png", 10**9)
+    with pytest.raises(VrmiError):
+        best_within(tex, "jpeg", 10**9, qualities=())
+
+
+def test_write_folder_uses_the_given_jpeg(sample, tmp_path, monkeypatch):
+    tex = sample["texture"]
+    jpeg = compact_jpeg(tex)
+    monkeypatch.setattr(formats, "compact_jpeg", lambda *a, **k: pytest.fail("encoded again"))
+    files = formats.write_folder(tmp_path / "t", tex, tex[..., 0], {}, jpeg)
+    assert files["texture.jpg"].read_bytes() == jpeg[0]
+
+
 def test_compact_jpeg_within_budget(sample):
     data, q = compact_jpeg(sample["texture"])
     assert len(data) <= 300_000 and q >= 50
@@ -287,3 +394,40 @@ def test_real_photos_same_side_refused(tmp_path):
         _cli([str(photo), str(photo), "-o", str(out)])
     assert str(photo) in str(e.value)
     assert not out.exists()
+
+
+def test_cli_folder_encodes_the_jpeg_once(sample, tmp_path, monkeypatch):
+    palm, back = tmp_path / "palm.png", tmp_path / "back.png"
+    cv2.imwrite(str(palm), sample["frames"][0])
+    cv2.imwrite(str(back), sample["frames"][27])
+    calls = []
+    real = formats.best_within
+    monkeypatch.setattr(formats, "best_within", lambda *a, **k: calls.append(1) or real(*a, **k))
+    out = tmp_path / "out"
+    assert _cli([str(palm), str(back), "-o", str(out), "--size", "128",
+                 "--intrinsics", str(sample["dir"] / "intrinsics.json")]) == 0
+    assert len(calls) == 1 and (out / "texture.jpg").exists()
+
+
+def test_cli_refuses_a_session_of_another_hand_model(sample, tmp_path):
+    from vrmi.recording import PoseFrame, SessionWriter, open_session
+    from vrmi.recording.frames import Intrinsics, SessionHeader
+
+    m = sample["model"]
+    out = tmp_path / "mano.mcap"
+    header = SessionHeader(hand_model="mano", side="right", betas=np.zeros(10), scale=1.0,
+                           scale_source="model-average", joint_names=m.joint_names,
+                           parents=m.parents, intrinsics=Intrinsics(560, 560, 320, 240, 640, 480),
+                           source_fps=30.0)
+    q, t = sample["truth"]["quats"][0], sample["truth"]["translations"][0]
+    with SessionWriter(out, header) as w:
+        w.write_pose(PoseFrame(0, 0.0, True, 1.0, q, t))
+    before = out.read_bytes()
+    palm, back = tmp_path / "palm.png", tmp_path / "back.png"
+    cv2.imwrite(str(palm), sample["frames"][0])
+    cv2.imwrite(str(back), sample["frames"][27])
+    with pytest.raises(VrmiError, match="mano") as e:
+        _cli([str(palm), str(back), "-o", str(out), "--size", "128",
+              "--intrinsics", str(sample["dir"] / "intrinsics.json")])
+    assert str(out) in str(e.value)
+    assert out.read_bytes() == before and not open_session(out).blobs(TEXTURE)

@@ -37,6 +37,15 @@ def _header(result):
                          intrinsics=result.intrinsics[0], source_fps=0.0)
 
 
+def _check_model(path: Path, session_model: str, model: str) -> None:
+    """A texture is in its hand model's UV layout: refuse to add it to another model's session."""
+    if session_model != model:
+        hint = " (give its --mano pkl)" if session_model == "mano" else \
+            " (leave out --mano)" if session_model == "anny" else ""
+        raise VrmiError(f"{path}: session made with the {session_model} hand model, the texture "
+                        f"would be in {model}'s UV layout{hint}")
+
+
 def _write_session(path: Path, result, meta: dict) -> None:
     """A new session holding the two photos' poses and the texture channels, or an existing
     session rewritten with them added (SessionWriter renames into place: never half-done)."""
@@ -48,6 +57,7 @@ def _write_session(path: Path, result, meta: dict) -> None:
             for i, (img, name) in enumerate(zip(result.keyframes, meta["photos"]))]
     if path.exists():
         s = open_session(path)
+        _check_model(path, s.header.hand_model, result.model.name)
         if s.header.side != result.model.side:
             raise VrmiError(f"{path}: holds a {s.header.side} hand, the photos a "
                             f"{result.model.side} one")
@@ -90,13 +100,18 @@ def run(args) -> int:
         from vrmi.recording import check_writable
 
         check_writable(out)
+        if out.exists():  # refuse before the fit, not after it (checked again when writing)
+            from vrmi.recording import open_session
+
+            _check_model(out, open_session(out).header.hand_model,
+                         "mano" if args.mano else "anny")
     palm, back = load_photo(args.palm), load_photo(args.back)
     intr = None
     if args.intrinsics:
         intr = tuple(load_intrinsics(args.intrinsics, i.shape[1], i.shape[0]) for i in (palm, back))
     result = texture_from_photos(palm, back, (args.palm, args.back), intr, args.hand_length_mm,
                                  args.size, args.mano, refine=not args.no_refine)
-    jpeg, _ = compact_jpeg(result.texture)
+    jpeg, jpeg_quality = compact_jpeg(result.texture)
     meta = {"method": "two-photos", "photos": [args.palm, args.back],
             "coverage": result.coverage, "seconds": result.seconds, "side": result.model.side,
             "hand_length_mm": 1000 * result.model.hand_length(result.shape),
@@ -104,7 +119,7 @@ def run(args) -> int:
     if session:
         _write_session(out, result, meta)
     else:
-        write_folder(out, result.texture, result.confidence, meta)
+        write_folder(out, result.texture, result.confidence, meta, (jpeg, jpeg_quality))
     c = result.coverage
     print(f"{out}: {result.model.side} hand texture {args.size}x{args.size}, seen palm "
           f"{100 * c['palm']:.0f} %, back {100 * c['back']:.0f} %, {result.seconds:.2f} s, "

@@ -11,6 +11,7 @@ The GLB exporter embeds the last /vrmi/texture blob.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -34,14 +35,32 @@ def encode(image: np.ndarray, fmt: str, quality: int = 90) -> bytes:
     return buf.tobytes()
 
 
-def compact_jpeg(texture: np.ndarray, max_bytes: int = 300_000) -> tuple[bytes, int]:
-    """The best-quality JPEG of texture within max_bytes, for transmission. Returns (bytes, quality)."""
-    data, q = b"", 95
-    for q in (95, 92, 90, 85, 80, 75, 70, 60, 50):
-        data = encode(texture, "jpeg", q)
+JPEG_QUALITIES = (95, 92, 90, 85, 80, 75, 70, 60, 50)
+
+
+def best_within(image: np.ndarray, fmt: str, max_bytes: int,
+                qualities: Sequence[int] = JPEG_QUALITIES) -> tuple[bytes, int]:
+    """The highest-quality encoding of image within max_bytes. Returns (bytes, quality).
+
+    fmt: "jpeg" or "webp". Qualities are tried from the highest down; when none fits, the
+    lowest one's bytes are returned (the caller decides whether over budget is an error).
+    """
+    if fmt not in ("jpeg", "webp"):
+        raise VrmiError(f"best_within: {fmt!r} has no quality setting (jpeg or webp)")
+    order = sorted({int(q) for q in qualities}, reverse=True)
+    if not order:
+        raise VrmiError("best_within: no qualities to try")
+    data, q = b"", order[0]
+    for q in order:
+        data = encode(image, fmt, q)
         if len(data) <= max_bytes:
             break
     return data, q
+
+
+def compact_jpeg(texture: np.ndarray, max_bytes: int = 300_000) -> tuple[bytes, int]:
+    """The best-quality JPEG of texture within max_bytes, for transmission. Returns (bytes, quality)."""
+    return best_within(texture, "jpeg", max_bytes, JPEG_QUALITIES)
 
 
 def decode(data: bytes) -> np.ndarray:
@@ -68,8 +87,10 @@ def write_session_blobs(writer, texture: np.ndarray, confidence: np.ndarray, met
 
 
 def write_folder(folder: str | Path, texture: np.ndarray, confidence: np.ndarray,
-                 report: dict) -> dict[str, Path]:
+                 report: dict, jpeg: tuple[bytes, int] | None = None) -> dict[str, Path]:
     """texture.png, texture_confidence.png, texture.jpg (compact) and texture.json in folder.
+
+    jpeg: compact_jpeg(texture) when the caller already has it (it is not encoded again).
 
     Everything is encoded before the first file is written, and each file
     appears whole (write_atomic) or not at all.
@@ -81,7 +102,7 @@ def write_folder(folder: str | Path, texture: np.ndarray, confidence: np.ndarray
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise VrmiError(f"{folder}: not a folder")
-    jpeg, q = compact_jpeg(texture)
+    jpeg, q = compact_jpeg(texture) if jpeg is None else jpeg
     report = {**report, "jpeg_bytes": len(jpeg), "jpeg_quality": q}
     files = {"texture.png": encode(texture, "png"),
              "texture_confidence.png": encode(confidence, "png"),

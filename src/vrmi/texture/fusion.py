@@ -215,6 +215,7 @@ class TextureFuser:
         self._sharp: list[float] = []
         self._lock = threading.Lock()
         self._queue: queue.Queue | None = None
+        self._error: BaseException | None = None  # the worker's first failure, for flush()
         self.frames_seen = 0
         self.frames_rejected_blur = 0
         self.seconds_extracting = 0.0
@@ -251,7 +252,9 @@ class TextureFuser:
         frame_bgr: (H, W, 3) uint8; quats: (J, 4) (x, y, z, w); translation: (3,) m.
         Cheap for a frame that is not a key frame (one posing, one Laplacian).
         In background mode a key frame is handed to the worker, and dropped
-        (False) while the worker is still busy with the previous one.
+        (False) while the worker is still busy with the previous one; a key frame
+        the worker fails on is left out and its exception raised by the next
+        flush() (or texture(), confidence(), coverage(), keyframes(), close()).
         """
         self.frames_seen += 1
         if not self._changed(time_s, quats, translation):
@@ -318,20 +321,35 @@ class TextureFuser:
                 return
             try:
                 self._extract(*job)
+            except Exception as e:  # noqa: BLE001 - kept for flush(); the worker carries on
+                with self._lock:
+                    if self._error is None:
+                        self._error = e
             finally:
                 self._queue.task_done()
 
     def flush(self) -> None:
-        """Wait until the worker has merged every key frame handed to it."""
+        """Wait until the worker has merged every key frame handed to it.
+
+        Raises the first exception the worker met on a key frame since the last flush
+        (that key frame is left out; the worker goes on with the next ones).
+        """
         if self._queue is not None:
             self._queue.join()
+        with self._lock:
+            error, self._error = self._error, None
+        if error is not None:
+            raise error
 
     def close(self) -> None:
+        """Flush and stop the worker (it is stopped even when flush raises)."""
         if self._queue is not None:
-            self.flush()
-            self._queue.put(None)
-            self._worker.join()
-            self._queue = None
+            try:
+                self.flush()
+            finally:
+                self._queue.put(None)
+                self._worker.join()
+                self._queue = None
 
     # ---------------------------------------------------------------- results
 
@@ -348,7 +366,9 @@ class TextureFuser:
             return self.state.confidence()
 
     def coverage(self) -> dict[str, float]:
-        """{'palm', 'back', 'total'}: share of that surface seen so far, 0-1."""
+        """{'palm', 'back', 'total'}: share of that surface seen, 0-1, once every key frame
+        handed to the worker is merged (flush), like the other results."""
+        self.flush()
         with self._lock:
             return self.state.coverage()
 
