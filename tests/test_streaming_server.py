@@ -441,3 +441,128 @@ def test_vrmi_upload_delivers_a_session(tls, tmp_path):
             frames.append(wire.decode_pose(data[offset:offset + n]))
             offset += n
         assert len(frames) == 40 and not frames[7].tracked and frames[8].capture_us == round(8 / 30 * 1e6)
+
+
+# --- review fixes --------------------------------------------------------------------------
+
+
+def test_wrong_codes_are_throttled_per_client():
+    from vrmi.streaming.rooms import CODE_FAILURES_TOTAL_PER_MINUTE, AuthError
+
+    reg = Registry()
+    _, _, _, code = reg.create_room()
+    statuses = []
+    for _ in range(25):
+        with pytest.raises(AuthError) as e:
+            reg.redeem("AAAA-AAAA", client="203.0.113.9")
+        statuses.append(e.value.status)
+    assert statuses[:20] == [401] * 20 and set(statuses[20:]) == {429}
+    # Another address is not locked out by the first one's wrong codes.
+    assert reg.redeem(code, client="198.51.100.7")
+    # An overall cap still holds against many addresses.
+    for i in range(CODE_FAILURES_TOTAL_PER_MINUTE):
+        with pytest.raises(AuthError):
+            reg.redeem("AAAA-AAAA", client=f"10.0.{i // 250}.{i % 250}")
+    with pytest.raises(AuthError) as e:
+        reg.redeem("AAAA-AAAA", client="192.0.2.1")
+    assert e.value.status == 429
+
+
+def test_prune_forgets_rooms_no_token_opens():
+    reg = Registry(token_ttl_s=0.1)
+    room, *_ = reg.create_room()
+    keep = Registry(token_ttl_s=3600)
+    kept, *_ = keep.create_room()
+    assert keep.prune() == [] and kept.id in keep.rooms
+    time.sleep(0.15)
+    assert reg.prune() == [room]
+    assert room.id not in reg.rooms
+
+
+def test_a_blob_wrong_when_whole_is_asked_for_again():
+    room = Room("r")
+    blob = bytes(range(256)) * (2 * wire.CHUNK_SIZE // 256 + 10)
+    digest = hashlib.sha256(blob).digest()
+    room.on_patient_message(wire.encode_control({"kind": "offer", "blob": "model", "size": len(blob),
+                                                 "sha256": digest.hex()}))
+    # Chunks that each match their own hash, but not the whole blob's SHA-256.
+    wrong = [bytearray(c) for c in wire.split_blob("model", bytes(len(blob)))]
+    replies = []
+    for c in wrong:
+        c[16:48] = digest
+        replies += room.on_patient_message(bytes(c))
+    assert len(replies) == 1
+    need = wire.decode_control(replies[0])
+    assert need["kind"] == "need" and need["missing"] == [0, 1, 2] and need["sha256"] == digest.hex()
+    assert room.stats["rejected"] == 1 and "model" not in room.blobs
+    for c in wire.split_blob("model", blob):
+        replies = room.on_patient_message(c)
+    assert wire.decode_control(replies[0])["kind"] == "stored" and room.blobs["model"].data == blob
+
+
+async def patient_ws(server, http, pin, token):
+    return await http.ws_connect(f"wss://127.0.0.1:{server.port}/ws/patient", ssl=pin, headers=auth(token))
+
+
+async def closed_with(ws, timeout=5.0):
+    """Read until the socket closes; -> the code the server closed it with."""
+    while True:
+        msg = await asyncio.wait_for(ws.receive(), timeout)
+        if msg.type == aiohttp.WSMsgType.CLOSE:
+            return msg.data
+        if msg.type in (aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.CLOSING):
+            return ws.close_code
+
+
+def test_closing_a_room_ends_its_connections(tls):
+    @serve(tls)
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        doc = await doctor(server, http, pin, room["doctor_token"])
+        pat = await patient_ws(server, http, pin, room["patient_token"])
+        await until(doc, lambda k, v: k == "state" and v["patient"] == "live")
+        r = await http.delete(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["doctor_token"]))
+        assert r.status == 200
+        await until(doc, lambda k, v: k == "closed")
+        assert await closed_with(doc) == 4403
+        assert await closed_with(pat) == 4403
+
+
+def test_revoked_and_expired_tokens_end_open_connections(tls):
+    @serve(tls, token_ttl_s=1.0)
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        r = server.registry.rooms[room["room"]]
+        doc = await doctor(server, http, pin, room["doctor_token"])
+        await until(doc, lambda k, v: k == "state")
+        server.registry.revoke(r, "doctor")
+        await server.sweep()
+        assert await closed_with(doc) == 4403
+        # Expiry: the room goes (no token opens it any more), and its patient with it.
+        pat = await patient_ws(server, http, pin, room["patient_token"])
+        for _ in range(100):
+            if r.patient is not None:
+                break
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(1.1)
+        await server.sweep()
+        assert await closed_with(pat) == 4403
+        assert room["room"] not in server.registry.rooms
+
+
+def test_a_reinvite_during_the_handshake_keeps_the_old_patient_out(tls):
+    @serve(tls)
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        r = server.registry.rooms[room["room"]]
+        opened = server._open_ws
+
+        async def racing(request):
+            ws = await opened(request)
+            server.registry.reinvite(r)  # lands between the first check and the attach
+            return ws
+
+        server._open_ws = racing
+        pat = await patient_ws(server, http, pin, room["patient_token"])
+        assert await closed_with(pat) == 4403
+        assert r.patient is None and not r.connections

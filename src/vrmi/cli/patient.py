@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import asyncio
+import os
+import sys
 import threading
 import time
+
+INVITATION_ENV = "VRMI_INVITATION"
+JOIN_HELP = ("the invitation link (https://HOST:PORT/join#token=...), or its short code; "
+             f"'-' reads it from stdin. Default: ${INVITATION_ENV}. Prefer either of those: "
+             "other local users can read a command line (ps)")
 
 
 def add_parser(sub) -> None:
@@ -12,8 +19,7 @@ def add_parser(sub) -> None:
                        description="Track the hand from a webcam or a video (played in real time) "
                                    "and stream its pose, model and texture to a room.")
     p.add_argument("--source", required=True, help="webcam index (0) or a video file")
-    p.add_argument("--join", required=True,
-                   help="the invitation link (https://HOST:PORT/join#token=...), or its short code")
+    p.add_argument("--join", help=JOIN_HELP)
     add_connection_args(p)
     p.add_argument("--hand-length-mm", type=float, help="wrist-to-middle-fingertip length")
     p.add_argument("--side", choices=("right", "left"), help="default: from the first detections")
@@ -33,11 +39,30 @@ def add_connection_args(p) -> None:
                    help="wss: WebSocket over TLS; quic: QUIC datagrams (UDP) for poses")
 
 
+def invitation(args, stdin=None, environ=None) -> str:
+    """The invitation: --join, or stdin for --join -, or $VRMI_INVITATION (kept off the
+    command line, where other local users could read the token)."""
+    from vrmi.errors import VrmiError
+
+    environ = os.environ if environ is None else environ
+    if args.join == "-":
+        text = (stdin or sys.stdin).readline().strip()
+        if not text:
+            raise VrmiError("--join -: no invitation on stdin")
+        return text
+    if args.join:
+        return args.join
+    text = environ.get(INVITATION_ENV, "").strip()
+    if not text:
+        raise VrmiError(f"no invitation: pass --join - (stdin), set ${INVITATION_ENV}, or --join LINK")
+    return text
+
+
 async def connect(args):
     """-> a Publisher for the invitation (a short code is redeemed first)."""
     from vrmi.streaming.uplink import Publisher, parse_invitation, print_event, redeem, tls_for
 
-    inv = parse_invitation(args.join, args.server)
+    inv = parse_invitation(invitation(args), args.server)
     tls = tls_for(inv, args.cafile)
     inv = await redeem(inv, tls)
     return Publisher(inv, tls, args.transport, on_event=print_event(args.command))
@@ -51,42 +76,53 @@ def run(args) -> int:
     return asyncio.run(_main(args))
 
 
-def _frames(args):
+def _open(args):
+    """The source and its intrinsics, opened before connecting so bad input fails fast."""
+    from vrmi.capture import default_intrinsics, load_intrinsics, open_source
+
+    source = open_source(args.source)
+    intr = (load_intrinsics(args.intrinsics, source.width, source.height)
+            if args.intrinsics else default_intrinsics(source.width, source.height))
+    return source, intr
+
+
+def _frames(args, source=None):
     """(image, capture wall time) in real time; a video is paced to its frame rate and
     frames that are late are skipped, as a camera would drop them."""
     from vrmi.capture import open_source
 
     while True:
-        source = open_source(args.source)
+        source = source if source is not None else open_source(args.source)
         live = str(args.source).isdigit()
         start = time.monotonic()
         for frame in source:
             if not live:
                 due = start + frame.time_s
-                if time.monotonic() > due + 1 / source.fps:
+                if source.fps and time.monotonic() > due + 1 / source.fps:
                     continue
                 time.sleep(max(0.0, due - time.monotonic()))
             yield source, frame
         if live or not args.loop:
             return
+        source = None
 
 
-def _track(args, loop, publisher, stop: threading.Event) -> None:
-    """The frame loop, on its own thread: MediaPipe and the fit block."""
+def _track(args, loop, publisher, stop: threading.Event, opened=None,
+           errors: list | None = None) -> None:
+    """The frame loop, on its own thread: MediaPipe and the fit block. An exception is
+    kept in errors (for _main to raise after join) and stops the publisher."""
     import numpy as np
 
-    from vrmi.capture import default_intrinsics, load_intrinsics
     from vrmi.streaming import wire
     from vrmi.streaming.live import LiveTracker, model_glb, stream_info
 
+    source, intr = opened if opened is not None else _open(args)
     tracker = None
     seq = 0
     try:
-        for source, frame in _frames(args):
+        for source, frame in _frames(args, source):
             captured = publisher.clock_us()
             if tracker is None:
-                intr = (load_intrinsics(args.intrinsics, source.width, source.height)
-                        if args.intrinsics else default_intrinsics(source.width, source.height))
                 tracker = LiveTracker(intr, args.hand_length_mm, args.side, args.mano, args.mirrored)
             pose, new_shape = tracker.step(frame.image, time.monotonic())
             if new_shape:
@@ -103,10 +139,26 @@ def _track(args, loop, publisher, stop: threading.Event) -> None:
                 seq += 1
             if stop.is_set():
                 break
+    except BaseException as e:
+        if errors is None:
+            raise
+        errors.append(e)
     finally:
-        if tracker is not None:
-            tracker.close()
-        loop.call_soon_threadsafe(publisher.stop)
+        try:
+            if tracker is not None:
+                tracker.close()
+        finally:
+            loop.call_soon_threadsafe(publisher.stop)
+
+
+def _tracking_error(e: BaseException):
+    """A VrmiError with a one-line message, for an exception of the tracking thread."""
+    from vrmi.errors import VrmiError
+
+    if isinstance(e, VrmiError):
+        return e
+    first = (str(e).strip().splitlines() or [""])[0]
+    return VrmiError(f"tracking failed: {type(e).__name__}" + (f": {first}" if first else ""))
 
 
 async def _main(args) -> int:
@@ -123,12 +175,15 @@ async def _main(args) -> int:
             texture, _ = transmission_texture(*texture_from_file(Path(args.texture).read_bytes()))
         except VrmiError as e:
             raise VrmiError(f"--texture {args.texture}: {e}") from None
+    opened = _open(args)  # a source or intrinsics that cannot be read fails before connecting
     publisher = await connect(args)
     if texture is not None:
         publisher.publish_blob("texture", texture)
     stop = threading.Event()
     loop = asyncio.get_running_loop()
-    worker = threading.Thread(target=_track, args=(args, loop, publisher, stop), daemon=True)
+    errors: list[BaseException] = []
+    worker = threading.Thread(target=_track, args=(args, loop, publisher, stop, opened, errors),
+                              daemon=True)
     worker.start()
     runner = asyncio.create_task(publisher.run())
     try:
@@ -143,6 +198,8 @@ async def _main(args) -> int:
         publisher.stop()
         await asyncio.gather(runner, return_exceptions=True)
         await asyncio.to_thread(worker.join, 5)
+    if errors:
+        raise _tracking_error(errors[0]) from errors[0]
     print(f"patient: {publisher.stats['poses_sent']} poses sent, "
           f"{publisher.stats['poses_replaced']} superseded before sending, "
           f"{publisher.stats['connections']} connection(s)", flush=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 
-from vrmi.cli.patient import add_connection_args, connect
+from vrmi.cli.patient import JOIN_HELP, add_connection_args, connect
 
 
 def add_parser(sub) -> None:
@@ -13,7 +13,7 @@ def add_parser(sub) -> None:
                                    "vrmi reconstruct, its per-frame meshes) to a room. "
                                    "A broken connection is resumed where it stopped.")
     p.add_argument("session", help="session file (.mcap) from vrmi process")
-    p.add_argument("--join", required=True, help="the invitation link, or its short code")
+    p.add_argument("--join", help=JOIN_HELP)
     add_connection_args(p)
     p.add_argument("--mano", help="the MANO pkl the session was made with (hand_model mano)")
     p.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")

@@ -73,6 +73,7 @@ class _ServerProtocol(QuicConnectionProtocol):
                 return
             self.room.on_patient_message(ev.data)
         elif isinstance(ev, ConnectionTerminated) and self.room is not None:
+            self.room.connections.pop(self.patient, None)
             self.room.detach_patient(self.patient)
             event("patient_disconnected", room=self.room.id, transport="quic")
             self.room = None
@@ -91,8 +92,8 @@ class _ServerProtocol(QuicConnectionProtocol):
             msg = wire.decode_control(data)
             if msg["kind"] != "auth":
                 raise AuthError(401, "authenticate first")
-            room = self.relay.registry.authorize(msg.get("token") if isinstance(msg.get("token"), str)
-                                                 else None, PATIENT)
+            token = msg.get("token") if isinstance(msg.get("token"), str) else None
+            room = self.relay.registry.authorize(token, PATIENT)
         except (wire.WireError, AuthError) as e:
             status = e.status if isinstance(e, AuthError) else 401
             event("auth_denied", route="quic", status=status, reason=str(e))
@@ -100,6 +101,7 @@ class _ServerProtocol(QuicConnectionProtocol):
             self.end(0x1000 + status, "refused")
             return
         self.room = room
+        room.connections[self.patient] = (token, PATIENT)
         old = room.attach_patient(self.patient)
         if old is not None:
             asyncio.ensure_future(old.close(code=4409, message=b"replaced by a newer connection"))

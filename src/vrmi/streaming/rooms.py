@@ -21,7 +21,8 @@ PATIENT, DOCTOR = "patient", "doctor"
 # Short codes: no 0/O, 1/I/L, U (it reads as V); 8 of them is ~39 bits, and a
 # code is single-use, short-lived and throttled.
 CODE_ALPHABET = "ABCDEFGHJKMNPQRSTVWXYZ23456789"
-CODE_FAILURES_PER_MINUTE = 20
+CODE_FAILURES_PER_MINUTE = 20  # from one client address
+CODE_FAILURES_TOTAL_PER_MINUTE = 200  # from all of them together
 STREAM_FIELDS = ("hand_model", "side", "joint_names", "moving", "fps")
 
 
@@ -62,6 +63,11 @@ class Viewer:
         self._controls: deque[bytes] = deque(maxlen=control_limit)
         self._ready = asyncio.Event()
         self.replaced = 0
+
+    @property
+    def pending(self) -> bool:
+        """Whether a message is still waiting to go out."""
+        return bool(self._controls) or self._pose is not None
 
     def push_pose(self, data: bytes) -> None:
         if self._pose is not None:
@@ -112,6 +118,9 @@ class Room:
         self._partial: dict[tuple[str, bytes], _Partial] = {}
         self.viewers: set[Viewer] = set()
         self.patient: object | None = None  # the live patient connection, one at a time
+        # Every open connection (patient and doctors) -> (its token, its scope), so that
+        # closing the room, or a token's revocation or expiry, can end it.
+        self.connections: dict[object, tuple[str, str]] = {}
         self.stats: Counter = Counter()
         self._last_seq: int | None = None
 
@@ -218,7 +227,11 @@ class Room:
         del self._partial[(c.blob, c.digest)]
         whole = b"".join(part.chunks[i] for i in range(part.count))
         if hashlib.sha256(whole).digest() != c.digest:
-            raise wire.WireError(f"chunk: {c.blob} does not match its SHA-256 when whole")
+            # Discarded, and asked for again: every chunk, into a fresh partial.
+            self.reject(wire.WireError(f"chunk: {c.blob} does not match its SHA-256 when whole"))
+            fresh = self._partial[(c.blob, c.digest)] = _Partial(part.size, part.count)
+            return [wire.encode_control({"kind": "need", "blob": c.blob, "sha256": c.digest.hex(),
+                                         "missing": fresh.missing()})]
         self.blobs[c.blob] = Blob(c.digest.hex(), whole)
         self.stats[f"blobs_stored:{c.blob}"] += 1
         self.broadcast(wire.encode_control({"kind": "blob", "blob": c.blob,
@@ -291,7 +304,8 @@ class Registry:
         self.rooms: dict[str, Room] = {}
         self._grants: dict[str, Grant] = {}  # sha256(token) -> grant
         self._codes: dict[str, tuple[str, float]] = {}  # code -> (room id, expires)
-        self._code_failures: deque[float] = deque()
+        self._code_failures: deque[float] = deque()  # all clients
+        self._client_failures: dict[str, deque[float]] = {}  # per client address
 
     def _issue(self, room_id: str, scope: str) -> str:
         token = secrets.token_urlsafe(32)
@@ -326,16 +340,28 @@ class Registry:
             raise AuthError(403, "room closed")
         return room
 
-    def redeem(self, code: str) -> str:
-        """A short code -> a fresh patient token. Single-use; failures are throttled."""
-        now = time.time()
+    def _forget_old_failures(self, now: float) -> None:
         while self._code_failures and self._code_failures[0] < now - 60:
             self._code_failures.popleft()
-        if len(self._code_failures) >= CODE_FAILURES_PER_MINUTE:
+        for client, failures in list(self._client_failures.items()):
+            while failures and failures[0] < now - 60:
+                failures.popleft()
+            if not failures:
+                del self._client_failures[client]
+
+    def redeem(self, code: str, client: str | None = None) -> str:
+        """A short code -> a fresh patient token. Single-use; failures are throttled per
+        client address (so one client cannot lock out the others), with an overall cap."""
+        now = time.time()
+        self._forget_old_failures(now)
+        mine = self._client_failures.get(str(client), ())
+        if (len(mine) >= CODE_FAILURES_PER_MINUTE
+                or len(self._code_failures) >= CODE_FAILURES_TOTAL_PER_MINUTE):
             raise AuthError(429, "too many wrong codes; wait a minute")
         entry = self._codes.pop(str(code).strip().upper(), None)
         if entry is None or now > entry[1] or entry[0] not in self.rooms:
             self._code_failures.append(now)
+            self._client_failures.setdefault(str(client), deque()).append(now)
             raise AuthError(401, "no valid code")
         return self._issue(entry[0], PATIENT)
 
@@ -356,8 +382,16 @@ class Registry:
         self.revoke(room, DOCTOR)
         self.rooms.pop(room.id, None)
 
-    def prune(self) -> None:
-        """Forget expired grants and codes (a revoked one answers 403 until it expires)."""
+    def prune(self) -> list[Room]:
+        """Forget expired grants and codes (a revoked one answers 403 until it expires), and
+        rooms that no unexpired, unrevoked token opens any more; -> the rooms removed (the
+        caller closes their connections)."""
         now = time.time()
         self._grants = {h: g for h, g in self._grants.items() if g.expires > now}
         self._codes = {c: v for c, v in self._codes.items() if v[1] > now}
+        self._forget_old_failures(now)
+        live = {g.room_id for g in self._grants.values() if not g.revoked}
+        gone = [r for rid, r in self.rooms.items() if rid not in live]
+        for room in gone:
+            self.close_room(room)
+        return gone

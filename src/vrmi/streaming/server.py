@@ -100,7 +100,7 @@ class RelayServer:
 
     def __init__(self, cert: Path, key: Path, host: str = "127.0.0.1", port: int = 8443,
                  registry: Registry | None = None, doctor_key: str | None = None,
-                 public_host: str | None = None) -> None:
+                 public_host: str | None = None, prune_interval_s: float = 60.0) -> None:
         self.cert, self.key, self.host, self.port = Path(cert), Path(key), host, port
         self.public_host = public_host or host
         self.registry = registry or Registry()
@@ -110,6 +110,7 @@ class RelayServer:
         # IWER (a WebXR emulator) lets a desktop browser try the VR view: optional.
         self.iwer = find_node_package("iwer", IWER_MODULE)
         self.counters: dict[str, int] = {"rejected": 0, "connections": 0}
+        self.prune_interval_s = prune_interval_s
         self._runner: web.AppRunner | None = None
         self._tasks: set[asyncio.Task] = set()
         self._index, self._csp = self._page()
@@ -155,8 +156,39 @@ class RelayServer:
 
     async def _prune_loop(self) -> None:
         while True:
-            await asyncio.sleep(60)
-            self.registry.prune()
+            await asyncio.sleep(self.prune_interval_s)
+            try:
+                await self.sweep()
+            except Exception as e:  # one bad sweep must not end the loop
+                event("sweep_failed", logging.ERROR, error=type(e).__name__)
+
+    async def sweep(self) -> None:
+        """Forget expired tokens, codes and rooms; end the connections they no longer open."""
+        for room in self.registry.prune():
+            event("room_expired", room=room.id)
+            room.broadcast(wire.encode_control({"kind": "closed"}))
+            await self._end_connections(room, b"room expired")
+        for room in list(self.registry.rooms.values()):
+            for conn, (token, scope) in list(room.connections.items()):
+                try:
+                    self.registry.authorize(token, scope)
+                except AuthError as e:
+                    room.connections.pop(conn, None)
+                    event("connection_ended", room=room.id, scope=scope, reason=e.reason)
+                    await conn.close(code=4000 + e.status, message=e.reason.encode())
+
+    async def _end_connections(self, room: Room, reason: bytes) -> None:
+        """Close every connection of a room (doctors get what is queued first, up to 1 s)."""
+        for _ in range(100):
+            if not any(v.pending for v in room.viewers):
+                break
+            await asyncio.sleep(0.01)
+        conns = list(room.connections)
+        if room.patient is not None and room.patient not in room.connections:
+            conns.append(room.patient)
+        room.connections.clear()
+        for conn in conns:
+            await conn.close(code=4403, message=reason)
 
     @property
     def base_url(self) -> str:
@@ -257,7 +289,7 @@ class RelayServer:
             raise web.HTTPBadRequest(text='{"error": "send {\\"code\\": \\"ABCD-EFGH\\"}"}',
                                      content_type="application/json")
         try:
-            token = self.registry.redeem(code)
+            token = self.registry.redeem(code, client=request.remote)
         except AuthError as e:
             self._denied(request, e)
         room = self.registry.authorize(token, PATIENT)
@@ -286,9 +318,8 @@ class RelayServer:
     async def _close_room(self, request: web.Request) -> web.Response:
         room = self._authorize(request, DOCTOR)
         self.registry.close_room(room)
-        if room.patient is not None:
-            await room.patient.close(code=4403, message=b"room closed")
         room.broadcast(wire.encode_control({"kind": "closed"}))
+        await self._end_connections(room, b"room closed")
         event("room_closed", room=room.id)
         return web.json_response({"closed": room.id})
 
@@ -317,9 +348,27 @@ class RelayServer:
         room.reject(wire.WireError("message: " + ("text frame" if msg.type == WSMsgType.TEXT
                                                   else "oversized or broken")))
 
+    async def _still_allowed(self, request: web.Request, ws: web.WebSocketResponse,
+                             scope: str) -> Room | None:
+        """Authorize again once the handshake is done: a reinvite or a closed room during
+        it must not let a revoked token in. -> the room, or None (the socket is closed)."""
+        token = bearer(request)
+        try:
+            room = self.registry.authorize(token, scope)
+        except AuthError as e:
+            event("auth_denied", logging.WARNING, route=request.path, status=e.status,
+                  reason=e.reason)
+            await ws.close(code=4000 + e.status, message=e.reason.encode())
+            return None
+        room.connections[ws] = (token, scope)
+        return room
+
     async def _ws_patient(self, request: web.Request) -> web.WebSocketResponse:
-        room = self._authorize(request, PATIENT)
+        self._authorize(request, PATIENT)
         ws = await self._open_ws(request)
+        room = await self._still_allowed(request, ws, PATIENT)
+        if room is None:
+            return ws
         old = room.attach_patient(ws)
         if old is not None:
             await old.close(code=4409, message=b"replaced by a newer connection")
@@ -333,6 +382,7 @@ class RelayServer:
                 for reply in room.on_patient_message(msg.data):
                     await ws.send_bytes(reply)
         finally:
+            room.connections.pop(ws, None)
             room.detach_patient(ws)
             self.counters["rejected"] += room.stats["rejected"] - before
             event("patient_disconnected", room=room.id, transport="wss",
@@ -340,8 +390,11 @@ class RelayServer:
         return ws
 
     async def _ws_doctor(self, request: web.Request) -> web.WebSocketResponse:
-        room = self._authorize(request, DOCTOR)
+        self._authorize(request, DOCTOR)
         ws = await self._open_ws(request)
+        room = await self._still_allowed(request, ws, DOCTOR)
+        if room is None:
+            return ws
         viewer = room.join()
         event("doctor_connected", room=room.id, viewers=len(room.viewers))
 
@@ -359,6 +412,7 @@ class RelayServer:
                     viewer.push_control(reply)
         finally:
             sender.cancel()
+            room.connections.pop(ws, None)
             room.leave(viewer)
             event("doctor_disconnected", room=room.id, poses_replaced=viewer.replaced)
         return ws

@@ -28,12 +28,7 @@ def transmission_texture(bgr: np.ndarray, confidence: np.ndarray | None = None,
         if confidence.shape != bgr.shape[:2]:
             raise VrmiError(f"texture confidence {confidence.shape} does not match the texture {bgr.shape[:2]}")
         image = np.dstack([bgr, confidence])
-    data, q = b"", QUALITIES[0]
-    for q in QUALITIES:
-        data = formats.encode(image, "webp", q)
-        if len(data) <= max_bytes:
-            break
-    return data, q
+    return formats.best_within(image, "webp", max_bytes, QUALITIES)
 
 
 def texture_from_file(data: bytes) -> tuple[np.ndarray, np.ndarray | None]:
