@@ -22,7 +22,8 @@ from vrmi.hand import HandModel, HandShape, load_hand_model
 from vrmi.hand.articulation import build_articulation
 from vrmi.pose.detector import Detection, HandDetector
 from vrmi.pose.fit import FitWeights, PoseFitter, fit_shape
-from vrmi.pose.smoothing import OneEuroFilter, OneEuroSettings
+from vrmi.pose.smoothing import OneEuroSettings
+from vrmi.pose.tracking import FrameTracker
 from vrmi.recording.frames import Intrinsics, PoseFrame, SessionHeader
 
 KEY_FRAMES = 8
@@ -109,24 +110,15 @@ def track(source: FrameSource, options: TrackOptions = TrackOptions(),
     n = len(detections)
     params = np.full((n, 28), np.nan)
     reproj = np.full(n, np.nan)
-    smooth2d = OneEuroFilter(options.smoothing) if options.smoothing else None
-    smooth3d = OneEuroFilter(options.smoothing) if options.smoothing else None
-    prev = None
+    tracker = FrameTracker(fitter, options.smoothing)
     for i, (t, d) in enumerate(zip(times, detections)):
         if d is None:
-            # Lost: marked, never invented; tracking restarts cold. (A detection whose
-            # handedness label flips for a frame is kept: the side is the recording's.)
-            prev = None
-            if smooth2d:
-                smooth2d.reset()
-                smooth3d.reset()
+            # Lost: marked, never invented. (A detection whose handedness label flips
+            # for a frame is kept: the side is the recording's.)
+            tracker.lost()
             continue
-        kp2d, world = d.keypoints2d, d.world
-        if smooth2d:
-            kp2d = smooth2d(t, kp2d)
-            world = smooth3d(t, world * 1000) / 1000  # mm, so one beta suits both
-        prev = params[i] = fitter.fit(kp2d, world, init=prev)
-        reproj[i] = fitter.reprojection_px(prev, d.keypoints2d).mean()
+        params[i] = tracker.step(d, t)
+        reproj[i] = fitter.reprojection_px(params[i], d.keypoints2d).mean()
         if progress:
             progress("fit", i + 1, n)
     tracked = ~np.isnan(params[:, 0])

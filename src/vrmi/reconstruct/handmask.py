@@ -26,15 +26,15 @@ class HandMasker:
 
         self._detector = HandDetector(video=True)
         self._margin = margin_px
-        self._fitters: dict = {}
-        self._prev = None
+        self._trackers: dict = {}
 
-    def _fitter(self, side: str, frame: RGBDFrame):
+    def _tracker(self, side: str, frame: RGBDFrame):
         key = (side, frame.intrinsics)
-        if key not in self._fitters:
+        if key not in self._trackers:
             from vrmi.hand import load_hand_model
             from vrmi.hand.articulation import build_articulation
             from vrmi.pose.fit import PoseFitter
+            from vrmi.pose.tracking import FrameTracker
             from vrmi.render import RayCaster
 
             model = load_hand_model(side)
@@ -42,18 +42,21 @@ class HandMasker:
             # further away projects the same, so the average hand serves.
             fitter = PoseFitter(model, build_articulation(model), model.mean_shape(), frame.intrinsics.K)
             caster = RayCaster(frame.intrinsics.K, frame.depth.shape[1], frame.depth.shape[0])
-            self._fitters[key] = (fitter, caster)
-        return self._fitters[key]
+            # Unsmoothed: a mask must follow this frame, not a filtered past.
+            self._trackers[key] = (FrameTracker(fitter, None), caster)
+        return self._trackers[key]
 
     def __call__(self, frame: RGBDFrame) -> np.ndarray | None:
         if frame.color is None:
             return None
         d = self._detector.detect(cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR))
         if d is None:
-            self._prev = None
+            for tracker, _ in self._trackers.values():
+                tracker.lost()
             return None
-        fitter, caster = self._fitter(d.side, frame)
-        p = self._prev = fitter.fit(d.keypoints2d, d.world, init=self._prev)
+        tracker, caster = self._tracker(d.side, frame)
+        p = tracker.step(d, frame.time_s)
+        fitter = tracker.fitter
         verts, _ = fitter.model.pose(fitter.rest, fitter.art.quats(p), p[3:6])
         mask = caster.cast(verts, fitter.model.faces).mask.astype(np.uint8)
         size = 2 * self._margin + 1
@@ -70,6 +73,11 @@ class MaskedSource:
         self._source = source
         self.name = getattr(source, "name", "")
         self.fps = getattr(source, "fps", 0.0)
+
+    def close(self) -> None:
+        close = getattr(self._source, "close", None)
+        if close:
+            close()
 
     def __iter__(self) -> Iterator[RGBDFrame]:
         masker = HandMasker()

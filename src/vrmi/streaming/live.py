@@ -20,7 +20,8 @@ from vrmi.hand import HandModel, HandShape, load_hand_model
 from vrmi.hand.articulation import Articulation, build_articulation
 from vrmi.pose.detector import Detection, HandDetector
 from vrmi.pose.fit import PoseFitter, fit_shape
-from vrmi.pose.smoothing import OneEuroFilter, OneEuroSettings
+from vrmi.pose.smoothing import OneEuroSettings
+from vrmi.pose.tracking import FrameTracker
 from vrmi.recording.frames import Intrinsics
 
 SIDE_VOTES = 5  # detections to decide the hand's side on
@@ -66,8 +67,7 @@ class LiveTracker:
         self.art: Articulation | None = None
         self._sides: Counter = Counter()
         self._forced_side = side
-        self._smooth = [OneEuroFilter(smoothing), OneEuroFilter(smoothing)] if smoothing else None
-        self._prev: np.ndarray | None = None
+        self._smoothing = smoothing
         self._keys: list[tuple[np.ndarray, np.ndarray]] = []
         self._since_key = KEY_SPACING
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="vrmi-shape")
@@ -87,6 +87,7 @@ class LiveTracker:
         self._length = length
         self.shape = self.model.with_length(mean, length)
         self.fitter = PoseFitter(self.model, self.art, self.shape, self.intrinsics.K)
+        self.tracker = FrameTracker(self.fitter, self._smoothing)
 
     def step(self, image: np.ndarray, t: float) -> tuple[LivePose, bool]:
         """One frame -> (pose, whether the shape changed since the last step)."""
@@ -98,22 +99,12 @@ class LiveTracker:
                 self._start(self._forced_side or self._sides.most_common(1)[0][0])
                 new_shape = True
         if d is None or self.model is None:
-            self._prev = None
-            if self._smooth:
-                for f in self._smooth:
-                    f.reset()
+            if self.model is not None:
+                self.tracker.lost()
             return LivePose(False, 0.0, None, None), new_shape
-        p = self._fit(d, t)
+        p = self.tracker.step(d, t)
         self._key_frame(d)
         return LivePose(True, d.score, self.art.quats(p)[self.art.moving_joints], p[3:6].copy()), new_shape
-
-    def _fit(self, d: Detection, t: float) -> np.ndarray:
-        kp2d, world = d.keypoints2d, d.world
-        if self._smooth:
-            kp2d = self._smooth[0](t, kp2d)
-            world = self._smooth[1](t, world * 1000) / 1000  # mm, so one beta suits both
-        self._prev = self.fitter.fit(kp2d, world, init=self._prev)
-        return self._prev
 
     def _key_frame(self, d: Detection) -> None:
         self._since_key += 1
@@ -133,5 +124,5 @@ class LiveTracker:
         self._shape_job = None
         self.shape, self.shape_fitted = shape, True
         self.fitter.set_shape(shape)
-        self._prev = None  # the old pose belongs to the old skeleton
+        self.tracker.restart()
         return True
