@@ -129,3 +129,15 @@ def test_real_video_is_tracked(tmp_path):
     assert report["frames_tracked"] >= 0.9 * report["frames"]
     assert report["intrinsics_source"] == "default-fov" and report["scale_source"] == "model-average"
     assert report["reprojection_px_mean"] < 4.0
+
+
+def test_an_overlay_video_cut_off_leaves_no_file(tmp_path):
+    from vrmi.render.overlay import write_video
+
+    def frames():
+        yield np.zeros((48, 64, 3), np.uint8)
+        raise RuntimeError("source died")
+
+    with pytest.raises(RuntimeError):
+        write_video(tmp_path / "o.mp4", frames(), 10)
+    assert list(tmp_path.iterdir()) == []

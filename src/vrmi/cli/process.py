@@ -36,10 +36,9 @@ def add_parser(sub) -> None:
 
 def pose_bytes_per_frame(track) -> int:
     """Size of one encoded pose frame as the live stream sends it."""
-    from vrmi.hand.articulation import build_articulation
     from vrmi.streaming.wire import WirePose, encode_pose
 
-    moving = build_articulation(track.model).moving_joints
+    moving = track.articulation.moving_joints
     frame = next(f for f in track.frames if f.tracked)
     return len(encode_pose(WirePose(frame.index, int(frame.time_s * 1e6), True, frame.confidence,
                                     frame.translation, frame.quats[moving])))

@@ -19,7 +19,7 @@ import numpy as np
 from vrmi.capture import FrameSource, default_intrinsics
 from vrmi.errors import VrmiError
 from vrmi.hand import HandModel, HandShape, load_hand_model
-from vrmi.hand.articulation import build_articulation
+from vrmi.hand.articulation import Articulation, build_articulation
 from vrmi.pose.detector import Detection, HandDetector
 from vrmi.pose.fit import FitWeights, PoseFitter, fit_shape
 from vrmi.pose.smoothing import OneEuroSettings
@@ -47,6 +47,7 @@ class Track:
     header: SessionHeader
     frames: list[PoseFrame]
     model: HandModel
+    articulation: Articulation
     shape: HandShape
     params: np.ndarray  # (N, 28) fitted parameters, NaN where lost
     reprojection_px: np.ndarray  # (N,) mean over keypoints vs detections, NaN where lost
@@ -132,5 +133,5 @@ def track(source: FrameSource, options: TrackOptions = TrackOptions(),
         scale_source=scale_source, joint_names=model.joint_names, parents=model.parents,
         intrinsics=intr, source_fps=source.fps,
     )
-    return Track(header, frames, model, shape, params, reproj, time.perf_counter() - start,
+    return Track(header, frames, model, fitter.art, shape, params, reproj, time.perf_counter() - start,
                  seconds_detect, jpegs)

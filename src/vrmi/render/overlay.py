@@ -8,6 +8,7 @@ from typing import Iterable
 import cv2
 import numpy as np
 
+from vrmi.errors import VrmiError
 from vrmi.hand import KEYPOINT_BONES, HandModel, RestHand, lbs
 
 _FINGER_COLOURS = [(60, 60, 230), (60, 200, 240), (80, 220, 80), (230, 160, 60), (200, 80, 200)]
@@ -66,7 +67,12 @@ def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> N
                 writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps,
                                          (f.shape[1], f.shape[0]))
             writer.write(f)
-    finally:
+        if writer is None:
+            raise VrmiError(f"{path}: no frames to write")
+        writer.release()
+        tmp.replace(path)
+    except BaseException:
         if writer is not None:
             writer.release()
-    tmp.replace(path)
+        tmp.unlink(missing_ok=True)  # a cut-off video must not be left behind
+        raise

@@ -62,7 +62,7 @@ def motion(times: np.ndarray, duration: float, lower: np.ndarray, upper: np.ndar
     p[:, 4] = 0.075 + 0.015 * np.sin(2 * np.pi * u * 1.1)  # wrist below centre: fingers in view
     p[:, 5] = 0.45 + 0.03 * np.sin(2 * np.pi * u * 0.5)
     grip = 0.5 - 0.5 * np.cos(2 * np.pi * np.clip(u / 0.45, 0, 1) * 1.5)  # close, open, close
-    grip *= _smoothstep((0.5 - u) / 0.1) * 0.7 + 0.0  # fully open before the turn
+    grip *= _smoothstep((0.5 - u) / 0.1) * 0.7  # fully open before the turn
     spread = np.sin(2 * np.pi * np.clip((u - 0.5) / 0.5, 0, 1) * 2) * _smoothstep((u - 0.5) / 0.1)
     fingers = p[:, 6:]
     fingers[:, 0] = 0.15 + 0.25 * grip  # thumb CMC flexion
