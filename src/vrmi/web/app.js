@@ -461,7 +461,7 @@ if (fragment.get('xr') === 'emulate') {
   }
 }
 document.body.appendChild(VRButton.createButton(renderer, { optionalFeatures: ['hand-tracking', 'local-floor'] }));
-const grab = { placePending: false, saved: null, holders: [], startDist: 0, startScale: 1 };
+const grab = { placePending: false, saved: null, pending: [], holders: [], startDist: 0, startScale: 1 };
 const inputs = [0, 1].map((i) => {
   const ray = renderer.xr.getController(i);
   const grip = renderer.xr.getControllerGrip(i);
@@ -492,9 +492,15 @@ function updateAnchor(input) {
   input.anchor.updateMatrixWorld(true);
 }
 
+// A select (trigger, or a tracked hand's pinch) comes at the start of an XR frame, before three
+// has read that frame's poses: a hand's joints are still those of the frame before, fingers not
+// yet closed. So the grab takes hold in the frame loop, at the anchor as updated for this frame
+// (else the hand model jumps by the fingers' travel, and the two-hand start distance is off).
 function startGrab(input) {
-  updateAnchor(input);
-  if (grab.holders.includes(input)) return;
+  if (!grab.holders.includes(input) && !grab.pending.includes(input)) grab.pending.push(input);
+}
+
+function takeHold(input) {
   grab.holders.push(input);
   if (grab.holders.length === 1) input.anchor.attach(handRoot); // move and turn with it
   else {
@@ -504,6 +510,7 @@ function startGrab(input) {
 }
 
 function endGrab(input) {
+  grab.pending = grab.pending.filter((h) => h !== input);
   grab.holders = grab.holders.filter((h) => h !== input);
   if (handRoot.parent === input.anchor) {
     if (grab.holders.length) grab.holders[0].anchor.attach(handRoot);
@@ -517,6 +524,7 @@ renderer.xr.addEventListener('sessionstart', () => {
 });
 renderer.xr.addEventListener('sessionend', () => {
   scene.attach(handRoot);
+  grab.pending = [];
   grab.holders = [];
   if (grab.saved) { handRoot.position.copy(grab.saved.position); handRoot.quaternion.copy(grab.saved.quaternion); handRoot.scale.copy(grab.saved.scale); }
 });
@@ -545,6 +553,7 @@ renderer.setAnimationLoop(() => {
   if (renderer.xr.isPresenting) {
     if (grab.placePending) placeInFront();
     inputs.forEach(updateAnchor);
+    grab.pending.splice(0).forEach(takeHold);
     if (grab.holders.length === 2) {
       const d = grab.holders[0].anchor.position.distanceTo(grab.holders[1].anchor.position);
       handRoot.scale.setScalar(Math.min(10, Math.max(0.1, grab.startScale * d / Math.max(grab.startDist, 1e-3))));
