@@ -227,7 +227,7 @@ def main() -> int:
 
 def live_ratio(frames, tr, K, quats, translations, times) -> dict:
     """Fusion beside a live pose pipeline: MediaPipe on every frame, each tracked frame offered
-    to a background TextureFuser as it comes. fps over MediaPipe-alone fps on the same frames,
+    to a background TextureFuser (its worker process) as it comes. fps over MediaPipe-alone fps on the same frames,
     measured back to back; the pipeline's non-detection time (fit, smoothing) comes from tr."""
     from vrmi.pose.detector import HandDetector
 
@@ -248,13 +248,14 @@ def live_ratio(frames, tr, K, quats, translations, times) -> dict:
             if qq is not None:
                 fu.add(f, qq, tt, ts)
         live = time.perf_counter() - start
+    views = fu.views
     fu.close()
     fit = tr.seconds - tr.seconds_detect
     n = len(frames)
     return {"fps_ratio_background_fusion": (n / (live + fit)) / (n / alone),
             # The same over the pose pipeline without fusion: what the fusion itself costs.
             "fps_ratio_background_vs_pose": (alone + fit) / (live + fit),
-            "key_frames_background": fu.state.views}
+            "key_frames_background": views}
 
 
 def rerender_real(video: Path, quick: bool) -> dict:

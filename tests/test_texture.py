@@ -7,6 +7,7 @@ rendered along known poses. Real photos come from ../shared/testdata.
 from __future__ import annotations
 
 import argparse
+import os
 import threading
 import time
 from pathlib import Path
@@ -211,13 +212,24 @@ def test_background_fusion_matches_foreground(sample):
     s, tr = sample, sample["truth"]
     fu = TextureFuser(s["model"], s["rest"], K, 640, 480,
                       options=FusionOptions(size=256, background=True))
-    accepted = sum(fu.add(f, q, t, ts) for f, q, t, ts in
-                   zip(s["frames"], tr["quats"], tr["translations"], tr["times"]))
-    fu.close()
-    # Frames arrive faster than here in no real pipeline; key frames offered while the worker
-    # is busy are dropped (add returns False), every accepted one is merged.
-    assert accepted >= 2 and fu.state.views == accepted
-    assert fu.coverage()["total"] > 0.2
+    accepted = 0
+    for i, (f, q, t, ts) in enumerate(zip(s["frames"], tr["quats"], tr["translations"],
+                                          tr["times"])):
+        accepted += fu.add(f, q, t, ts)
+        if i % 10 == 0:
+            fu.flush()  # key frames come far apart in a real pipeline; here, now and then
+    # Key frames offered while the worker is busy are dropped (add returns False), every
+    # accepted one is merged.
+    try:
+        assert accepted >= 2 and fu.views == accepted
+        assert fu.coverage()["total"] > 0.2
+        worker = fu._worker._proc
+        assert worker.pid != os.getpid() and worker.is_alive(), "fusion runs in its own process"
+    finally:
+        fu.close()
+    assert not worker.is_alive()
+    with pytest.raises(RuntimeError, match="closed"):
+        fu.texture()
 
 
 def _within(fn, seconds=60.0):
@@ -239,62 +251,74 @@ def _within(fn, seconds=60.0):
     return out.get("value")
 
 
+# The worker process builds a fuser of the caller's class: these run their _extract there.
+class FailsOnFirstKeyFrame(TextureFuser):
+    def _extract(self, image, vertices, time_s, *rest):
+        if time_s == 0.0:
+            raise RuntimeError("boom in key frame")
+        return super()._extract(image, vertices, time_s, *rest)
+
+
+class AlwaysFails(TextureFuser):
+    def _extract(self, *job):
+        raise ValueError("bad frame")
+
+
+class Slow(TextureFuser):
+    def _extract(self, *job):
+        time.sleep(0.5)
+        return super()._extract(*job)
+
+
 def test_background_worker_failure_is_raised_and_does_not_hang(sample):
     s, tr = sample, sample["truth"]
-    fu = TextureFuser(s["model"], s["rest"], K, 640, 480,
-                      options=FusionOptions(size=256, background=True))
-    real, calls = fu._extract, []
-
-    def failing_once(*job):
-        calls.append(job[2])
-        if len(calls) == 1:
-            raise RuntimeError("boom in key frame")
-        return real(*job)
-
-    fu._extract = failing_once
+    fu = FailsOnFirstKeyFrame(s["model"], s["rest"], K, 640, 480,
+                              options=FusionOptions(size=256, background=True))
     try:
         assert fu.add(s["frames"][0], tr["quats"][0], tr["translations"][0], 0.0)
         with pytest.raises(RuntimeError, match="boom in key frame"):
             _within(fu.flush)
-        assert fu.state.views == 0
+        assert fu.views == 0
         # The worker is still there: the next key frame is merged, flush neither hangs nor
         # raises the old error again.
         assert fu.add(s["frames"][3], tr["quats"][3], tr["translations"][3], 1.3)
         _within(fu.flush)
-        assert fu.state.views == 1 and _within(fu.keyframes)
+        assert fu.views == 1 and [k.time_s for k in _within(fu.keyframes)] == [1.3]
     finally:
         _within(fu.close)
-    assert calls == [0.0, 1.3]
 
 
 def test_background_error_still_closes_the_worker(sample):
     s, tr = sample, sample["truth"]
-    fu = TextureFuser(s["model"], s["rest"], K, 640, 480,
-                      options=FusionOptions(size=256, background=True))
-    def failing(*job):
-        raise ValueError("bad frame")
-
-    fu._extract = failing
+    fu = AlwaysFails(s["model"], s["rest"], K, 640, 480,
+                     options=FusionOptions(size=256, background=True))
+    worker = fu._worker._proc
     assert fu.add(s["frames"][0], tr["quats"][0], tr["translations"][0], 0.0)
     with pytest.raises(ValueError, match="bad frame"):
         _within(fu.close)
-    assert not fu._worker.is_alive()
+    assert not worker.is_alive()
+
+
+def test_background_worker_that_dies_is_a_clear_error(sample):
+    s, tr = sample, sample["truth"]
+    fu = TextureFuser(s["model"], s["rest"], K, 640, 480,
+                      options=FusionOptions(size=256, background=True))
+    fu._worker._proc.kill()
+    fu._worker._proc.join(10)
+    with pytest.raises(RuntimeError, match="texture worker process ended"):
+        _within(fu.coverage)
+    with pytest.raises(RuntimeError, match="texture worker process ended"):
+        _within(fu.close)
 
 
 def test_background_coverage_waits_for_the_worker(sample):
     s, tr = sample, sample["truth"]
-    fu = TextureFuser(s["model"], s["rest"], K, 640, 480,
-                      options=FusionOptions(size=256, background=True))
-    real = fu._extract
-
-    def slow(*job):
-        time.sleep(0.5)
-        return real(*job)
-
-    fu._extract = slow
-    assert fu.add(s["frames"][0], tr["quats"][0], tr["translations"][0], 0.0)
-    assert fu.coverage()["total"] > 0.1, "coverage() must include the key frame handed in"
-    fu.close()
+    fu = Slow(s["model"], s["rest"], K, 640, 480, options=FusionOptions(size=256, background=True))
+    try:
+        assert fu.add(s["frames"][0], tr["quats"][0], tr["translations"][0], 0.0)
+        assert fu.coverage()["total"] > 0.1, "coverage() must include the key frame handed in"
+    finally:
+        fu.close()
 
 
 def test_best_within_picks_the_highest_quality_that_fits(sample):
@@ -431,3 +455,30 @@ def test_cli_refuses_a_session_of_another_hand_model(sample, tmp_path):
               "--intrinsics", str(sample["dir"] / "intrinsics.json")])
     assert str(out) in str(e.value)
     assert out.read_bytes() == before and not open_session(out).blobs(TEXTURE)
+
+
+def test_pose_refinement_pulls_a_misfit_hand_onto_the_photo(sample):
+    """Every joint turned off by a few degrees and the hand shifted 5 mm: the silhouette
+    refinement brings the mesh back towards where the true pose puts it (a truth it never
+    sees), on an open palm, a closing fist and the back."""
+    from vrmi.hand import lbs
+    from vrmi.texture.alignment import refine_pose
+
+    s, tr = sample, sample["truth"]
+    model, rest = s["model"], s["rest"]
+    rng = np.random.default_rng(5)
+    ratios = []
+    for i in (4, 12, 26):
+        true_v, _ = model.pose(rest, tr["quats"][i], tr["translations"][i])
+        bend = lbs.rotvec_to_rotmat(rng.normal(0, 0.05, (model.num_joints, 3)))
+        bend[0] = np.eye(3)
+        quats = lbs.rotmat_to_quat(lbs.quat_to_rotmat(tr["quats"][i]) @ bend)
+        shifted = tr["translations"][i] + np.array([0.004, -0.003, 0.0])
+        off_v, _ = model.pose(rest, quats, shifted)
+        refined, mask = refine_pose(model, rest, quats, shifted, K, s["frames"][i])
+        err = [float(np.linalg.norm(lbs.project(v, K) - lbs.project(true_v, K), axis=1).mean())
+               for v in (off_v, refined)]
+        assert err[0] > 3.0, "the perturbation must be visible"
+        assert mask is not None and mask.shape == s["frames"][i].shape[:2]
+        ratios.append(err[1] / err[0])
+    assert max(ratios) < 0.8 and np.mean(ratios) < 0.6, ratios

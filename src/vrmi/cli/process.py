@@ -31,6 +31,9 @@ def add_parser(sub) -> None:
     p.add_argument("--no-texture", action="store_true",
                    help="skip fusing the patient's skin texture from the video")
     p.add_argument("--texture-size", type=int, default=1024, help="texture resolution (square)")
+    p.add_argument("--no-refine", action="store_true",
+                   help="fuse the texture on the fitted poses as they are, without refining each "
+                        "key frame's pose on the hand's silhouette (faster, less sharp)")
     p.add_argument("--report", help="write a JSON report of the run here")
 
 
@@ -44,7 +47,7 @@ def pose_bytes_per_frame(track) -> int:
                                     frame.translation, frame.quats[moving])))
 
 
-def fuse_texture(track, spec: str, size: int, progress):
+def fuse_texture(track, spec: str, size: int, progress, refine: bool = True):
     """The skin texture fused over the tracked frames of a recording (re-read from
     its file: the pose pass keeps no decoded frames). Returns what the session's
     texture channels hold, or None for a live source that cannot be re-read."""
@@ -56,7 +59,7 @@ def fuse_texture(track, spec: str, size: int, progress):
         return None
     fuser = TextureFuser(track.model, track.model.rest(track.shape), track.header.intrinsics.K,
                          track.header.intrinsics.width, track.header.intrinsics.height,
-                         options=FusionOptions(size=size))
+                         options=FusionOptions(size=size, refine=refine))
     for frame, f in zip(open_source(spec), track.frames):
         if f.tracked:
             fuser.add(frame.image, f.quats, f.translation, f.time_s)
@@ -93,7 +96,8 @@ def run(args) -> int:
     progress = Progress()
     t = track(source, options, progress)
     t_texture = time.perf_counter()
-    texture = None if args.no_texture else fuse_texture(t, args.input, args.texture_size, progress)
+    texture = None if args.no_texture else fuse_texture(t, args.input, args.texture_size, progress,
+                                                        refine=not args.no_refine)
     seconds_texture = time.perf_counter() - t_texture
     if t.header.intrinsics.source == "default-fov":
         print("intrinsics: none given, assuming a 60 degree horizontal field of view")

@@ -3,20 +3,21 @@
 The keypoint fit puts the mesh within a few pixels of the hand; at the skin's
 scale that is a freckle's width, so the views would disagree. The hand's
 silhouette in the photo is found by GrabCut (colour models of hand and
-background, initialised from the fitted mesh's own silhouette), and the
-posed mesh is moved rigidly (a small rotation about its centre and a
-translation, 6 DoF) so that its outline lands on the segmentation's:
-Levenberg-Marquardt on the segmentation's signed distance at the outline
-vertices. The refinement is kept only when it raises the overlap (IoU)
-with the segmentation; otherwise the fit stands as it was.
+background, initialised from the fitted mesh's own silhouette), and the pose
+is refined so that the mesh's outline lands on the segmentation's: every
+joint's rotation gets a small correction (3 DoF, in its own frame, held near
+zero by a prior) and the hand a translation, solved by Levenberg-Marquardt on
+the segmentation's signed distance at the outline vertices with the exact
+Jacobian of linear blend skinning. A rigid move alone cannot: most of the
+misfit is in the fingers. The refinement is kept only when it raises the
+overlap (IoU) with the segmentation; otherwise the fit stands as it was.
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
-
+from vrmi.hand import lbs
 from vrmi.texture.view import silhouette
 
 MAX_CROP_PX = 320  # GrabCut and the distance fields run on a crop at most this long
@@ -78,27 +79,106 @@ def _signed_distance(mask: np.ndarray) -> np.ndarray:
             - cv2.distanceTransform(m, cv2.DIST_L2, 3)).astype(np.float32)
 
 
-def refine_vertices(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, image: np.ndarray,
-                    iterations: int = 12) -> tuple[np.ndarray, np.ndarray | None]:
-    """Posed vertices (V, 3) camera space -> (refined vertices, the hand's mask or None).
+PRIOR_PX_PER_RAD = 30.0  # a joint correction of 0.1 rad costs as much as 3 px of outline misfit
+MAX_RESIDUAL_PX = 15.0  # a wrong patch of segmentation must not pull far
 
-    The mask returned is the segmentation where it was trusted (it agrees with
-    the refined silhouette), for view.py's distance-from-the-outline weight.
+
+def _subtree(parents: np.ndarray) -> np.ndarray:
+    """(J, J) bool: [j, k] when joint k is j or below it (parents[j] < j)."""
+    n = len(parents)
+    below = np.eye(n, dtype=bool)
+    for k in range(n - 1, 0, -1):
+        below[parents[k]] |= below[k]
+    return below
+
+
+def _outline_jacobian(model, rest, local: np.ndarray, translation: np.ndarray, idx: np.ndarray,
+                      subtree: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices idx posed, and their derivatives w.r.t. (translation, per-joint corrections).
+
+    local: (J, 3, 3) local rotations. Returns (v (M, 3) camera space, dv (M, 3, 3 + 3J)).
+    A correction d at joint j (local frame, R_j <- R_j exp([d]x)) turns every vertex part
+    of j's subtree about joint j's position, about the axis G_j d (G_j: j's world rotation).
+    """
+    rots, pos = lbs.forward_kinematics(local, rest.joints, model.parents)
+    w = model.weights[idx]  # (M, J)
+    # Each vertex as each joint alone would carry it: (M, J, 3).
+    per_joint = np.einsum("jab,mjb->mja", rots, rest.vertices[idx][:, None] - rest.joints) + pos
+    v = np.einsum("mj,mja->ma", w, per_joint)
+    wsub = w @ subtree.T  # (M, J): weight of each vertex on j's subtree
+    # Weighted positions summed over each subtree, as one matmul: (M, 3, J) -> (M, J, 3).
+    summed = (np.transpose(w[:, :, None] * per_joint, (0, 2, 1)) @ subtree.T.astype(w.dtype))
+    moment = np.transpose(summed, (0, 2, 1)) - wsub[..., None] * pos  # (M, J, 3)
+    # d v / d d_{j,i} = G_j[:, i] x moment_j
+    axes = np.transpose(rots, (0, 2, 1))  # (J, 3 axes, 3)
+    dv_joint = np.cross(axes[None], moment[:, :, None, :])  # (M, J, 3 axes, 3)
+    dv = np.empty((len(idx), 3, 3 + 3 * len(rots)))
+    dv[:, :, :3] = np.eye(3)
+    dv[:, :, 3:] = dv_joint.reshape(len(idx), -1, 3).transpose(0, 2, 1)
+    return v + translation, dv
+
+
+def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.ndarray,
+                image: np.ndarray, rounds: int = 3, iterations: int = 8
+                ) -> tuple[np.ndarray, np.ndarray | None]:
+    """A posed hand -> (refined vertices (V, 3) camera space, the hand's mask or None).
+
+    model: HandModel; rest: its RestHand; quats: (J, 4) local joint rotations (x, y, z, w);
+    translation: (3,) metres; K: (3, 3); image: (H, W, 3) uint8 BGR; rounds: times the outline
+    vertices are picked anew, iterations: LM steps per round. The mask returned is
+    the segmentation where it was trusted (it agrees with the refined silhouette), for
+    view.py's distance-from-the-outline weight.
     """
     h, w = image.shape[:2]
+    faces = model.faces
+    local0 = lbs.quat_to_rotmat(np.asarray(quats, np.float64))
+    translation = np.asarray(translation, np.float64)
+    vertices, _ = model.pose(rest, quats, translation)
     prior = silhouette(vertices, faces, K, w, h)
     seg = segment(image, prior)
     if seg is None or _iou(seg, prior) < 0.5:
         return vertices, None
     sdf = _signed_distance(seg)
-    centre = vertices.mean(0)
+    gy, gx = np.gradient(sdf)
+    subtree = _subtree(np.asarray(model.parents))
+    n = 3 + 3 * model.num_joints
 
-    def moved(x: np.ndarray, v: np.ndarray) -> np.ndarray:
-        return (v - centre) @ Rotation.from_rotvec(x[:3]).as_matrix().T + centre + x[3:]
+    def posed(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        local = local0 @ lbs.rotvec_to_rotmat(x[3:].reshape(-1, 3))
+        return local, translation + x[:3]
 
-    x = np.zeros(6)
-    for _ in range(3):  # the outline vertices change as the mesh moves
-        cur = moved(x, vertices)
+    def sample(field: np.ndarray, q: np.ndarray) -> np.ndarray:
+        q = q.astype(np.float32)
+        return cv2.remap(field.astype(np.float32), q[:, 0:1], q[:, 1:2], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)[:, 0]
+
+    def residual(x: np.ndarray, idx: np.ndarray, jacobian: bool):
+        local, t = posed(x)
+        if jacobian:
+            v, dv = _outline_jacobian(model, rest, local, t, idx, subtree)
+        else:
+            rots, pos = lbs.forward_kinematics(local, rest.joints, model.parents)
+            v = lbs.skin(rest.vertices[idx], model.weights[idx], rots, pos, rest.joints) + t
+        q = _project(v, K)
+        d = sample(sdf, q)
+        r = np.concatenate([np.clip(d, -MAX_RESIDUAL_PX, MAX_RESIDUAL_PX), PRIOR_PX_PER_RAD * x[3:]])
+        if not jacobian:
+            return r, None
+        z = np.maximum(v[:, 2], 1e-6)
+        # d pixel / d vertex, then chained with the distance field's gradient there.
+        dq = np.zeros((len(v), 2, 3))
+        dq[:, 0, 0], dq[:, 0, 2] = K[0, 0] / z, -K[0, 0] * v[:, 0] / z ** 2
+        dq[:, 1, 1], dq[:, 1, 2] = K[1, 1] / z, -K[1, 1] * v[:, 1] / z ** 2
+        grad = np.column_stack([sample(gx, q), sample(gy, q)]) * (np.abs(d) < MAX_RESIDUAL_PX)[:, None]
+        jac = np.einsum("mv,mvp->mp", np.einsum("mc,mcv->mv", grad, dq), dv)
+        prior_rows = np.zeros((n - 3, n))
+        prior_rows[:, 3:] = PRIOR_PX_PER_RAD * np.eye(n - 3)
+        return r, np.vstack([jac, prior_rows])
+
+    x = np.zeros(n)
+    for _ in range(rounds):  # the outline vertices change as the mesh moves
+        local, t = posed(x)
+        cur, _ = model.pose(rest, lbs.rotmat_to_quat(local), t)
         sil = silhouette(cur, faces, K, w, h)
         edge = cv2.distanceTransform((sil > 0).astype(np.uint8), cv2.DIST_L2, 3)
         px = _project(cur, K)
@@ -107,29 +187,21 @@ def refine_vertices(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, imag
         outline = np.flatnonzero(inside & (edge[ix[:, 1], ix[:, 0]] <= 1.5))
         if len(outline) < 20:
             break
-        v_out = vertices[outline]
-
-        def residual(p: np.ndarray) -> np.ndarray:
-            q = _project(moved(p, v_out), K).astype(np.float32)
-            r = cv2.remap(sdf, q[:, 0:1], q[:, 1:2], cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_REPLICATE)[:, 0]
-            return np.clip(r, -15, 15)  # a wrong patch of segmentation must not pull far
-
         lam = 1e-2
-        r = residual(x)
+        r, jac = residual(x, outline, True)
         for _ in range(iterations):
-            eps = np.array([1e-3] * 3 + [2e-4] * 3)
-            jac = np.stack([(residual(x + np.eye(6)[i] * eps[i]) - r) / eps[i] for i in range(6)], 1)
             a = jac.T @ jac
             step = -np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-9), jac.T @ r)
             if np.abs(step).max() < 1e-5:  # 10 micro-rad / micrometres: far below a pixel
                 break
-            r_new = residual(x + step)
+            r_new, _ = residual(x + step, outline, False)
             if r_new @ r_new < r @ r:
-                x, r, lam = x + step, r_new, lam / 3
+                x, lam = x + step, lam / 3
+                r, jac = residual(x, outline, True)
             else:
                 lam *= 8
-    refined = moved(x, vertices)
+    local, t = posed(x)
+    refined, _ = model.pose(rest, lbs.rotmat_to_quat(local), t)
     after = silhouette(refined, faces, K, w, h)
     if _iou(after, seg) <= _iou(prior, seg):
         return vertices, seg & cv2.dilate(prior, np.ones((5, 5), np.uint8))

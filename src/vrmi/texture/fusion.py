@@ -12,14 +12,18 @@ blended at the seams where the best view changes.
 TextureFuser does this online over a video: key frames are chosen by
 motion and sharpness, each is extracted (view.py), its lighting removed
 (shading.py) and merged; coverage is known at any time, and texture() fills
-what no frame saw (fill.py).
+what no frame saw (fill.py). In background mode the extraction runs in a
+child process at a lower priority: a thread would share the interpreter's
+lock with the pose pipeline and slow it by a quarter on two cores.
 """
 
 from __future__ import annotations
 
-import queue
+import multiprocessing
+import os
 import threading
-from dataclasses import dataclass, field
+import time
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -190,7 +194,7 @@ class FusionOptions:
     agree: float = 14.0  # grey levels
     sharpen: float = 4.0
     keep_keyframes: bool = True  # keep per-key-frame partial textures (texture over time)
-    background: bool = False  # extract in a worker thread; add() never waits for it
+    background: bool = False  # extract in a worker process; add() never waits for it
     refine: bool = False  # tighten each key frame's pose on its silhouette (alignment.py)
 
 
@@ -200,6 +204,8 @@ class TextureFuser:
     fuser = TextureFuser(model, rest, K, width, height)
     for each tracked frame: fuser.add(bgr, quats, translation, time_s)
     fuser.texture(), fuser.confidence(), fuser.coverage(), fuser.keyframes()
+    In background mode the merged views live in the worker process: results
+    are asked of it (after every key frame handed in), and close() ends it.
     """
 
     def __init__(self, model: HandModel, rest: RestHand, K: np.ndarray, width: int,
@@ -209,20 +215,19 @@ class TextureFuser:
         self.width, self.height = int(width), int(height)
         self.atlas = build_atlas(model, self.options.size)
         o = self.options
-        self.state = TextureState(self.atlas, o.slots, o.agree, o.sharpen)
-        self._keys: list[KeyFrame] = []
         self._last: tuple[float, np.ndarray, np.ndarray] | None = None
         self._sharp: list[float] = []
-        self._lock = threading.Lock()
-        self._queue: queue.Queue | None = None
-        self._error: BaseException | None = None  # the worker's first failure, for flush()
         self.frames_seen = 0
         self.frames_rejected_blur = 0
         self.seconds_extracting = 0.0
-        if self.options.background:
-            self._queue = queue.Queue(maxsize=1)
-            self._worker = threading.Thread(target=self._work, daemon=True)
-            self._worker.start()
+        self._worker: _Worker | None = None
+        if o.background:
+            # The worker's fuser is of this fuser's class (a subclass's extraction runs there).
+            self._worker = _Worker(type(self), model, rest, self.K, self.width, self.height,
+                                   replace(o, background=False))
+        else:
+            self.state = TextureState(self.atlas, o.slots, o.agree, o.sharpen)
+            self._keys: list[KeyFrame] = []
 
     # ---------------------------------------------------------------- key frames
 
@@ -254,7 +259,7 @@ class TextureFuser:
         In background mode a key frame is handed to the worker, and dropped
         (False) while the worker is still busy with the previous one; a key frame
         the worker fails on is left out and its exception raised by the next
-        flush() (or texture(), confidence(), coverage(), keyframes(), close()).
+        flush() (or any of the results, or close()).
         """
         self.frames_seen += 1
         if not self._changed(time_s, quats, translation):
@@ -267,11 +272,9 @@ class TextureFuser:
         if s < self.options.blur_ratio * recent:
             self.frames_rejected_blur += 1
             return False
-        job = (frame_bgr, verts, time_s, s / max(recent, 1e-9))
-        if self._queue is not None:
-            try:
-                self._queue.put_nowait(job)
-            except queue.Full:
+        job = (frame_bgr, verts, time_s, s / max(recent, 1e-9), None, (quats, translation))
+        if self._worker is not None:
+            if not self._worker.submit(job):
                 return False
         else:
             self._extract(*job)
@@ -280,53 +283,33 @@ class TextureFuser:
 
     def add_view(self, image: np.ndarray, vertices: np.ndarray, time_s: float = 0.0,
                  mask: np.ndarray | None = None) -> ViewSample:
-        """Merge one posed view unconditionally (the two-photo method, tests). Returns its sample."""
+        """Merge one posed view unconditionally (the two-photo method, tests). Returns its sample.
+        Foreground mode only."""
+        if self._worker is not None:
+            raise RuntimeError("add_view: the fuser runs in the background; use add()")
         return self._extract(image, vertices, time_s, 1.0, mask)
 
-    def _extract(self, image, vertices, time_s, rel_sharp, mask=None) -> ViewSample:
-        import time
-
+    def _extract(self, image, vertices, time_s, rel_sharp, mask=None, pose=None) -> ViewSample:
+        """pose: (quats, translation) vertices were posed with, for the refinement."""
         start = time.perf_counter()
-        if self.options.refine and mask is None:
-            from vrmi.texture.alignment import refine_vertices
+        if self.options.refine and mask is None and pose is not None:
+            from vrmi.texture.alignment import refine_pose
 
-            vertices, mask = refine_vertices(vertices, self.model.faces, self.K, image)
+            vertices, mask = refine_pose(self.model, self.rest, *pose, self.K, image)
         view = extract_view(self.atlas, vertices, self.K, image, self.options.edge_px, mask)
         if len(view.texels) < 50:
             return view
         # A sharper-than-usual frame wins ties against a softer one.
         weight = view.weight * float(np.clip(rel_sharp, 0.7, 1.3))
-        with self._lock:
-            self.state.add(view.texels, view.colour, view.normal, weight)
-            if self.options.keep_keyframes:
-                albedo = view.colour / self.state.lighting.shading(view.normal)
-                self._keys.append(KeyFrame(
-                    float(time_s), view.texels.astype(np.int32),
-                    np.clip(np.rint(albedo), 0, 255).astype(np.uint8), weight,
-                    float(rel_sharp), self.state.coverage()))
+        self.state.add(view.texels, view.colour, view.normal, weight)
+        if self.options.keep_keyframes:
+            albedo = view.colour / self.state.lighting.shading(view.normal)
+            self._keys.append(KeyFrame(
+                float(time_s), view.texels.astype(np.int32),
+                np.clip(np.rint(albedo), 0, 255).astype(np.uint8), weight,
+                float(rel_sharp), self.state.coverage()))
         self.seconds_extracting += time.perf_counter() - start
         return view
-
-    def _work(self) -> None:
-        import os
-
-        # Linux schedules threads on their own: the pose pipeline's threads go first.
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WORKER_NICE)
-        except (AttributeError, OSError):  # not Linux, or not permitted: plain priority
-            pass
-        while True:
-            job = self._queue.get()
-            if job is None:
-                return
-            try:
-                self._extract(*job)
-            except Exception as e:  # noqa: BLE001 - kept for flush(); the worker carries on
-                with self._lock:
-                    if self._error is None:
-                        self._error = e
-            finally:
-                self._queue.task_done()
 
     def flush(self) -> None:
         """Wait until the worker has merged every key frame handed to it.
@@ -334,45 +317,163 @@ class TextureFuser:
         Raises the first exception the worker met on a key frame since the last flush
         (that key frame is left out; the worker goes on with the next ones).
         """
-        if self._queue is not None:
-            self._queue.join()
-        with self._lock:
-            error, self._error = self._error, None
-        if error is not None:
-            raise error
+        if self._worker is not None:
+            self._worker.ask(())
 
     def close(self) -> None:
         """Flush and stop the worker (it is stopped even when flush raises)."""
-        if self._queue is not None:
-            try:
-                self.flush()
-            finally:
-                self._queue.put(None)
-                self._worker.join()
-                self._queue = None
+        if self._worker is not None:
+            worker, self._worker = self._worker, None
+            worker.close()
 
     # ---------------------------------------------------------------- results
 
+    def _result(self, name: str):
+        if self._worker is not None:
+            return self._worker.ask((name,))[name]
+        if self.options.background:
+            raise RuntimeError(f"{name}: the texture fuser's worker is closed")
+        return _RESULTS[name](self)
+
     def texture(self) -> np.ndarray:
         """(T, T, 3) uint8 BGR albedo in the model's UV layout."""
-        self.flush()
-        with self._lock:
-            return self.state.texture()
+        return self._result("texture")
 
     def confidence(self) -> np.ndarray:
         """(T, T) uint8, 0 where filled in (see TextureState.confidence)."""
-        self.flush()
-        with self._lock:
-            return self.state.confidence()
+        return self._result("confidence")
 
     def coverage(self) -> dict[str, float]:
         """{'palm', 'back', 'total'}: share of that surface seen, 0-1, once every key frame
         handed to the worker is merged (flush), like the other results."""
-        self.flush()
-        with self._lock:
-            return self.state.coverage()
+        return self._result("coverage")
 
     def keyframes(self) -> list[KeyFrame]:
-        self.flush()
+        return self._result("keyframes")
+
+    @property
+    def views(self) -> int:
+        """Views merged so far (every key frame handed to the worker included)."""
+        return self._result("views")
+
+
+_RESULTS = {"texture": lambda f: f.state.texture(), "confidence": lambda f: f.state.confidence(),
+            "coverage": lambda f: f.state.coverage(), "keyframes": lambda f: list(f._keys),
+            "views": lambda f: f.state.views}
+
+
+class _Worker:
+    """A TextureFuser in a child process, at WORKER_NICE: jobs in, results on request.
+
+    One pipe, used under a lock: the child answers each job when it is merged
+    (so the parent knows it is free) and each request after every job before it.
+    """
+
+    def __init__(self, *fuser_args) -> None:
+        ctx = multiprocessing.get_context("spawn")  # forking a process with threads is unsafe
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, fuser_args), daemon=True,
+                                 name="vrmi-texture")
+        self._proc.start()
+        child.close()
+        self._lock = threading.Lock()
+        self._pending = 0  # jobs sent, not yet answered
+
+    def is_alive(self) -> bool:
+        return self._proc.is_alive()
+
+    def _ended(self) -> RuntimeError:
+        self._proc.join(1)
+        return RuntimeError(f"texture worker process ended (exit code {self._proc.exitcode})")
+
+    def _send(self, msg) -> None:
+        try:
+            self._conn.send(msg)
+        except OSError:
+            raise self._ended() from None
+
+    def _recv(self):
+        try:
+            return self._conn.recv()
+        except (EOFError, OSError):
+            raise self._ended() from None
+
+    def submit(self, job) -> bool:
+        """Hand a key frame over, unless the worker is still busy with the last one or with
+        a request for results (never waits: the caller is the pose pipeline)."""
+        if not self._lock.acquire(blocking=False):
+            return False
+        try:
+            while self._pending and self._conn.poll():
+                self._recv()
+                self._pending -= 1
+            if self._pending:
+                return False
+            self._send(("job", job))
+            self._pending += 1
+            return True
+        finally:
+            self._lock.release()
+
+    def ask(self, names: tuple[str, ...]) -> dict:
+        """The named results once every job sent is merged; raises the worker's error."""
         with self._lock:
-            return list(self._keys)
+            self._send(("ask", names))
+            while True:
+                kind, *rest = self._recv()
+                if kind == "done":
+                    self._pending -= 1
+                    continue
+                error, results = rest
+                if error is not None:
+                    raise error
+                return results
+
+    def close(self) -> None:
+        try:
+            self.ask(())
+        finally:
+            with self._lock:
+                try:
+                    self._conn.send(None)
+                except OSError:
+                    pass
+                self._proc.join(10)
+                if self._proc.is_alive():
+                    self._proc.kill()
+                self._conn.close()
+
+
+def _serve(conn, fuser_args) -> None:
+    """The worker process: merge jobs, answer requests, until None."""
+    try:
+        os.nice(WORKER_NICE)
+    except OSError:  # not permitted: plain priority
+        pass
+    cls, model, rest, K, width, height, options = fuser_args
+    fuser = cls(model, rest, K, width, height, options=options)
+    error = None
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:  # the parent is gone
+            return
+        if msg is None:
+            return
+        kind, payload = msg
+        if kind == "job":
+            try:
+                fuser._extract(*payload)
+            except Exception as e:  # noqa: BLE001 - kept for the next request; carry on
+                error = error or e
+            conn.send(("done",))
+            continue
+        try:
+            results = {} if error else {name: _RESULTS[name](fuser) for name in payload}
+        except Exception as e:  # noqa: BLE001 - sent to the parent, which raises it
+            error, results = e, {}
+        try:
+            conn.send(("result", error, results))
+        except Exception as e:  # noqa: BLE001 - an exception that cannot be pickled
+            conn.send(("result", RuntimeError(f"{type(error).__name__}: {error}; {e}"), {}))
+        error = None

@@ -155,13 +155,17 @@ def texture_from_photos(palm: np.ndarray, back: np.ndarray, names: tuple[str, st
 
     def project(i: int):
         t0 = time.perf_counter()
-        verts, _ = model.pose(rest, art.quats(params[i]), params[i][3:6])
+        quats, translation = art.quats(params[i]), params[i][3:6]
         # The back photo's fit lives in the palm photo's camera; its camera-space mesh is the same.
         mask = None
         if refine:
-            from vrmi.texture.alignment import refine_vertices
+            from vrmi.texture.alignment import refine_pose
 
-            verts, mask = refine_vertices(verts, model.faces, Ks[i], images[i])
+            # Fewer rounds than for video key frames: the two photos are done in under a second.
+            verts, mask = refine_pose(model, rest, quats, translation, Ks[i], images[i],
+                                      rounds=2, iterations=5)
+        else:
+            verts, _ = model.pose(rest, quats, translation)
         view = extract_view(atlas, verts, Ks[i], images[i], mask=mask)
         timings[f"view_{i}"] = time.perf_counter() - t0
         return view
