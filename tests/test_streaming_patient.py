@@ -18,7 +18,8 @@ from vrmi.errors import VrmiError
 def args_for(source, **kw):
     base = dict(command="patient", source=str(source), join="https://127.0.0.1:1/join#token=x",
                 server=None, cafile=None, transport="wss", hand_length_mm=None, side=None,
-                intrinsics=None, mano=None, mirrored=False, texture=None, loop=False, duration=None)
+                intrinsics=None, mano=None, mirrored=False, texture=None, no_texture=False,
+                loop=False, duration=None)
     base.update(kw)
     return argparse.Namespace(**base)
 
@@ -36,6 +37,12 @@ class FakePublisher:
 
     def publish_blob(self, name, data):
         return asyncio.Event()
+
+    def set_stream(self, stream):
+        pass
+
+    def publish_pose(self, pose):
+        pass
 
     async def run(self):
         await self._stopped.wait()

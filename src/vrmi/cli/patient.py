@@ -9,6 +9,7 @@ import threading
 import time
 
 INVITATION_ENV = "VRMI_INVITATION"
+FINISH_S = 10.0  # at the end, for the last texture update to be built and stored
 JOIN_HELP = ("the invitation link (https://HOST:PORT/join#token=...), or its short code; "
              f"'-' reads it from stdin. Default: ${INVITATION_ENV}. Prefer either of those: "
              "other local users can read a command line (ps)")
@@ -26,10 +27,15 @@ def add_parser(sub) -> None:
     p.add_argument("--intrinsics", help="camera intrinsics JSON; default: 60 degree field of view")
     p.add_argument("--mano", help="your own MANO_RIGHT.pkl / MANO_LEFT.pkl instead of Anny")
     p.add_argument("--mirrored", action="store_true", help="the input is selfie-mirrored")
-    p.add_argument("--texture", help="a skin texture PNG (on the model's UVs; alpha = confidence) "
-                                     "to send, as compact WebP")
+    texture = p.add_mutually_exclusive_group()
+    texture.add_argument("--texture", help="a skin texture PNG (on the model's UVs; alpha = "
+                                           "confidence) to send, as compact WebP, instead of "
+                                           "the one fused live from the video")
+    texture.add_argument("--no-texture", action="store_true",
+                         help="send no texture: no live fusion (it uses a CPU core)")
     p.add_argument("--loop", action="store_true", help="play a video file over and over")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--duration", type=float,
+                   help="stop after this many seconds (and a last texture update)")
 
 
 def add_connection_args(p) -> None:
@@ -107,17 +113,34 @@ def _frames(args, source=None):
         source = None
 
 
+def _sender(loop, publisher, name: str, runner: asyncio.Task):
+    """send(data) for another thread: publishes the blob on the loop; -> a
+    concurrent.futures.Future, done once the server has stored it or the publisher's
+    runner has ended (so nothing waits on a delivery that cannot come)."""
+    async def publish(data: bytes) -> None:
+        stored = asyncio.ensure_future(publisher.publish_blob(name, data).wait())
+        await asyncio.wait({stored, runner}, return_when=asyncio.FIRST_COMPLETED)
+        stored.cancel()
+
+    return lambda data: asyncio.run_coroutine_threadsafe(publish(data), loop)
+
+
 def _track(args, loop, publisher, stop: threading.Event, opened=None,
-           errors: list | None = None) -> None:
-    """The frame loop, on its own thread: MediaPipe and the fit block. An exception is
-    kept in errors (for _main to raise after join) and stops the publisher."""
+           errors: list | None = None, send_texture=None) -> None:
+    """The frame loop, on its own thread: MediaPipe and the fit block. Unless a texture
+    file is given (or --no-texture), the texture is fused from the tracked frames once
+    the shape is fitted and sent with send_texture (_sender) as it improves, a last
+    time at the end (LiveTexture). An exception is kept in errors (for _main to raise
+    after join) and stops the publisher."""
     import numpy as np
 
     from vrmi.streaming import wire
     from vrmi.streaming.live import LiveTracker, model_glb, stream_info
+    from vrmi.streaming.texture import LiveTexture
 
     source, intr = opened if opened is not None else _open(args)
-    tracker = None
+    fuse = send_texture is not None and not (args.texture or args.no_texture)
+    tracker = texture = None
     seq = 0
     try:
         for source, frame in _frames(args, source):
@@ -130,6 +153,11 @@ def _track(args, loop, publisher, stop: threading.Event, opened=None,
                                           stream_info(tracker.model, tracker.art, source.fps))
                 glb = model_glb(tracker.model, tracker.shape)
                 loop.call_soon_threadsafe(publisher.publish_blob, "model", glb)
+                if fuse and tracker.shape_fitted and texture is None:
+                    # On the fitted shape only: the mean shape's mesh would take the skin
+                    # from the wrong pixels.
+                    texture = LiveTexture(tracker.model, tracker.shape, intr.K, intr.width,
+                                          intr.height, send_texture)
             if tracker.model is not None:
                 # A lost hand is sent too (no rotations), so the doctor sees it is lost.
                 loop.call_soon_threadsafe(publisher.publish_pose, wire.WirePose(
@@ -137,14 +165,20 @@ def _track(args, loop, publisher, stop: threading.Event, opened=None,
                     pose.translation if pose.tracked else np.zeros(3),
                     pose.quats if pose.tracked else np.zeros((0, 4))))
                 seq += 1
+            if texture is not None and pose.tracked:  # after the pose: a key frame is posed here
+                texture.add(frame.image, pose.joint_quats, pose.translation, time.monotonic())
             if stop.is_set():
                 break
+        if texture is not None:
+            texture.finish(FINISH_S)
     except BaseException as e:
         if errors is None:
             raise
         errors.append(e)
     finally:
         try:
+            if texture is not None:
+                texture.close()  # never raises
             if tracker is not None:
                 tracker.close()
         finally:
@@ -154,11 +188,15 @@ def _track(args, loop, publisher, stop: threading.Event, opened=None,
 def _tracking_error(e: BaseException):
     """A VrmiError with a one-line message, for an exception of the tracking thread."""
     from vrmi.errors import VrmiError
+    from vrmi.streaming.texture import FusionFailed
 
+    what = "tracking"
+    if isinstance(e, FusionFailed) and e.__cause__ is not None:
+        what, e = "texture fusion", e.__cause__
     if isinstance(e, VrmiError):
         return e
     first = (str(e).strip().splitlines() or [""])[0]
-    return VrmiError(f"tracking failed: {type(e).__name__}" + (f": {first}" if first else ""))
+    return VrmiError(f"{what} failed: {type(e).__name__}" + (f": {first}" if first else ""))
 
 
 async def _main(args) -> int:
@@ -182,17 +220,19 @@ async def _main(args) -> int:
     stop = threading.Event()
     loop = asyncio.get_running_loop()
     errors: list[BaseException] = []
-    worker = threading.Thread(target=_track, args=(args, loop, publisher, stop, opened, errors),
-                              daemon=True)
-    worker.start()
     runner = asyncio.create_task(publisher.run())
+    worker = threading.Thread(target=_track, daemon=True, args=(
+        args, loop, publisher, stop, opened, errors, _sender(loop, publisher, "texture", runner)))
+    worker.start()
     try:
-        if args.duration:
-            await asyncio.wait({runner}, timeout=args.duration)
-        else:
-            await asyncio.wait({runner})
+        # Until --duration, or the frame loop stops the publisher (the video ended, or
+        # tracking failed), or the server refuses us.
+        await asyncio.wait({runner}, timeout=args.duration or None)
         if runner.done():
             runner.result()
+        # The frame loop ends, sends its last texture update and then stops the publisher.
+        stop.set()
+        await asyncio.wait({runner}, timeout=FINISH_S + 2)
     finally:
         stop.set()
         publisher.stop()

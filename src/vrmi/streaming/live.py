@@ -36,6 +36,7 @@ class LivePose:
     confidence: float
     quats: np.ndarray | None  # (len(moving), 4) for the stream's moving joints
     translation: np.ndarray | None  # (3,) metres, camera space
+    joint_quats: np.ndarray | None = None  # (J, 4) every joint (x, y, z, w), for texture fusion
 
 
 def stream_info(model: HandModel, art: Articulation, fps: float) -> dict:
@@ -104,7 +105,8 @@ class LiveTracker:
             return LivePose(False, 0.0, None, None), new_shape
         p = self.tracker.step(d, t)
         self._key_frame(d)
-        return LivePose(True, d.score, self.art.quats(p)[self.art.moving_joints], p[3:6].copy()), new_shape
+        quats = self.art.quats(p)
+        return LivePose(True, d.score, quats[self.art.moving_joints], p[3:6].copy(), quats), new_shape
 
     def _key_frame(self, d: Detection) -> None:
         self._since_key += 1

@@ -8,6 +8,10 @@ page's "texture confidence" view reads it), and at equal size it looks better.
 
 from __future__ import annotations
 
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor, wait
+
 import numpy as np
 
 from vrmi.errors import VrmiError
@@ -52,3 +56,122 @@ def session_texture(session) -> tuple[bytes, int] | None:
         conf = formats.decode(confidences[-1][2])
         alpha = conf if conf.ndim == 2 else conf[..., 0]
     return transmission_texture(bgr, alpha)
+
+
+# --- The texture fused live, beside the pose stream ---------------------------------------
+
+MIN_GAIN = 0.05  # share of the hand's surface an update must add to the last one sent
+MIN_INTERVAL_S = 2.0  # between two updates: each is up to 300 KB on the patient's uplink
+CHECK_S = 1.0  # how often the coverage is looked at (frames are held back meanwhile)
+
+
+class FusionFailed(Exception):
+    """Texture fusion (the fuser's worker, or building an update) failed; the cause is
+    __cause__. It ends the stream, which would otherwise go on with a texture that has
+    silently stopped improving."""
+
+
+class LiveTexture:
+    """Texture fusion over a live stream's tracked frames, sending updates as it improves.
+
+    add() runs on the frame loop and never waits: the fuser picks key frames and
+    extracts them in its own worker; building it (its atlas and worker: ~0.5 s or
+    more), checking the coverage and building and encoding an update (~0.1-0.7 s for
+    1024²) run on one thread of their own. An update goes to send(data), which
+    returns a concurrent Future done once the server has stored it, when the coverage
+    has grown by min_gain since the last one and min_interval_s have passed. One update is in flight at a
+    time and the next is built from the then newest state, so a slow uplink gets fewer
+    updates rather than half-sent ones abandoned for newer ones.
+
+    The fuser's results first wait for its worker to merge every key frame handed to
+    it, which need not end while key frames keep coming, and its add() may wait for a
+    result being read: so while a check or an update reads them (every CHECK_S, for
+    about one key frame's extraction; longer when an update is built), add() holds
+    frames back from the fuser. The poses go on.
+    """
+
+    def __init__(self, model, shape, K: np.ndarray, width: int, height: int, send,
+                 min_gain: float = MIN_GAIN, min_interval_s: float = MIN_INTERVAL_S,
+                 options=None) -> None:
+        from vrmi.texture import FusionOptions, TextureFuser
+
+        options = options or FusionOptions(background=True, keep_keyframes=False)
+        self.send, self.min_gain, self.min_interval_s = send, min_gain, min_interval_s
+        self.fuser = None  # once built (off the frame loop); frames before that are skipped
+        self.coverage_sent = 0.0  # coverage()['total'] of the last update sent
+        self.updates = 0
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="vrmi-texture")
+        self._job = self._pool.submit(lambda: TextureFuser(model, model.rest(shape), K, width,
+                                                           height, options=options))
+        self._sent = None  # the last update's delivery (a Future)
+        self._hold = threading.Event()  # set while the update thread reads the fuser
+        self._due = 0.0  # time.monotonic() from which the next check may run
+
+    def add(self, image: np.ndarray, quats: np.ndarray, translation: np.ndarray,
+            time_s: float) -> None:
+        """Offer a tracked frame: (H, W, 3) uint8 BGR, (J, 4) joint quaternions (x, y, z, w),
+        (3,) metres, time_s monotonic seconds. Raises FusionFailed for a failed fusion."""
+        free = self._collect()
+        if self.fuser is None or self._hold.is_set():
+            return
+        try:
+            self.fuser.add(image, quats, translation, time_s)
+        except Exception as e:
+            raise FusionFailed() from e
+        now = time.monotonic()
+        if free and now >= self._due and (self._sent is None or self._sent.done()):
+            self._due = now + CHECK_S
+            self._hold.set()
+            self._job = self._pool.submit(self._update, self.min_gain)
+
+    def finish(self, timeout: float = 10.0) -> None:
+        """At the end of the stream: one last update if the coverage grew at all since the
+        one before, and its delivery (at most timeout s of waiting in all). Raises FusionFailed."""
+        end = time.monotonic() + timeout
+        wait([self._job], timeout)
+        if not self._collect():
+            return
+        if self._sent is not None:
+            wait([self._sent], max(0.0, end - time.monotonic()))
+        self._job = self._pool.submit(self._update, 1e-6)
+        wait([self._job], max(0.0, end - time.monotonic()))
+        if self._collect() and self._sent is not None:
+            wait([self._sent], max(0.0, end - time.monotonic()))
+
+    def close(self) -> None:
+        """Stop the update thread and the fuser's worker. Never raises: a failure met
+        now is one the caller has seen already, or happened after the stream ended."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        try:
+            fuser = self.fuser or self._job.result(0)
+            fuser.close()
+        except Exception:  # noqa: BLE001 - see the docstring
+            pass
+
+    def _collect(self) -> bool:
+        """Whether the update thread is free; its last job's failure is raised (as
+        FusionFailed), and the fuser taken once built."""
+        if not self._job.done():
+            return False
+        try:
+            result = self._job.result()
+        except Exception as e:
+            raise FusionFailed() from e
+        if self.fuser is None:
+            self.fuser = result
+        return True
+
+    def _update(self, min_gain: float) -> None:
+        """On the update thread, frames held back: send an update if the coverage grew
+        by min_gain. The texture and its confidence are then of the same key frames."""
+        try:
+            coverage = self.fuser.coverage()["total"]
+            if coverage < self.coverage_sent + min_gain:
+                return
+            confidence, bgr = self.fuser.confidence(), self.fuser.texture()
+        finally:
+            self._hold.clear()
+        data, _ = transmission_texture(bgr, confidence)
+        self.coverage_sent, self.updates = coverage, self.updates + 1
+        self._sent = self.send(data)
+        self._due = max(self._due, time.monotonic() + self.min_interval_s)

@@ -114,15 +114,21 @@ async function loadModel() {
   applyViews();
 }
 
+// A live patient sends a texture update every few seconds: each replaces (and frees) the last.
+let textureLoads = 0;
 async function loadTexture(sha) {
+  const load = ++textureLoads;
   const buffer = await fetchBlob('texture');
   const bitmap = await createImageBitmap(new Blob([buffer], { type: imageType(buffer) }),
     { premultiplyAlpha: 'none', colorSpaceConversion: 'none' });
+  // A later load fetched the same texture or a newer one: an earlier one finishing last must not win.
+  if (load !== textureLoads) { bitmap.close(); return; }
   const tex = new THREE.Texture(bitmap);
   tex.flipY = false; // glTF's UV convention, as the GLB's own texture
   tex.colorSpace = THREE.SRGBColorSpace;
   tex.needsUpdate = true;
   if (hand.texture) hand.texture.dispose();
+  if (hand.confidence) hand.confidence.dispose();
   hand.texture = tex;
   hand.confidence = confidenceMap(bitmap);
   hand.textureSha = sha;
