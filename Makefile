@@ -37,7 +37,9 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q
 
+# bench/live.py's loss/delay fallback (no sch_netem): iptables (statistic, NFQUEUE) and ping.
 bench: setup
+	@$(MAKE) --no-print-directory system APT_PACKAGES="iptables iputils-ping"
 	$(PY) bench/run_all.py
 
 clean:

@@ -1,18 +1,23 @@
 """Live streaming figures: wire size, quantisation error, capture-to-display latency.
 
-    .venv/bin/python bench/live.py [--seconds 12] [-o out/bench/live.json]
+    .venv/bin/python bench/live.py [--seconds 12] [-o out/bench/live.json] [--only netem]
 
 Latency is the real chain: `vrmi patient` tracks the synthetic sample video
 live (capture time = when a frame is grabbed, paced at the video's rate) and
 publishes over WSS or QUIC to a `vrmi serve` subprocess, and the doctor's page
 in headless Chromium measures capture-to-display (the animation-frame callback
 after the render that first showed the pose), on the server's clock. Under
-netem (5 % loss, 50 ms delay) the patient runs in its own network namespace
-behind a veth pair; where the kernel has no netem the figures are null and the
-reason is recorded. texture_bytes: the sample's texture as it travels (WebP;
-the session keeps the PNG, texture_png_bytes). rooms_concurrent_tested: rooms
-relayed at once by one server (30 Hz synthetic poses each, Python doctors),
-all checked.
+emulated loss and delay (5 % loss, 50 ms delay, each direction) the patient
+runs in its own network namespace behind a veth pair: tc netem on both ends
+where the kernel has sch_netem, else (no netem, no fq here) iptables random
+loss plus an NFQUEUE that holds each packet 50 ms (bench/impair.py; needs the
+`iptables` package); netem_method says which, netem_check gives ping's RTT and
+loss across the veth (and the drops per direction). Where neither can be set up
+the figures are null and the reason is recorded (netem_unavailable).
+`--only netem` runs just that part and updates it in an existing output file.
+texture_bytes: the sample's texture as it travels (WebP; the session keeps the
+PNG, texture_png_bytes). rooms_concurrent_tested: rooms relayed at once by one
+server (30 Hz synthetic poses each, Python doctors), all checked.
 """
 
 from __future__ import annotations
@@ -20,7 +25,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import re
+import signal
 import ssl
 import subprocess
 import sys
@@ -95,33 +102,99 @@ def browser_latency(server: Server, video: Path, transport: str, seconds: float,
             "samples": int(len(lat)), "loss_percent": after["lossPercent"], "fps": after["fps"]}
 
 
-def netem_setup() -> str | None:
-    """A namespace for the patient behind veth with netem both ways; None, or why not."""
-    def sh(*cmd):
-        return subprocess.run(cmd, capture_output=True, text=True)
-    netem_teardown()
-    steps = [("ip", "netns", "add", NS),
-             ("ip", "link", "add", VETH_HOST, "type", "veth", "peer", "name", VETH_NS),
-             ("ip", "link", "set", VETH_NS, "netns", NS),
-             ("ip", "addr", "add", f"{HOST_IP}/24", "dev", VETH_HOST),
-             ("ip", "link", "set", VETH_HOST, "up"),
-             ("ip", "netns", "exec", NS, "ip", "addr", "add", f"{NS_IP}/24", "dev", VETH_NS),
-             ("ip", "netns", "exec", NS, "ip", "link", "set", VETH_NS, "up"),
-             ("ip", "netns", "exec", NS, "ip", "link", "set", "lo", "up"),
-             ("tc", "qdisc", "add", "dev", VETH_HOST, "root", "netem", "delay", "50ms", "loss", "5%"),
-             ("ip", "netns", "exec", NS, "tc", "qdisc", "add", "dev", VETH_NS, "root", "netem",
-              "delay", "50ms", "loss", "5%")]
-    for step in steps:
-        r = sh(*step)
-        if r.returncode != 0:
-            netem_teardown()
-            return f"`{' '.join(step)}` failed: {r.stderr.strip() or r.returncode}"
-    return None
+class Netem:
+    """The patient's namespace behind a veth pair, 5 % loss and 50 ms delay each way.
 
+    tc netem on both veth ends where the kernel has sch_netem; else iptables
+    random loss + NFQUEUE delay (bench/impair.py). Checked with ping across the
+    veth; `why` says why there is none. Always torn down on exit.
+    """
 
-def netem_teardown():
-    subprocess.run(["ip", "link", "del", VETH_HOST], capture_output=True)
-    subprocess.run(["ip", "netns", "del", NS], capture_output=True)
+    def __init__(self):
+        self.method = self.why = self.impair = None
+        self.check: dict = {}
+
+    def __enter__(self):
+        self.teardown()
+        try:
+            self.why = self._setup()
+            if self.why is None:
+                self.why = self._verify()
+        except BaseException:
+            self.teardown()
+            raise
+        if self.why is not None:
+            self.teardown()
+        return self
+
+    def __exit__(self, *exc):
+        self.teardown()
+
+    def _setup(self) -> str | None:
+        def sh(*cmd):
+            return subprocess.run(cmd, capture_output=True, text=True)
+        in_ns = ("ip", "netns", "exec", NS)
+        steps = [("ip", "netns", "add", NS),
+                 ("ip", "link", "add", VETH_HOST, "type", "veth", "peer", "name", VETH_NS),
+                 ("ip", "link", "set", VETH_NS, "netns", NS),
+                 ("ip", "addr", "add", f"{HOST_IP}/24", "dev", VETH_HOST),
+                 ("ip", "link", "set", VETH_HOST, "up"),
+                 (*in_ns, "ip", "addr", "add", f"{NS_IP}/24", "dev", VETH_NS),
+                 (*in_ns, "ip", "link", "set", VETH_NS, "up"),
+                 (*in_ns, "ip", "link", "set", "lo", "up")]
+        for step in steps:
+            r = sh(*step)
+            if r.returncode != 0:
+                return f"`{' '.join(step)}` failed: {r.stderr.strip() or r.returncode}"
+        # best effort: one wire packet per skb (no TSO/GSO bursts), so loss is per packet as on a link
+        sh("ip", "link", "set", VETH_HOST, "gso_max_segs", "1")
+        sh(*in_ns, "ip", "link", "set", VETH_NS, "gso_max_segs", "1")
+        netem = [("tc", "qdisc", "add", "dev", VETH_HOST, "root", "netem", "delay", "50ms", "loss", "5%"),
+                 (*in_ns, "tc", "qdisc", "add", "dev", VETH_NS, "root", "netem", "delay", "50ms", "loss", "5%")]
+        for step in netem:
+            r = sh(*step)
+            if r.returncode != 0:
+                no_netem = f"`{' '.join(step)}` failed: {r.stderr.strip() or r.returncode}"
+                break
+        else:
+            self.method = "tc netem (delay 50ms loss 5%) on both veth ends"
+            return None
+        sh("tc", "qdisc", "del", "dev", VETH_HOST, "root")
+        from impair import Impairment
+        try:
+            self.impair = Impairment({"to_ns": (NS, VETH_NS), "from_ns": (None, VETH_HOST)},
+                                     delay_ms=50, loss_percent=5)
+        except (RuntimeError, OSError) as e:
+            return f"{no_netem}; fallback (iptables + NFQUEUE) failed: {e}"
+        self.method = ("iptables statistic random 5 % loss + NFQUEUE 50 ms delay, "
+                       "at each receiving veth end (bench/impair.py)")
+        self.check["no_tc_netem"] = no_netem
+        return None
+
+    def _verify(self) -> str | None:
+        from impair import ping_check
+        before = self.counters()
+        self.check.update(ping_check(NS, HOST_IP))
+        if self.impair:
+            self.check["per_direction"] = self.loss_since(before)
+        rtt = self.check["rtt_median_ms"]
+        if rtt is None or not 90 <= rtt <= 150:
+            return f"{self.method}: ping check failed, RTT median {rtt} ms (want ~100): {self.check}"
+        return None
+
+    def counters(self) -> dict | None:
+        return self.impair.counters() if self.impair else None
+
+    def loss_since(self, before: dict | None) -> dict | None:
+        from impair import loss_between
+        return loss_between(before, self.counters()) if self.impair else None
+
+    def teardown(self):
+        if self.impair is not None:
+            self.impair.close()
+            self.impair = None
+        subprocess.run(["ip", "link", "del", VETH_HOST], capture_output=True)
+        subprocess.run(["ip", "netns", "del", NS], capture_output=True)
 
 
 async def concurrent_rooms(server: Server, rooms: int, seconds: float) -> dict:
@@ -187,12 +260,42 @@ def texture_figures(png: Path) -> dict:
             "texture_png_bytes": png.stat().st_size}
 
 
+def netem_figures(video: Path, work: Path, seconds: float) -> tuple[dict, dict]:
+    """latency_*_netem_median_ms (+ netem_method / netem_check, or netem_unavailable) and their detail."""
+    result, detail = {}, {}
+    with Netem() as net:
+        if net.why is not None:
+            result["latency_wss_netem_median_ms"] = result["latency_quic_netem_median_ms"] = None
+            result["netem_unavailable"] = net.why
+            return result, detail
+        result["netem_method"], result["netem_check"] = net.method, net.check
+        print("netem", net.method, net.check, flush=True)
+        server = Server(HOST_IP, work / "config-netem")
+        try:
+            for transport in ("wss", "quic"):
+                before = net.counters()
+                d = browser_latency(server, video, transport, seconds, invite_host=f"{HOST_IP}:8443",
+                                    prefix=("ip", "netns", "exec", NS))
+                if before is not None:
+                    d["impairment"] = net.loss_since(before)
+                detail[f"{transport}_netem"] = d
+                result[f"latency_{transport}_netem_median_ms"] = d["median_ms"]
+                print(f"{transport}_netem", d, flush=True)
+        finally:
+            server.close()
+    return result, detail
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-o", "--output", default=str(REPO / "out/bench/live.json"))
     ap.add_argument("--seconds", type=float, default=12.0, help="measured seconds per run")
     ap.add_argument("--rooms", type=int, default=20)
+    ap.add_argument("--only", choices=["netem"],
+                    help="run only this part, updating its keys in an existing output file")
     args = ap.parse_args()
+    # SIGTERM unwinds like Ctrl-C, so the namespace and the impairment are always torn down
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
     work = out.parent / "live-work"
@@ -203,43 +306,39 @@ def main() -> int:
         video = work / "sample" / "video.mp4"
     texture = video.parent / "texture.png"
 
-    rng = np.random.default_rng(0)
-    q = rng.normal(size=(200_000, 4))
-    frame = wire.encode_pose(wire.WirePose(0, 0, True, 1.0, np.zeros(3), q[:16] / np.linalg.norm(q[:16], axis=1, keepdims=True)))
-    result = {"pose_bytes_per_frame": len(frame),
-              "quaternion_error_deg_max": float(wire.quaternion_error_deg(q).max()),
-              **texture_figures(texture),
-              "host": {"cpus": __import__("os").cpu_count(), "browser": "headless Chromium, SwiftShader WebGL"}}
-
-    server = Server("127.0.0.1", work / "config")
-    try:
-        detail = {}
-        for transport in ("wss", "quic"):
-            detail[transport] = browser_latency(server, video, transport, args.seconds)
-            result[f"latency_{transport}_median_ms"] = detail[transport]["median_ms"]
-            print(transport, detail[transport], flush=True)
-        rooms = asyncio.run(concurrent_rooms(server, args.rooms, 5.0))
-        print("rooms", rooms, flush=True)
-        result["rooms_concurrent_tested"] = rooms["rooms"] if rooms["frames_in_wrong_room"] == 0 else 0
-        detail["rooms"] = rooms
-    finally:
-        server.close()
-
-    why = netem_setup()
-    if why is None:
-        server = Server(HOST_IP, work / "config-netem")
+    if args.only == "netem":
+        result = json.loads(out.read_text()) if out.exists() else {}
+        detail = result.pop("detail", {})
+        for k in ("netem_unavailable", "netem_method", "netem_check"):
+            result.pop(k, None)
+        for k in ("wss_netem", "quic_netem"):
+            detail.pop(k, None)
+    else:
+        rng = np.random.default_rng(0)
+        q = rng.normal(size=(200_000, 4))
+        frame = wire.encode_pose(wire.WirePose(0, 0, True, 1.0, np.zeros(3),
+                                               q[:16] / np.linalg.norm(q[:16], axis=1, keepdims=True)))
+        result = {"pose_bytes_per_frame": len(frame),
+                  "quaternion_error_deg_max": float(wire.quaternion_error_deg(q).max()),
+                  **texture_figures(texture),
+                  "host": {"cpus": os.cpu_count(), "browser": "headless Chromium, SwiftShader WebGL"}}
+        server = Server("127.0.0.1", work / "config")
         try:
+            detail = {}
             for transport in ("wss", "quic"):
-                d = browser_latency(server, video, transport, args.seconds, invite_host=f"{HOST_IP}:8443",
-                                    prefix=("ip", "netns", "exec", NS))
-                detail[f"{transport}_netem"] = d
-                result[f"latency_{transport}_netem_median_ms"] = d["median_ms"]
+                detail[transport] = browser_latency(server, video, transport, args.seconds)
+                result[f"latency_{transport}_median_ms"] = detail[transport]["median_ms"]
+                print(transport, detail[transport], flush=True)
+            rooms = asyncio.run(concurrent_rooms(server, args.rooms, 5.0))
+            print("rooms", rooms, flush=True)
+            result["rooms_concurrent_tested"] = rooms["rooms"] if rooms["frames_in_wrong_room"] == 0 else 0
+            detail["rooms"] = rooms
         finally:
             server.close()
-            netem_teardown()
-    else:
-        result["latency_wss_netem_median_ms"] = result["latency_quic_netem_median_ms"] = None
-        result["netem_unavailable"] = why
+
+    figures, netem_detail = netem_figures(video, work, args.seconds)
+    result.update(figures)
+    detail.update(netem_detail)
     result["detail"] = detail
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps({k: v for k, v in result.items() if k != "detail"}, indent=2))
