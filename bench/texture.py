@@ -4,7 +4,8 @@
 
 1. Synthetic sample (known texture and poses, out/bench/texture_sample, made
    here): online fusion with ground-truth poses and with the pose pipeline's
-   estimated poses (with and without the silhouette refinement); PSNR, MSE,
+   estimated poses (as tracked, and refined on the silhouette as `vrmi process` stores them:
+   refine_track, with the mesh's mean vertex error in the image against the true mesh); PSNR, MSE,
    SSIM over the texels seen, coverage of palm and back; JPEG size. Speed:
    fusion in-line after the pose pass (fps_ratio_with_fusion) and in the
    background beside MediaPipe (fps_ratio_background_fusion).
@@ -143,15 +144,23 @@ def main() -> int:
     tr = track(open_source(str(sample / "video.mp4")),
                TrackOptions(hand_length_mm=182.0, intrinsics=Intrinsics(
                    intr["fx"], intr["fy"], intr["cx"], intr["cy"], intr["width"], intr["height"])))
+    from vrmi.texture.alignment import refine_track
+
     est_rest = tr.model.rest(tr.shape)
-    q = [f.quats if f.tracked else None for f in tr.frames]
-    t = [f.translation if f.tracked else None for f in tr.frames]
+    start = time.perf_counter()
+    refined_frames, n_refined = refine_track(tr.model, est_rest, K, frames, tr.frames)
+    sec_refine = time.perf_counter() - start
     times = [f.time_s for f in tr.frames]
     est = {}
-    for refine in (False, True):
-        fu_e, tex_e, sec_e, keys_e = fuse(tr.model, est_rest, K, frames, q, t, times, refine=refine)
+    for refine, track_frames in ((False, tr.frames), (True, refined_frames)):
+        q = [f.quats if f.tracked else None for f in track_frames]
+        t = [f.translation if f.tracked else None for f in track_frames]
+        fu_e, tex_e, sec_e, keys_e = fuse(tr.model, est_rest, K, frames, q, t, times)
         seen_e = fu_e.atlas.scatter(fu_e.state.seen())
-        est[refine] = (scores(tex_e, truth, seen_e), fu_e.coverage(), sec_e, tex_e)
+        est[refine] = (scores(tex_e, truth, seen_e), fu_e.coverage(), sec_e, tex_e,
+                       vertex_error_px(tr.model, est_rest, track_frames, model, rest, truth_npz, K))
+    q = [f.quats if f.tracked else None for f in tr.frames]
+    t = [f.translation if f.tracked else None for f in tr.frames]
     bg = live_ratio(frames, tr, K, q, t, times)
     e0, e1 = est[False][0], est[True][0]
     res.update(psnr_est_pose_db=e1["psnr_db"], psnr_est_pose_abs_db=e1["psnr_abs_db"],
@@ -160,8 +169,11 @@ def main() -> int:
                coverage_back_est=est[True][1]["back"], coverage_palm_est=est[True][1]["palm"],
                pipeline_fps=tr.fps, mediapipe_fps=n / tr.seconds_detect,
                fps_ratio_with_fusion=(n / (tr.seconds + est[False][2])) / (n / tr.seconds_detect),
-               fusion_ms_per_frame_refined=1000 * est[True][2] / n, **bg)
+               vertex_error_px_est=est[False][4], vertex_error_px_refined=est[True][4],
+               frames_refined=n_refined, refine_ms_per_frame=1000 * sec_refine / n, **bg)
     cv2.imwrite(str(OUT / "texture_est_pose.png"), np.hstack([est[True][3], truth]))
+    print(f"refinement: {n_refined} frames refined, mean vertex error in the image "
+          f"{est[False][4]:.2f} -> {est[True][4]:.2f} px, {1000 * sec_refine / n:.0f} ms/frame")
     print(f"estimated poses: PSNR {e1['psnr_db']:.2f} dB refined, {e0['psnr_db']:.2f} unrefined; "
           f"SSIM {e1['ssim']:.3f} / {e0['ssim']:.3f}; MSE {e1['mse']:.1f}; pipeline+fusion at "
           f"{res['fps_ratio_with_fusion']:.2f} of MediaPipe-alone fps in-line, "
@@ -225,6 +237,20 @@ def main() -> int:
     return 0
 
 
+def vertex_error_px(model, rest, frames, true_model, true_rest, truth, K) -> float:
+    """Median over tracked frames of the mean image distance between the posed mesh's vertices
+    and the true mesh's (same topology), pixels."""
+    from vrmi.hand import lbs
+
+    errors = []
+    for f in frames:
+        if f.tracked:
+            v, _ = model.pose(rest, f.quats, f.translation)
+            g, _ = true_model.pose(true_rest, truth["quats"][f.index], truth["translations"][f.index])
+            errors.append(np.linalg.norm(lbs.project(v, K) - lbs.project(g, K), axis=1).mean())
+    return float(np.median(errors))
+
+
 def live_ratio(frames, tr, K, quats, translations, times) -> dict:
     """Fusion beside a live pose pipeline: MediaPipe on every frame, each tracked frame offered
     to a background TextureFuser (its worker process) as it comes. fps over MediaPipe-alone fps on the same frames,
@@ -240,6 +266,7 @@ def live_ratio(frames, tr, K, quats, translations, times) -> dict:
         alone = time.perf_counter() - start
     fu = TextureFuser(tr.model, tr.model.rest(tr.shape), K, w, h,
                       options=FusionOptions(keep_keyframes=False, background=True))
+    fu.flush()  # the worker process started (as a live session's is before the hand shows)
     with HandDetector(video=True) as det:
         det.detect(frames[0])
         start = time.perf_counter()
@@ -264,13 +291,18 @@ def rerender_real(video: Path, quick: bool) -> dict:
     from vrmi.pose import TrackOptions, track
     from vrmi.texture.shading import Lighting
 
+    from vrmi.texture.alignment import refine_track
+
     tr = track(open_source(str(video)), TrackOptions())
     frames = read_frames(video)
     K = tr.header.intrinsics.K
     h, w = frames[0].shape[:2]
     rest = tr.model.rest(tr.shape)
-    fu = TextureFuser(tr.model, rest, K, w, h, options=FusionOptions(keep_keyframes=False,
-                                                                     refine=True))
+    # The poses as `vrmi process` stores them: refined on the silhouette every 6th frame, the
+    # corrections carried to the others (held-out frames included: their silhouette, never
+    # their colours, goes into the texture).
+    tr.frames, _ = refine_track(tr.model, rest, K, frames, tr.frames)
+    fu = TextureFuser(tr.model, rest, K, w, h, options=FusionOptions(keep_keyframes=False))
     for f in tr.frames[::2]:
         if f.tracked:
             fu.add(frames[f.index], f.quats, f.translation, f.time_s)

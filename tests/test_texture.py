@@ -457,28 +457,55 @@ def test_cli_refuses_a_session_of_another_hand_model(sample, tmp_path):
     assert out.read_bytes() == before and not open_session(out).blobs(TEXTURE)
 
 
-def test_pose_refinement_pulls_a_misfit_hand_onto_the_photo(sample):
-    """Every joint turned off by a few degrees and the hand shifted 5 mm: the silhouette
-    refinement brings the mesh back towards where the true pose puts it (a truth it never
-    sees), on an open palm, a closing fist and the back."""
+def test_pose_refinement_pulls_the_fitted_hand_onto_the_photo(sample):
+    """The pose pipeline's own fit (MediaPipe, keypoint fit) on the sample's frames: refined on
+    the silhouette, the mesh comes nearer where the true pose puts it (a truth it never sees)."""
     from vrmi.hand import lbs
+    from vrmi.pose import TrackOptions, track
+    from vrmi.recording.frames import Intrinsics
     from vrmi.texture.alignment import refine_pose
 
     s, tr = sample, sample["truth"]
+    fitted = track(open_source(s["dir"] / "video.mp4"), TrackOptions(
+        hand_length_mm=182.0, intrinsics=Intrinsics(560.0, 560.0, 320.0, 240.0, 640, 480)))
+    model, rest = fitted.model, fitted.model.rest(fitted.shape)
+    before, after = [], []
+    for f in fitted.frames[::3]:
+        if not f.tracked:
+            continue
+        true_v, _ = s["model"].pose(s["rest"], tr["quats"][f.index], tr["translations"][f.index])
+        r = refine_pose(model, rest, f.quats, f.translation, K, s["frames"][f.index])
+        # The refined pose is the one the vertices come from.
+        assert np.allclose(model.pose(rest, r.quats, r.translation)[0], r.vertices)
+        for v, out in ((model.pose(rest, f.quats, f.translation)[0], before), (r.vertices, after)):
+            out.append(np.linalg.norm(lbs.project(v, K) - lbs.project(true_v, K), axis=1).mean())
+    assert len(before) >= 8
+    assert np.median(after) < 0.85 * np.median(before), (before, after)
+    assert max(a - b for a, b in zip(after, before)) < 2.0, "no frame made much worse"
+
+
+def test_track_refinement_carries_corrections_to_the_frames_between(sample):
+    """A whole recording fitted 5 mm off: refining every 3rd frame corrects the others too."""
+    from vrmi.hand import lbs
+    from vrmi.recording.frames import PoseFrame
+    from vrmi.texture.alignment import refine_track
+
+    s, tr = sample, sample["truth"]
     model, rest = s["model"], s["rest"]
-    rng = np.random.default_rng(5)
-    ratios = []
-    for i in (4, 12, 26):
-        true_v, _ = model.pose(rest, tr["quats"][i], tr["translations"][i])
-        bend = lbs.rotvec_to_rotmat(rng.normal(0, 0.05, (model.num_joints, 3)))
-        bend[0] = np.eye(3)
-        quats = lbs.rotmat_to_quat(lbs.quat_to_rotmat(tr["quats"][i]) @ bend)
-        shifted = tr["translations"][i] + np.array([0.004, -0.003, 0.0])
-        off_v, _ = model.pose(rest, quats, shifted)
-        refined, mask = refine_pose(model, rest, quats, shifted, K, s["frames"][i])
-        err = [float(np.linalg.norm(lbs.project(v, K) - lbs.project(true_v, K), axis=1).mean())
-               for v in (off_v, refined)]
-        assert err[0] > 3.0, "the perturbation must be visible"
-        assert mask is not None and mask.shape == s["frames"][i].shape[:2]
-        ratios.append(err[1] / err[0])
-    assert max(ratios) < 0.8 and np.mean(ratios) < 0.6, ratios
+    n = len(s["frames"])
+    off = np.array([0.004, -0.003, 0.0])
+    frames = [PoseFrame(i, float(tr["times"][i]), True, 1.0, tr["quats"][i], tr["translations"][i] + off)
+              for i in range(n)]
+    frames[5] = PoseFrame(5, float(tr["times"][5]), False, 0.0)  # a lost frame stays lost
+    refined, count = refine_track(model, rest, K, s["frames"], frames, every=3)
+    assert count >= n // 3 - 3 and len(refined) == n and not refined[5].tracked
+
+    def error(f):
+        v, _ = model.pose(rest, f.quats, f.translation)
+        g, _ = model.pose(rest, tr["quats"][f.index], tr["translations"][f.index])
+        return np.linalg.norm(lbs.project(v, K) - lbs.project(g, K), axis=1).mean()
+
+    between = [i for i in range(n) if i % 3 and i != 5]
+    before = np.median([error(frames[i]) for i in between])
+    after = np.median([error(refined[i]) for i in between])
+    assert before > 3.0 and after < 0.6 * before, (before, after)

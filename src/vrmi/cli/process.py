@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 
@@ -32,8 +33,9 @@ def add_parser(sub) -> None:
                    help="skip fusing the patient's skin texture from the video")
     p.add_argument("--texture-size", type=int, default=1024, help="texture resolution (square)")
     p.add_argument("--no-refine", action="store_true",
-                   help="fuse the texture on the fitted poses as they are, without refining each "
-                        "key frame's pose on the hand's silhouette (faster, less sharp)")
+                   help="keep the fitted poses as they are: no refinement on the hand's "
+                        "silhouette (every 6th frame, carried to the others) before the texture "
+                        "is fused (faster, the skin less well registered)")
     p.add_argument("--report", help="write a JSON report of the run here")
 
 
@@ -47,7 +49,20 @@ def pose_bytes_per_frame(track) -> int:
                                     frame.translation, frame.quats[moving])))
 
 
-def fuse_texture(track, spec: str, size: int, progress, refine: bool = True):
+def refine_frames(track, spec: str):
+    """The track's poses refined on the hand's silhouette (the video re-read), and how many
+    frames were refined; as they are for a live source that cannot be re-read."""
+    from vrmi.capture import open_source
+    from vrmi.texture.alignment import refine_track
+
+    if str(spec).isdigit():
+        return track.frames, 0
+    images = (frame.image for frame in open_source(spec))
+    return refine_track(track.model, track.model.rest(track.shape), track.header.intrinsics.K,
+                        images, track.frames)
+
+
+def fuse_texture(track, spec: str, size: int, progress):
     """The skin texture fused over the tracked frames of a recording (re-read from
     its file: the pose pass keeps no decoded frames). Returns what the session's
     texture channels hold, or None for a live source that cannot be re-read."""
@@ -59,7 +74,7 @@ def fuse_texture(track, spec: str, size: int, progress, refine: bool = True):
         return None
     fuser = TextureFuser(track.model, track.model.rest(track.shape), track.header.intrinsics.K,
                          track.header.intrinsics.width, track.header.intrinsics.height,
-                         options=FusionOptions(size=size, refine=refine))
+                         options=FusionOptions(size=size))
     for frame, f in zip(open_source(spec), track.frames):
         if f.tracked:
             fuser.add(frame.image, f.quats, f.translation, f.time_s)
@@ -95,10 +110,14 @@ def run(args) -> int:
     )
     progress = Progress()
     t = track(source, options, progress)
-    t_texture = time.perf_counter()
-    texture = None if args.no_texture else fuse_texture(t, args.input, args.texture_size, progress,
-                                                        refine=not args.no_refine)
-    seconds_texture = time.perf_counter() - t_texture
+    t_refine = time.perf_counter()
+    refined = 0
+    if not args.no_refine:
+        frames, refined = refine_frames(t, args.input)
+        t = dataclasses.replace(t, frames=frames)
+    seconds_refine = time.perf_counter() - t_refine
+    texture = None if args.no_texture else fuse_texture(t, args.input, args.texture_size, progress)
+    seconds_texture = time.perf_counter() - t_refine - seconds_refine
     if t.header.intrinsics.source == "default-fov":
         print("intrinsics: none given, assuming a 60 degree horizontal field of view")
     tracked = sum(f.tracked for f in t.frames)
@@ -113,7 +132,9 @@ def run(args) -> int:
         "scale_source": t.header.scale_source,
         "hand_length_mm": 1000 * t.model.hand_length(t.shape),
         "intrinsics_source": t.header.intrinsics.source,
-        # The texture pass runs after the pose pass: its cost is reported on its own.
+        # The refinement and texture passes run after the pose pass: their costs on their own.
+        "frames_refined": refined,
+        "refine_seconds": seconds_refine,
         "texture_seconds": seconds_texture if texture else None,
         "texture_coverage": texture[2]["coverage"] if texture else None,
     }

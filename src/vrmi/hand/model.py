@@ -99,6 +99,11 @@ class HandModel:
         return len(self.parents)
 
     @property
+    def keypoint_joints(self) -> np.ndarray:
+        """(21,) the joint each keypoint moves with (RestHand.keypoints are rest positions)."""
+        return self._keypoint_joint
+
+    @property
     def num_betas(self) -> int:
         return self.shapedirs.shape[2]
 

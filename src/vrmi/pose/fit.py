@@ -49,7 +49,7 @@ class PoseFitter:
         self.rest: RestHand = self.model.rest(shape)
         self._palm_size = _palm_size(self.rest.keypoints)
         m, art = self.model, self.art
-        attach = m._keypoint_joint
+        attach = m.keypoint_joints
         below = np.eye(m.num_joints, dtype=bool)  # below[a, j]: a is j or above it
         for j, p in enumerate(m.parents):
             if p >= 0:

@@ -4,8 +4,9 @@
   texture from a photo of the palm and one of the back.
 - ``TextureFuser(model, rest, K, width, height, size=1024)`` (fusion.py):
   online fusion over a video's key frames, for the pose pipeline.
-- ``refine_pose`` (alignment.py): the fit tightened against the image
-  silhouette before a view is projected.
+- ``refine_pose`` / ``refine_track`` (alignment.py): the fit tightened against
+  the hand's silhouette, for one photo or over a recording (whose poses then
+  carry the corrections, so the texture and the poses it is shown on agree).
 - formats.py: PNG / JPEG / WebP encoding and the session channels.
 
 The layout and the channels are documented in docs/texture.md.

@@ -11,12 +11,22 @@ the segmentation's signed distance at the outline vertices with the exact
 Jacobian of linear blend skinning. A rigid move alone cannot: most of the
 misfit is in the fingers. The refinement is kept only when it raises the
 overlap (IoU) with the segmentation; otherwise the fit stands as it was.
+
+A texture registered on refined poses must be shown on refined poses, or the
+skin lands beside where the fit puts it: refine_track refines every few
+tracked frames of a recording and carries the corrections (per joint, and the
+translation) to the frames between, linearly in time, so the session's poses
+and the texture fused on them agree.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+from typing import Iterable
+
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 from vrmi.hand import lbs
 from vrmi.texture.view import silhouette
 
@@ -81,6 +91,7 @@ def _signed_distance(mask: np.ndarray) -> np.ndarray:
 
 PRIOR_PX_PER_RAD = 30.0  # a joint correction of 0.1 rad costs as much as 3 px of outline misfit
 MAX_RESIDUAL_PX = 15.0  # a wrong patch of segmentation must not pull far
+KEYPOINT_WEIGHT = 2.0  # a keypoint moved 1 px off the fit costs as much as 2 px of outline misfit
 
 
 def _subtree(parents: np.ndarray) -> np.ndarray:
@@ -92,42 +103,51 @@ def _subtree(parents: np.ndarray) -> np.ndarray:
     return below
 
 
-def _outline_jacobian(model, rest, local: np.ndarray, translation: np.ndarray, idx: np.ndarray,
-                      subtree: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices idx posed, and their derivatives w.r.t. (translation, per-joint corrections).
+def _skinned(model, rest, local: np.ndarray, translation: np.ndarray, points: np.ndarray,
+             weights: np.ndarray, subtree: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rest points posed by blend weights, and their derivatives w.r.t. (translation,
+    per-joint corrections).
 
-    local: (J, 3, 3) local rotations. Returns (v (M, 3) camera space, dv (M, 3, 3 + 3J)).
-    A correction d at joint j (local frame, R_j <- R_j exp([d]x)) turns every vertex part
-    of j's subtree about joint j's position, about the axis G_j d (G_j: j's world rotation).
+    local: (J, 3, 3) local rotations; points: (M, 3) rest positions; weights: (M, J).
+    Returns (v (M, 3) camera space, dv (M, 3, 3 + 3J)). A correction d at joint j (local
+    frame, R_j <- R_j exp([d]x)) turns everything that joint j's subtree carries about
+    joint j's position, about the axis G_j d (G_j: j's world rotation).
     """
     rots, pos = lbs.forward_kinematics(local, rest.joints, model.parents)
-    w = model.weights[idx]  # (M, J)
-    # Each vertex as each joint alone would carry it: (M, J, 3).
-    per_joint = np.einsum("jab,mjb->mja", rots, rest.vertices[idx][:, None] - rest.joints) + pos
-    v = np.einsum("mj,mja->ma", w, per_joint)
-    wsub = w @ subtree.T  # (M, J): weight of each vertex on j's subtree
+    # Each point as each joint alone would carry it: (M, J, 3).
+    per_joint = np.einsum("jab,mjb->mja", rots, points[:, None] - rest.joints) + pos
+    v = np.einsum("mj,mja->ma", weights, per_joint)
+    wsub = weights @ subtree.T  # (M, J): weight of each point on j's subtree
     # Weighted positions summed over each subtree, as one matmul: (M, 3, J) -> (M, J, 3).
-    summed = (np.transpose(w[:, :, None] * per_joint, (0, 2, 1)) @ subtree.T.astype(w.dtype))
+    summed = (np.transpose(weights[:, :, None] * per_joint, (0, 2, 1)) @ subtree.T.astype(weights.dtype))
     moment = np.transpose(summed, (0, 2, 1)) - wsub[..., None] * pos  # (M, J, 3)
     # d v / d d_{j,i} = G_j[:, i] x moment_j
     axes = np.transpose(rots, (0, 2, 1))  # (J, 3 axes, 3)
     dv_joint = np.cross(axes[None], moment[:, :, None, :])  # (M, J, 3 axes, 3)
-    dv = np.empty((len(idx), 3, 3 + 3 * len(rots)))
+    dv = np.empty((len(points), 3, 3 + 3 * len(rots)))
     dv[:, :, :3] = np.eye(3)
-    dv[:, :, 3:] = dv_joint.reshape(len(idx), -1, 3).transpose(0, 2, 1)
+    dv[:, :, 3:] = dv_joint.reshape(len(points), -1, 3).transpose(0, 2, 1)
     return v + translation, dv
 
 
+@dataclass(frozen=True)
+class Refinement:
+    vertices: np.ndarray  # (V, 3) camera space, metres
+    quats: np.ndarray  # (J, 4) local joint rotations (x, y, z, w)
+    translation: np.ndarray  # (3,)
+    mask: np.ndarray | None  # (H, W) uint8: the segmentation where trusted, else None
+    improved: bool  # False: the pose given, unchanged
+
+
 def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.ndarray,
-                image: np.ndarray, rounds: int = 3, iterations: int = 8
-                ) -> tuple[np.ndarray, np.ndarray | None]:
-    """A posed hand -> (refined vertices (V, 3) camera space, the hand's mask or None).
+                image: np.ndarray, rounds: int = 3, iterations: int = 8) -> Refinement:
+    """A posed hand, tightened on the hand's silhouette in image.
 
     model: HandModel; rest: its RestHand; quats: (J, 4) local joint rotations (x, y, z, w);
     translation: (3,) metres; K: (3, 3); image: (H, W, 3) uint8 BGR; rounds: times the outline
-    vertices are picked anew, iterations: LM steps per round. The mask returned is
-    the segmentation where it was trusted (it agrees with the refined silhouette), for
-    view.py's distance-from-the-outline weight.
+    vertices are picked anew, iterations: LM steps per round. The mask is the segmentation
+    where it agrees with the (refined) silhouette, for view.py's distance-from-the-outline
+    weight.
     """
     h, w = image.shape[:2]
     faces = model.faces
@@ -137,7 +157,7 @@ def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.n
     prior = silhouette(vertices, faces, K, w, h)
     seg = segment(image, prior)
     if seg is None or _iou(seg, prior) < 0.5:
-        return vertices, None
+        return Refinement(vertices, np.asarray(quats), translation, None, False)
     sdf = _signed_distance(seg)
     gy, gx = np.gradient(sdf)
     subtree = _subtree(np.asarray(model.parents))
@@ -152,28 +172,39 @@ def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.n
         return cv2.remap(field.astype(np.float32), q[:, 0:1], q[:, 1:2], cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE)[:, 0]
 
+    # The keypoints are anchored where the fit put them (within ~2 px of the detections): a
+    # segmentation that bleeds into a sleeve must not drag the hand off its landmarks.
+    kp_weights = np.eye(model.num_joints)[model.keypoint_joints]
+    kp0 = _project(model.pose(rest, quats, translation)[1], K)
+
     def residual(x: np.ndarray, idx: np.ndarray, jacobian: bool):
         local, t = posed(x)
+        points = np.concatenate([rest.vertices[idx], rest.keypoints])
+        weights = np.concatenate([model.weights[idx], kp_weights])
         if jacobian:
-            v, dv = _outline_jacobian(model, rest, local, t, idx, subtree)
+            v, dv = _skinned(model, rest, local, t, points, weights, subtree)
         else:
             rots, pos = lbs.forward_kinematics(local, rest.joints, model.parents)
-            v = lbs.skin(rest.vertices[idx], model.weights[idx], rots, pos, rest.joints) + t
+            v = lbs.skin(points, weights, rots, pos, rest.joints) + t
         q = _project(v, K)
-        d = sample(sdf, q)
-        r = np.concatenate([np.clip(d, -MAX_RESIDUAL_PX, MAX_RESIDUAL_PX), PRIOR_PX_PER_RAD * x[3:]])
+        m = len(idx)
+        d = sample(sdf, q[:m])
+        r = np.concatenate([np.clip(d, -MAX_RESIDUAL_PX, MAX_RESIDUAL_PX),
+                            KEYPOINT_WEIGHT * (q[m:] - kp0).ravel(), PRIOR_PX_PER_RAD * x[3:]])
         if not jacobian:
             return r, None
         z = np.maximum(v[:, 2], 1e-6)
-        # d pixel / d vertex, then chained with the distance field's gradient there.
+        # d pixel / d point, then for the outline chained with the distance field's gradient.
         dq = np.zeros((len(v), 2, 3))
         dq[:, 0, 0], dq[:, 0, 2] = K[0, 0] / z, -K[0, 0] * v[:, 0] / z ** 2
         dq[:, 1, 1], dq[:, 1, 2] = K[1, 1] / z, -K[1, 1] * v[:, 1] / z ** 2
-        grad = np.column_stack([sample(gx, q), sample(gy, q)]) * (np.abs(d) < MAX_RESIDUAL_PX)[:, None]
-        jac = np.einsum("mv,mvp->mp", np.einsum("mc,mcv->mv", grad, dq), dv)
+        dpix = np.einsum("mcv,mvp->mcp", dq, dv)  # (M + 21, 2, n)
+        grad = np.column_stack([sample(gx, q[:m]), sample(gy, q[:m])])
+        grad *= (np.abs(d) < MAX_RESIDUAL_PX)[:, None]
         prior_rows = np.zeros((n - 3, n))
         prior_rows[:, 3:] = PRIOR_PX_PER_RAD * np.eye(n - 3)
-        return r, np.vstack([jac, prior_rows])
+        return r, np.vstack([np.einsum("mc,mcp->mp", grad, dpix[:m]),
+                             KEYPOINT_WEIGHT * dpix[m:].reshape(-1, n), prior_rows])
 
     x = np.zeros(n)
     for _ in range(rounds):  # the outline vertices change as the mesh moves
@@ -201,8 +232,46 @@ def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.n
             else:
                 lam *= 8
     local, t = posed(x)
-    refined, _ = model.pose(rest, lbs.rotmat_to_quat(local), t)
+    refined_quats = lbs.rotmat_to_quat(local)
+    refined, _ = model.pose(rest, refined_quats, t)
     after = silhouette(refined, faces, K, w, h)
     if _iou(after, seg) <= _iou(prior, seg):
-        return vertices, seg & cv2.dilate(prior, np.ones((5, 5), np.uint8))
-    return refined, seg & cv2.dilate(after, np.ones((5, 5), np.uint8))
+        return Refinement(vertices, np.asarray(quats), translation,
+                          seg & cv2.dilate(prior, np.ones((5, 5), np.uint8)), False)
+    return Refinement(refined, refined_quats, t, seg & cv2.dilate(after, np.ones((5, 5), np.uint8)),
+                      True)
+
+
+def refine_track(model, rest, K: np.ndarray, images: Iterable[np.ndarray], frames: list,
+                 every: int = 6) -> tuple[list, int]:
+    """Recording-long refinement: (frames with corrected poses, frames refined).
+
+    images: the recording's frames in order, (H, W, 3) uint8 BGR; frames: its PoseFrames
+    (vrmi.recording.frames), one per image. Every `every`-th tracked frame is refined; the
+    corrections of those improved (per joint R <- R exp([d]x), and the translation) are
+    interpolated in time over the others, held past the first and last. Lost frames stay.
+    """
+    times, deltas, shifts = [], [], []
+    for f, image in zip(frames, images):
+        if not f.tracked or f.index % every:
+            continue
+        r = refine_pose(model, rest, f.quats, f.translation, K, image)
+        if not r.improved:
+            continue
+        rel = np.transpose(lbs.quat_to_rotmat(f.quats), (0, 2, 1)) @ lbs.quat_to_rotmat(r.quats)
+        times.append(f.time_s)
+        deltas.append(Rotation.from_matrix(rel).as_rotvec())
+        shifts.append(r.translation - f.translation)
+    if not times:
+        return list(frames), 0
+    times = np.asarray(times)
+    table = np.concatenate([np.reshape(deltas, (len(times), -1)), np.asarray(shifts)], axis=1)
+    out = []
+    for f in frames:
+        if not f.tracked:
+            out.append(f)
+            continue
+        c = np.array([np.interp(f.time_s, times, col) for col in table.T])
+        quats = lbs.rotmat_to_quat(lbs.quat_to_rotmat(f.quats) @ lbs.rotvec_to_rotmat(c[:-3].reshape(-1, 3)))
+        out.append(replace(f, quats=quats, translation=f.translation + c[-3:]))
+    return out, len(times)

@@ -195,7 +195,6 @@ class FusionOptions:
     sharpen: float = 4.0
     keep_keyframes: bool = True  # keep per-key-frame partial textures (texture over time)
     background: bool = False  # extract in a worker process; add() never waits for it
-    refine: bool = False  # tighten each key frame's pose on its silhouette (alignment.py)
 
 
 class TextureFuser:
@@ -272,7 +271,7 @@ class TextureFuser:
         if s < self.options.blur_ratio * recent:
             self.frames_rejected_blur += 1
             return False
-        job = (frame_bgr, verts, time_s, s / max(recent, 1e-9), None, (quats, translation))
+        job = (frame_bgr, verts, time_s, s / max(recent, 1e-9))
         if self._worker is not None:
             if not self._worker.submit(job):
                 return False
@@ -289,13 +288,8 @@ class TextureFuser:
             raise RuntimeError("add_view: the fuser runs in the background; use add()")
         return self._extract(image, vertices, time_s, 1.0, mask)
 
-    def _extract(self, image, vertices, time_s, rel_sharp, mask=None, pose=None) -> ViewSample:
-        """pose: (quats, translation) vertices were posed with, for the refinement."""
+    def _extract(self, image, vertices, time_s, rel_sharp, mask=None) -> ViewSample:
         start = time.perf_counter()
-        if self.options.refine and mask is None and pose is not None:
-            from vrmi.texture.alignment import refine_pose
-
-            vertices, mask = refine_pose(self.model, self.rest, *pose, self.K, image)
         view = extract_view(self.atlas, vertices, self.K, image, self.options.edge_px, mask)
         if len(view.texels) < 50:
             return view

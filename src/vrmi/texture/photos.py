@@ -162,8 +162,9 @@ def texture_from_photos(palm: np.ndarray, back: np.ndarray, names: tuple[str, st
             from vrmi.texture.alignment import refine_pose
 
             # Fewer rounds than for video key frames: the two photos are done in under a second.
-            verts, mask = refine_pose(model, rest, quats, translation, Ks[i], images[i],
-                                      rounds=2, iterations=5)
+            r = refine_pose(model, rest, quats, translation, Ks[i], images[i], rounds=2,
+                            iterations=5)
+            verts, mask = r.vertices, r.mask
         else:
             verts, _ = model.pose(rest, quats, translation)
         view = extract_view(atlas, verts, Ks[i], images[i], mask=mask)
