@@ -6,7 +6,11 @@ Latency is the real chain: `vrmi patient` tracks the synthetic sample video
 live (capture time = when a frame is grabbed, paced at the video's rate) and
 publishes over WSS or QUIC to a `vrmi serve` subprocess, and the doctor's page
 in headless Chromium measures capture-to-display (the animation-frame callback
-after the render that first showed the pose), on the server's clock. Under
+after the render that first showed the pose), on the server's clock, and
+capture-to-arrival (arrival_median_ms: the patient's pipeline, relay and
+network; the rest is the page's display). The patient fuses the texture live,
+as it does by default; wss_no_texture is the same chain with --no-texture (on
+this machine patient, relay and viewer share two cores). Under
 emulated loss and delay (5 % loss, 50 ms delay, each direction) the patient
 runs in its own network namespace behind a veth pair: tc netem on both ends
 where the kernel has sch_netem, else (no netem, no fq here) iptables random
@@ -79,13 +83,14 @@ class Server:
 
 
 def browser_latency(server: Server, video: Path, transport: str, seconds: float,
-                    invite_host: str | None = None, prefix=()) -> dict:
+                    invite_host: str | None = None, prefix=(), texture: bool = True) -> dict:
     room = server.room()
     invite = room["invite"]
     if invite_host:
         invite = re.sub(r"https://[^/]+", f"https://{invite_host}", invite)
     patient = vrmi("patient", "--source", str(video), "--join", invite, "--transport", transport,
-                   "--loop", "--duration", str(seconds + 40), prefix=prefix,
+                   "--loop", "--duration", str(seconds + 40), *([] if texture else ["--no-texture"]),
+                   prefix=prefix,
                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         r = subprocess.run(["node", str(REPO / "tests/js/doctor_page.mjs"), room["doctor_link"], "/tmp",
@@ -99,7 +104,10 @@ def browser_latency(server: Server, video: Path, transport: str, seconds: float,
     after = json.loads(r.stdout)["after"]
     lat = np.array(after["latencies"])
     return {"median_ms": float(np.median(lat)), "p90_ms": float(np.percentile(lat, 90)),
-            "samples": int(len(lat)), "loss_percent": after["lossPercent"], "fps": after["fps"]}
+            "samples": int(len(lat)), "loss_percent": after["lossPercent"], "fps": after["fps"],
+            # capture -> arrival in the page (patient pipeline + relay + network); the rest is
+            # the page's wait for an animation frame and its (software) render
+            "arrival_median_ms": after["arrivalMedianMs"]}
 
 
 class Netem:
@@ -329,6 +337,9 @@ def main() -> int:
                 detail[transport] = browser_latency(server, video, transport, args.seconds)
                 result[f"latency_{transport}_median_ms"] = detail[transport]["median_ms"]
                 print(transport, detail[transport], flush=True)
+            # What the patient's live texture fusion costs when everything shares two cores.
+            detail["wss_no_texture"] = browser_latency(server, video, "wss", args.seconds, texture=False)
+            print("wss_no_texture", detail["wss_no_texture"], flush=True)
             rooms = asyncio.run(concurrent_rooms(server, args.rooms, 5.0))
             print("rooms", rooms, flush=True)
             result["rooms_concurrent_tested"] = rooms["rooms"] if rooms["frames_in_wrong_room"] == 0 else 0

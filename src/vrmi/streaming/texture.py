@@ -63,6 +63,9 @@ def session_texture(session) -> tuple[bytes, int] | None:
 MIN_GAIN = 0.05  # share of the hand's surface an update must add to the last one sent
 MIN_INTERVAL_S = 2.0  # between two updates: each is up to 300 KB on the patient's uplink
 CHECK_S = 1.0  # how often the coverage is looked at (frames are held back meanwhile)
+# At most two key frames a second: the texture grows over seconds, and the worker must leave
+# the pose pipeline (and, on one machine, the relay and the viewer) their share of the CPU.
+KEY_FRAME_GAP_S = 0.5
 
 
 class FusionFailed(Exception):
@@ -95,7 +98,8 @@ class LiveTexture:
                  options=None) -> None:
         from vrmi.texture import FusionOptions, TextureFuser
 
-        options = options or FusionOptions(background=True, keep_keyframes=False)
+        options = options or FusionOptions(background=True, keep_keyframes=False,
+                                           min_gap_s=KEY_FRAME_GAP_S)
         self.send, self.min_gain, self.min_interval_s = send, min_gain, min_interval_s
         self.fuser = None  # once built (off the frame loop); frames before that are skipped
         self.coverage_sent = 0.0  # coverage()['total'] of the last update sent

@@ -67,7 +67,7 @@ let scanShown = null;
 const live = []; // frames as received (newest last), each with arrivalMs
 let recording = [];
 const view = { source: 'live', paused: false, speed: 1, playUs: 0, following: true };
-const stats = { received: 0, rejected: 0, rendered: 0, latencies: [], frameTimes: [], seqs: [],
+const stats = { received: 0, rejected: 0, rendered: 0, latencies: [], arrivals: [], frameTimes: [], seqs: [],
   patient: 'connecting', server: 'connecting', offsetUs: 0, rttUs: null, samples: [],
   modelLoads: 0, lastDisplayed: null, lastBytes: 0, error: null, xrFrames: 0 };
 let pendingLatency = [];
@@ -315,6 +315,8 @@ function onPose(buffer) {
   if (live.length && ((f.seq - live[live.length - 1].seq) >>> 0) >= 2 ** 31) return; // older
   f.arrivalMs = performance.now();
   f.shown = false;
+  // Capture to arrival: the patient's pipeline and the network; the rest of the latency is display.
+  push(stats.arrivals, (serverNowUs() - f.captureUs) / 1000, STATS_WINDOW);
   push(live, f, HISTORY);
   stats.received++;
   stats.lastBytes = buffer.byteLength;
@@ -607,6 +609,7 @@ window.vrmi = {
     server: stats.server, patient: stats.patient, received: stats.received, rejected: stats.rejected,
     rendered: stats.rendered, modelLoads: stats.modelLoads, textureSha: hand.textureSha, textureInfo: hand.textureInfo,
     latencies: [...stats.latencies], latencyMedianMs: median(stats.latencies), lossPercent: lossPercent(),
+    arrivalMedianMs: median(stats.arrivals),
     fps: fps(), lastSeq: live.length ? live[live.length - 1].seq : null, lastDisplayed: stats.lastDisplayed,
     recordingFrames: recording.length, scans: scans.length,
     scanShownUs: scanShown ? scanShown.captureUs : null,
