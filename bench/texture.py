@@ -161,7 +161,9 @@ def main() -> int:
                        vertex_error_px(tr.model, est_rest, track_frames, model, rest, truth_npz, K))
     q = [f.quats if f.tracked else None for f in tr.frames]
     t = [f.translation if f.tracked else None for f in tr.frames]
-    bg = live_ratio(frames, tr, K, q, t, times)
+    bg = live_ratio(frames, tr, K, q, t, times, TrackOptions(
+        hand_length_mm=182.0, intrinsics=Intrinsics(intr["fx"], intr["fy"], intr["cx"], intr["cy"],
+                                                    intr["width"], intr["height"])))
     e0, e1 = est[False][0], est[True][0]
     res.update(psnr_est_pose_db=e1["psnr_db"], psnr_est_pose_abs_db=e1["psnr_abs_db"],
                mse_est_pose=e1["mse"], ssim_est_pose=e1["ssim"],
@@ -251,37 +253,52 @@ def vertex_error_px(model, rest, frames, true_model, true_rest, truth, K) -> flo
     return float(np.median(errors))
 
 
-def live_ratio(frames, tr, K, quats, translations, times) -> dict:
-    """Fusion beside a live pose pipeline: MediaPipe on every frame, each tracked frame offered
-    to a background TextureFuser (its worker process) as it comes. fps over MediaPipe-alone fps on the same frames,
-    measured back to back; the pipeline's non-detection time (fit, smoothing) comes from tr."""
+def live_ratio(frames, tr, K, quats, translations, times, options, runs: int = 3) -> dict:
+    """Fusion beside a live pose pipeline, on decoded frames, back to back, medians of runs:
+    MediaPipe alone; the pose pipeline (track, as bench/pose.py times it); MediaPipe with each
+    tracked frame offered to a background TextureFuser (its worker process) as it comes. The
+    pipeline with fusion = MediaPipe-with-fusion time + the pipeline's own non-detection time."""
+    import statistics
+
+    from vrmi.capture.source import Frame, FrameSource
+    from vrmi.pose import track
     from vrmi.pose.detector import HandDetector
+    from vrmi.streaming.texture import KEY_FRAME_GAP_S
 
     h, w = frames[0].shape[:2]
-    with HandDetector(video=True) as det:
-        det.detect(frames[0])  # model start-up outside both timings
-        start = time.perf_counter()
-        for f in frames:
-            det.detect(f)
-        alone = time.perf_counter() - start
-    fu = TextureFuser(tr.model, tr.model.rest(tr.shape), K, w, h,
-                      options=FusionOptions(keep_keyframes=False, background=True))
-    fu.flush()  # the worker process started (as a live session's is before the hand shows)
-    with HandDetector(video=True) as det:
-        det.detect(frames[0])
-        start = time.perf_counter()
-        for f, qq, tt, ts in zip(frames, quats, translations, times):
-            det.detect(f)
-            if qq is not None:
-                fu.add(f, qq, tt, ts)
-        live = time.perf_counter() - start
-    views = fu.views
-    fu.close()
-    fit = tr.seconds - tr.seconds_detect
     n = len(frames)
-    return {"fps_ratio_background_fusion": (n / (live + fit)) / (n / alone),
+    # As `vrmi patient` runs it (streaming/texture.py: LiveTexture); `vrmi process` fuses after
+    # the pose pass instead (fps_ratio_with_fusion).
+    fu = TextureFuser(tr.model, tr.model.rest(tr.shape), K, w, h, options=FusionOptions(
+        keep_keyframes=False, background=True, min_gap_s=KEY_FRAME_GAP_S))
+    fu.flush()  # the worker process started (as a live session's is before the hand shows)
+    alone, fit, live, views = [], [], [], 0
+    for run in range(runs):
+        with HandDetector(video=True) as det:
+            det.detect(frames[0])  # model start-up outside the timings
+            start = time.perf_counter()
+            for f in frames:
+                det.detect(f)
+            alone.append(time.perf_counter() - start)
+        source = FrameSource("bench", (Frame(i, t, im) for i, (t, im) in enumerate(zip(times, frames))),
+                             w, h, 30.0, n)
+        t = track(source, options)
+        fit.append(t.seconds - t.seconds_detect)
+        with HandDetector(video=True) as det:
+            det.detect(frames[0])
+            start = time.perf_counter()
+            for f, qq, tt, ts in zip(frames, quats, translations, times):
+                det.detect(f)
+                if qq is not None:
+                    fu.add(f, qq, tt, ts + 1000.0 * run)  # each run's frames after the last's
+            live.append(time.perf_counter() - start)
+        views = fu.views
+    fu.close()
+    a, f_, l_ = (statistics.median(x) for x in (alone, fit, live))
+    return {"fps_ratio_background_fusion": (n / (l_ + f_)) / (n / a),
+            "fps_ratio_pose_only": (n / (a + f_)) / (n / a),
             # The same over the pose pipeline without fusion: what the fusion itself costs.
-            "fps_ratio_background_vs_pose": (alone + fit) / (live + fit),
+            "fps_ratio_background_vs_pose": (a + f_) / (l_ + f_),
             "key_frames_background": views}
 
 

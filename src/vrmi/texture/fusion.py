@@ -36,7 +36,7 @@ from vrmi.texture.view import ViewSample, extract_view
 
 SEEN_WEIGHT = 0.1  # a texel counts as seen from this weight up (view.py's units)
 FULL_CONFIDENCE = 1.0  # weight of confidence 255: 1 px per mm head-on, away from the outline
-WORKER_NICE = 10  # background worker's priority: below the pose pipeline, above idle
+WORKER_NICE = 19  # the background worker yields to everything: the texture waits, the poses never do
 
 
 class TextureState:
