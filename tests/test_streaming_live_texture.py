@@ -50,6 +50,9 @@ class FakeFuser:
     def texture(self):
         return np.zeros((64, 64, 3), np.uint8)
 
+    def results(self, *names):
+        return tuple(getattr(self, name)() for name in names)
+
     def close(self):
         self.closed = True
 

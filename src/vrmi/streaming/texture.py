@@ -8,7 +8,6 @@ page's "texture confidence" view reads it), and at equal size it looks better.
 
 from __future__ import annotations
 
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, wait
 
@@ -62,7 +61,7 @@ def session_texture(session) -> tuple[bytes, int] | None:
 
 MIN_GAIN = 0.05  # share of the hand's surface an update must add to the last one sent
 MIN_INTERVAL_S = 2.0  # between two updates: each is up to 300 KB on the patient's uplink
-CHECK_S = 1.0  # how often the coverage is looked at (frames are held back meanwhile)
+CHECK_S = 1.0  # how often the coverage is looked at
 # At most two key frames a second: the texture grows over seconds, and the worker must leave
 # the pose pipeline (and, on one machine, the relay and the viewer) their share of the CPU.
 KEY_FRAME_GAP_S = 0.5
@@ -84,13 +83,9 @@ class LiveTexture:
     returns a concurrent Future done once the server has stored it, when the coverage
     has grown by min_gain since the last one and min_interval_s have passed. One update is in flight at a
     time and the next is built from the then newest state, so a slow uplink gets fewer
-    updates rather than half-sent ones abandoned for newer ones.
-
-    The fuser's results first wait for its worker to merge every key frame handed to
-    it, which need not end while key frames keep coming, and its add() may wait for a
-    result being read: so while a check or an update reads them (every CHECK_S, for
-    about one key frame's extraction; longer when an update is built), add() holds
-    frames back from the fuser. The poses go on.
+    updates rather than half-sent ones abandoned for newer ones. While a result is
+    being read from the fuser's worker, the key frames offered to it are dropped
+    (TextureFuser.add never waits); the poses go on.
     """
 
     def __init__(self, model, shape, K: np.ndarray, width: int, height: int, send,
@@ -108,7 +103,6 @@ class LiveTexture:
         self._job = self._pool.submit(lambda: TextureFuser(model, model.rest(shape), K, width,
                                                            height, options=options))
         self._sent = None  # the last update's delivery (a Future)
-        self._hold = threading.Event()  # set while the update thread reads the fuser
         self._due = 0.0  # time.monotonic() from which the next check may run
 
     def add(self, image: np.ndarray, quats: np.ndarray, translation: np.ndarray,
@@ -116,7 +110,7 @@ class LiveTexture:
         """Offer a tracked frame: (H, W, 3) uint8 BGR, (J, 4) joint quaternions (x, y, z, w),
         (3,) metres, time_s monotonic seconds. Raises FusionFailed for a failed fusion."""
         free = self._collect()
-        if self.fuser is None or self._hold.is_set():
+        if self.fuser is None:
             return
         try:
             self.fuser.add(image, quats, translation, time_s)
@@ -125,7 +119,6 @@ class LiveTexture:
         now = time.monotonic()
         if free and now >= self._due and (self._sent is None or self._sent.done()):
             self._due = now + CHECK_S
-            self._hold.set()
             self._job = self._pool.submit(self._update, self.min_gain)
 
     def finish(self, timeout: float = 10.0) -> None:
@@ -166,15 +159,12 @@ class LiveTexture:
         return True
 
     def _update(self, min_gain: float) -> None:
-        """On the update thread, frames held back: send an update if the coverage grew
-        by min_gain. The texture and its confidence are then of the same key frames."""
-        try:
-            coverage = self.fuser.coverage()["total"]
-            if coverage < self.coverage_sent + min_gain:
-                return
-            confidence, bgr = self.fuser.confidence(), self.fuser.texture()
-        finally:
-            self._hold.clear()
+        """On the update thread: send an update if the coverage grew by min_gain."""
+        coverage = self.fuser.coverage()["total"]
+        if coverage < self.coverage_sent + min_gain:
+            return
+        # One request, so the texture and its confidence are of the same key frames.
+        bgr, confidence = self.fuser.results("texture", "confidence")
         data, _ = transmission_texture(bgr, confidence)
         self.coverage_sent, self.updates = coverage, self.updates + 1
         self._sent = self.send(data)

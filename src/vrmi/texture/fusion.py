@@ -322,12 +322,18 @@ class TextureFuser:
 
     # ---------------------------------------------------------------- results
 
-    def _result(self, name: str):
+    def results(self, *names: str) -> tuple:
+        """Several results of the same merged views (one request to the worker): names from
+        'texture', 'confidence', 'coverage', 'keyframes', 'views'."""
         if self._worker is not None:
-            return self._worker.ask((name,))[name]
+            got = self._worker.ask(names)
+            return tuple(got[name] for name in names)
         if self.options.background:
-            raise RuntimeError(f"{name}: the texture fuser's worker is closed")
-        return _RESULTS[name](self)
+            raise RuntimeError(f"{', '.join(names)}: the texture fuser's worker is closed")
+        return tuple(_RESULTS[name](self) for name in names)
+
+    def _result(self, name: str):
+        return self.results(name)[0]
 
     def texture(self) -> np.ndarray:
         """(T, T, 3) uint8 BGR albedo in the model's UV layout."""
