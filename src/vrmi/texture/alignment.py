@@ -30,14 +30,15 @@ from scipy.spatial.transform import Rotation
 from vrmi.hand import lbs
 from vrmi.texture.view import silhouette
 
-MAX_CROP_PX = 320  # GrabCut and the distance fields run on a crop at most this long
+MAX_CROP_PX = 320  # GrabCut runs on a crop at most this long (longer: sharper, slower)
 
 
 def _project(v: np.ndarray, K: np.ndarray) -> np.ndarray:
     return v[:, :2] / np.maximum(v[:, 2:3], 1e-6) * np.diag(K)[:2] + K[:2, 2]
 
 
-def segment(image: np.ndarray, prior: np.ndarray, iterations: int = 3) -> np.ndarray | None:
+def segment(image: np.ndarray, prior: np.ndarray, iterations: int = 3,
+            crop_px: int = MAX_CROP_PX) -> np.ndarray | None:
     """The hand's mask (H, W) uint8 by GrabCut, seeded by prior (the fitted mesh's silhouette)."""
     ys, xs = np.nonzero(prior)
     if len(xs) < 50:
@@ -47,7 +48,7 @@ def segment(image: np.ndarray, prior: np.ndarray, iterations: int = 3) -> np.nda
     x0, y0 = max(xs.min() - pad, 0), max(ys.min() - pad, 0)
     x1, y1 = min(xs.max() + pad + 1, w), min(ys.max() + pad + 1, h)
     crop, pri = image[y0:y1, x0:x1], prior[y0:y1, x0:x1]
-    s = min(1.0, MAX_CROP_PX / max(crop.shape[:2]))
+    s = min(1.0, crop_px / max(crop.shape[:2]))
     if s < 1:
         crop = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         pri = cv2.resize(pri, (crop.shape[1], crop.shape[0]), interpolation=cv2.INTER_NEAREST)
@@ -140,12 +141,14 @@ class Refinement:
 
 
 def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.ndarray,
-                image: np.ndarray, rounds: int = 3, iterations: int = 8) -> Refinement:
+                image: np.ndarray, rounds: int = 3, iterations: int = 8,
+                crop_px: int = MAX_CROP_PX) -> Refinement:
     """A posed hand, tightened on the hand's silhouette in image.
 
     model: HandModel; rest: its RestHand; quats: (J, 4) local joint rotations (x, y, z, w);
     translation: (3,) metres; K: (3, 3); image: (H, W, 3) uint8 BGR; rounds: times the outline
-    vertices are picked anew, iterations: LM steps per round. The mask is the segmentation
+    vertices are picked anew, iterations: LM steps per round, crop_px: the segmentation's
+    resolution (segment). The mask is the segmentation
     where it agrees with the (refined) silhouette, for view.py's distance-from-the-outline
     weight.
     """
@@ -155,7 +158,7 @@ def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.n
     translation = np.asarray(translation, np.float64)
     vertices, _ = model.pose(rest, quats, translation)
     prior = silhouette(vertices, faces, K, w, h)
-    seg = segment(image, prior)
+    seg = segment(image, prior, crop_px=crop_px)
     if seg is None or _iou(seg, prior) < 0.5:
         return Refinement(vertices, np.asarray(quats), translation, None, False)
     sdf = _signed_distance(seg)

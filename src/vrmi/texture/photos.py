@@ -161,9 +161,9 @@ def texture_from_photos(palm: np.ndarray, back: np.ndarray, names: tuple[str, st
         if refine:
             from vrmi.texture.alignment import refine_pose
 
-            # Fewer rounds than for video key frames: the two photos are done in under a second.
+            # Lighter than for a recording's frames, so the two photos are done in under a second.
             r = refine_pose(model, rest, quats, translation, Ks[i], images[i], rounds=2,
-                            iterations=5)
+                            iterations=3, crop_px=240)
             verts, mask = r.vertices, r.mask
         else:
             verts, _ = model.pose(rest, quats, translation)
