@@ -148,7 +148,8 @@ def main() -> int:
 
     est_rest = tr.model.rest(tr.shape)
     start = time.perf_counter()
-    refined_frames, n_refined = refine_track(tr.model, est_rest, K, frames, tr.frames)
+    refined_frames, n_refined = refine_track(tr.model, est_rest, K, frames, tr.frames,
+                                             tr.articulation.moving_joints)
     sec_refine = time.perf_counter() - start
     times = [f.time_s for f in tr.frames]
     est = {}
@@ -174,7 +175,7 @@ def main() -> int:
                vertex_error_px_est=est[False][4], vertex_error_px_refined=est[True][4],
                frames_refined=n_refined, refine_ms_per_frame=1000 * sec_refine / n, **bg)
     cv2.imwrite(str(OUT / "texture_est_pose.png"), np.hstack([est[True][3], truth]))
-    print(f"refinement: {n_refined} frames refined, mean vertex error in the image "
+    print(f"refinement: {n_refined} frames refined, median vertex error in the image "
           f"{est[False][4]:.2f} -> {est[True][4]:.2f} px, {1000 * sec_refine / n:.0f} ms/frame")
     print(f"estimated poses: PSNR {e1['psnr_db']:.2f} dB refined, {e0['psnr_db']:.2f} unrefined; "
           f"SSIM {e1['ssim']:.3f} / {e0['ssim']:.3f}; MSE {e1['mse']:.1f}; pipeline+fusion at "
@@ -240,8 +241,8 @@ def main() -> int:
 
 
 def vertex_error_px(model, rest, frames, true_model, true_rest, truth, K) -> float:
-    """Median over tracked frames of the mean image distance between the posed mesh's vertices
-    and the true mesh's (same topology), pixels."""
+    """Median over tracked frames of the per-frame mean image distance between the posed mesh's
+    vertices and the true mesh's (same topology), pixels."""
     from vrmi.hand import lbs
 
     errors = []
@@ -315,10 +316,10 @@ def rerender_real(video: Path, quick: bool) -> dict:
     K = tr.header.intrinsics.K
     h, w = frames[0].shape[:2]
     rest = tr.model.rest(tr.shape)
-    # The poses as `vrmi process` stores them: refined on the silhouette every 6th frame, the
-    # corrections carried to the others (held-out frames included: their silhouette, never
-    # their colours, goes into the texture).
-    tr.frames, _ = refine_track(tr.model, rest, K, frames, tr.frames)
+    # The poses as `vrmi process` stores them: refined on the silhouette every 6th frame (even
+    # frames: held-out frames are never refined themselves), the corrections carried to the
+    # others. Each PSNR is over the mask of the mesh as posed for that figure.
+    tr.frames, _ = refine_track(tr.model, rest, K, frames, tr.frames, tr.articulation.moving_joints)
     fu = TextureFuser(tr.model, rest, K, w, h, options=FusionOptions(keep_keyframes=False))
     for f in tr.frames[::2]:
         if f.tracked:

@@ -469,14 +469,17 @@ def test_pose_refinement_pulls_the_fitted_hand_onto_the_photo(sample):
     fitted = track(open_source(s["dir"] / "video.mp4"), TrackOptions(
         hand_length_mm=182.0, intrinsics=Intrinsics(560.0, 560.0, 320.0, 240.0, 640, 480)))
     model, rest = fitted.model, fitted.model.rest(fitted.shape)
+    moving = fitted.articulation.moving_joints
+    fixed = np.setdiff1d(np.arange(model.num_joints), moving)
     before, after = [], []
     for f in fitted.frames[::3]:
         if not f.tracked:
             continue
         true_v, _ = s["model"].pose(s["rest"], tr["quats"][f.index], tr["translations"][f.index])
-        r = refine_pose(model, rest, f.quats, f.translation, K, s["frames"][f.index])
-        # The refined pose is the one the vertices come from.
+        r = refine_pose(model, rest, f.quats, f.translation, K, s["frames"][f.index], moving)
+        # The refined pose is the one the vertices come from, corrected at moving joints only.
         assert np.allclose(model.pose(rest, r.quats, r.translation)[0], r.vertices)
+        assert np.allclose(np.abs((r.quats[fixed] * f.quats[fixed]).sum(1)), 1.0)
         for v, out in ((model.pose(rest, f.quats, f.translation)[0], before), (r.vertices, after)):
             out.append(np.linalg.norm(lbs.project(v, K) - lbs.project(true_v, K), axis=1).mean())
     assert len(before) >= 8
@@ -497,7 +500,10 @@ def test_track_refinement_carries_corrections_to_the_frames_between(sample):
     frames = [PoseFrame(i, float(tr["times"][i]), True, 1.0, tr["quats"][i], tr["translations"][i] + off)
               for i in range(n)]
     frames[5] = PoseFrame(5, float(tr["times"][5]), False, 0.0)  # a lost frame stays lost
-    refined, count = refine_track(model, rest, K, s["frames"], frames, every=3)
+    from vrmi.hand.articulation import build_articulation
+
+    refined, count = refine_track(model, rest, K, s["frames"], frames,
+                                  build_articulation(model).moving_joints, every=3)
     assert count >= n // 3 - 3 and len(refined) == n and not refined[5].tracked
 
     def error(f):

@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
     p.add_argument("--no-refine", action="store_true",
                    help="keep the fitted poses as they are: no refinement on the hand's "
                         "silhouette (every 6th frame, carried to the others) before the texture "
-                        "is fused (faster, the skin less well registered)")
+                        "is fused (faster, the skin less well registered; off with --no-texture)")
     p.add_argument("--report", help="write a JSON report of the run here")
 
 
@@ -59,7 +59,7 @@ def refine_frames(track, spec: str):
         return track.frames, 0
     images = (frame.image for frame in open_source(spec))
     return refine_track(track.model, track.model.rest(track.shape), track.header.intrinsics.K,
-                        images, track.frames)
+                        images, track.frames, track.articulation.moving_joints)
 
 
 def fuse_texture(track, spec: str, size: int, progress):
@@ -112,7 +112,7 @@ def run(args) -> int:
     t = track(source, options, progress)
     t_refine = time.perf_counter()
     refined = 0
-    if not args.no_refine:
+    if not (args.no_refine or args.no_texture):  # it is there for the texture to agree with
         frames, refined = refine_frames(t, args.input)
         t = dataclasses.replace(t, frames=frames)
     seconds_refine = time.perf_counter() - t_refine
@@ -133,7 +133,7 @@ def run(args) -> int:
         "hand_length_mm": 1000 * t.model.hand_length(t.shape),
         "intrinsics_source": t.header.intrinsics.source,
         # The refinement and texture passes run after the pose pass: their costs on their own.
-        "frames_refined": refined,
+        "frames_refined": refined,  # refinements kept (they raised the silhouette overlap)
         "refine_seconds": seconds_refine,
         "texture_seconds": seconds_texture if texture else None,
         "texture_coverage": texture[2]["coverage"] if texture else None,

@@ -141,12 +141,14 @@ class Refinement:
 
 
 def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.ndarray,
-                image: np.ndarray, rounds: int = 3, iterations: int = 8,
+                image: np.ndarray, joints: np.ndarray, rounds: int = 3, iterations: int = 8,
                 crop_px: int = MAX_CROP_PX) -> Refinement:
     """A posed hand, tightened on the hand's silhouette in image.
 
     model: HandModel; rest: its RestHand; quats: (J, 4) local joint rotations (x, y, z, w);
-    translation: (3,) metres; K: (3, 3); image: (H, W, 3) uint8 BGR; rounds: times the outline
+    translation: (3,) metres; K: (3, 3); image: (H, W, 3) uint8 BGR; joints: the joints that
+    may be corrected (the articulation's moving joints: the others are never streamed or
+    animated, so a correction there would be lost on the way to the viewer); rounds: times the outline
     vertices are picked anew, iterations: LM steps per round, crop_px: the segmentation's
     resolution (segment). The mask is the segmentation
     where it agrees with the (refined) silhouette, for view.py's distance-from-the-outline
@@ -164,11 +166,15 @@ def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.n
     sdf = _signed_distance(seg)
     gy, gx = np.gradient(sdf)
     subtree = _subtree(np.asarray(model.parents))
-    n = 3 + 3 * model.num_joints
+    joints = np.asarray(joints, np.intp)
+    n = 3 + 3 * len(joints)
+    # Columns of _skinned's derivative for the translation and the corrected joints.
+    columns = np.concatenate([np.arange(3), (3 + 3 * joints[:, None] + np.arange(3)).ravel()])
 
     def posed(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        local = local0 @ lbs.rotvec_to_rotmat(x[3:].reshape(-1, 3))
-        return local, translation + x[:3]
+        rotvecs = np.zeros((model.num_joints, 3))
+        rotvecs[joints] = x[3:].reshape(-1, 3)
+        return local0 @ lbs.rotvec_to_rotmat(rotvecs), translation + x[:3]
 
     def sample(field: np.ndarray, q: np.ndarray) -> np.ndarray:
         q = q.astype(np.float32)
@@ -186,6 +192,7 @@ def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.n
         weights = np.concatenate([model.weights[idx], kp_weights])
         if jacobian:
             v, dv = _skinned(model, rest, local, t, points, weights, subtree)
+            dv = dv[:, :, columns]
         else:
             rots, pos = lbs.forward_kinematics(local, rest.joints, model.parents)
             v = lbs.skin(points, weights, rots, pos, rest.joints) + t
@@ -246,35 +253,51 @@ def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.n
 
 
 def refine_track(model, rest, K: np.ndarray, images: Iterable[np.ndarray], frames: list,
-                 every: int = 6) -> tuple[list, int]:
-    """Recording-long refinement: (frames with corrected poses, frames refined).
+                 joints: np.ndarray, every: int = 6) -> tuple[list, int]:
+    """Recording-long refinement: (frames with corrected poses, refinements kept).
 
-    images: the recording's frames in order, (H, W, 3) uint8 BGR; frames: its PoseFrames
-    (vrmi.recording.frames), one per image. Every `every`-th tracked frame is refined; the
-    corrections of those improved (per joint R <- R exp([d]x), and the translation) are
-    interpolated in time over the others, held past the first and last. Lost frames stay.
+    images: the recording's frames in order, (H, W, 3) uint8 BGR, one per PoseFrame of frames
+    (vrmi.recording.frames); joints: as for refine_pose. The tracked frames whose index is a
+    multiple of `every` are refined; the corrections of those improved (per joint
+    R <- R exp([d]x), and the translation) are interpolated in time over the frames between
+    two of them, and held for up to `every` frames before the first and after the last of a
+    tracked stretch. Frames farther from a kept refinement, and lost frames, stay as they are.
     """
-    times, deltas, shifts = [], [], []
-    for f, image in zip(frames, images):
+    from vrmi.errors import VrmiError
+
+    samples: dict[int, np.ndarray] = {}  # position in frames -> correction (3J + 3,)
+    count = 0
+    for i, (f, image) in enumerate(zip(frames, images)):
+        count += 1
         if not f.tracked or f.index % every:
             continue
-        r = refine_pose(model, rest, f.quats, f.translation, K, image)
-        if not r.improved:
-            continue
-        rel = np.transpose(lbs.quat_to_rotmat(f.quats), (0, 2, 1)) @ lbs.quat_to_rotmat(r.quats)
-        times.append(f.time_s)
-        deltas.append(Rotation.from_matrix(rel).as_rotvec())
-        shifts.append(r.translation - f.translation)
-    if not times:
+        r = refine_pose(model, rest, f.quats, f.translation, K, image, joints)
+        if r.improved:
+            rel = np.transpose(lbs.quat_to_rotmat(f.quats), (0, 2, 1)) @ lbs.quat_to_rotmat(r.quats)
+            samples[i] = np.concatenate([Rotation.from_matrix(rel).as_rotvec().ravel(),
+                                         r.translation - f.translation])
+    if count != len(frames):
+        raise VrmiError(f"the recording gave {count} frames on a second read, {len(frames)} on the first")
+    if not samples:
         return list(frames), 0
-    times = np.asarray(times)
-    table = np.concatenate([np.reshape(deltas, (len(times), -1)), np.asarray(shifts)], axis=1)
+    keys = np.array(sorted(samples))
+    # Corrections are carried within a tracked stretch only: a hand found again may sit anew.
+    stretch = np.cumsum([not f.tracked for f in frames])
     out = []
-    for f in frames:
-        if not f.tracked:
-            out.append(f)
-            continue
-        c = np.array([np.interp(f.time_s, times, col) for col in table.T])
+    for i, f in enumerate(frames):
+        j = int(np.searchsorted(keys, i))  # keys[j - 1] < i <= keys[j]
+        a = int(keys[j - 1]) if j > 0 and stretch[keys[j - 1]] == stretch[i] else None
+        b = int(keys[j]) if j < len(keys) and stretch[keys[j]] == stretch[i] else None
+        if b is not None and b == i:
+            c = samples[i]
+        elif a is not None and b is not None and b - a <= 2 * every:
+            c = samples[a] + (i - a) / (b - a) * (samples[b] - samples[a])
+        else:
+            near = min((k for k in (a, b) if k is not None), key=lambda k: abs(k - i), default=None)
+            if not f.tracked or near is None or abs(near - i) > every:
+                out.append(f)
+                continue
+            c = samples[near]
         quats = lbs.rotmat_to_quat(lbs.quat_to_rotmat(f.quats) @ lbs.rotvec_to_rotmat(c[:-3].reshape(-1, 3)))
         out.append(replace(f, quats=quats, translation=f.translation + c[-3:]))
-    return out, len(times)
+    return out, len(samples)

@@ -162,8 +162,8 @@ def texture_from_photos(palm: np.ndarray, back: np.ndarray, names: tuple[str, st
             from vrmi.texture.alignment import refine_pose
 
             # Lighter than for a recording's frames, so the two photos are done in under a second.
-            r = refine_pose(model, rest, quats, translation, Ks[i], images[i], rounds=2,
-                            iterations=3, crop_px=240)
+            r = refine_pose(model, rest, quats, translation, Ks[i], images[i], art.moving_joints,
+                            rounds=2, iterations=3, crop_px=240)
             verts, mask = r.vertices, r.mask
         else:
             verts, _ = model.pose(rest, quats, translation)
