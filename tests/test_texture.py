@@ -210,26 +210,29 @@ def test_key_frames_skip_still_and_blurred_frames(sample):
 
 def test_background_fusion_matches_foreground(sample):
     s, tr = sample, sample["truth"]
-    fu = TextureFuser(s["model"], s["rest"], K, 640, 480,
-                      options=FusionOptions(size=256, background=True))
+    opts = dict(size=256, keep_keyframes=False)
+    bg = TextureFuser(s["model"], s["rest"], K, 640, 480, options=FusionOptions(background=True, **opts))
+    fg = TextureFuser(s["model"], s["rest"], K, 640, 480, options=FusionOptions(**opts))
     accepted = 0
-    for i, (f, q, t, ts) in enumerate(zip(s["frames"], tr["quats"], tr["translations"],
-                                          tr["times"])):
-        accepted += fu.add(f, q, t, ts)
-        if i % 10 == 0:
-            fu.flush()  # key frames come far apart in a real pipeline; here, now and then
-    # Key frames offered while the worker is busy are dropped (add returns False), every
-    # accepted one is merged.
     try:
-        assert accepted >= 2 and fu.views == accepted
-        assert fu.coverage()["total"] > 0.2
-        worker = fu._worker._proc
+        for f, q, t, ts in zip(s["frames"], tr["quats"], tr["translations"], tr["times"]):
+            a = bg.add(f, q, t, ts)
+            bg.flush()  # key frames come far apart in a real pipeline: none dropped here
+            assert a == fg.add(f, q, t, ts)
+            accepted += a
+        assert accepted >= 2 and bg.views == accepted
+        # The worker gets the hand's crop, not the frame: the same texels, the same colours.
+        assert bg.coverage() == pytest.approx(fg.coverage())
+        assert np.abs(bg.texture().astype(int) - fg.texture().astype(int)).mean() < 0.5
+        worker = bg._worker._proc
         assert worker.pid != os.getpid() and worker.is_alive(), "fusion runs in its own process"
     finally:
-        fu.close()
+        bg.close()
     assert not worker.is_alive()
-    with pytest.raises(RuntimeError, match="closed"):
-        fu.texture()
+    for late in (bg.texture, bg.flush, lambda: bg.add(s["frames"][0], tr["quats"][0],
+                                                      tr["translations"][0], 99.0)):
+        with pytest.raises(RuntimeError, match="closed"):
+            late()
 
 
 def _within(fn, seconds=60.0):

@@ -37,6 +37,8 @@ from vrmi.texture.view import ViewSample, extract_view
 SEEN_WEIGHT = 0.1  # a texel counts as seen from this weight up (view.py's units)
 FULL_CONFIDENCE = 1.0  # weight of confidence 255: 1 px per mm head-on, away from the outline
 WORKER_NICE = 19  # the background worker yields to everything: the texture waits, the poses never do
+CROP_PAD_PX = 8  # around the hand's box in the crop a key frame travels to the worker as
+WORKER_CLOSE_S = 60.0  # close() waits this long for the worker to finish, then kills it
 
 
 class TextureState:
@@ -218,7 +220,6 @@ class TextureFuser:
         self._sharp: list[float] = []
         self.frames_seen = 0
         self.frames_rejected_blur = 0
-        self.seconds_extracting = 0.0
         self._worker: _Worker | None = None
         if o.background:
             # The worker's fuser is of this fuser's class (a subclass's extraction runs there).
@@ -260,6 +261,7 @@ class TextureFuser:
         the worker fails on is left out and its exception raised by the next
         flush() (or any of the results, or close()).
         """
+        self._check_open("add")
         self.frames_seen += 1
         if not self._changed(time_s, quats, translation):
             return False
@@ -271,12 +273,16 @@ class TextureFuser:
         if s < self.options.blur_ratio * recent:
             self.frames_rejected_blur += 1
             return False
-        job = (frame_bgr, verts, time_s, s / max(recent, 1e-9))
         if self._worker is not None:
+            # Only the hand's box travels to the worker: a fifth of a 640x480 frame's bytes.
+            x0, y0, x1, y1 = box
+            x0, y0 = max(x0 - CROP_PAD_PX, 0), max(y0 - CROP_PAD_PX, 0)
+            x1, y1 = min(x1 + CROP_PAD_PX, self.width), min(y1 + CROP_PAD_PX, self.height)
+            job = (frame_bgr[y0:y1, x0:x1], verts, time_s, s / max(recent, 1e-9), None, (x0, y0))
             if not self._worker.submit(job):
                 return False
         else:
-            self._extract(*job)
+            self._extract(frame_bgr, verts, time_s, s / max(recent, 1e-9))
         self._last = (time_s, np.array(quats, np.float64), np.array(translation, np.float64))
         return True
 
@@ -288,9 +294,11 @@ class TextureFuser:
             raise RuntimeError("add_view: the fuser runs in the background; use add()")
         return self._extract(image, vertices, time_s, 1.0, mask)
 
-    def _extract(self, image, vertices, time_s, rel_sharp, mask=None) -> ViewSample:
-        start = time.perf_counter()
-        view = extract_view(self.atlas, vertices, self.K, image, self.options.edge_px, mask)
+    def _extract(self, image, vertices, time_s, rel_sharp, mask=None, origin=(0, 0)) -> ViewSample:
+        """origin: where image's top-left pixel lies in the camera's frame (a crop of it)."""
+        K = self.K.copy()
+        K[:2, 2] -= origin
+        view = extract_view(self.atlas, vertices, K, image, self.options.edge_px, mask)
         if len(view.texels) < 50:
             return view
         # A sharper-than-usual frame wins ties against a softer one.
@@ -302,15 +310,19 @@ class TextureFuser:
                 float(time_s), view.texels.astype(np.int32),
                 np.clip(np.rint(albedo), 0, 255).astype(np.uint8), weight,
                 float(rel_sharp), self.state.coverage()))
-        self.seconds_extracting += time.perf_counter() - start
         return view
+
+    def _check_open(self, what: str) -> None:
+        if self.options.background and self._worker is None:
+            raise RuntimeError(f"{what}: the texture fuser's worker is closed")
 
     def flush(self) -> None:
         """Wait until the worker has merged every key frame handed to it.
 
-        Raises the first exception the worker met on a key frame since the last flush
-        (that key frame is left out; the worker goes on with the next ones).
+        Raises the first exception the worker met on a key frame since the last request
+        (flush or a result; that key frame is left out, the worker goes on with the next).
         """
+        self._check_open("flush")
         if self._worker is not None:
             self._worker.ask(())
 
@@ -325,11 +337,10 @@ class TextureFuser:
     def results(self, *names: str) -> tuple:
         """Several results of the same merged views (one request to the worker): names from
         'texture', 'confidence', 'coverage', 'keyframes', 'views'."""
+        self._check_open(", ".join(names))
         if self._worker is not None:
             got = self._worker.ask(names)
             return tuple(got[name] for name in names)
-        if self.options.background:
-            raise RuntimeError(f"{', '.join(names)}: the texture fuser's worker is closed")
         return tuple(_RESULTS[name](self) for name in names)
 
     def _result(self, name: str):
@@ -367,20 +378,19 @@ class _Worker:
 
     One pipe, used under a lock: the child answers each job when it is merged
     (so the parent knows it is free) and each request after every job before it.
+    The fuser's arguments go over the pipe, not as the process's arguments: a child
+    that dies while starting is then a broken pipe, not a parent stuck writing them.
     """
 
     def __init__(self, *fuser_args) -> None:
         ctx = multiprocessing.get_context("spawn")  # forking a process with threads is unsafe
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, fuser_args), daemon=True,
-                                 name="vrmi-texture")
+        self._proc = ctx.Process(target=_serve, args=(child,), daemon=True, name="vrmi-texture")
         self._proc.start()
         child.close()
         self._lock = threading.Lock()
         self._pending = 0  # jobs sent, not yet answered
-
-    def is_alive(self) -> bool:
-        return self._proc.is_alive()
+        self._send(("init", fuser_args))
 
     def _ended(self) -> RuntimeError:
         self._proc.join(1)
@@ -392,15 +402,17 @@ class _Worker:
         except OSError:
             raise self._ended() from None
 
-    def _recv(self):
+    def _recv(self, timeout: float | None = None):
         try:
+            if timeout is not None and not self._conn.poll(timeout):
+                raise TimeoutError(f"texture worker did not answer within {timeout:.0f} s")
             return self._conn.recv()
         except (EOFError, OSError):
             raise self._ended() from None
 
     def submit(self, job) -> bool:
         """Hand a key frame over, unless the worker is still busy with the last one or with
-        a request for results (never waits: the caller is the pose pipeline)."""
+        a request for results (never waits for either: the caller is the pose pipeline)."""
         if not self._lock.acquire(blocking=False):
             return False
         try:
@@ -415,12 +427,14 @@ class _Worker:
         finally:
             self._lock.release()
 
-    def ask(self, names: tuple[str, ...]) -> dict:
+    def ask(self, names: tuple[str, ...], timeout: float | None = None) -> dict:
         """The named results once every job sent is merged; raises the worker's error."""
+        deadline = None if timeout is None else time.monotonic() + timeout
         with self._lock:
             self._send(("ask", names))
             while True:
-                kind, *rest = self._recv()
+                left = None if deadline is None else max(0.0, deadline - time.monotonic())
+                kind, *rest = self._recv(left)
                 if kind == "done":
                     self._pending -= 1
                     continue
@@ -431,7 +445,7 @@ class _Worker:
 
     def close(self) -> None:
         try:
-            self.ask(())
+            self.ask((), timeout=WORKER_CLOSE_S)
         finally:
             with self._lock:
                 try:
@@ -441,22 +455,29 @@ class _Worker:
                 self._proc.join(10)
                 if self._proc.is_alive():
                     self._proc.kill()
+                    self._proc.join(5)
                 self._conn.close()
 
 
-def _serve(conn, fuser_args) -> None:
-    """The worker process: merge jobs, answer requests, until None."""
+def _serve(conn) -> None:
+    """The worker process: build the fuser, merge jobs, answer requests, until None."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     try:
         os.nice(WORKER_NICE)
     except OSError:  # not permitted: plain priority
         pass
-    cls, model, rest, K, width, height, options = fuser_args
+    try:
+        kind, (cls, model, rest, K, width, height, options) = conn.recv()
+    except EOFError:  # the parent is gone
+        return
     fuser = cls(model, rest, K, width, height, options=options)
     error = None
     while True:
         try:
             msg = conn.recv()
-        except EOFError:  # the parent is gone
+        except EOFError:
             return
         if msg is None:
             return
@@ -474,6 +495,6 @@ def _serve(conn, fuser_args) -> None:
             error, results = e, {}
         try:
             conn.send(("result", error, results))
-        except Exception as e:  # noqa: BLE001 - an exception that cannot be pickled
-            conn.send(("result", RuntimeError(f"{type(error).__name__}: {error}; {e}"), {}))
+        except Exception as e:  # noqa: BLE001 - an error or results that cannot be pickled
+            conn.send(("result", RuntimeError(f"texture worker: cannot send its answer: {e}"), {}))
         error = None
