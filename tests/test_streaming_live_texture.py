@@ -20,9 +20,8 @@ import vrmi.texture
 from test_streaming_patient import args_for, connects, images  # noqa: F401  (fixtures)
 from test_streaming_server import auth, doctor, new_room, serve, tls  # noqa: F401  (tls: fixture)
 from vrmi.cli import patient
-from vrmi.errors import VrmiError
 from vrmi.streaming import live, wire
-from vrmi.streaming.texture import MAX_TEXTURE_BYTES, FusionFailed, LiveTexture
+from vrmi.streaming.texture import MAX_TEXTURE_BYTES, LiveTexture
 from vrmi.texture import FusionOptions, formats
 
 
@@ -107,8 +106,8 @@ def test_updates_wait_for_a_coverage_gain_and_an_interval(fake_fuser, monkeypatc
     assert fake_fuser[0].closed
 
 
-def test_a_fusion_failure_is_one_error_and_the_fuser_is_closed(fake_fuser, images, connects,
-                                                              monkeypatch):
+def test_a_fusion_failure_stops_the_texture_not_the_stream(fake_fuser, images, connects,
+                                                           monkeypatch, capsys):
     class Tracker:  # the shape fitted at once, the hand tracked in every frame
         def __init__(self, *args, **kw):
             self.model, self.shape, self.art, self.shape_fitted = FakeModel(), None, None, True
@@ -126,10 +125,12 @@ def test_a_fusion_failure_is_one_error_and_the_fuser_is_closed(fake_fuser, image
     monkeypatch.setattr(live, "stream_info", lambda *a: {})
     monkeypatch.setattr(live, "model_glb", lambda *a: b"glb")
     monkeypatch.setattr(FakeFuser, "fail", RuntimeError("extract_view: no texels\n  (details)"))
-    with pytest.raises(VrmiError) as e:
-        asyncio.run(asyncio.wait_for(patient._main(args_for(images)), 20))
-    assert str(e.value) == "texture fusion failed: RuntimeError: extract_view: no texels"
-    assert isinstance(e.value.__cause__, FusionFailed) and fake_fuser[0].closed
+    assert asyncio.run(asyncio.wait_for(patient._main(args_for(images)), 20)) == 0
+    err = capsys.readouterr().err
+    assert err.count("texture fusion failed") == 1, err
+    assert ("patient: texture fusion failed: RuntimeError: extract_view: no texels; the poses go "
+            "on without texture updates") in err
+    assert fake_fuser[0].closed
     # --no-texture: no fusion at all.
     asyncio.run(asyncio.wait_for(patient._main(args_for(images, no_texture=True)), 20))
     assert len(fake_fuser) == 1

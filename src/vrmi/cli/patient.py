@@ -130,13 +130,14 @@ def _track(args, loop, publisher, stop: threading.Event, opened=None,
     """The frame loop, on its own thread: MediaPipe and the fit block. Unless a texture
     file is given (or --no-texture), the texture is fused from the tracked frames once
     the shape is fitted and sent with send_texture (_sender) as it improves, a last
-    time at the end (LiveTexture). An exception is kept in errors (for _main to raise
-    after join) and stops the publisher."""
+    time at the end (LiveTexture); a failed fusion stops the updates and is said on stderr,
+    the poses go on. An exception is kept in errors (for _main to raise after join) and
+    stops the publisher."""
     import numpy as np
 
     from vrmi.streaming import wire
     from vrmi.streaming.live import LiveTracker, model_glb, stream_info
-    from vrmi.streaming.texture import LiveTexture
+    from vrmi.streaming.texture import FusionFailed, LiveTexture
 
     source, intr = opened if opened is not None else _open(args)
     fuse = send_texture is not None and not (args.texture or args.no_texture)
@@ -166,11 +167,17 @@ def _track(args, loop, publisher, stop: threading.Event, opened=None,
                     pose.quats if pose.tracked else np.zeros((0, 4))))
                 seq += 1
             if texture is not None and pose.tracked:  # after the pose: a key frame is posed here
-                texture.add(frame.image, pose.joint_quats, pose.translation, time.monotonic())
+                try:
+                    texture.add(frame.image, pose.joint_quats, pose.translation, time.monotonic())
+                except FusionFailed as e:
+                    texture = _texture_stopped(texture, e)
             if stop.is_set():
                 break
         if texture is not None:
-            texture.finish(FINISH_S)
+            try:
+                texture.finish(FINISH_S)
+            except FusionFailed as e:
+                texture = _texture_stopped(texture, e)
     except BaseException as e:
         if errors is None:
             raise
@@ -183,6 +190,15 @@ def _track(args, loop, publisher, stop: threading.Event, opened=None,
                 tracker.close()
         finally:
             loop.call_soon_threadsafe(publisher.stop)
+
+
+def _texture_stopped(texture, e: BaseException) -> None:
+    """A failed texture fusion ends the texture updates, not the stream: said once, on stderr."""
+    import sys
+
+    texture.close()
+    print(f"patient: {_tracking_error(e)}; the poses go on without texture updates",
+          file=sys.stderr, flush=True)
 
 
 def _tracking_error(e: BaseException):

@@ -69,8 +69,7 @@ KEY_FRAME_GAP_S = 0.5
 
 class FusionFailed(Exception):
     """Texture fusion (the fuser's worker, or building an update) failed; the cause is
-    __cause__. It ends the stream, which would otherwise go on with a texture that has
-    silently stopped improving."""
+    __cause__. `vrmi patient` then stops the texture updates and says so; the poses go on."""
 
 
 class LiveTexture:
