@@ -273,18 +273,21 @@ def live_ratio(frames, tr, K, quats, translations, times, options, runs: int = 3
     fu = TextureFuser(tr.model, tr.model.rest(tr.shape), K, w, h, options=FusionOptions(
         keep_keyframes=False, background=True, min_gap_s=KEY_FRAME_GAP_S))
     fu.flush()  # the worker process started (as a live session's is before the hand shows)
-    alone, fit, live, views = [], [], [], 0
-    for run in range(runs):
+    def mediapipe_alone():
         with HandDetector(video=True) as det:
             det.detect(frames[0])  # model start-up outside the timings
             start = time.perf_counter()
             for f in frames:
                 det.detect(f)
-            alone.append(time.perf_counter() - start)
+            return time.perf_counter() - start
+
+    def pose_pipeline_extra():
         source = FrameSource("bench", (Frame(i, t, im) for i, (t, im) in enumerate(zip(times, frames))),
                              w, h, 30.0, n)
         t = track(source, options)
-        fit.append(t.seconds - t.seconds_detect)
+        return t.seconds - t.seconds_detect
+
+    def mediapipe_with_fusion(run):
         with HandDetector(video=True) as det:
             det.detect(frames[0])
             start = time.perf_counter()
@@ -292,14 +295,24 @@ def live_ratio(frames, tr, K, quats, translations, times, options, runs: int = 3
                 det.detect(f)
                 if qq is not None:
                     fu.add(f, qq, tt, ts + 1000.0 * run)  # each run's frames after the last's
-            live.append(time.perf_counter() - start)
-        views = fu.views
+            return time.perf_counter() - start
+
+    alone, fit, live = [], [], []
+    for run in range(runs):
+        # The order alternates, so a machine that speeds up or slows down favours neither.
+        steps = [lambda: alone.append(mediapipe_alone()), lambda: fit.append(pose_pipeline_extra()),
+                 lambda: live.append(mediapipe_with_fusion(run))]
+        for step in (steps if run % 2 == 0 else steps[::-1]):
+            step()
+    views = fu.views
     fu.close()
     a, f_, l_ = (statistics.median(x) for x in (alone, fit, live))
+    per_run = [(x + y) / (z + y) for x, y, z in zip(alone, fit, live)]
     return {"fps_ratio_background_fusion": (n / (l_ + f_)) / (n / a),
             "fps_ratio_pose_only": (n / (a + f_)) / (n / a),
             # The same over the pose pipeline without fusion: what the fusion itself costs.
             "fps_ratio_background_vs_pose": (a + f_) / (l_ + f_),
+            "fps_ratio_background_vs_pose_runs": per_run,
             "key_frames_background": views}
 
 
