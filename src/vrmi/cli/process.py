@@ -49,7 +49,7 @@ def pose_bytes_per_frame(track) -> int:
                                     frame.translation, frame.quats[moving])))
 
 
-def refine_frames(track, spec: str):
+def refine_frames(track, spec: str, progress):
     """The track's poses refined on the hand's silhouette (the video re-read), and how many
     frames were refined; as they are for a live source that cannot be re-read."""
     from vrmi.capture import open_source
@@ -59,7 +59,8 @@ def refine_frames(track, spec: str):
         return track.frames, 0
     images = (frame.image for frame in open_source(spec))
     return refine_track(track.model, track.model.rest(track.shape), track.header.intrinsics.K,
-                        images, track.frames, track.articulation.moving_joints)
+                        images, track.frames, track.articulation.moving_joints,
+                        progress=lambda done, total: progress("refine", done, total))
 
 
 def fuse_texture(track, spec: str, size: int, progress):
@@ -113,7 +114,7 @@ def run(args) -> int:
     t_refine = time.perf_counter()
     refined = 0
     if not (args.no_refine or args.no_texture):  # it is there for the texture to agree with
-        frames, refined = refine_frames(t, args.input)
+        frames, refined = refine_frames(t, args.input, progress)
         t = dataclasses.replace(t, frames=frames)
     seconds_refine = time.perf_counter() - t_refine
     texture = None if args.no_texture else fuse_texture(t, args.input, args.texture_size, progress)

@@ -5,10 +5,11 @@ scale that is a freckle's width, so the views would disagree. The hand's
 silhouette in the photo is found by GrabCut (colour models of hand and
 background, initialised from the fitted mesh's own silhouette), and the pose
 is refined so that the mesh's outline lands on the segmentation's: every
-joint's rotation gets a small correction (3 DoF, in its own frame, held near
-zero by a prior) and the hand a translation, solved by Levenberg-Marquardt on
-the segmentation's signed distance at the outline vertices with the exact
-Jacobian of linear blend skinning. A rigid move alone cannot: most of the
+moving joint's rotation gets a small correction (3 DoF, in its own frame, held
+near zero by a prior) and the hand a translation, solved by Levenberg-Marquardt
+on the segmentation's signed distance at the outline vertices (the keypoints
+anchored where the fit put them) with the analytic Jacobian of linear blend
+skinning. A rigid move alone cannot: most of the
 misfit is in the fingers. The refinement is kept only when it raises the
 overlap (IoU) with the segmentation; otherwise the fit stands as it was.
 
@@ -22,7 +23,7 @@ and the texture fused on them agree.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Iterable
+from typing import Callable, Iterable
 
 import cv2
 import numpy as np
@@ -253,7 +254,8 @@ def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.n
 
 
 def refine_track(model, rest, K: np.ndarray, images: Iterable[np.ndarray], frames: list,
-                 joints: np.ndarray, every: int = 6) -> tuple[list, int]:
+                 joints: np.ndarray, every: int = 6,
+                 progress: Callable[[int, int], None] | None = None) -> tuple[list, int]:
     """Recording-long refinement: (frames with corrected poses, refinements kept).
 
     images: the recording's frames in order, (H, W, 3) uint8 BGR, one per PoseFrame of frames
@@ -262,6 +264,7 @@ def refine_track(model, rest, K: np.ndarray, images: Iterable[np.ndarray], frame
     R <- R exp([d]x), and the translation) are interpolated in time over the frames between
     two of them, and held for up to `every` frames before the first and after the last of a
     tracked stretch. Frames farther from a kept refinement, and lost frames, stay as they are.
+    progress(done, total) is called after each frame read.
     """
     from vrmi.errors import VrmiError
 
@@ -269,6 +272,8 @@ def refine_track(model, rest, K: np.ndarray, images: Iterable[np.ndarray], frame
     count = 0
     for i, (f, image) in enumerate(zip(frames, images)):
         count += 1
+        if progress:
+            progress(count, len(frames))
         if not f.tracked or f.index % every:
             continue
         r = refine_pose(model, rest, f.quats, f.translation, K, image, joints)
