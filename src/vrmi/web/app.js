@@ -127,7 +127,8 @@ async function loadTexture(sha) {
   tex.flipY = false; // glTF's UV convention, as the GLB's own texture
   tex.colorSpace = THREE.SRGBColorSpace;
   tex.needsUpdate = true;
-  if (hand.texture) hand.texture.dispose();
+  // The GPU copies and the decoded bitmap (a 1024² texture is 4 MB of each per update).
+  if (hand.texture) { hand.texture.dispose(); hand.texture.image?.close?.(); }
   if (hand.confidence) hand.confidence.dispose();
   hand.texture = tex;
   hand.confidence = confidenceMap(bitmap);
