@@ -11,11 +11,10 @@
 // clicked and the shots are taken inside the immersive-vr session, after 30 XR frames;
 // then the emulated right controller grabs the hand and moves it (grab: handRoot before, after).
 // Exit status 0 when the page ran, 2 on failure (timeout included).
-import { createRequire } from 'node:module';
 import path from 'node:path';
 
-const require = createRequire(import.meta.url);
-const CHROMIUM = process.env.VRMI_CHROMIUM || '/usr/bin/chromium';
+import { openDoctorPage } from './doctor_browser.mjs';
+
 const args = process.argv.slice(2);
 const [url, outDir] = args;
 const opt = (name, dflt) => { const i = args.indexOf(name); return i >= 0 ? Number(args[i + 1]) : dflt; };
@@ -25,20 +24,8 @@ const timeoutMs = opt('--timeout-ms', 60_000);
 if (!url || !outDir) { console.error('usage: doctor_page.mjs URL OUTDIR'); process.exit(2); }
 
 const timer = setTimeout(() => { console.error('doctor_page: timed out'); process.exit(2); }, timeoutMs + 10_000);
-const { chromium } = require('playwright-core');
-const browser = await chromium.launch({
-  executablePath: CHROMIUM,
-  args: ['--headless', '--no-sandbox', '--no-first-run', '--disable-background-networking',
-    '--disable-component-update', '--disable-sync', '--use-angle=swiftshader', '--enable-unsafe-swiftshader'],
-});
+const { browser, page, pageErrors } = await openDoctorPage(url);
 try {
-  const context = await browser.newContext({ ignoreHTTPSErrors: true, viewport: { width: 480, height: 360 } });
-  const page = await context.newPage();
-  const pageErrors = [];
-  page.on('pageerror', (e) => pageErrors.push(String(e && e.message ? e.message : e)));
-  page.on('console', (m) => { if (m.type() === 'error') pageErrors.push(m.text()); });
-  page.on('requestfailed', (r) => { if (!r.url().includes('/ws/')) pageErrors.push(`request failed: ${r.url().split('#')[0]}`); });
-  await page.goto(url);
   if (args.includes('--meshes')) {
     await page.waitForFunction(() => window.vrmi && window.vrmi.stats().scanShownUs !== null,
       null, { timeout: timeoutMs, polling: 100 });

@@ -9,29 +9,15 @@
 // local-floor space) when the pinch took hold and before letting go, and the page's
 // handRoot (position, scale) after letting go; and pageErrors.
 // Exit status 0 when the page ran, 2 on failure (timeout included).
-import { createRequire } from 'node:module';
+import { openDoctorPage } from './doctor_browser.mjs';
 
-const require = createRequire(import.meta.url);
-const CHROMIUM = process.env.VRMI_CHROMIUM || '/usr/bin/chromium';
 const [url] = process.argv.slice(2);
 const timeoutMs = 60_000;
 if (!url) { console.error('usage: xr_hands.mjs URL'); process.exit(2); }
 
 const timer = setTimeout(() => { console.error('xr_hands: timed out'); process.exit(2); }, timeoutMs + 10_000);
-const { chromium } = require('playwright-core');
-const browser = await chromium.launch({
-  executablePath: CHROMIUM,
-  args: ['--headless', '--no-sandbox', '--no-first-run', '--disable-background-networking',
-    '--disable-component-update', '--disable-sync', '--use-angle=swiftshader', '--enable-unsafe-swiftshader'],
-});
+const { browser, page, pageErrors } = await openDoctorPage(url);
 try {
-  const context = await browser.newContext({ ignoreHTTPSErrors: true, viewport: { width: 480, height: 360 } });
-  const page = await context.newPage();
-  const pageErrors = [];
-  page.on('pageerror', (e) => pageErrors.push(String(e && e.message ? e.message : e)));
-  page.on('console', (m) => { if (m.type() === 'error') pageErrors.push(m.text()); });
-  page.on('requestfailed', (r) => { if (!r.url().includes('/ws/')) pageErrors.push(`request failed: ${r.url().split('#')[0]}`); });
-  await page.goto(url);
   await page.waitForFunction(() => window.vrmi && window.vrmi.xrEmulator, null, { timeout: timeoutMs, polling: 100 });
   await page.evaluate(() => { window.vrmi.xrEmulator.primaryInputMode = 'hand'; });
   await page.click('#VRButton');
