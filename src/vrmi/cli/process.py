@@ -58,9 +58,12 @@ def refine_frames(track, spec: str, progress):
     if str(spec).isdigit():
         return track.frames, 0
     images = (frame.image for frame in open_source(spec))
-    return refine_track(track.model, track.model.rest(track.shape), track.header.intrinsics.K,
-                        images, track.frames, track.articulation.moving_joints,
-                        progress=lambda done, total: progress("refine", done, total))
+    try:
+        return refine_track(track.model, track.model.rest(track.shape), track.header.intrinsics.K,
+                            images, track.frames, track.articulation.moving_joints,
+                            progress=lambda done, total: progress("refine", done, total))
+    except VrmiError as e:
+        raise VrmiError(f"{spec}: {e}") from None
 
 
 def fuse_texture(track, spec: str, size: int, progress):
