@@ -566,3 +566,31 @@ def test_a_reinvite_during_the_handshake_keeps_the_old_patient_out(tls):
         pat = await patient_ws(server, http, pin, room["patient_token"])
         assert await closed_with(pat) == 4403
         assert r.patient is None and not r.connections
+
+
+def test_a_newer_blob_drops_the_chunks_still_queued_of_the_older():
+    """A texture update published while the last is still being sent: the old one's
+    chunks are not sent after it (the server would reject them, the new one would wait)."""
+
+    class Link:  # the server asks for the whole of the first texture, then goes quiet
+        def __init__(self, data):
+            self.messages = [wire.encode_control({
+                "kind": "need", "blob": "texture", "sha256": hashlib.sha256(data).hexdigest(),
+                "missing": list(range(3))})]
+
+        async def recv(self):
+            return self.messages.pop(0) if self.messages else None
+
+    async def body():
+        inv = parse_invitation("https://127.0.0.1:1/join#token=t")
+        pub = Publisher(inv, None)
+        old = bytes(3 * wire.CHUNK_SIZE - 5)
+        pub.publish_blob("texture", old)
+        pub.publish_blob("model", b"glb")
+        await pub._read(Link(old))
+        assert len(pub._chunks) == 3
+        pub._chunks.append(("model", b"model chunk"))
+        pub.publish_blob("texture", b"newer")
+        assert list(pub._chunks) == [("model", b"model chunk")]
+
+    asyncio.run(body())

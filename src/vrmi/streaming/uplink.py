@@ -135,7 +135,7 @@ class Publisher:
         self._samples: deque[tuple[int, int]] = deque(maxlen=8)  # (rtt, offset)
         self._pose: bytes | None = None
         self._blobs: dict[str, bytes] = {}  # name -> data, until the server has stored it
-        self._chunks: deque[bytes] = deque()
+        self._chunks: deque[tuple[str, bytes]] = deque()  # (blob name, chunk message)
         self._work = asyncio.Event()
         self._stored: dict[str, asyncio.Event] = {}
         self._to_offer: set[str] = set()
@@ -158,7 +158,9 @@ class Publisher:
         self._work.set()
 
     def publish_blob(self, name: str, data: bytes) -> asyncio.Event:
-        """Send a blob whole (resuming after breaks); the event is set once stored."""
+        """Send a blob whole (resuming after breaks); the event is set once stored. A newer
+        blob of the same name replaces one still being sent: its queued chunks are dropped."""
+        self._chunks = deque(c for c in self._chunks if c[0] != name)
         self._blobs[name] = data
         done = self._stored[name] = asyncio.Event()
         self._to_offer.add(name)
@@ -243,7 +245,7 @@ class Publisher:
                     await link.send_pose(pose)
                     self.stats["poses_sent"] += 1
                 if self._chunks:
-                    await link.send(self._chunks.popleft())
+                    await link.send(self._chunks.popleft()[1])
                     self.stats["chunks_sent"] += 1
                     self._work.set()
             if reader.done():
@@ -272,7 +274,8 @@ class Publisher:
                 data_ = self._blobs.get(msg["blob"])
                 if data_ is not None and hashlib.sha256(data_).hexdigest() == msg["sha256"]:
                     chunks = wire.split_blob(msg["blob"], data_)
-                    self._chunks.extend(chunks[i] for i in msg["missing"] if 0 <= i < len(chunks))
+                    self._chunks.extend((msg["blob"], chunks[i]) for i in msg["missing"]
+                                        if 0 <= i < len(chunks))
                     if not msg["missing"]:
                         self._mark_stored(msg["blob"], msg["sha256"])
                     self._work.set()
