@@ -51,3 +51,5 @@ def test_tracked_hands_pinch_to_grab_move_turn_and_scale_the_hand_in_vr(server):
     d1 = np.linalg.norm(pinch("apart", "moved", "right") - pinch("apart", "moved", "left"))
     assert d1 / d0 > 1.3
     assert scale["apart"] / scale["away"] == pytest.approx(d1 / d0, rel=0.01)
+    # A hand that goes away while pinching (controllers picked up) lets go of the model.
+    assert steps["switched"]["grabbedBefore"] and not steps["switched"]["grabbed"]

@@ -75,6 +75,13 @@ try {
     await settle();
     log.away = model(); // the hand moved and turned back without pinching
     await grab('apart', [left, right], () => { left.position.x -= 0.15; right.position.x += 0.15; }); // both
+    // Holding with a pinch when the hands give way to controllers: the model is let go.
+    right.updatePinchValue(1);
+    await settle();
+    const grabbedBefore = model().grabbed;
+    dev.primaryInputMode = 'controller';
+    await settle();
+    log.switched = { grabbedBefore, ...model() };
     return log;
   });
   process.stdout.write(JSON.stringify({ steps, pageErrors, browser: browser.version() }) + '\n');

@@ -481,7 +481,8 @@ const inputs = [0, 1].map((i) => {
   ray.addEventListener('connected', (e) => { input.isHand = !!e.data.hand; });
   // select: trigger, or a pinch with tracked hands; squeeze: the grip button.
   for (const ev of ['selectstart', 'squeezestart']) ray.addEventListener(ev, () => startGrab(input));
-  for (const ev of ['selectend', 'squeezeend']) ray.addEventListener(ev, () => endGrab(input));
+  // An input that goes away while holding (controllers put down for hands) lets go.
+  for (const ev of ['selectend', 'squeezeend', 'disconnected']) ray.addEventListener(ev, () => endGrab(input));
   return input;
 });
 
@@ -616,7 +617,7 @@ window.vrmi = {
     scanShownUs: scanShown ? scanShown.captureUs : null,
     scanVertices: scanShown ? scanShown.geometry.attributes.position.count : 0, xrPresenting: renderer.xr.isPresenting, error: stats.error,
     status: $('status').textContent, bones: hand.bones.length,
-    handRoot: { position: handRoot.position.toArray(), scale: handRoot.scale.x },
+    handRoot: { position: handRoot.position.toArray(), scale: handRoot.scale.x, grabbed: handRoot.parent !== scene },
     xrFrames: stats.xrFrames, boneQuats: hand.bones.map((b) => b.quaternion.toArray()),
     head: renderer.xr.isPresenting ? renderer.xr.getCamera().getWorldPosition(new THREE.Vector3()).toArray() : null,
   }),
