@@ -173,10 +173,16 @@ def main() -> int:
                pipeline_fps=tr.fps, mediapipe_fps=n / tr.seconds_detect,
                fps_ratio_with_fusion=(n / (tr.seconds + est[False][2])) / (n / tr.seconds_detect),
                vertex_error_px_est=est[False][4], vertex_error_px_refined=est[True][4],
+               jitter_mm_est=jitter_mm(tr.model, est_rest, tr.frames),
+               jitter_mm_refined=jitter_mm(tr.model, est_rest, refined_frames),
+               jitter_mm_truth=jitter_mm(model, rest, [_TrueFrame(q_, t_) for q_, t_ in
+                                                      zip(truth_npz["quats"], truth_npz["translations"])]),
                frames_refined=n_refined, refine_ms_per_frame=1000 * sec_refine / n, **bg)
     cv2.imwrite(str(OUT / "texture_est_pose.png"), np.hstack([est[True][3], truth]))
     print(f"refinement: {n_refined} frames refined, median vertex error in the image "
-          f"{est[False][4]:.2f} -> {est[True][4]:.2f} px, {1000 * sec_refine / n:.0f} ms/frame")
+          f"{est[False][4]:.2f} -> {est[True][4]:.2f} px, {1000 * sec_refine / n:.0f} ms/frame; "
+          f"keypoint jitter {res['jitter_mm_est']:.2f} -> {res['jitter_mm_refined']:.2f} mm/frame² "
+          f"(truth {res['jitter_mm_truth']:.2f})")
     print(f"estimated poses: PSNR {e1['psnr_db']:.2f} dB refined, {e0['psnr_db']:.2f} unrefined; "
           f"SSIM {e1['ssim']:.3f} / {e0['ssim']:.3f}; MSE {e1['mse']:.1f}; pipeline+fusion at "
           f"{res['fps_ratio_with_fusion']:.2f} of MediaPipe-alone fps in-line, "
@@ -238,6 +244,22 @@ def main() -> int:
     (OUT / "texture.json").write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {OUT / 'texture.json'}")
     return 0
+
+
+class _TrueFrame:
+    tracked = True
+
+    def __init__(self, quats, translation):
+        self.quats, self.translation = quats, translation
+
+
+def jitter_mm(model, rest, frames) -> float:
+    """Median over keypoints and frames of |second difference| of the 21 posed keypoints,
+    mm per frame^2: how much the stored animation shakes (tracked runs only)."""
+    kp = [model.pose(rest, f.quats, f.translation)[1] if f.tracked else None for f in frames]
+    acc = [np.linalg.norm(a - 2 * b + c, axis=1) for a, b, c in zip(kp, kp[1:], kp[2:])
+           if a is not None and b is not None and c is not None]
+    return 1000 * float(np.median(np.concatenate(acc)))
 
 
 def vertex_error_px(model, rest, frames, true_model, true_rest, truth, K) -> float:
