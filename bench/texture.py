@@ -139,7 +139,7 @@ def main() -> int:
     # 1b. estimated poses (the pose pipeline on the same video)
     from vrmi.capture import open_source
     from vrmi.pose import TrackOptions, track
-    from vrmi.recording.frames import Intrinsics
+    from vrmi.recording.frames import Intrinsics, PoseFrame
 
     tr = track(open_source(str(sample / "video.mp4")),
                TrackOptions(hand_length_mm=182.0, intrinsics=Intrinsics(
@@ -175,8 +175,9 @@ def main() -> int:
                vertex_error_px_est=est[False][4], vertex_error_px_refined=est[True][4],
                jitter_mm_est=jitter_mm(tr.model, est_rest, tr.frames),
                jitter_mm_refined=jitter_mm(tr.model, est_rest, refined_frames),
-               jitter_mm_truth=jitter_mm(model, rest, [_TrueFrame(q_, t_) for q_, t_ in
-                                                      zip(truth_npz["quats"], truth_npz["translations"])]),
+               jitter_mm_truth=jitter_mm(model, rest, [
+                   PoseFrame(i, float(ts), True, 1.0, q_, t_) for i, (ts, q_, t_) in enumerate(
+                       zip(truth_npz["times"], truth_npz["quats"], truth_npz["translations"]))]),
                frames_refined=n_refined, refine_ms_per_frame=1000 * sec_refine / n, **bg)
     cv2.imwrite(str(OUT / "texture_est_pose.png"), np.hstack([est[True][3], truth]))
     print(f"refinement: {n_refined} frames refined, median vertex error in the image "
@@ -244,13 +245,6 @@ def main() -> int:
     (OUT / "texture.json").write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {OUT / 'texture.json'}")
     return 0
-
-
-class _TrueFrame:
-    tracked = True
-
-    def __init__(self, quats, translation):
-        self.quats, self.translation = quats, translation
 
 
 def jitter_mm(model, rest, frames) -> float:

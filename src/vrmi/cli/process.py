@@ -120,8 +120,9 @@ def run(args) -> int:
         frames, refined = refine_frames(t, args.input, progress)
         t = dataclasses.replace(t, frames=frames)
     seconds_refine = time.perf_counter() - t_refine
+    t_texture = time.perf_counter()
     texture = None if args.no_texture else fuse_texture(t, args.input, args.texture_size, progress)
-    seconds_texture = time.perf_counter() - t_refine - seconds_refine
+    seconds_texture = time.perf_counter() - t_texture
     if t.header.intrinsics.source == "default-fov":
         print("intrinsics: none given, assuming a 60 degree horizontal field of view")
     tracked = sum(f.tracked for f in t.frames)

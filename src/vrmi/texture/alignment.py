@@ -159,7 +159,7 @@ def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.n
     faces = model.faces
     local0 = lbs.quat_to_rotmat(np.asarray(quats, np.float64))
     translation = np.asarray(translation, np.float64)
-    vertices, _ = model.pose(rest, quats, translation)
+    vertices, keypoints = model.pose(rest, quats, translation)
     prior = silhouette(vertices, faces, K, w, h)
     seg = segment(image, prior, crop_px=crop_px)
     if seg is None or _iou(seg, prior) < 0.5:
@@ -185,7 +185,7 @@ def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.n
     # The keypoints are anchored where the fit put them (within ~2 px of the detections): a
     # segmentation that bleeds into a sleeve must not drag the hand off its landmarks.
     kp_weights = np.eye(model.num_joints)[model.keypoint_joints]
-    kp0 = _project(model.pose(rest, quats, translation)[1], K)
+    kp0 = _project(keypoints, K)
 
     def residual(x: np.ndarray, idx: np.ndarray, jacobian: bool):
         local, t = posed(x)

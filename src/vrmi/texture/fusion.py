@@ -32,7 +32,7 @@ from vrmi.hand import HandModel, RestHand
 from vrmi.texture.atlas import Atlas, build_atlas
 from vrmi.texture.fill import push_pull
 from vrmi.texture.shading import Lighting
-from vrmi.texture.view import ViewSample, extract_view
+from vrmi.texture.view import ViewSample, extract_view, pixel_box
 
 SEEN_WEIGHT = 0.1  # a texel counts as seen from this weight up (view.py's units)
 FULL_CONFIDENCE = 1.0  # weight of confidence 255: 1 px per mm head-on, away from the outline
@@ -244,12 +244,6 @@ class TextureFuser:
         shift = float(np.linalg.norm(np.asarray(translation) - tr0))
         return turn >= self.options.min_turn_deg or shift >= self.options.min_shift_m
 
-    def _box(self, vertices: np.ndarray) -> tuple[int, int, int, int]:
-        px = vertices[:, :2] / np.maximum(vertices[:, 2:3], 1e-6) * np.diag(self.K)[:2] + self.K[:2, 2]
-        x0, y0 = np.clip(np.floor(px.min(0)).astype(int), 0, [self.width, self.height])
-        x1, y1 = np.clip(np.ceil(px.max(0)).astype(int), 0, [self.width, self.height])
-        return int(x0), int(y0), int(x1), int(y1)
-
     def add(self, frame_bgr: np.ndarray, quats: np.ndarray, translation: np.ndarray,
             time_s: float) -> bool:
         """Offer one tracked frame. Returns True when it is used as a key frame.
@@ -266,8 +260,7 @@ class TextureFuser:
         if not self._changed(time_s, quats, translation):
             return False
         verts, _ = self.model.pose(self.rest, quats, translation)
-        box = self._box(verts)
-        s = sharpness(frame_bgr, box)
+        s = sharpness(frame_bgr, pixel_box(verts, self.K, self.width, self.height, pad=0))
         self._sharp.append(s)
         recent = float(np.median(self._sharp[-30:]))
         if s < self.options.blur_ratio * recent:
@@ -275,9 +268,7 @@ class TextureFuser:
             return False
         if self._worker is not None:
             # Only the hand's box travels to the worker: a fifth of a 640x480 frame's bytes.
-            x0, y0, x1, y1 = box
-            x0, y0 = max(x0 - CROP_PAD_PX, 0), max(y0 - CROP_PAD_PX, 0)
-            x1, y1 = min(x1 + CROP_PAD_PX, self.width), min(y1 + CROP_PAD_PX, self.height)
+            x0, y0, x1, y1 = pixel_box(verts, self.K, self.width, self.height, pad=CROP_PAD_PX)
             job = (frame_bgr[y0:y1, x0:x1], verts, time_s, s / max(recent, 1e-9), None, (x0, y0))
             if not self._worker.submit(job):
                 return False

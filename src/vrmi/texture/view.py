@@ -42,8 +42,8 @@ class ViewSample:
     pixels: np.ndarray  # (M, 2) float32 where each texel lands in the image, pixels
 
 
-def _box(vertices: np.ndarray, K: np.ndarray, width: int, height: int,
-         pad: int = 2) -> tuple[int, int, int, int]:
+def pixel_box(vertices: np.ndarray, K: np.ndarray, width: int, height: int,
+              pad: int = 2) -> tuple[int, int, int, int]:
     """Pixel box (x0, y0, x1, y1) around the projected mesh, pad pixels wider, inside the image."""
     front = vertices[vertices[:, 2] > 1e-3]
     if len(front) == 0:
@@ -64,7 +64,7 @@ def depth_map(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int
     """
     import open3d as o3d
 
-    x0, y0, x1, y1 = box = _box(vertices, K, width, height)
+    x0, y0, x1, y1 = box = pixel_box(vertices, K, width, height)
     if x1 <= x0 or y1 <= y0:  # the mesh is not in the image
         return np.full((max(y1 - y0, 1), max(x1 - x0, 1)), np.inf, np.float32), (
             x0, y0, max(x1, x0 + 1), max(y1, y0 + 1))
