@@ -35,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
 from vrmi.hand import HandShape, load_hand_model  # noqa: E402
+from vrmi.render.raycast import SPECULAR_EXPONENT, SPECULAR_PEAK  # noqa: E402
 from vrmi.texture import FusionOptions, TextureFuser  # noqa: E402
 from vrmi.texture import quality as Q  # noqa: E402
 from vrmi.texture.formats import compact_jpeg  # noqa: E402
@@ -122,6 +123,7 @@ def main() -> int:
     seen = fu.atlas.scatter(fu.state.seen())
     gt = scores(tex, truth, seen)
     cov = fu.coverage()
+    light = fu.state.lighting.refit()
     jpeg, jq = compact_jpeg(tex)
     res.update(psnr_gt_pose_db=gt["psnr_db"], psnr_gt_pose_abs_db=gt["psnr_abs_db"],
                mse_gt_pose=gt["mse"], ssim_gt_pose=gt["ssim"],
@@ -129,12 +131,14 @@ def main() -> int:
                texture_bytes_jpeg=len(jpeg), texture_jpeg_quality=jq,
                texture_bytes_png=len(cv2.imencode(".png", tex)[1]),
                fusion_ms_per_frame=1000 * sec / n, fusion_ms_per_key_frame=1000 * sec / max(keys, 1),
-               key_frames=keys, frames=n)
+               key_frames=keys, frames=n, **highlight_found(light))
     cv2.imwrite(str(OUT / "texture_gt_pose.png"), np.hstack([tex, truth]))
     print(f"GT poses: {keys} key frames of {n}, PSNR {gt['psnr_db']:.2f} dB "
           f"(abs {gt['psnr_abs_db']:.2f}), SSIM {gt['ssim']:.3f}, coverage palm "
           f"{cov['palm']:.3f} back {cov['back']:.3f}, {1000 * sec / n:.1f} ms/frame, "
-          f"JPEG {len(jpeg)} B")
+          f"JPEG {len(jpeg)} B; highlight found {res['highlight_off_deg']} degrees off the "
+          f"renderer's, exponent {light.p:.0f} ({SPECULAR_EXPONENT:.0f}), peak {light.ks:.0f} "
+          f"({SPECULAR_PEAK:.0f}) grey levels")
 
     # 1b. estimated poses (the pose pipeline on the same video)
     from vrmi.capture import open_source
@@ -147,6 +151,7 @@ def main() -> int:
     from vrmi.texture.alignment import refine_track
 
     est_rest = tr.model.rest(tr.shape)
+    cv2.setRNGSeed(0)  # GrabCut's start: the same refinement whatever ran before in this process
     start = time.perf_counter()
     refined_frames, n_refined = refine_track(tr.model, est_rest, K, frames, tr.frames,
                                              tr.articulation.moving_joints)
@@ -245,6 +250,17 @@ def main() -> int:
     (OUT / "texture.json").write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {OUT / 'texture.json'}")
     return 0
+
+
+def highlight_found(light) -> dict:
+    """The highlight the lighting fit found against the one the sample was rendered with
+    (render.shade: Blinn-Phong around the half vector of the light and the camera axis)."""
+    from vrmi.render.raycast import LIGHT_DIR
+
+    half = LIGHT_DIR / np.linalg.norm(LIGHT_DIR) + np.array([0.0, 0, -1])
+    half /= np.linalg.norm(half)
+    off = float(np.degrees(np.arccos(np.clip(light.h @ half, -1, 1)))) if light.ks > 0 else None
+    return {"highlight_off_deg": off, "highlight_exponent": light.p, "highlight_peak": light.ks}
 
 
 def jitter_mm(model, rest, frames) -> float:
@@ -348,6 +364,7 @@ def rerender_real(video: Path, quick: bool) -> dict:
     # The poses as `vrmi process` stores them: refined on the silhouette every 6th frame (even
     # frames: held-out frames are never refined themselves), the corrections carried to the
     # others. Each PSNR is over the mask of the mesh as posed for that figure.
+    cv2.setRNGSeed(0)
     tr.frames, _ = refine_track(tr.model, rest, K, frames, tr.frames, tr.articulation.moving_joints)
     fu = TextureFuser(tr.model, rest, K, w, h, options=FusionOptions(keep_keyframes=False))
     for f in tr.frames[::2]:
@@ -368,7 +385,7 @@ def rerender_real(video: Path, quick: bool) -> dict:
         if len(view.texels) < 100:
             continue
         light.add(view.colour, view.normal, view.weight)
-        img, mask = Q.render(K, w, h, v, tr.model.faces, tr.model.uvs, tex, light)
+        img, mask = Q.render(K, w, h, v, tr.model.faces, tr.model.uvs, tex, light.refit())
         mask = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         if mask.sum() < 500:
             continue

@@ -99,7 +99,7 @@ def test_view_hides_texels_behind_a_nearer_surface():
     assert seen[clear].all() and seen[back & (np.abs(p[:, :2]) < 0.015).all(1)].all()
 
 
-def test_state_keeps_each_texels_best_views_in_order():
+def test_state_keeps_each_texels_best_views():
     from vrmi.texture.fusion import TextureState
 
     atlas = build_atlas(load_hand_model("right"), 64)
@@ -113,13 +113,13 @@ def test_state_keeps_each_texels_best_views_in_order():
         normal = np.tile(np.float32([0, 0, -1]), (len(texels), 1))
         state.add(texels, colour, normal, weight)
         for t, w in zip(texels, weight):
-            offered[t].append((-w, v))  # best weight first; the earlier view first on a tie
+            offered[t].append((float(w), v))
     for t in range(0, n, 7):
-        best = sorted(offered[t])[:3]
-        k = len(best)
-        assert np.allclose(state.weight[:k, t], [-w for w, _ in best])
-        assert np.allclose(state.colour[:k, t, 0], [v for _, v in best])
-        assert (state.weight[k:, t] == 0).all()
+        best = sorted((w for w, _ in offered[t]), reverse=True)[:3]
+        kept = [(float(w), int(c)) for w, c in zip(state.weight[t], state.colour[t, :, 0]) if w > 0]
+        assert sorted((w for w, _ in kept), reverse=True) == best  # the best weights, ties either way
+        assert all(k in offered[t] for k in kept), "each slot holds one view's own weight and colour"
+        assert np.isclose(state.w1[t], best[0] if best else 0)
 
 
 def test_albedo_follows_the_consensus_not_an_outlying_best_view():
@@ -138,28 +138,72 @@ def test_albedo_follows_the_consensus_not_an_outlying_best_view():
     for colour, w in ((best, 1.0), (np.full(n, 100.0), 0.9), (np.full(n, 100.0), 0.8)):
         state.add(texels, np.repeat(colour[:, None], 3, 1).astype(np.float32), normal,
                   np.full(n, w, np.float32))
-    level = state.albedo()[:, 0] * state.lighting.shading(normal)[:, 0]  # back to camera units
+    level = state.lighting.refit().colour(state.albedo(), normal)[:, 0]  # back to camera units
     assert np.allclose(level[::2], 100, atol=0.01), "the outlier is left out, not averaged in"
     assert (level[1::2] > 101.0).all() and (level[1::2] < 103.0).all(), \
         "agreeing views are averaged, the best one weighing most"
 
 
-def test_lighting_recovers_shading_despite_freckles():
-    rng = np.random.default_rng(0)
-    n = rng.normal(size=(20000, 3))
+def _skin_under_light(rng, count=20000, highlight=0.0):
+    n = rng.normal(size=(count, 3))
     n[:, 2] = -np.abs(n[:, 2])
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     light = np.array([-0.3, -0.5, -0.8]) / np.linalg.norm([-0.3, -0.5, -0.8])
+    half = (light + [0, 0, -1]) / np.linalg.norm(light + [0, 0, -1])
     true_s = 0.4 + 0.6 * np.clip(n @ light, 0, None)
     albedo = np.array([150.0, 175, 218]) * (1 + 0.03 * rng.normal(size=(len(n), 1)))
     albedo[rng.random(len(n)) < 0.05] *= 0.6  # freckles: outliers to the fit
+    spec = highlight * np.clip(n @ half, 0, 1) ** 24
+    return n, albedo, true_s, half, albedo * true_s[:, None] + spec[:, None]
+
+
+def test_lighting_recovers_shading_despite_freckles():
+    n, _, true_s, _, colour = _skin_under_light(np.random.default_rng(0))
     lit = Lighting()
-    lit.add(albedo * true_s[:, None], n)
-    est = lit.shading(n)[:, 1]
-    ratio = true_s / est
+    lit.add(colour, n)
+    model = lit.refit()
+    ratio = true_s / model.shading(n)[:, 1]
     # One unknown scale (the light level); up to it, shading within a few percent.
     assert np.std(ratio / np.median(ratio)) < 0.06
+    assert model.ks == 0, "no highlight is invented where there is none"
     assert sh_basis(n).shape == (len(n), 9)
+
+
+def test_lighting_takes_a_white_highlight_out_of_the_albedo():
+    n, albedo, _, half, colour = _skin_under_light(np.random.default_rng(1), highlight=30.0)
+    lit = Lighting()
+    for part in np.array_split(np.arange(len(n)), 4):  # four views
+        lit.add(colour[part], n[part])
+    model = lit.refit()
+    assert np.degrees(np.arccos(np.clip(model.h @ half, -1, 1))) < 4
+    assert 15 <= model.p <= 40 and 20 <= model.ks <= 40
+    est = model.albedo(colour, n)
+    # Up to the light level, the albedo's chromaticity holds where the highlight is strongest:
+    # a highlight left in would whiten it (B/R up by ~10 % at the peak).
+    peak = np.clip(n @ half, 0, 1) ** 24 > 0.5
+    true_br = albedo[peak, 0] / albedo[peak, 2]
+    assert abs(np.median(est[peak, 0] / est[peak, 2]) / np.median(true_br) - 1) < 0.02
+    ratio = est[:, 1] / albedo[:, 1]
+    assert np.std(ratio / np.median(ratio)) < 0.06
+    # Rendering back gives what the camera saw.
+    assert np.median(np.abs(model.colour(est, n) - colour)) < 1.0
+
+
+def test_light_model_table_matches_the_exact_evaluation():
+    from vrmi.texture.shading import LightModel
+
+    rng = np.random.default_rng(3)
+    n = rng.normal(size=(50000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)  # both hemispheres: the map's fold too
+    coef = np.zeros((9, 3))
+    coef[0], coef[3], coef[8] = 0.6, -0.4, 0.05
+    h = np.array([-0.15, -0.28, -0.95]) / np.linalg.norm([-0.15, -0.28, -0.95])
+    model = LightModel(coef, h, 60.0, 30.0)
+    exact = model.exact(n)
+    assert np.abs(model.shading(n) / exact[:, :3] - 1).max() < 0.005
+    assert np.abs(model.highlight(n)[:, 0] - exact[:, 3]).max() < 0.3
+    albedo = rng.uniform(50, 200, (len(n), 3))
+    assert np.allclose(model.albedo(model.colour(albedo, n), n), albedo, rtol=1e-4, atol=1e-3)
 
 
 def test_push_pull_keeps_known_and_fills_holes():

@@ -82,6 +82,11 @@ def sample_texture(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
                      borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
 
 
+LIGHT_DIR = np.array([-0.3, -0.5, -0.8])  # from the scene towards the light, camera space
+SPECULAR_EXPONENT = 24.0  # Blinn-Phong
+SPECULAR_PEAK = 0.12 * 255  # grey levels a highlight adds at its centre
+
+
 def shade(
     raster: Raster,
     vertices: np.ndarray,
@@ -89,7 +94,7 @@ def shade(
     uvs: np.ndarray,
     texture: np.ndarray,
     background: np.ndarray,
-    light_dir: np.ndarray = np.array([-0.3, -0.5, -0.8]),
+    light_dir: np.ndarray = LIGHT_DIR,
     ambient: float = 0.35,
 ) -> np.ndarray:
     """A textured, Lambert + Blinn-Phong shaded image over a background.
@@ -106,7 +111,7 @@ def shade(
     ndotl = np.abs(normals @ light)
     half = light + np.array([0.0, 0.0, -1.0])
     half /= np.linalg.norm(half)
-    spec = np.abs(normals @ half) ** 24 * 0.12 * 255
+    spec = np.abs(normals @ half) ** SPECULAR_EXPONENT * SPECULAR_PEAK
     colour = albedo * (ambient + (1 - ambient) * ndotl[..., None]) + spec[..., None]
     out = background.astype(np.float32).copy()
     out[raster.mask] = colour[raster.mask]

@@ -39,46 +39,52 @@ FULL_CONFIDENCE = 1.0  # weight of confidence 255: 1 px per mm head-on, away fro
 WORKER_NICE = 19  # the background worker yields to everything: the texture waits, the poses never do
 CROP_PAD_PX = 8  # around the hand's box in the crop a key frame travels to the worker as
 WORKER_CLOSE_S = 60.0  # close() waits this long for the worker to finish, then kills it
+STATE_BYTES_MAX = 512 << 20  # the views kept per texel are cut to stay within this ...
+MIN_SLOTS = 4  # ... but not below this many
 
 
 class TextureState:
-    """The best `slots` views of every texel: raw colour, normal and weight, best first.
+    """The best `slots` views of every texel: raw colour, normal and weight, (N, slots, ...)
+    with a texel's slots side by side and in no order (weight 0: empty).
 
     Colours are kept as the camera saw them and delit when the texture is
     asked for, with the session's lighting as fitted over all views so far.
     """
 
-    def __init__(self, atlas: Atlas, slots: int = 4, agree: float = 14.0, sharpen: float = 4.0):
+    def __init__(self, atlas: Atlas, slots: int = 16, agree: float = 14.0, sharpen: float = 1.0):
         n = len(atlas.index)
         self.atlas, self.agree, self.sharpen = atlas, agree, sharpen
-        self.colour = np.zeros((slots, n, 3), np.float32)
-        self.normal = np.zeros((slots, n, 3), np.float16)
-        self.weight = np.zeros((slots, n), np.float32)
+        # 16 bytes per slot and texel: 100 MB at 1024^2; big textures keep fewer views.
+        slots = min(slots, max(MIN_SLOTS, STATE_BYTES_MAX // (16 * n)))
+        # float16 holds 0-255 to 1/8 of a grey level: half the memory of 16 views of 4e5 texels.
+        self.colour = np.zeros((n, slots, 3), np.float16)
+        self.normal = np.zeros((n, slots, 3), np.float16)
+        self.weight = np.zeros((n, slots), np.float32)
         self.lighting = Lighting()
         self.views = 0
 
     @property
+    def slots(self) -> int:
+        return self.weight.shape[1]
+
+    @property
     def w1(self) -> np.ndarray:
         """(N,) the best weight each texel was seen with, 0 if never."""
-        return self.weight[0]
+        return self.weight.max(1)
 
     def add(self, texels: np.ndarray, colour: np.ndarray, normal: np.ndarray,
             weight: np.ndarray) -> None:
         """Merge one view: texels (M,) atlas indices, colour (M, 3) as seen, normal (M, 3), weight (M,)."""
-        k = len(self.weight)
-        # The slots are sorted, so the new view goes in at its rank (after equal weights) and
-        # the worse ones move down one; texels it ranks last in (most, late in a video) stay.
-        rank = sum((self.weight[s, texels] >= weight).astype(np.int8) for s in range(k))
-        upd = np.flatnonzero(rank < k)
-        t, r = texels[upd], rank[upd]
-        for s in range(k - 1, 0, -1):
-            m = t[r < s]
-            self.weight[s, m] = self.weight[s - 1, m]
-            self.colour[s, m] = self.colour[s - 1, m]
-            self.normal[s, m] = self.normal[s - 1, m]
-        self.weight[r, t] = weight[upd]
-        self.colour[r, t] = colour[upd]
-        self.normal[r, t] = normal[upd]
+        k = min(self.slots, self.views + 1)
+        # The new view takes the weakest slot where it weighs more (an earlier view wins a tie).
+        slot_w = self.weight[texels, :k]
+        weakest = slot_w.argmin(1)
+        upd = np.flatnonzero(weight > slot_w[np.arange(len(texels)), weakest])
+        t, s = texels[upd], weakest[upd]
+        self.weight[t, s] = weight[upd]
+        # Cast first: a fancy assignment that converts on the way is several times slower.
+        self.colour[t, s] = colour[upd].astype(np.float16)
+        self.normal[t, s] = normal[upd].astype(np.float16)
         self.lighting.add(colour, normal, weight)
         self.views += 1
 
@@ -86,26 +92,31 @@ class TextureState:
         """(N, 3) float32: per texel, the views that agree with the consensus, averaged.
 
         The consensus is the weighted median of the views' albedo luminance, so
-        one outlying view (misaligned by a freckle's width, a highlight) cannot
-        set it, even when it is the best one. Views within `agree` grey levels of
-        it are averaged with weights (w / w_best)^sharpen, so the best of them
-        dominates and noise averages out; views outside it are left out, so
-        detail is never blurred by disagreeing views. Where the best view changes
-        (a seam) the neighbouring views have near-equal weights and are blended.
+        one outlying view (misaligned by a freckle's width, the rim of a highlight)
+        cannot set it, even when it is the best one. Views within `agree` grey levels
+        of it are averaged with weights (w / w_best)^sharpen: noise, the video
+        codec's blocks and the per-view error of the lighting average out over many
+        views (measured: 16 slots against 4 gain 0.3 dB of texture PSNR with true
+        poses and 1.4 dB with estimated ones); views outside it are left out, so
+        detail is never blurred by disagreeing views. Where the best view changes (a
+        seam) the neighbouring views have near-equal weights and are blended.
         """
-        n = self.weight.shape[1]
+        n = self.weight.shape[0]
         if self.views == 0:
             return np.zeros((n, 3), np.float32)
-        k = min(len(self.weight), self.views)  # slots past the number of views are empty
-        weight, seen = self.weight[:k], self.weight[:k] > 0
-        # One shading pass over the slots in use (float32); an empty texel has colour 0, albedo 0.
-        shade = self.lighting.shading(self.normal[:k].reshape(-1, 3).astype(np.float32))
-        alb = self.colour[:k] / shade.reshape(k, n, 3)
-        lum = alb @ np.array([0.114, 0.587, 0.299], np.float32)
-        w = (weight / np.maximum(weight[:1], 1e-9)) ** np.float32(self.sharpen)
+        k = min(self.slots, self.views)  # slots past the number of views are empty
+        weight = np.ascontiguousarray(self.weight[:, :k].T)  # (k, N): one row per pass below
+        seen = weight > 0
+        light = self.lighting.refit()
+        # One pass over the slots in use (float32); an empty texel has colour 0, albedo 0.
+        alb = light.albedo(self.colour[:, :k].reshape(-1, 3).astype(np.float32),
+                           self.normal[:, :k].reshape(-1, 3).astype(np.float32)).reshape(n, k, 3)
+        lum = np.ascontiguousarray((alb @ np.array([0.114, 0.587, 0.299], np.float32)).T)
+        w = (weight / np.maximum(weight.max(0), 1e-9)) ** np.float32(self.sharpen)
         # The median is one of the views, so at least that one agrees wherever a view saw.
         w *= seen & (np.abs(lum - _weighted_median(lum, weight * seen)) <= self.agree)
-        return (w[..., None] * alb).sum(0) / np.maximum(w.sum(0), 1e-9)[:, None]
+        w = w.T
+        return np.einsum("nk,nkc->nc", w, alb) / np.maximum(w.sum(1), 1e-9)[:, None]
 
     def seen(self) -> np.ndarray:
         return self.w1 >= SEEN_WEIGHT
@@ -192,9 +203,9 @@ class FusionOptions:
     min_shift_m: float = 0.02  # ... or moved this far
     blur_ratio: float = 0.45  # reject frames less sharp than this share of the recent median
     edge_px: float = 6.0  # see view.py
-    slots: int = 4  # views kept per texel (see TextureState)
+    slots: int = 16  # views kept per texel (see TextureState)
     agree: float = 14.0  # grey levels
-    sharpen: float = 4.0
+    sharpen: float = 1.0
     keep_keyframes: bool = True  # keep per-key-frame partial textures (texture over time)
     background: bool = False  # extract in a worker process; add() never waits for it
 
@@ -296,7 +307,7 @@ class TextureFuser:
         weight = view.weight * float(np.clip(rel_sharp, 0.7, 1.3))
         self.state.add(view.texels, view.colour, view.normal, weight)
         if self.options.keep_keyframes:
-            albedo = view.colour / self.state.lighting.shading(view.normal)
+            albedo = self.state.lighting.model.albedo(view.colour, view.normal)
             self._keys.append(KeyFrame(
                 float(time_s), view.texels.astype(np.int32),
                 np.clip(np.rint(albedo), 0, 255).astype(np.uint8), weight,

@@ -150,7 +150,7 @@ def texture_from_photos(palm: np.ndarray, back: np.ndarray, names: tuple[str, st
                         f"photograph the palm and the back")
 
     atlas = build_atlas(model, size)
-    state = TextureState(atlas)
+    state = TextureState(atlas, slots=2)  # two views at most: no room for 16
     timings = {"fit": seconds_fit}
 
     def project(i: int):
@@ -185,8 +185,9 @@ def texture_from_photos(palm: np.ndarray, back: np.ndarray, names: tuple[str, st
     t0 = time.perf_counter()
     texture, confidence, coverage = state.texture(), state.confidence(), state.coverage()
     partials = []
+    light = state.lighting.refit()
     for i, view in sorted(keys):
-        albedo = view.colour / state.lighting.shading(view.normal)
+        albedo = light.albedo(view.colour, view.normal)
         kf = KeyFrame(float(i), view.texels.astype(np.int32),
                       np.clip(np.rint(albedo), 0, 255).astype(np.uint8), view.weight, 1.0)
         partials.append(kf.image(atlas))

@@ -75,8 +75,8 @@ def detail_contrast(estimate: np.ndarray, truth: np.ndarray, centres: np.ndarray
 
 
 def render(K: np.ndarray, width: int, height: int, vertices: np.ndarray, faces: np.ndarray,
-           uvs: np.ndarray, texture: np.ndarray, lighting) -> tuple[np.ndarray, np.ndarray]:
-    """The textured, posed model lit by a fitted Lighting (shading.py): (image (H, W, 3) uint8
+           uvs: np.ndarray, texture: np.ndarray, light) -> tuple[np.ndarray, np.ndarray]:
+    """The textured, posed model lit by a fitted LightModel (shading.py): (image (H, W, 3) uint8
     BGR, mask (H, W) bool)."""
     from vrmi.render import RayCaster
     from vrmi.render.raycast import sample_texture, vertex_normals
@@ -87,5 +87,5 @@ def render(K: np.ndarray, width: int, height: int, vertices: np.ndarray, faces: 
     n = raster.interpolate(faces, vertex_normals(vertices, faces))
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-9)
     out = np.zeros((height, width, 3), np.float32)
-    out[m] = albedo[m] * lighting.shading(n[m])
+    out[m] = light.colour(albedo[m], n[m])
     return np.clip(out, 0, 255).astype(np.uint8), m

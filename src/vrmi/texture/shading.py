@@ -1,27 +1,51 @@
 """Taking the lighting out of the views (and putting it back for re-rendering).
 
-A camera sees albedo x shading. Under distant light fixed relative to the
-camera, the shading of a diffuse surface is a smooth function of the
-camera-space normal, which low-order spherical harmonics capture well
-(Ramamoorthi & Hanrahan 2001). Skin albedo varies little over a hand
-compared with shading, so a robust least-squares fit, colour ~ SH(normal)
-@ c per colour channel, recovers the shading up to the albedo's mean;
-freckles, creases and highlights are outliers the robust weights drop.
+A camera sees, per colour channel, albedo x diffuse shading + a highlight
+(the dichromatic model: light reflected at the skin's surface keeps the
+light's colour, so the highlight is the same in all three channels). Under
+distant light fixed relative to the camera both are functions of the
+camera-space normal:
 
-Lighting accumulates the fit over all the views of a session (the light
-stays with the camera: a room lamp and a phone, a webcam), so every view is
-delit by the same function and the views agree. Dividing by it gives the
-albedo in units of "the brightest light of the session": the fit's maximum
-over the normals that face the camera counts as 1. The overall level of an
-albedo is unknowable without a colour reference (a brighter lamp and darker
-skin look the same); this convention keeps one session's views consistent.
+- the diffuse shading is smooth, and low-order spherical harmonics capture it
+  well (Ramamoorthi & Hanrahan 2001), one set of coefficients per channel;
+- the highlight is a Blinn-Phong lobe, ks * max(0, n . h)^p, around the half
+  vector h between the light and the camera: five numbers.
+
+Skin albedo varies little over a hand compared with shading, so a robust
+least-squares fit of colour ~ SH(normal) @ c + ks * lobe(normal) recovers
+both up to the albedo's mean; freckles and creases are outliers the robust
+weights drop. The lobe's direction and exponent are found by search (for each
+candidate the SH coefficients and ks are linear); a lobe that explains too
+little is left out. Without the lobe the highlight would be absorbed into
+the SH fit, whose division then leaves the highlight's white in the albedo
+(measured on the synthetic sample: 1.2 dB of texture PSNR).
+
+Lighting fits over all the views of a session (the light stays with the
+camera: a room lamp and a phone, a webcam), from a bounded uniform sample of
+their texels, so every view is delit by the same function and the views agree.
+Albedo = (colour - highlight) / shading, in units of "the brightest light of
+the session": the diffuse fit's maximum over the normals that face the camera
+counts as 1. The overall level of an albedo is unknowable without a colour
+reference (a brighter lamp and darker skin look the same); this convention
+keeps one session's views consistent.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from functools import cached_property
+
+import cv2
 import numpy as np
 
 ORDER = 2
+SPECULAR_EXPONENTS = (8, 16, 32, 64)  # the coarse search's lobe widths (half width 24-8 degrees)
+MIN_EXPONENT = 8.0  # broader is not a highlight: smooth shading the SH fit must take
+MIN_SPECULAR_GAIN = 0.03  # a lobe must explain this share of the diffuse fit's residual
+SAMPLES = 8000  # texels the fit keeps (uniform over every view added)
+SAMPLES_PER_VIEW = 8000  # one view alone (a held-out frame, a photo) is fitted as well
+LUT_SIZE = 256  # the evaluation table's side (1.4 degrees of normal per cell)
+REFIT_GROWTH = 0.25  # between explicit refits, refit once the samples offered grew by this share
 
 
 def sh_basis(normals: np.ndarray, order: int = ORDER) -> np.ndarray:
@@ -56,74 +80,247 @@ def _front_normals(count: int = 2000) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
 
 
+def _around(h: np.ndarray, step_rad: float) -> np.ndarray:
+    """h and 24 directions on a 5 x 5 grid of tangent offsets of step_rad around it."""
+    a = np.cross(h, [1.0, 0, 0] if abs(h[0]) < 0.9 else [0, 1.0, 0])
+    a /= np.linalg.norm(a)
+    b = np.cross(h, a)
+    g = np.arange(-2, 3) * step_rad
+    d = h + g[:, None, None] * a + g[None, :, None] * b
+    d = d.reshape(-1, 3)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _solve(b: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted least squares per channel: b (M, K), y (M, 3), w (M, 3) -> (K, 3)."""
+    k = b.shape[1]
+    a = np.stack([(b * w[:, c:c + 1]).T @ b for c in range(3)]) + 1e-6 * np.eye(k)
+    return np.linalg.solve(a, (b.T @ (w * y)).T[..., None])[..., 0].T
+
+
 def _robust_weights(b: np.ndarray, y: np.ndarray, base: np.ndarray, iterations: int) -> np.ndarray:
     """IRLS with Cauchy weights; returns the final (M, 3) weights."""
     w = np.repeat(base[:, None], 3, 1)
-    k = b.shape[1]
     for _ in range(iterations):
-        # The three channels' normal equations solved as one batch.
-        a = np.stack([(b * w[:, c:c + 1]).T @ b for c in range(3)]) + 1e-6 * np.eye(k)
-        coef = np.linalg.solve(a, (b.T @ (w * y)).T[..., None])[..., 0].T
-        r = y - b @ coef
-        # A freckle or a highlight is an outlier, not lighting.
+        r = y - b @ _solve(b, y, w)
+        # A freckle or a highlight's rim is an outlier, not lighting.
         sigma = 1.4826 * np.median(np.abs(r), axis=0) + 1e-6
         w = base[:, None] / (1 + (r / (2 * sigma)) ** 2)
     return w
 
 
-class Lighting:
-    """One session's shading, fitted over every view added so far."""
+def _best_lobe(b, y, w, normals, directions, exponents):
+    """The lobe (h, p, k, gain) that lowers the weighted residual of y (M,) off the SH
+    basis b (M, K) most, k its height in y's units; and that residual without it.
 
-    def __init__(self, order: int = ORDER):
-        self.order = order
-        k = 9 if order == 2 else 16
-        self._bwb = np.zeros((3, k, k))
-        self._bwy = np.zeros((k, 3))
-        self._coef: np.ndarray | None = None
+    For a lobe column l the best k is linear: with P the weighted (W) projection off the
+    basis, k = <l, W P y> / <P l, W P l>, lowering the residual by k times the numerator;
+    <P l, W P l> = <l, W l> - g' (B'W B)^-1 g with g = B'W l. So each candidate costs
+    matrix-vector products, no projection of its own.
+    """
+    inv = np.linalg.inv((b * w[:, None]).T @ b + 1e-6 * np.eye(b.shape[1]))
+    py = y - b @ (inv @ (b.T @ (w * y)))
+    wpy = (w * py).astype(np.float32)
+    bw = (b * w[:, None]).T.astype(np.float32)
+    w32 = w.astype(np.float32)
+    cos = np.clip(normals.astype(np.float32) @ directions.T.astype(np.float32), 0, 1)
+    best = (0.0, None, 0.0, 0.0)
+    lobes, last = cos, 1.0
+    for p in sorted(exponents):
+        # Doubling exponents (the coarse search's) by squaring: several times faster than pow.
+        lobes = lobes * lobes if p == 2 * last else cos ** np.float32(p)
+        last = p
+        g = (bw @ lobes).astype(np.float64)  # (K, D)
+        num = (wpy @ lobes).astype(np.float64)
+        den = (w32 @ (lobes * lobes)).astype(np.float64) - np.einsum("kd,kl,ld->d", g, inv, g)
+        k = np.maximum(num / np.maximum(den, 1e-9), 0)  # a highlight adds light
+        j = int(np.argmax(k * num))
+        if k[j] * num[j] > best[0]:
+            best = (float(k[j] * num[j]), directions[j], float(p), float(k[j]))
+    gain, h, p, k = best
+    return h, p, k, gain, float((w * py * py).sum())
 
-    def add(self, colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None,
-            max_samples: int = 12000, iterations: int = 3) -> None:
-        """One view's observed colour (M, 3) 0-255 at unit normals (M, 3), camera space."""
-        step = max(1, len(colour) // max_samples)  # nine coefficients need no 10^5 samples
-        b = sh_basis(normals[::step].astype(np.float64), self.order)
-        y = colour[::step].astype(np.float64)
-        base = np.ones(len(b)) if weights is None else np.asarray(weights[::step], np.float64)
-        w = _robust_weights(b, y, base, iterations)
-        for c in range(3):
-            bw = b * w[:, c:c + 1]
-            self._bwb[c] += bw.T @ b
-            self._bwy[:, c] += bw.T @ y[:, c]
-        self._coef = None
 
-    @property
-    def coef(self) -> np.ndarray:
-        """(K, 3) SH coefficients, scaled so the brightest camera-facing normal has shading 1."""
-        if self._coef is None:
-            k = self._bwy.shape[0]
-            coef = np.stack([np.linalg.solve(self._bwb[c] + 1e-6 * np.eye(k), self._bwy[:, c])
-                             for c in range(3)], 1)
-            peak = (sh_basis(_front_normals(), self.order) @ coef).max(0)
-            self._coef = coef / np.maximum(peak, 1e-6)
-        return self._coef
+@dataclass(frozen=True)
+class LightModel:
+    """Fitted light: coef (K, 3) diffuse SH per channel, scaled so the brightest
+    camera-facing normal has shading 1; highlight ks * max(0, n . h)^p grey levels
+    (ks 0: none found).
+
+    Evaluated through a table over the normal's octahedral map (LUT_SIZE^2, bilinear):
+    a texture asks for some 6 x 10^6 slot normals, and the table is 8 times faster than the
+    basis for each (its error: under 0.4 % of the shading, 0.2 grey levels of highlight).
+    """
+
+    coef: np.ndarray
+    h: np.ndarray
+    p: float
+    ks: float
+    order: int = ORDER
+
+    def exact(self, normals: np.ndarray) -> np.ndarray:
+        """(M, 3) unit normals -> (M, 4): diffuse shading per channel (floored at 0.05), then
+        the highlight in grey levels."""
+        n = normals.astype(np.float64)
+        out = np.empty((len(n), 4))
+        out[:, :3] = np.maximum(sh_basis(n, self.order) @ self.coef, 0.05)
+        out[:, 3] = self.ks * np.clip(n @ self.h, 0, 1) ** self.p if self.ks > 0 else 0
+        return out
+
+    @cached_property
+    def _table(self) -> np.ndarray:
+        g = (np.arange(LUT_SIZE) + 0.5) / LUT_SIZE * 2 - 1
+        u, v = np.meshgrid(g, g)
+        return self.exact(_from_octahedral(u.ravel(), v.ravel())).reshape(
+            LUT_SIZE, LUT_SIZE, 4).astype(np.float32)
+
+    def _lookup(self, normals: np.ndarray) -> np.ndarray:
+        """(M, 3) unit normals -> (M, 4) float32, as exact() by the table."""
+        m = len(normals)
+        u, v = _to_octahedral(np.asarray(normals, np.float32))
+        rows = max(1, -(-m // 4096))  # cv2.remap wants a 2-D map of at most 32767 per side
+        grid = np.zeros((2, rows * 4096), np.float32)
+        half = np.float32(LUT_SIZE / 2)
+        for k, c in enumerate((u, v)):  # table pixel = (c + 1) * size / 2 - 1/2
+            np.multiply(c, half, out=grid[k, :m])
+            grid[k, :m] += half - np.float32(0.5)
+        out = cv2.remap(self._table, grid[0].reshape(rows, 4096), grid[1].reshape(rows, 4096),
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(-1, 4)[:m]
 
     def shading(self, normals: np.ndarray) -> np.ndarray:
-        """(M, 3) unit normals -> (M, 3) shading factors in (0, 1]."""
-        return shading(self.coef, normals, self.order)
+        """(M, 3) unit normals -> (M, 3) float32 diffuse shading factors in (0, 1]."""
+        return self._lookup(normals)[:, :3]
+
+    def highlight(self, normals: np.ndarray) -> np.ndarray:
+        """(M, 3) unit normals -> (M, 1) float32 grey levels the highlight adds (all channels)."""
+        return self._lookup(normals)[:, 3:]
+
+    def albedo(self, colour: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Observed (M, 3) 0-255 at unit normals (M, 3) -> albedo (M, 3) float32."""
+        t = self._lookup(normals)
+        return np.maximum(np.asarray(colour, np.float32) - t[:, 3:], 0) / t[:, :3]
+
+    def colour(self, albedo: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Albedo (M, 3) at unit normals (M, 3) -> what the camera sees, 0-255 float32 (unclipped)."""
+        t = self._lookup(normals)
+        return np.asarray(albedo, np.float32) * t[:, :3] + t[:, 3:]
 
 
-def shading(coef: np.ndarray, normals: np.ndarray, order: int = ORDER) -> np.ndarray:
-    """(K, 3) coefficients, (M, 3) normals -> (M, 3) shading factors, floored at 0.05.
+def _to_octahedral(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 3) unit normals -> u, v in [-1, 1]; the hemisphere facing the camera (z < 0) fills
+    the inner square |u| + |v| <= 1, so the map's fold lies where normals face away."""
+    x, y, z = (np.ascontiguousarray(n[:, k]) for k in range(3))
+    s = np.abs(x) + np.abs(y)
+    s += np.abs(z)
+    s += 1e-20
+    u, v = x / s, y / s
+    back = np.flatnonzero(z > 0)  # few: the texels seen face the camera
+    bu, bv = u[back], v[back]
+    u[back] = (1 - np.abs(bv)) * np.where(bu >= 0, 1, -1)
+    v[back] = (1 - np.abs(bu)) * np.where(bv >= 0, 1, -1)
+    return u, v
 
-    float32 normals give float32 shading (the texture path: 10^6 texels), others float64.
+
+def _from_octahedral(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The inverse of _to_octahedral: u, v (M,) -> (M, 3) unit normals."""
+    z = -(1 - np.abs(u) - np.abs(v))
+    back = z > 0
+    x = np.where(back, (1 - np.abs(v)) * np.where(u >= 0, 1, -1), u)
+    y = np.where(back, (1 - np.abs(u)) * np.where(v >= 0, 1, -1), v)
+    n = np.column_stack([x, y, z])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def fit_light(colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None,
+              order: int = ORDER, iterations: int = 3) -> LightModel:
+    """colour (M, 3) 0-255 as seen at unit normals (M, 3), camera space -> LightModel.
+
+    The lobe is searched in the one colour direction the skin's own colour has no part in:
+    white minus its component along the skin's median colour. What the diffuse model gets
+    wrong (a shadow's edge it cannot bend to, a freckle) is skin-coloured and vanishes
+    there; a highlight, white, does not.
     """
-    dtype = np.float32 if normals.dtype == np.float32 else np.float64
-    rows = _basis_rows(normals.astype(dtype, copy=False), order)
-    return np.maximum(coef.T.astype(dtype) @ rows, dtype(0.05)).T
+    b = sh_basis(normals.astype(np.float64), order)
+    n = normals.astype(np.float64)
+    y = colour.astype(np.float64)
+    base = np.ones(len(b)) if weights is None else np.asarray(weights, np.float64)
+    w = _robust_weights(b, y, base, iterations)
+    skin = np.median(y, axis=0)
+    skin /= max(np.linalg.norm(skin), 1e-9)
+    white = np.ones(3) - skin.sum() * skin
+    reach = float(np.linalg.norm(white))  # what one grey level of highlight shows there
+    h, p, ks = np.array([0.0, 0, -1]), 1.0, 0.0
+    if reach > 0.05:
+        axis = white / reach
+        ye, we = y @ axis, w.mean(1)
+        h, p, k, gain, resid = _best_lobe(b, ye, we, n, _front_normals(150), SPECULAR_EXPONENTS)
+        if h is not None and gain >= MIN_SPECULAR_GAIN * resid and k / reach >= 1.0:
+            for step in (0.08, 0.03):  # 4.6 and 1.7 degrees: the coarse grid is 12 degrees apart
+                exps = sorted({max(MIN_EXPONENT, round(p * f, 1)) for f in (0.7, 0.85, 1, 1.2, 1.4)})
+                h, p, k, _, _ = _best_lobe(b, ye, we, n, _around(h, step), exps)
+            ks = k / reach
+        else:
+            h, p = np.array([0.0, 0, -1]), 1.0
+    if ks > 0:
+        y = y - ks * (np.clip(n @ h, 0, 1) ** p)[:, None]
+        w = _robust_weights(b, y, base, 2)
+    coef = _solve(b, y, w)
+    peak = (sh_basis(_front_normals(), order) @ coef).max(0)
+    return LightModel(coef / np.maximum(peak, 1e-6), np.asarray(h, np.float64), float(p),
+                      float(ks), order)
 
 
-def delight(colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None,
-            order: int = ORDER) -> tuple[np.ndarray, np.ndarray]:
-    """One view on its own: observed (M, 3) -> (albedo (M, 3) float32 0-255, SH coefficients)."""
-    light = Lighting(order)
-    light.add(colour, normals, weights)
-    return (colour / light.shading(normals)).astype(np.float32), light.coef
+class Lighting:
+    """One session's light, fitted over every view added so far (see the module docstring).
+
+    `model` refits when the samples offered have grown by REFIT_GROWTH since the last fit
+    (key frames' partial textures are delit with the light known then); `refit()` brings it
+    up to date (the fused texture).
+    """
+
+    def __init__(self, order: int = ORDER, samples: int = SAMPLES, seed: int = 0):
+        self.order, self.samples = order, samples
+        self._rng = np.random.default_rng(seed)
+        self._colour = np.zeros((0, 3), np.float32)
+        self._normal = np.zeros((0, 3), np.float32)
+        self._weight = np.zeros(0, np.float32)
+        self._offered = 0
+        self._fitted_at = 0
+        self._model: LightModel | None = None
+
+    def add(self, colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None) -> None:
+        """One view's observed colour (M, 3) 0-255 at unit normals (M, 3), camera space."""
+        step = max(1, len(colour) // SAMPLES_PER_VIEW)  # a dozen numbers need no 10^5 samples
+        c = np.asarray(colour[::step], np.float32)
+        n = np.asarray(normals[::step], np.float32)
+        w = np.ones(len(c), np.float32) if weights is None else np.asarray(weights[::step], np.float32)
+        room = self.samples - len(self._weight)
+        if room > 0:
+            self._colour = np.concatenate([self._colour, c[:room]])
+            self._normal = np.concatenate([self._normal, n[:room]])
+            self._weight = np.concatenate([self._weight, w[:room]])
+        # Reservoir sampling: each sample offered so far is kept with the same chance.
+        rest = np.arange(max(room, 0), len(c))
+        slot = self._rng.integers(0, self._offered + rest + 1)
+        keep = slot < self.samples
+        self._colour[slot[keep]] = c[rest[keep]]
+        self._normal[slot[keep]] = n[rest[keep]]
+        self._weight[slot[keep]] = w[rest[keep]]
+        self._offered += len(c)
+
+    @property
+    def model(self) -> LightModel:
+        if self._model is None or self._offered > (1 + REFIT_GROWTH) * self._fitted_at:
+            self.refit()
+        return self._model
+
+    def refit(self) -> LightModel:
+        """Fit over every sample kept (a no-op when nothing was added since the last fit)."""
+        if self._model is None or self._offered != self._fitted_at:
+            if len(self._weight) == 0:
+                raise ValueError("Lighting: no view was added")
+            n = self._normal / np.maximum(np.linalg.norm(self._normal, axis=1, keepdims=True), 1e-9)
+            self._model = fit_light(self._colour, n, self._weight, self.order)
+            self._fitted_at = self._offered
+        return self._model

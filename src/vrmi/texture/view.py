@@ -29,6 +29,7 @@ from vrmi.texture.atlas import Atlas
 
 MIN_FACING = 0.08  # cos of ~85 degrees: closer to grazing is not seen
 OCCLUSION_TOL_M = 0.0015  # a surface this far in front of the texel hides it
+FACING_POWER = 1.5
 
 
 @dataclass(frozen=True)
@@ -156,7 +157,7 @@ def extract_view(atlas: Atlas, vertices: np.ndarray, K: np.ndarray, image: np.nd
     edge = cv2.distanceTransform((mask > 0).astype(np.uint8), cv2.DIST_L2, 3)
     pix = np.column_stack([px[seen], py[seen]])
     e = _remap(edge, pix)[:, 0]
-    weight = (fx / z[seen] / 1000) * facing[seen] ** 1.5 * np.clip(e / edge_px, 0, 1)
+    weight = (fx / z[seen] / 1000) * facing[seen] ** FACING_POWER * np.clip(e / edge_px, 0, 1)
     good = weight > 1e-4
     sel = seen[good]
     return ViewSample(cand[sel], _remap(image, pix[good]), np.take(n, sel, axis=1).T.copy(),
