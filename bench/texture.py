@@ -148,13 +148,13 @@ def main() -> int:
     tr = track(open_source(str(sample / "video.mp4")),
                TrackOptions(hand_length_mm=182.0, intrinsics=Intrinsics(
                    intr["fx"], intr["fy"], intr["cx"], intr["cy"], intr["width"], intr["height"])))
-    from vrmi.texture.alignment import refine_track
+    from vrmi.cli.process import refine_frames
 
     est_rest = tr.model.rest(tr.shape)
     cv2.setRNGSeed(0)  # GrabCut's start: the same refinement whatever ran before in this process
     start = time.perf_counter()
-    refined_frames, n_refined = refine_track(tr.model, est_rest, K, frames, tr.frames,
-                                             tr.articulation.moving_joints)
+    # As `vrmi process` refines: every 6th frame and the texture's key frames.
+    refined_frames, n_refined = refine_frames(tr, str(sample / "video.mp4"), lambda *a: None)
     sec_refine = time.perf_counter() - start
     times = [f.time_s for f in tr.frames]
     est = {}
@@ -352,20 +352,24 @@ def rerender_real(video: Path, quick: bool) -> dict:
     """Build the texture from even frames' key frames, re-render odd frames, compare in the mask."""
     from vrmi.capture import open_source
     from vrmi.pose import TrackOptions, track
-    from vrmi.texture.shading import Lighting
-
     from vrmi.texture.alignment import refine_track
+    from vrmi.texture.fusion import KeyFrameChooser
+    from vrmi.texture.shading import Lighting
 
     tr = track(open_source(str(video)), TrackOptions())
     frames = read_frames(video)
     K = tr.header.intrinsics.K
     h, w = frames[0].shape[:2]
     rest = tr.model.rest(tr.shape)
-    # The poses as `vrmi process` stores them: refined on the silhouette every 6th frame (even
-    # frames: held-out frames are never refined themselves), the corrections carried to the
-    # others. Each PSNR is over the mask of the mesh as posed for that figure.
+    # The poses as `vrmi process` stores them: refined on the silhouette every 6th frame and
+    # on the texture's key frames (here chosen among the even frames: held-out frames are never
+    # refined themselves), the corrections carried to the others. Each PSNR is over the mask of
+    # the mesh as posed for that figure.
+    keys = KeyFrameChooser(tr.model, rest, K, w, h, FusionOptions())
     cv2.setRNGSeed(0)
-    tr.frames, _ = refine_track(tr.model, rest, K, frames, tr.frames, tr.articulation.moving_joints)
+    tr.frames, _ = refine_track(tr.model, rest, K, frames, tr.frames, tr.articulation.moving_joints,
+                                also=lambda f, image: f.index % 2 == 0 and keys.offer(
+                                    image, f.quats, f.translation, f.time_s))
     fu = TextureFuser(tr.model, rest, K, w, h, options=FusionOptions(keep_keyframes=False))
     for f in tr.frames[::2]:
         if f.tracked:

@@ -562,3 +562,39 @@ def test_track_refinement_carries_corrections_to_the_frames_between(sample):
     before = np.median([error(frames[i]) for i in between])
     after = np.median([error(refined[i]) for i in between])
     assert before > 3.0 and after < 0.6 * before, (before, after)
+
+
+def test_track_refinement_also_refines_the_frames_it_is_asked_to(sample):
+    """The texture's key frames are refined themselves, not only given carried corrections:
+    `also` is asked of every tracked frame in order, and the frames it picks are refined."""
+    from vrmi.hand import lbs
+    from vrmi.hand.articulation import build_articulation
+    from vrmi.recording.frames import PoseFrame
+    from vrmi.texture.alignment import refine_track
+
+    s, tr = sample, sample["truth"]
+    model, rest = s["model"], s["rest"]
+    n = 30
+    off = np.array([0.004, -0.003, 0.0])
+    frames = [PoseFrame(i, float(tr["times"][i]), True, 1.0, tr["quats"][i], tr["translations"][i] + off)
+              for i in range(n)]
+    frames[3] = PoseFrame(3, float(tr["times"][3]), False, 0.0)
+    asked = []
+
+    def pick(f, image):
+        asked.append(f.index)
+        assert image is s["frames"][f.index]
+        return f.index in (13, 26)
+
+    refined, count = refine_track(model, rest, K, s["frames"][:n], frames,
+                                  build_articulation(model).moving_joints, every=1000, also=pick)
+    assert asked == [i for i in range(n) if i != 3], "asked of every tracked frame, in order"
+    assert count == 3  # frame 0 (a multiple of every) and the two picked
+
+    def error(f):
+        v, _ = model.pose(rest, f.quats, f.translation)
+        g, _ = model.pose(rest, tr["quats"][f.index], tr["translations"][f.index])
+        return np.linalg.norm(lbs.project(v, K) - lbs.project(g, K), axis=1).mean()
+
+    for i in (13, 26):
+        assert error(refined[i]) < 0.6 * error(frames[i]), i

@@ -255,12 +255,15 @@ def refine_pose(model, rest, quats: np.ndarray, translation: np.ndarray, K: np.n
 
 def refine_track(model, rest, K: np.ndarray, images: Iterable[np.ndarray], frames: list,
                  joints: np.ndarray, every: int = 6,
-                 progress: Callable[[int, int], None] | None = None) -> tuple[list, int]:
+                 progress: Callable[[int, int], None] | None = None,
+                 also: Callable[[object, np.ndarray], bool] | None = None) -> tuple[list, int]:
     """Recording-long refinement: (frames with corrected poses, refinements kept).
 
     images: the recording's frames in order, (H, W, 3) uint8 BGR, one per PoseFrame of frames
     (vrmi.recording.frames); joints: as for refine_pose. The tracked frames whose index is a
-    multiple of `every` are refined; the corrections of those improved (per joint
+    multiple of `every` are refined, and those for which also(frame, image) is true (called
+    on every tracked frame in order: the texture's key frames, see
+    fusion.KeyFrameChooser.offer); the corrections of those improved (per joint
     R <- R exp([d]x), and the translation) are interpolated in time over the frames between
     two of them, and held for up to `every` frames before the first and after the last of a
     tracked stretch. Frames farther from a kept refinement, and lost frames, stay as they are.
@@ -274,7 +277,10 @@ def refine_track(model, rest, K: np.ndarray, images: Iterable[np.ndarray], frame
         count += 1
         if progress:
             progress(count, len(frames))
-        if not f.tracked or f.index % every:
+        if not f.tracked:
+            continue
+        picked = also is not None and also(f, image)  # asked of every tracked frame
+        if f.index % every and not picked:
             continue
         r = refine_pose(model, rest, f.quats, f.translation, K, image, joints)
         if r.improved:

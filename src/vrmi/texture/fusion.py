@@ -210,6 +210,66 @@ class FusionOptions:
     background: bool = False  # extract in a worker process; add() never waits for it
 
 
+class KeyFrameChooser:
+    """Which tracked frames of a video feed the texture (FusionOptions' rules).
+
+    A frame is a candidate once the hand turned or moved enough since the last key frame
+    (or enough time passed), and is rejected as motion-blurred when its Laplacian variance
+    inside the hand is below blur_ratio of the recent candidates' median. The fuser takes
+    the frames it chooses; the alignment refines the same frames (refine_track's `also`).
+    """
+
+    def __init__(self, model: HandModel, rest: RestHand, K: np.ndarray, width: int,
+                 height: int, options: FusionOptions | None = None):
+        self.options = options or FusionOptions()
+        self.model, self.rest, self.K = model, rest, np.asarray(K, np.float64)
+        self.width, self.height = int(width), int(height)
+        self._last: tuple[float, np.ndarray, np.ndarray] | None = None
+        self._sharp: list[float] = []
+        self.frames_seen = 0
+        self.frames_rejected_blur = 0
+
+    def _changed(self, time_s: float, quats: np.ndarray, translation: np.ndarray) -> bool:
+        if self._last is None:
+            return True
+        t0, q0, tr0 = self._last
+        dt = time_s - t0
+        if dt < self.options.min_gap_s:
+            return False
+        if dt >= self.options.max_gap_s:
+            return True
+        turn = max(_rotation_deg(a, b) for a, b in zip(q0, quats))
+        shift = float(np.linalg.norm(np.asarray(translation) - tr0))
+        return turn >= self.options.min_turn_deg or shift >= self.options.min_shift_m
+
+    def consider(self, frame_bgr: np.ndarray, quats: np.ndarray, translation: np.ndarray,
+                 time_s: float) -> tuple[np.ndarray, float] | None:
+        """(posed vertices (V, 3), sharpness over the recent median) when the frame would be a
+        key frame, else None; it counts as the last key frame only once take() is called."""
+        self.frames_seen += 1
+        if not self._changed(time_s, quats, translation):
+            return None
+        verts, _ = self.model.pose(self.rest, quats, translation)
+        s = sharpness(frame_bgr, pixel_box(verts, self.K, self.width, self.height, pad=0))
+        self._sharp.append(s)
+        recent = float(np.median(self._sharp[-30:]))
+        if s < self.options.blur_ratio * recent:
+            self.frames_rejected_blur += 1
+            return None
+        return verts, s / max(recent, 1e-9)
+
+    def take(self, quats: np.ndarray, translation: np.ndarray, time_s: float) -> None:
+        self._last = (time_s, np.array(quats, np.float64), np.array(translation, np.float64))
+
+    def offer(self, frame_bgr: np.ndarray, quats: np.ndarray, translation: np.ndarray,
+              time_s: float) -> bool:
+        """consider() and take() in one: True for a key frame."""
+        if self.consider(frame_bgr, quats, translation, time_s) is None:
+            return False
+        self.take(quats, translation, time_s)
+        return True
+
+
 class TextureFuser:
     """Online texture fusion for the pose pipeline.
 
@@ -227,10 +287,7 @@ class TextureFuser:
         self.width, self.height = int(width), int(height)
         self.atlas = build_atlas(model, self.options.size)
         o = self.options
-        self._last: tuple[float, np.ndarray, np.ndarray] | None = None
-        self._sharp: list[float] = []
-        self.frames_seen = 0
-        self.frames_rejected_blur = 0
+        self.chooser = KeyFrameChooser(model, rest, self.K, self.width, self.height, o)
         self._worker: _Worker | None = None
         if o.background:
             # The worker's fuser is of this fuser's class (a subclass's extraction runs there).
@@ -241,19 +298,6 @@ class TextureFuser:
             self._keys: list[KeyFrame] = []
 
     # ---------------------------------------------------------------- key frames
-
-    def _changed(self, time_s: float, quats: np.ndarray, translation: np.ndarray) -> bool:
-        if self._last is None:
-            return True
-        t0, q0, tr0 = self._last
-        dt = time_s - t0
-        if dt < self.options.min_gap_s:
-            return False
-        if dt >= self.options.max_gap_s:
-            return True
-        turn = max(_rotation_deg(a, b) for a, b in zip(q0, quats))
-        shift = float(np.linalg.norm(np.asarray(translation) - tr0))
-        return turn >= self.options.min_turn_deg or shift >= self.options.min_shift_m
 
     def add(self, frame_bgr: np.ndarray, quats: np.ndarray, translation: np.ndarray,
             time_s: float) -> bool:
@@ -267,26 +311,24 @@ class TextureFuser:
         flush() (or any of the results, or close()).
         """
         self._check_open("add")
-        self.frames_seen += 1
-        if not self._changed(time_s, quats, translation):
+        chosen = self.chooser.consider(frame_bgr, quats, translation, time_s)
+        if chosen is None:
             return False
-        verts, _ = self.model.pose(self.rest, quats, translation)
-        s = sharpness(frame_bgr, pixel_box(verts, self.K, self.width, self.height, pad=0))
-        self._sharp.append(s)
-        recent = float(np.median(self._sharp[-30:]))
-        if s < self.options.blur_ratio * recent:
-            self.frames_rejected_blur += 1
-            return False
+        verts, rel_sharp = chosen
         if self._worker is not None:
             # Only the hand's box travels to the worker: a fifth of a 640x480 frame's bytes.
             x0, y0, x1, y1 = pixel_box(verts, self.K, self.width, self.height, pad=CROP_PAD_PX)
-            job = (frame_bgr[y0:y1, x0:x1], verts, time_s, s / max(recent, 1e-9), None, (x0, y0))
+            job = (frame_bgr[y0:y1, x0:x1], verts, time_s, rel_sharp, None, (x0, y0))
             if not self._worker.submit(job):
                 return False
         else:
-            self._extract(frame_bgr, verts, time_s, s / max(recent, 1e-9))
-        self._last = (time_s, np.array(quats, np.float64), np.array(translation, np.float64))
+            self._extract(frame_bgr, verts, time_s, rel_sharp)
+        self.chooser.take(quats, translation, time_s)
         return True
+
+    @property
+    def frames_rejected_blur(self) -> int:
+        return self.chooser.frames_rejected_blur
 
     def add_view(self, image: np.ndarray, vertices: np.ndarray, time_s: float = 0.0,
                  mask: np.ndarray | None = None) -> ViewSample:
