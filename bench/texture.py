@@ -50,15 +50,20 @@ def read_frames(path: Path) -> list[np.ndarray]:
     return [f.image for f in open_source(str(path))]
 
 
-def fuse(model, rest, K, frames, quats, translations, times, **opts):
+def fuse(model, rest, K, frames, quats, translations, times, chosen=None, **opts):
+    """chosen: {frame position: relative sharpness} of key frames chosen beforehand (as
+    `vrmi process` does while refining); else the fuser chooses."""
     h, w = frames[0].shape[:2]
     fu = TextureFuser(model, rest, K, w, h, options=FusionOptions(keep_keyframes=False, **opts))
     start = time.perf_counter()
     keys = 0
-    for f, q, t, s in zip(frames, quats, translations, times):
+    for i, (f, q, t, s) in enumerate(zip(frames, quats, translations, times)):
         if q is None or not np.all(np.isfinite(q)):
             continue
-        keys += fu.add(f, q, t, s)
+        if chosen is None:
+            keys += fu.add(f, q, t, s)
+        elif i in chosen:
+            keys += fu.add_key(f, q, t, s, chosen[i])
     tex = fu.texture()
     seconds = time.perf_counter() - start
     return fu, tex, seconds, keys
@@ -154,14 +159,15 @@ def main() -> int:
     cv2.setRNGSeed(0)  # GrabCut's start: the same refinement whatever ran before in this process
     start = time.perf_counter()
     # As `vrmi process` refines: every 6th frame and the texture's key frames.
-    refined_frames, n_refined = refine_frames(tr, str(sample / "video.mp4"), lambda *a: None)
+    refined_frames, n_refined, chosen = refine_frames(tr, str(sample / "video.mp4"), lambda *a: None)
     sec_refine = time.perf_counter() - start
     times = [f.time_s for f in tr.frames]
     est = {}
     for refine, track_frames in ((False, tr.frames), (True, refined_frames)):
         q = [f.quats if f.tracked else None for f in track_frames]
         t = [f.translation if f.tracked else None for f in track_frames]
-        fu_e, tex_e, sec_e, keys_e = fuse(tr.model, est_rest, K, frames, q, t, times)
+        fu_e, tex_e, sec_e, keys_e = fuse(tr.model, est_rest, K, frames, q, t, times,
+                                          chosen if refine else None)
         seen_e = fu_e.atlas.scatter(fu_e.state.seen())
         est[refine] = (scores(tex_e, truth, seen_e), fu_e.coverage(), sec_e, tex_e,
                        vertex_error_px(tr.model, est_rest, track_frames, model, rest, truth_npz, K))
@@ -361,19 +367,27 @@ def rerender_real(video: Path, quick: bool) -> dict:
     K = tr.header.intrinsics.K
     h, w = frames[0].shape[:2]
     rest = tr.model.rest(tr.shape)
-    # The poses as `vrmi process` stores them: refined on the silhouette every 6th frame and
-    # on the texture's key frames (here chosen among the even frames: held-out frames are never
-    # refined themselves), the corrections carried to the others. Each PSNR is over the mask of
-    # the mesh as posed for that figure.
-    keys = KeyFrameChooser(tr.model, rest, K, w, h, FusionOptions())
+    # The poses and texture as `vrmi process` makes them (refine_frames, fuse_texture), the key
+    # frames chosen among the even frames only (held-out frames are never refined themselves):
+    # refined on the silhouette there and every 6th frame, the corrections carried to the
+    # others, the texture fused from those key frames. Each PSNR is over the mask of the mesh
+    # as posed for that figure.
+    chooser = KeyFrameChooser(tr.model, rest, K, w, h, FusionOptions())
+    chosen: dict[int, float] = {}
+
+    def key_frame(f, image) -> bool:
+        sharp = chooser.offer(image, f.quats, f.translation, f.time_s) if f.index % 2 == 0 else None
+        if sharp is not None:
+            chosen[f.index] = sharp
+        return sharp is not None
+
     cv2.setRNGSeed(0)
     tr.frames, _ = refine_track(tr.model, rest, K, frames, tr.frames, tr.articulation.moving_joints,
-                                also=lambda f, image: f.index % 2 == 0 and keys.offer(
-                                    image, f.quats, f.translation, f.time_s))
+                                also=key_frame)
     fu = TextureFuser(tr.model, rest, K, w, h, options=FusionOptions(keep_keyframes=False))
-    for f in tr.frames[::2]:
-        if f.tracked:
-            fu.add(frames[f.index], f.quats, f.translation, f.time_s)
+    for f in tr.frames:
+        if f.tracked and f.index in chosen:
+            fu.add_key(frames[f.index], f.quats, f.translation, f.time_s, chosen[f.index])
     tex = fu.texture()
     held = [f for f in tr.frames[1::2] if f.tracked]
     held = held[:: max(1, len(held) // (4 if quick else 12))]

@@ -41,6 +41,9 @@ def test_process_writes_a_session_and_report(processed, sample):
     (_, meta, png), = s.blobs("/vrmi/texture")
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and meta["coverage"]["total"] > 0.5
     assert report["texture_coverage"]["total"] == meta["coverage"]["total"]
+    # The texture's key frames are refined themselves, besides every 6th frame (10 of 60).
+    keys = [m["index"] for _, m, _ in s.blobs("/vrmi/texture_keyframe")]
+    assert len(keys) >= 5 and report["frames_refined"] > 10
 
 
 def test_evaluate_against_ground_truth(processed, sample):

@@ -25,7 +25,7 @@ from vrmi.texture.fill import push_pull
 from vrmi.texture import formats
 from vrmi.texture.formats import (CONFIDENCE, KEYFRAME, TEXTURE, best_within, compact_jpeg,
                                   decode, encode)
-from vrmi.texture.shading import Lighting, sh_basis
+from vrmi.texture.shading import Lighting, fit_light, sh_basis
 from vrmi.texture.view import extract_view
 
 TESTDATA = Path(__file__).resolve().parents[1].parent / "shared" / "testdata"
@@ -170,7 +170,9 @@ def test_lighting_recovers_shading_despite_freckles():
 
 
 def test_lighting_takes_a_white_highlight_out_of_the_albedo():
-    n, albedo, _, half, colour = _skin_under_light(np.random.default_rng(1), highlight=30.0)
+    rng = np.random.default_rng(1)
+    n, albedo, _, half, colour = _skin_under_light(rng, highlight=30.0)
+    colour = colour + rng.normal(0, 4.0, colour.shape)  # a camera's noise
     lit = Lighting()
     for part in np.array_split(np.arange(len(n)), 4):  # four views
         lit.add(colour[part], n[part])
@@ -187,6 +189,76 @@ def test_lighting_takes_a_white_highlight_out_of_the_albedo():
     assert np.std(ratio / np.median(ratio)) < 0.06
     # Rendering back gives what the camera saw.
     assert np.median(np.abs(model.colour(est, n) - colour)) < 1.0
+
+
+def test_lighting_leaves_coloured_light_to_the_diffuse_fit():
+    """Light bluer on one side of the hand is not a highlight, though it shows in the colour
+    direction the highlight is searched in."""
+    from vrmi.texture.shading import MAX_HIGHLIGHT_DEG
+
+    rng = np.random.default_rng(6)
+    n, _, _, half, colour = _skin_under_light(rng)
+    blue = 30 * np.clip(n @ half, 0, 1) ** 24
+    tinted = colour + np.column_stack([blue, 0.3 * blue, 0 * blue])  # BGR: a blue lobe
+    assert fit_light(tinted, n).ks == 0
+    # A white rim light from behind the hand (half vector 66 degrees off the axis): the lobe is
+    # never put out there, where the outline's mixed pixels would mislead it.
+    rim = np.array([0.9, -0.15, -0.4]) / np.linalg.norm([0.9, -0.15, -0.4])
+    lit = fit_light(colour + 40 * (np.clip(n @ rim, 0, 1) ** 60)[:, None], n)
+    assert lit.ks == 0 or np.degrees(np.arccos(-lit.h[2])) <= MAX_HIGHLIGHT_DEG + 0.5
+
+
+def test_lighting_refits_as_views_come_and_when_asked():
+    from vrmi.texture.shading import REFIT_GROWTH, SAMPLES
+
+    rng = np.random.default_rng(4)
+    n, _, _, _, colour = _skin_under_light(rng, count=40000)
+    lit = Lighting()
+    with pytest.raises(ValueError, match="no view"):
+        lit.refit()
+    lit.add(colour[:2000], n[:2000])
+    first = lit.model
+    lit.add(colour[2000:2000 + int(2000 * REFIT_GROWTH) - 10], n[2000:2000 + int(2000 * REFIT_GROWTH) - 10])
+    assert lit.model is first, "a view that adds little is delit with the light known"
+    assert lit.refit() is not first, "refit() takes every sample in"
+    assert lit.refit() is lit.refit(), "and only once"
+    for part in np.array_split(np.arange(4000, 40000), 6):
+        lit.add(colour[part], n[part])
+    assert len(lit._weight) == SAMPLES  # a bounded sample of all the views
+
+
+def test_weighted_median_matches_its_definition():
+    from vrmi.texture.fusion import _weighted_median
+
+    rng = np.random.default_rng(5)
+    values = rng.integers(0, 6, (16, 400)).astype(np.float32)  # ties
+    # Weights in general position: a cumulated weight exactly at half is a rounding coin-toss.
+    weights = (rng.uniform(0.1, 2.0, (16, 400)) * (rng.random((16, 400)) > 0.3)).astype(np.float32)
+    weights[:, :5] = 0  # columns no view saw
+    got = _weighted_median(values, weights)
+    for j in range(values.shape[1]):
+        w, v = weights[:, j], values[:, j]
+        if w.sum() == 0:
+            assert got[j] == np.inf
+            continue
+        ok = [x for x in v[w > 0] if w[v <= x].sum() >= 0.5 * w.sum()]
+        assert got[j] == min(ok)
+
+
+def test_state_memory_is_bounded_and_empty_views_do_not_count(monkeypatch):
+    from vrmi.texture import fusion
+
+    atlas = build_atlas(load_hand_model("right"), 64)
+    n = len(atlas.index)
+    monkeypatch.setattr(fusion, "STATE_BYTES_MAX", 16 * n * 6)
+    assert fusion.TextureState(atlas).slots == 6
+    monkeypatch.setattr(fusion, "STATE_BYTES_MAX", 16 * n)
+    assert fusion.TextureState(atlas).slots == fusion.MIN_SLOTS
+    state = fusion.TextureState(atlas, slots=3)
+    state.add(np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32),
+              np.zeros(0, np.float32))
+    assert state.views == 0 and not state.seen().any()
+    assert (state.texture() == 0).all()
 
 
 def test_light_model_table_matches_the_exact_evaluation():

@@ -50,34 +50,45 @@ def pose_bytes_per_frame(track) -> int:
 
 
 def refine_frames(track, spec: str, progress):
-    """The track's poses refined on the hand's silhouette (the video re-read), and how many
-    frames were refined; as they are for a live source that cannot be re-read. Besides every
-    6th frame, the frames the texture will take as key frames are refined: the skin is
-    registered on those (measured on the sample: +0.6 dB of texture PSNR)."""
+    """The track's poses refined on the hand's silhouette (the video re-read), how many
+    frames were refined, and the texture's key frames ({frame index: relative sharpness},
+    for fuse_texture); as they are, 0 and None for a live source that cannot be re-read.
+    Besides every 6th frame, the key frames are refined: the skin is registered on those
+    (measured on the sample: +0.6 dB of texture PSNR)."""
     from vrmi.capture import open_source
     from vrmi.texture import FusionOptions
     from vrmi.texture.alignment import refine_track
     from vrmi.texture.fusion import KeyFrameChooser
 
     if str(spec).isdigit():
-        return track.frames, 0
+        return track.frames, 0, None
     images = (frame.image for frame in open_source(spec))
     intr = track.header.intrinsics
     rest = track.model.rest(track.shape)
-    keys = KeyFrameChooser(track.model, rest, intr.K, intr.width, intr.height, FusionOptions())
+    chooser = KeyFrameChooser(track.model, rest, intr.K, intr.width, intr.height, FusionOptions())
+    keys: dict[int, float] = {}
+
+    def key_frame(f, image) -> bool:
+        sharp = chooser.offer(image, f.quats, f.translation, f.time_s)
+        if sharp is not None:
+            keys[f.index] = sharp
+        return sharp is not None
+
     try:
-        return refine_track(track.model, rest, intr.K, images, track.frames,
-                            track.articulation.moving_joints,
-                            progress=lambda done, total: progress("refine", done, total),
-                            also=lambda f, image: keys.offer(image, f.quats, f.translation, f.time_s))
+        frames, refined = refine_track(
+            track.model, rest, intr.K, images, track.frames, track.articulation.moving_joints,
+            progress=lambda done, total: progress("refine", done, total), also=key_frame)
+        return frames, refined, keys
     except VrmiError as e:
         raise VrmiError(f"{spec}: {e}") from None
 
 
-def fuse_texture(track, spec: str, size: int, progress):
+def fuse_texture(track, spec: str, size: int, progress, keys: dict | None = None):
     """The skin texture fused over the tracked frames of a recording (re-read from
     its file: the pose pass keeps no decoded frames). Returns what the session's
-    texture channels hold, or None for a live source that cannot be re-read."""
+    texture channels hold, or None for a live source that cannot be re-read.
+    keys: the key frames chosen while refining (refine_frames), fused as they are;
+    else the fuser chooses its own."""
     from vrmi.capture import open_source
     from vrmi.texture import FusionOptions, TextureFuser
     from vrmi.texture.formats import compact_jpeg
@@ -88,8 +99,10 @@ def fuse_texture(track, spec: str, size: int, progress):
                          track.header.intrinsics.width, track.header.intrinsics.height,
                          options=FusionOptions(size=size))
     for frame, f in zip(open_source(spec), track.frames):
-        if f.tracked:
+        if f.tracked and keys is None:
             fuser.add(frame.image, f.quats, f.translation, f.time_s)
+        elif f.tracked and f.index in keys:
+            fuser.add_key(frame.image, f.quats, f.translation, f.time_s, keys[f.index])
         progress("texture", frame.index + 1, len(track.frames))
     fuser.close()
     tex = fuser.texture()
@@ -123,13 +136,14 @@ def run(args) -> int:
     progress = Progress()
     t = track(source, options, progress)
     t_refine = time.perf_counter()
-    refined = 0
+    refined, keys = 0, None
     if not (args.no_refine or args.no_texture):  # it is there for the texture to agree with
-        frames, refined = refine_frames(t, args.input, progress)
+        frames, refined, keys = refine_frames(t, args.input, progress)
         t = dataclasses.replace(t, frames=frames)
     seconds_refine = time.perf_counter() - t_refine
     t_texture = time.perf_counter()
-    texture = None if args.no_texture else fuse_texture(t, args.input, args.texture_size, progress)
+    texture = None if args.no_texture else fuse_texture(t, args.input, args.texture_size,
+                                                         progress, keys)
     seconds_texture = time.perf_counter() - t_texture
     if t.header.intrinsics.source == "default-fov":
         print("intrinsics: none given, assuming a 60 degree horizontal field of view")

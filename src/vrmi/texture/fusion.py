@@ -74,7 +74,10 @@ class TextureState:
 
     def add(self, texels: np.ndarray, colour: np.ndarray, normal: np.ndarray,
             weight: np.ndarray) -> None:
-        """Merge one view: texels (M,) atlas indices, colour (M, 3) as seen, normal (M, 3), weight (M,)."""
+        """Merge one view: texels (M,) atlas indices, colour (M, 3) as seen, normal (M, 3), weight (M,).
+        A view that saw no texel is not counted."""
+        if len(texels) == 0:
+            return
         k = min(self.slots, self.views + 1)
         # The new view takes the weakest slot where it weighs more (an earlier view wins a tie).
         slot_w = self.weight[texels, :k]
@@ -146,17 +149,16 @@ class TextureState:
 
 
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Per column of (K, N) values, the weighted median (weights 0: left out; inf if none).
-
-    The smallest value with at least half the weight at or below it; K is a few slots, so
-    K^2 comparisons over N beat a sort along K.
-    """
-    half = 0.5 * weights.sum(0)
-    out = np.full(values.shape[1], np.inf, values.dtype)
-    for j in range(len(values)):
-        le = sum(weights[i] * (values[i] <= values[j]) for i in range(len(values)))
-        out = np.where((weights[j] > 0) & (le >= half), np.minimum(out, values[j]), out)
-    return out
+    """Per column of (K, N) values, the weighted median (weights 0: left out; inf if none):
+    the smallest value with at least half the column's weight at or below it."""
+    order = np.argsort(values, axis=0, kind="stable")
+    v = np.take_along_axis(values, order, 0)
+    below = np.cumsum(np.take_along_axis(weights, order, 0), axis=0)
+    total = below[-1]
+    # The first sorted value whose cumulated weight reaches half: one with weight of its own.
+    first = np.argmax(below >= 0.5 * total, axis=0)
+    out = v[first, np.arange(v.shape[1])]
+    return np.where(total > 0, out, np.inf).astype(values.dtype, copy=False)
 
 
 def sharpness(image: np.ndarray, box: tuple[int, int, int, int]) -> float:
@@ -262,12 +264,13 @@ class KeyFrameChooser:
         self._last = (time_s, np.array(quats, np.float64), np.array(translation, np.float64))
 
     def offer(self, frame_bgr: np.ndarray, quats: np.ndarray, translation: np.ndarray,
-              time_s: float) -> bool:
-        """consider() and take() in one: True for a key frame."""
-        if self.consider(frame_bgr, quats, translation, time_s) is None:
-            return False
+              time_s: float) -> float | None:
+        """consider() and take() in one: the key frame's relative sharpness, or None."""
+        chosen = self.consider(frame_bgr, quats, translation, time_s)
+        if chosen is None:
+            return None
         self.take(quats, translation, time_s)
-        return True
+        return chosen[1]
 
 
 class TextureFuser:
@@ -315,16 +318,33 @@ class TextureFuser:
         if chosen is None:
             return False
         verts, rel_sharp = chosen
+        if not self._merge(frame_bgr, verts, time_s, rel_sharp):
+            return False
+        self.chooser.take(quats, translation, time_s)
+        return True
+
+    def add_key(self, frame_bgr: np.ndarray, quats: np.ndarray, translation: np.ndarray,
+                time_s: float, rel_sharp: float = 1.0) -> bool:
+        """Merge a frame chosen as a key frame elsewhere (a KeyFrameChooser with these
+        options: `vrmi process` chooses them while refining, so that the frames refined are
+        the frames fused). rel_sharp: its sharpness over the recent median, as the chooser
+        gave it. False when the worker was busy and dropped it, as for add()."""
+        self._check_open("add_key")
+        verts, _ = self.model.pose(self.rest, quats, translation)
+        return self._merge(frame_bgr, verts, time_s, rel_sharp)
+
+    def _merge(self, frame_bgr, verts, time_s, rel_sharp) -> bool:
         if self._worker is not None:
             # Only the hand's box travels to the worker: a fifth of a 640x480 frame's bytes.
             x0, y0, x1, y1 = pixel_box(verts, self.K, self.width, self.height, pad=CROP_PAD_PX)
             job = (frame_bgr[y0:y1, x0:x1], verts, time_s, rel_sharp, None, (x0, y0))
-            if not self._worker.submit(job):
-                return False
-        else:
-            self._extract(frame_bgr, verts, time_s, rel_sharp)
-        self.chooser.take(quats, translation, time_s)
+            return self._worker.submit(job)
+        self._extract(frame_bgr, verts, time_s, rel_sharp)
         return True
+
+    @property
+    def frames_seen(self) -> int:
+        return self.chooser.frames_seen
 
     @property
     def frames_rejected_blur(self) -> int:

@@ -41,11 +41,24 @@ import numpy as np
 ORDER = 2
 SPECULAR_EXPONENTS = (8, 16, 32, 64)  # the coarse search's lobe widths (half width 24-8 degrees)
 MIN_EXPONENT = 8.0  # broader is not a highlight: smooth shading the SH fit must take
-MIN_SPECULAR_GAIN = 0.03  # a lobe must explain this share of the diffuse fit's residual
+# A lobe must lower the weighted residual by this many times the noise variance per sample:
+# chance alone, over the ~600 candidates searched, gives about 15.
+SPECULAR_SIGNIFICANCE = 40.0
+MIN_FIT_SAMPLES = 200  # fewer and no lobe is searched (9 + 5 numbers need many more)
+# The half vector lies halfway between the camera axis and the light: a lamp in front of the
+# hand puts it within 45 degrees of the axis. Lobes farther out are what grazing normals at the
+# outline get wrong (background, a sleeve, the rim), not a highlight.
+MAX_HIGHLIGHT_DEG = 50.0
+# Each channel's own fit of the lobe found must give at least this share of the largest: a
+# lamp's highlight on skin is white (0.92 on the sample), while light that is bluer on one side
+# of the hand than the other also shows in the search's colour direction (0.5 or less on the
+# real test video).
+MIN_WHITENESS = 0.7
+MAX_EXPONENT = 128.0
 SAMPLES = 8000  # texels the fit keeps (uniform over every view added)
 SAMPLES_PER_VIEW = 8000  # one view alone (a held-out frame, a photo) is fitted as well
 LUT_SIZE = 256  # the evaluation table's side (1.4 degrees of normal per cell)
-REFIT_GROWTH = 0.25  # between explicit refits, refit once the samples offered grew by this share
+REFIT_GROWTH = 0.5  # between explicit refits, refit once the samples offered grew by this share
 
 
 def sh_basis(normals: np.ndarray, order: int = ORDER) -> np.ndarray:
@@ -80,15 +93,28 @@ def _front_normals(count: int = 2000) -> np.ndarray:
     return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
 
 
+def _highlight_directions(count: int = 150) -> np.ndarray:
+    """About count unit vectors, evenly spread within MAX_HIGHLIGHT_DEG of the camera axis (-z)."""
+    cap = 1 - np.cos(np.radians(MAX_HIGHLIGHT_DEG))  # the cone's share of the hemisphere
+    d = _front_normals(int(np.ceil(count / cap)))
+    return d[_in_cone(d)]
+
+
+def _in_cone(d: np.ndarray) -> np.ndarray:
+    return -d[:, 2] >= np.cos(np.radians(MAX_HIGHLIGHT_DEG))
+
+
 def _around(h: np.ndarray, step_rad: float) -> np.ndarray:
-    """h and 24 directions on a 5 x 5 grid of tangent offsets of step_rad around it."""
+    """h and those of 24 directions on a 5 x 5 grid of tangent offsets of step_rad around it
+    that lie within MAX_HIGHLIGHT_DEG of the camera axis."""
     a = np.cross(h, [1.0, 0, 0] if abs(h[0]) < 0.9 else [0, 1.0, 0])
     a /= np.linalg.norm(a)
     b = np.cross(h, a)
     g = np.arange(-2, 3) * step_rad
     d = h + g[:, None, None] * a + g[None, :, None] * b
     d = d.reshape(-1, 3)
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return d[_in_cone(d) | (np.arange(len(d)) == 12)]  # 12: h itself
 
 
 def _solve(b: np.ndarray, y: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -141,7 +167,7 @@ def _best_lobe(b, y, w, normals, directions, exponents):
     return h, p, k, gain, float((w * py * py).sum())
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class LightModel:
     """Fitted light: coef (K, 3) diffuse SH per channel, scaled so the brightest
     camera-facing normal has shading 1; highlight ks * max(0, n . h)^p grey levels
@@ -232,6 +258,16 @@ def _from_octahedral(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
+def _per_channel_height(b: np.ndarray, y: np.ndarray, w: np.ndarray, lobe: np.ndarray) -> np.ndarray:
+    """Each channel's own least-squares height (3,) of the lobe column (M,), beside its SH fit."""
+    out = np.zeros(3)
+    for c in range(3):
+        x = np.column_stack([b, lobe])
+        a = (x * w[:, c:c + 1]).T @ x + 1e-6 * np.eye(x.shape[1])
+        out[c] = np.linalg.solve(a, x.T @ (w[:, c] * y[:, c]))[-1]
+    return out
+
+
 def fit_light(colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None,
               order: int = ORDER, iterations: int = 3) -> LightModel:
     """colour (M, 3) 0-255 as seen at unit normals (M, 3), camera space -> LightModel.
@@ -251,17 +287,24 @@ def fit_light(colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | Non
     white = np.ones(3) - skin.sum() * skin
     reach = float(np.linalg.norm(white))  # what one grey level of highlight shows there
     h, p, ks = np.array([0.0, 0, -1]), 1.0, 0.0
-    if reach > 0.05:
+    if reach > 0.05 and len(y) >= MIN_FIT_SAMPLES:
         axis = white / reach
         ye, we = y @ axis, w.mean(1)
-        h, p, k, gain, resid = _best_lobe(b, ye, we, n, _front_normals(150), SPECULAR_EXPONENTS)
-        if h is not None and gain >= MIN_SPECULAR_GAIN * resid and k / reach >= 1.0:
+        found, p_found, k, gain, resid = _best_lobe(b, ye, we, n, _highlight_directions(),
+                                                    SPECULAR_EXPONENTS)
+        noise = resid / max(float(we.sum()), 1e-9)  # weighted residual variance per sample
+        if found is not None and gain >= SPECULAR_SIGNIFICANCE * noise and k / reach >= 1.0:
+            h, p = found, p_found
             for step in (0.08, 0.03):  # 4.6 and 1.7 degrees: the coarse grid is 12 degrees apart
-                exps = sorted({max(MIN_EXPONENT, round(p * f, 1)) for f in (0.7, 0.85, 1, 1.2, 1.4)})
+                exps = sorted({float(np.clip(round(p * f, 1), MIN_EXPONENT, MAX_EXPONENT))
+                               for f in (0.7, 0.85, 1, 1.2, 1.4)})
                 h, p, k, _, _ = _best_lobe(b, ye, we, n, _around(h, step), exps)
-            ks = k / reach
-        else:
-            h, p = np.array([0.0, 0, -1]), 1.0
+            # White, or not a highlight: each channel alone must want about the same lobe.
+            per = _per_channel_height(b, y, w, np.clip(n @ h, 0, 1) ** p)
+            if per.min() > 0 and per.min() >= MIN_WHITENESS * per.max():
+                ks = k / reach
+            else:
+                h, p = np.array([0.0, 0, -1]), 1.0
     if ks > 0:
         y = y - ks * (np.clip(n @ h, 0, 1) ** p)[:, None]
         w = _robust_weights(b, y, base, 2)
@@ -291,10 +334,12 @@ class Lighting:
 
     def add(self, colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None) -> None:
         """One view's observed colour (M, 3) 0-255 at unit normals (M, 3), camera space."""
-        step = max(1, len(colour) // SAMPLES_PER_VIEW)  # a dozen numbers need no 10^5 samples
-        c = np.asarray(colour[::step], np.float32)
-        n = np.asarray(normals[::step], np.float32)
-        w = np.ones(len(c), np.float32) if weights is None else np.asarray(weights[::step], np.float32)
+        pick = np.arange(len(colour))
+        if len(pick) > SAMPLES_PER_VIEW:  # a dozen numbers need no 10^5 samples
+            pick = np.sort(self._rng.choice(len(pick), SAMPLES_PER_VIEW, replace=False))
+        c = np.asarray(colour, np.float32)[pick]
+        n = np.asarray(normals, np.float32)[pick]
+        w = np.ones(len(c), np.float32) if weights is None else np.asarray(weights, np.float32)[pick]
         room = self.samples - len(self._weight)
         if room > 0:
             self._colour = np.concatenate([self._colour, c[:room]])
