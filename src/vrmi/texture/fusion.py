@@ -60,6 +60,7 @@ class TextureState:
         self.colour = np.zeros((n, slots, 3), np.float16)
         self.normal = np.zeros((n, slots, 3), np.float16)
         self.weight = np.zeros((n, slots), np.float32)
+        self._best = np.zeros(n, np.float32)  # weight.max(1), kept as views come
         self.lighting = Lighting()
         self.views = 0
 
@@ -70,7 +71,7 @@ class TextureState:
     @property
     def w1(self) -> np.ndarray:
         """(N,) the best weight each texel was seen with, 0 if never."""
-        return self.weight.max(1)
+        return self._best
 
     def add(self, texels: np.ndarray, colour: np.ndarray, normal: np.ndarray,
             weight: np.ndarray) -> None:
@@ -85,6 +86,7 @@ class TextureState:
         upd = np.flatnonzero(weight > slot_w[np.arange(len(texels)), weakest])
         t, s = texels[upd], weakest[upd]
         self.weight[t, s] = weight[upd]
+        self._best[t] = np.maximum(self._best[t], weight[upd])  # a view's texels are distinct
         # Cast first: a fancy assignment that converts on the way is several times slower.
         self.colour[t, s] = colour[upd].astype(np.float16)
         self.normal[t, s] = normal[upd].astype(np.float16)
