@@ -1,12 +1,12 @@
-"""Views into one texture: best view per texel, blended only at the seams.
+"""Views into one texture: the views that agree, averaged; the ones that do not, left out.
 
 Averaging every view that saw a texel blurs the skin (poses are never
 exact, so the views disagree by a pixel or two); taking only the best view
 leaves hard seams where the best view changes and keeps whatever that one
 view got wrong. The fusion keeps, per texel, the `slots` best views' colour,
 normal and weight, and outputs the average of those that agree with their
-weighted median (see TextureState.albedo), weighted so the best of them
-dominates: crisp where views disagree, noise averaged where they agree,
+weighted median (see TextureState.albedo), each weighted by how well it saw
+the texel: crisp where views disagree, noise averaged where they agree,
 blended at the seams where the best view changes.
 
 TextureFuser does this online over a video: key frames are chosen by

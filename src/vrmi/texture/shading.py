@@ -15,8 +15,9 @@ Skin albedo varies little over a hand compared with shading, so a robust
 least-squares fit of colour ~ SH(normal) @ c + ks * lobe(normal) recovers
 both up to the albedo's mean; freckles and creases are outliers the robust
 weights drop. The lobe's direction and exponent are found by search (for each
-candidate the SH coefficients and ks are linear); a lobe that explains too
-little is left out. Without the lobe the highlight would be absorbed into
+candidate the SH coefficients and ks are linear); a lobe is kept only when it
+is significant against the noise, white in all three channels and within 50
+degrees of the camera axis (see fit_light). Without the lobe the highlight would be absorbed into
 the SH fit, whose division then leaves the highlight's white in the albedo
 (measured on the synthetic sample: 1.2 dB of texture PSNR).
 
@@ -295,7 +296,7 @@ def fit_light(colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | Non
         noise = resid / max(float(we.sum()), 1e-9)  # weighted residual variance per sample
         if found is not None and gain >= SPECULAR_SIGNIFICANCE * noise and k / reach >= 1.0:
             h, p = found, p_found
-            for step in (0.08, 0.03):  # 4.6 and 1.7 degrees: the coarse grid is 12 degrees apart
+            for step in (0.08, 0.03):  # 4.6 and 1.7 degrees: the coarse grid is ~7 degrees apart
                 exps = sorted({float(np.clip(round(p * f, 1), MIN_EXPONENT, MAX_EXPONENT))
                                for f in (0.7, 0.85, 1, 1.2, 1.4)})
                 h, p, k, _, _ = _best_lobe(b, ye, we, n, _around(h, step), exps)
