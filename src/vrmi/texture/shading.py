@@ -334,13 +334,20 @@ class Lighting:
         self._model: LightModel | None = None
 
     def add(self, colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None) -> None:
-        """One view's observed colour (M, 3) 0-255 at unit normals (M, 3), camera space."""
+        """One view's observed colour (M, 3) 0-255 at unit normals (M, 3), camera space;
+        weights (M,): how well each was seen (view.py's weight), which the fit takes squared.
+
+        Squared because a texel seen obliquely or near the outline has the least reliable
+        normal, and a wrong normal misleads the light itself, not only its own texel
+        (measured, against the weight as it is: +1.4 dB re-rendered on the real video; on the
+        sample +1.4 dB of texture PSNR with unrefined estimated poses, none once the key
+        frames are refined, +0.05 dB with true poses)."""
         pick = np.arange(len(colour))
         if len(pick) > SAMPLES_PER_VIEW:  # a dozen numbers need no 10^5 samples
             pick = np.sort(self._rng.choice(len(pick), SAMPLES_PER_VIEW, replace=False))
         c = np.asarray(colour, np.float32)[pick]
         n = np.asarray(normals, np.float32)[pick]
-        w = np.ones(len(c), np.float32) if weights is None else np.asarray(weights, np.float32)[pick]
+        w = np.ones(len(c), np.float32) if weights is None else np.asarray(weights, np.float32)[pick] ** 2
         room = self.samples - len(self._weight)
         if room > 0:
             self._colour = np.concatenate([self._colour, c[:room]])
