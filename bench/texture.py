@@ -373,22 +373,12 @@ def rerender_real(video: Path, quick: bool) -> dict:
     # others, the texture fused from those key frames. Each PSNR is over the mask of the mesh
     # as posed for that figure.
     chooser = KeyFrameChooser(tr.model, rest, K, w, h, FusionOptions())
-    chosen: dict[int, float] = {}
-
-    def key_frame(f, image) -> bool:
-        sharp = chooser.offer(image, f.quats, f.translation, f.time_s) if f.index % 2 == 0 else None
-        if sharp is not None:
-            chosen[f.index] = sharp
-        return sharp is not None
-
     cv2.setRNGSeed(0)
     tr.frames, _ = refine_track(tr.model, rest, K, frames, tr.frames, tr.articulation.moving_joints,
-                                also=key_frame)
-    fu = TextureFuser(tr.model, rest, K, w, h, options=FusionOptions(keep_keyframes=False))
-    for f in tr.frames:
-        if f.tracked and f.index in chosen:
-            fu.add_key(frames[f.index], f.quats, f.translation, f.time_s, chosen[f.index])
-    tex = fu.texture()
+                                also=lambda f, image: f.index % 2 == 0 and chooser.pick(f, image))
+    fu, tex, _, _ = fuse(tr.model, rest, K, frames, [f.quats if f.tracked else None for f in tr.frames],
+                         [f.translation for f in tr.frames], [f.time_s for f in tr.frames],
+                         chooser.chosen)
     held = [f for f in tr.frames[1::2] if f.tracked]
     held = held[:: max(1, len(held) // (4 if quick else 12))]
     ps, ss, pics = [], [], []

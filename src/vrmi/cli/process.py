@@ -66,19 +66,11 @@ def refine_frames(track, spec: str, progress):
     intr = track.header.intrinsics
     rest = track.model.rest(track.shape)
     chooser = KeyFrameChooser(track.model, rest, intr.K, intr.width, intr.height, FusionOptions())
-    keys: dict[int, float] = {}
-
-    def key_frame(f, image) -> bool:
-        sharp = chooser.offer(image, f.quats, f.translation, f.time_s)
-        if sharp is not None:
-            keys[f.index] = sharp
-        return sharp is not None
-
     try:
         frames, refined = refine_track(
             track.model, rest, intr.K, images, track.frames, track.articulation.moving_joints,
-            progress=lambda done, total: progress("refine", done, total), also=key_frame)
-        return frames, refined, keys
+            progress=lambda done, total: progress("refine", done, total), also=chooser.pick)
+        return frames, refined, chooser.chosen
     except VrmiError as e:
         raise VrmiError(f"{spec}: {e}") from None
 

@@ -263,7 +263,7 @@ def refine_track(model, rest, K: np.ndarray, images: Iterable[np.ndarray], frame
     (vrmi.recording.frames); joints: as for refine_pose. The tracked frames whose index is a
     multiple of `every` are refined, and those for which also(frame, image) is true (called
     on every tracked frame in order: the texture's key frames, see
-    fusion.KeyFrameChooser.offer); the corrections of those improved (per joint
+    fusion.KeyFrameChooser.pick); the corrections of those improved (per joint
     R <- R exp([d]x), and the translation) are interpolated in time over the frames between
     two of them, and held for up to `every` frames before the first and after the last of a
     tracked stretch. Frames farther from a kept refinement, and lost frames, stay as they are.

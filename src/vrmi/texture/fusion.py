@@ -232,6 +232,7 @@ class KeyFrameChooser:
         self._sharp: list[float] = []
         self.frames_seen = 0
         self.frames_rejected_blur = 0
+        self.chosen: dict[int, float] = {}  # pick(): frame index -> relative sharpness
 
     def _changed(self, time_s: float, quats: np.ndarray, translation: np.ndarray) -> bool:
         if self._last is None:
@@ -265,14 +266,16 @@ class KeyFrameChooser:
     def take(self, quats: np.ndarray, translation: np.ndarray, time_s: float) -> None:
         self._last = (time_s, np.array(quats, np.float64), np.array(translation, np.float64))
 
-    def offer(self, frame_bgr: np.ndarray, quats: np.ndarray, translation: np.ndarray,
-              time_s: float) -> float | None:
-        """consider() and take() in one: the key frame's relative sharpness, or None."""
-        chosen = self.consider(frame_bgr, quats, translation, time_s)
-        if chosen is None:
-            return None
-        self.take(quats, translation, time_s)
-        return chosen[1]
+    def pick(self, frame, image: np.ndarray) -> bool:
+        """consider() and take() in one, for refine_track's `also`: frame a tracked PoseFrame,
+        image its picture. True for a key frame, whose relative sharpness is kept in
+        chosen[frame.index] (for TextureFuser.add_key)."""
+        got = self.consider(image, frame.quats, frame.translation, frame.time_s)
+        if got is None:
+            return False
+        self.take(frame.quats, frame.translation, frame.time_s)
+        self.chosen[frame.index] = got[1]
+        return True
 
 
 class TextureFuser:

@@ -259,16 +259,6 @@ def _from_octahedral(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
-def _per_channel_height(b: np.ndarray, y: np.ndarray, w: np.ndarray, lobe: np.ndarray) -> np.ndarray:
-    """Each channel's own least-squares height (3,) of the lobe column (M,), beside its SH fit."""
-    out = np.zeros(3)
-    for c in range(3):
-        x = np.column_stack([b, lobe])
-        a = (x * w[:, c:c + 1]).T @ x + 1e-6 * np.eye(x.shape[1])
-        out[c] = np.linalg.solve(a, x.T @ (w[:, c] * y[:, c]))[-1]
-    return out
-
-
 def fit_light(colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None,
               order: int = ORDER, iterations: int = 3) -> LightModel:
     """colour (M, 3) 0-255 as seen at unit normals (M, 3), camera space -> LightModel.
@@ -287,26 +277,25 @@ def fit_light(colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | Non
     skin /= max(np.linalg.norm(skin), 1e-9)
     white = np.ones(3) - skin.sum() * skin
     reach = float(np.linalg.norm(white))  # what one grey level of highlight shows there
-    h, p, ks = np.array([0.0, 0, -1]), 1.0, 0.0
+    ks = 0.0
     if reach > 0.05 and len(y) >= MIN_FIT_SAMPLES:
         axis = white / reach
         ye, we = y @ axis, w.mean(1)
-        found, p_found, k, gain, resid = _best_lobe(b, ye, we, n, _highlight_directions(),
-                                                    SPECULAR_EXPONENTS)
+        h, p, k, gain, resid = _best_lobe(b, ye, we, n, _highlight_directions(), SPECULAR_EXPONENTS)
         noise = resid / max(float(we.sum()), 1e-9)  # weighted residual variance per sample
-        if found is not None and gain >= SPECULAR_SIGNIFICANCE * noise and k / reach >= 1.0:
-            h, p = found, p_found
+        if h is not None and gain >= SPECULAR_SIGNIFICANCE * noise and k / reach >= 1.0:
             for step in (0.08, 0.03):  # 4.6 and 1.7 degrees: the coarse grid is ~7 degrees apart
                 exps = sorted({float(np.clip(round(p * f, 1), MIN_EXPONENT, MAX_EXPONENT))
                                for f in (0.7, 0.85, 1, 1.2, 1.4)})
                 h, p, k, _, _ = _best_lobe(b, ye, we, n, _around(h, step), exps)
-            # White, or not a highlight: each channel alone must want about the same lobe.
-            per = _per_channel_height(b, y, w, np.clip(n @ h, 0, 1) ** p)
+            # White, or not a highlight: each channel alone (beside its own SH fit) must want
+            # about the same height of the lobe.
+            per = _solve(np.column_stack([b, np.clip(n @ h, 0, 1) ** p]), y, w)[-1]
             if per.min() > 0 and per.min() >= MIN_WHITENESS * per.max():
                 ks = k / reach
-            else:
-                h, p = np.array([0.0, 0, -1]), 1.0
-    if ks > 0:
+    if ks == 0:
+        h, p = np.array([0.0, 0, -1]), 1.0
+    else:
         y = y - ks * (np.clip(n @ h, 0, 1) ** p)[:, None]
         w = _robust_weights(b, y, base, 2)
     coef = _solve(b, y, w)
