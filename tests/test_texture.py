@@ -122,8 +122,12 @@ def test_state_keeps_each_texels_best_views():
         assert np.isclose(state.w1[t], best[0] if best else 0)
 
 
-def test_albedo_follows_the_consensus_not_an_outlying_best_view():
+def test_albedo_follows_the_consensus_not_an_outlying_best_view(monkeypatch):
     from vrmi.texture.fusion import TextureState
+
+    # The agreement rule alone: matching each view's level first (tested below) would take
+    # out the best view's uniform 3 grey levels this test measures the weighting by.
+    monkeypatch.setattr(TextureState, "_match_levels", lambda self, *args: None)
 
     atlas = build_atlas(load_hand_model("right"), 64)
     n, rng = len(atlas.index), np.random.default_rng(2)
@@ -227,6 +231,36 @@ def test_lighting_refits_as_views_come_and_when_asked():
     assert len(lit._weight) == SAMPLES  # a bounded sample of all the views
 
 
+def test_fusion_matches_each_views_level_before_averaging(monkeypatch):
+    """A view exposed 30 % brighter than the others is brought to their level, also on a spot
+    only it saw: the spot keeps its true contrast instead of the view's exposure."""
+    from vrmi.texture.fusion import TextureState
+
+    atlas = build_atlas(load_hand_model("right"), 128)
+    rng = np.random.default_rng(7)
+    n = len(atlas.index)
+    inside = cv2.distanceTransform(atlas.mask.astype(np.uint8), cv2.DIST_L2, 5)
+    i, j = np.unravel_index(np.argmax(inside), inside.shape)
+    block = np.zeros_like(atlas.mask)
+    block[i - 1:i + 2, j - 1:j + 2] = True
+    spot = atlas.gather(block)  # (N,) 9 texels deep inside a chart
+    normal = np.column_stack([rng.normal(0, 0.3, (n, 2)), -np.ones(n)])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    albedo = np.where(spot, 100.0, 150.0)[:, None] * np.ones(3)
+    colour = albedo * (0.6 - 0.4 * normal[:, 2:])  # lit from the camera's side
+    state = TextureState(atlas, slots=4)
+    everywhere, around = np.arange(n), np.flatnonzero(~spot)
+    for texels, gain in ((around, 1.0), (around, 1.0), (everywhere, 1.3)):
+        noisy = colour[texels] * gain + rng.normal(0, 1.0, (len(texels), 3))
+        state.add(texels, noisy.astype(np.float32), normal[texels].astype(np.float32),
+                  np.ones(len(texels), np.float32))
+    out = state.albedo()
+    ratio = out[spot, 1].mean() / np.median(out[~spot, 1])
+    assert abs(ratio - 100 / 150) < 0.03, ratio  # unmatched: 130 / 150
+    monkeypatch.setattr(TextureState._match_levels, "__defaults__", (1,))  # a view at a time
+    assert np.allclose(state.albedo(), out, atol=1e-3)
+
+
 def test_weighted_median_matches_its_definition():
     from vrmi.texture.fusion import _weighted_median
 
@@ -250,9 +284,9 @@ def test_state_memory_is_bounded_and_empty_views_do_not_count(monkeypatch):
 
     atlas = build_atlas(load_hand_model("right"), 64)
     n = len(atlas.index)
-    monkeypatch.setattr(fusion, "STATE_BYTES_MAX", 16 * n * 6)
+    monkeypatch.setattr(fusion, "STATE_BYTES_MAX", 18 * n * 6)
     assert fusion.TextureState(atlas).slots == 6
-    monkeypatch.setattr(fusion, "STATE_BYTES_MAX", 16 * n)
+    monkeypatch.setattr(fusion, "STATE_BYTES_MAX", 18 * n)
     assert fusion.TextureState(atlas).slots == fusion.MIN_SLOTS
     state = fusion.TextureState(atlas, slots=3)
     state.add(np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32),

@@ -78,7 +78,8 @@ class LiveTexture:
     add() runs on the frame loop and never waits: the fuser picks key frames and
     extracts them in its own worker; building it (its atlas and worker: ~0.5 s or
     more), checking the coverage and building and encoding an update (~0.5-1.7 s for
-    1024² with 16 views per texel, on two busy cores) run on one thread of their own. An update goes to send(data), which
+    1024² with 16 views per texel, on two busy cores, measured before each view's level was
+    matched, which adds ~0.7 s with 30 key frames) run on one thread of their own. An update goes to send(data), which
     returns a concurrent Future done once the server has stored it, when the coverage
     has grown by min_gain since the last one and min_interval_s have passed. One update is in flight at a
     time and the next is built from the then newest state, so a slow uplink gets fewer

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
 from vrmi.hand import HandModel, RestHand
 from vrmi.texture.atlas import Atlas, build_atlas
@@ -39,6 +40,15 @@ FULL_CONFIDENCE = 1.0  # weight of confidence 255: 1 px per mm head-on, away fro
 WORKER_NICE = 19  # the background worker yields to everything: the texture waits, the poses never do
 CROP_PAD_PX = 8  # around the hand's box in the crop a key frame travels to the worker as
 WORKER_CLOSE_S = 60.0  # close() waits this long for the worker to finish, then kills it
+# Each view's large-scale level is matched to the consensus (TextureState._match_levels): measured
+# over the texels it saw at >= GAIN_MIN_WEIGHT, on a GAIN_GRID^2 grid over the map, smoothed
+# by GAIN_SIGMA cells (32 texels at 1024^2, ~9 mm of skin); where it saw less than
+# GAIN_SUPPORT of weight per texel around, the correction fades out.
+GAIN_MIN_WEIGHT = 0.5
+GAIN_GRID = 128
+GAIN_SIGMA = 4.0
+GAIN_SUPPORT = 0.3
+GAIN_RANGE = (0.5, 2.0)
 STATE_BYTES_MAX = 512 << 20  # the views kept per texel are cut to stay within this ...
 MIN_SLOTS = 4  # ... but not below this many
 
@@ -54,13 +64,17 @@ class TextureState:
     def __init__(self, atlas: Atlas, slots: int = 16, agree: float = 14.0, sharpen: float = 1.0):
         n = len(atlas.index)
         self.atlas, self.agree, self.sharpen = atlas, agree, sharpen
-        # 16 bytes per slot and texel: 100 MB at 1024^2; big textures keep fewer views.
-        slots = min(slots, max(MIN_SLOTS, STATE_BYTES_MAX // (16 * n)))
+        # 18 bytes per slot and texel: 111 MB at 1024^2; big textures keep fewer views.
+        slots = min(slots, max(MIN_SLOTS, STATE_BYTES_MAX // (18 * n)))
         # float16 holds 0-255 to 1/8 of a grey level: half the memory of 16 views of 4e5 texels.
         self.colour = np.zeros((n, slots, 3), np.float16)
         self.normal = np.zeros((n, slots, 3), np.float16)
         self.weight = np.zeros((n, slots), np.float32)
+        self.view = np.zeros((n, slots), np.uint16)  # which view a slot holds (mod 65536)
         self._best = np.zeros(n, np.float32)  # weight.max(1), kept as views come
+        rows, cols = np.divmod(atlas.index, atlas.size)
+        self._cell = (rows * GAIN_GRID // atlas.size * GAIN_GRID
+                      + cols * GAIN_GRID // atlas.size).astype(np.int64)
         self.lighting = Lighting()
         self.views = 0
 
@@ -90,6 +104,7 @@ class TextureState:
         # Cast first: a fancy assignment that converts on the way is several times slower.
         self.colour[t, s] = colour[upd].astype(np.float16)
         self.normal[t, s] = normal[upd].astype(np.float16)
+        self.view[t, s] = self.views % 65536
         self.lighting.add(colour, normal, weight)
         self.views += 1
 
@@ -105,23 +120,74 @@ class TextureState:
         poses and 1.4 dB with estimated ones); views outside it are left out, so
         detail is never blurred by disagreeing views. Where the best view changes (a
         seam) the neighbouring views have near-equal weights and are blended.
+        This is done twice: the first result is the consensus each view's large-scale
+        level is matched to (_match_levels) before the second.
         """
         n = self.weight.shape[0]
         if self.views == 0:
             return np.zeros((n, 3), np.float32)
         k = min(self.slots, self.views)  # slots past the number of views are empty
         weight = np.ascontiguousarray(self.weight[:, :k].T)  # (k, N): one row per pass below
-        seen = weight > 0
         light = self.lighting.refit()
         # One pass over the slots in use (float32); an empty texel has colour 0, albedo 0.
         alb = light.albedo(self.colour[:, :k].reshape(-1, 3).astype(np.float32),
                            self.normal[:, :k].reshape(-1, 3).astype(np.float32)).reshape(n, k, 3)
-        lum = np.ascontiguousarray((alb @ np.array([0.114, 0.587, 0.299], np.float32)).T)
+        consensus = self._agreeing_mean(alb, weight)
+        if self.views < 2:
+            return consensus
+        self._match_levels(alb, consensus, weight)
+        return self._agreeing_mean(alb, weight)
+
+    def _agreeing_mean(self, alb: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """alb (N, k, 3) per slot, weight (k, N) -> (N, 3): see albedo()."""
+        seen = weight > 0
+        lum = np.ascontiguousarray((alb @ _LUMA).T)
         w = (weight / np.maximum(weight.max(0), 1e-9)) ** np.float32(self.sharpen)
         # The median is one of the views, so at least that one agrees wherever a view saw.
         w *= seen & (np.abs(lum - _weighted_median(lum, weight * seen)) <= self.agree)
         w = w.T
         return np.einsum("nk,nkc->nc", w, alb) / np.maximum(w.sum(1), 1e-9)[:, None]
+
+    def _match_levels(self, alb: np.ndarray, consensus: np.ndarray, weight: np.ndarray,
+                      chunk: int = 32) -> None:
+        """Scale each view's albedo alb (N, k, 3, in place) by a smooth gain field that brings
+        its large-scale level to the consensus (N, 3), per colour channel.
+
+        A view's delighting errs smoothly over the skin: a pose or shape error tilts the
+        normals of a whole finger, a camera's exposure and white balance drift between frames.
+        Errors that differ from view to view then make the views disagree by more than
+        `agree`, and the agreeing mean averages few of them. Matching their levels first
+        (as colour map optimisation does, Zhou & Koltun 2014) averages them out while the
+        detail still comes from the views that agree. The gain is measured over the texels
+        a view saw well (GAIN_MIN_WEIGHT: its oblique and outline texels are the least
+        reliable) and fades to 1 where it saw little (measured on the sample: +0.56 dB with
+        estimated poses, -0.05 with true poses, against none). It is a weighted mean, so
+        detail a view has wrong pulls its level too, in proportion: 2 % of its texels 40 grey
+        levels off move it by about 0.5 %, half of them 60 off by some 23 % (and then the
+        agreement rule leaves the whole view out). Leaving texels far off the consensus out of
+        the measure also left out real level errors: +0.38 dB instead of +0.56.
+        """
+        n, k = alb.shape[:2]
+        flat = alb.reshape(-1, 3)  # a view of alb: slot s of texel t is row t * k + s
+        ids = self.view[:, :k].ravel()
+        w_all = weight.T.ravel()
+        used = w_all >= GAIN_MIN_WEIGHT
+        cells = GAIN_GRID * GAIN_GRID
+        per_cell = (self.atlas.size / GAIN_GRID) ** 2  # texels
+        present = np.flatnonzero(np.bincount(ids[used], minlength=1))
+        local = np.full(int(ids.max()) + 1, -1, np.int32)
+        local[present] = np.arange(len(present))
+        view = local[ids]  # -1: a view that saw nothing well keeps its level
+        cell = np.repeat(self._cell.astype(np.int32), k)
+        for first in range(0, len(present), chunk):
+            views = min(chunk, len(present) - first)
+            at = np.flatnonzero((view >= first) & (view < first + views))  # this group's slots
+            key = (view[at] - first) * cells + cell[at]  # (view in the group, cell)
+            good = used[at]
+            pick, key_good = at[good], key[good]
+            w = w_all[pick].astype(np.float64)
+            cons, own = consensus[pick // k], flat[pick]
+            flat[at] *= _gain_field(key_good, w, cons, own, views, per_cell)[key]
 
     def seen(self) -> np.ndarray:
         return self.w1 >= SEEN_WEIGHT
@@ -148,6 +214,27 @@ class TextureState:
             out[name] = float(area[seen[side]].sum() / max(area.sum(), 1e-12))
         out["total"] = float(a.area[seen].sum() / max(a.area.sum(), 1e-12))
         return out
+
+
+_LUMA = np.array([0.114, 0.587, 0.299], np.float32)  # BGR
+
+
+def _gain_field(key: np.ndarray, w: np.ndarray, cons: np.ndarray, own: np.ndarray, views: int,
+                per_cell: float) -> np.ndarray:
+    """Per (view, cell) key (M,) with weights w (M,), the consensus cons (M, 3) and a view's own
+    albedo own (M, 3) -> gains (views * GAIN_GRID^2, 3): the smoothed ratio of their
+    weighted sums, faded to 1 where the view's weight is thin (see _match_levels)."""
+    size = views * GAIN_GRID * GAIN_GRID
+    sums = np.empty((7, size))
+    sums[0] = np.bincount(key, w, size)
+    for c in range(3):
+        sums[1 + c] = np.bincount(key, w * cons[:, c], size)
+        sums[4 + c] = np.bincount(key, w * own[:, c], size)
+    grids = gaussian_filter(sums.reshape(7, views, GAIN_GRID, GAIN_GRID),
+                            (0, 0, GAIN_SIGMA, GAIN_SIGMA), mode="constant")
+    support = np.clip(grids[0] / (GAIN_SUPPORT * per_cell), 0, 1)
+    ratio = np.clip(grids[1:4] / np.maximum(grids[4:7], 1e-6), *GAIN_RANGE)
+    return (1 + (ratio - 1) * support).reshape(3, -1).T.astype(np.float32)
 
 
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
