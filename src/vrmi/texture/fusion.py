@@ -74,7 +74,7 @@ class TextureState:
         self._best = np.zeros(n, np.float32)  # weight.max(1), kept as views come
         rows, cols = np.divmod(atlas.index, atlas.size)
         self._cell = (rows * GAIN_GRID // atlas.size * GAIN_GRID
-                      + cols * GAIN_GRID // atlas.size).astype(np.int64)
+                      + cols * GAIN_GRID // atlas.size).astype(np.int32)
         self.lighting = Lighting()
         self.views = 0
 
@@ -167,7 +167,7 @@ class TextureState:
         agreement rule leaves the whole view out). Leaving texels far off the consensus out of
         the measure also left out real level errors: +0.38 dB instead of +0.56.
         """
-        n, k = alb.shape[:2]
+        k = alb.shape[1]
         flat = alb.reshape(-1, 3)  # a view of alb: slot s of texel t is row t * k + s
         ids = self.view[:, :k].ravel()
         w_all = weight.T.ravel()
@@ -178,7 +178,7 @@ class TextureState:
         local = np.full(int(ids.max()) + 1, -1, np.int32)
         local[present] = np.arange(len(present))
         view = local[ids]  # -1: a view that saw nothing well keeps its level
-        cell = np.repeat(self._cell.astype(np.int32), k)
+        cell = np.repeat(self._cell, k)
         for first in range(0, len(present), chunk):
             views = min(chunk, len(present) - first)
             at = np.flatnonzero((view >= first) & (view < first + views))  # this group's slots
