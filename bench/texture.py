@@ -50,6 +50,46 @@ def read_frames(path: Path) -> list[np.ndarray]:
     return [f.image for f in open_source(str(path))]
 
 
+def load_sample():
+    """The synthetic sample (made here once): (folder, truth.npz, intrinsics dict, K (3, 3), true
+    texture, decoded frames, model, true rest hand)."""
+    from vrmi.synth.sample import synthesize
+
+    sample = OUT / "texture_sample"
+    if not (sample / "truth.npz").exists():
+        synthesize(sample, seconds=4.0, fps=30.0)
+    truth_npz = np.load(sample / "truth.npz")
+    intr = json.loads((sample / "intrinsics.json").read_text())
+    K = np.array([[intr["fx"], 0, intr["cx"]], [0, intr["fy"], intr["cy"]], [0, 0, 1.0]])
+    model = load_hand_model("right")
+    rest = model.rest(HandShape(truth_npz["betas"], float(truth_npz["scale"])))
+    return (sample, truth_npz, intr, K, cv2.imread(str(sample / "texture.png")),
+            read_frames(sample / "video.mp4"), model, rest)
+
+
+def track_options(intr):
+    from vrmi.pose import TrackOptions
+    from vrmi.recording.frames import Intrinsics
+
+    return TrackOptions(hand_length_mm=182.0, intrinsics=Intrinsics(
+        intr["fx"], intr["fy"], intr["cx"], intr["cy"], intr["width"], intr["height"]))
+
+
+def estimate(sample: Path, intr: dict):
+    """The pose pipeline on the sample's video, refined as `vrmi process` refines it (every 6th
+    frame and the texture's key frames): (track, refined frames, frames refined, key frames
+    {index: relative sharpness}, seconds refining)."""
+    from vrmi.capture import open_source
+    from vrmi.cli.process import refine_frames
+    from vrmi.pose import track
+
+    tr = track(open_source(str(sample / "video.mp4")), track_options(intr))
+    cv2.setRNGSeed(0)  # GrabCut's start: the same refinement whatever ran before in this process
+    start = time.perf_counter()
+    refined, n_refined, chosen = refine_frames(tr, str(sample / "video.mp4"), lambda *a: None)
+    return tr, refined, n_refined, chosen, time.perf_counter() - start
+
+
 def fuse(model, rest, K, frames, quats, translations, times, chosen=None, **opts):
     """chosen: {frame position: relative sharpness} of key frames chosen beforehand (as
     `vrmi process` does while refining); else the fuser chooses."""
@@ -107,18 +147,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="fewer frames and runs (a smoke test)")
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
-    from vrmi.synth.sample import synthesize
-
-    sample = OUT / "texture_sample"
-    if not (sample / "truth.npz").exists():
-        synthesize(sample, seconds=4.0, fps=30.0)
-    truth_npz = np.load(sample / "truth.npz")
-    intr = json.loads((sample / "intrinsics.json").read_text())
-    K = np.array([[intr["fx"], 0, intr["cx"]], [0, intr["fy"], intr["cy"]], [0, 0, 1.0]])
-    truth = cv2.imread(str(sample / "texture.png"))
-    frames = read_frames(sample / "video.mp4")
-    model = load_hand_model("right")
-    rest = model.rest(HandShape(truth_npz["betas"], float(truth_npz["scale"])))
+    sample, truth_npz, intr, K, truth, frames, model, rest = load_sample()
     n = len(frames)
     res: dict = {}
 
@@ -146,21 +175,10 @@ def main() -> int:
           f"({SPECULAR_PEAK:.0f}) grey levels")
 
     # 1b. estimated poses (the pose pipeline on the same video)
-    from vrmi.capture import open_source
-    from vrmi.pose import TrackOptions, track
     from vrmi.recording.frames import Intrinsics, PoseFrame
 
-    tr = track(open_source(str(sample / "video.mp4")),
-               TrackOptions(hand_length_mm=182.0, intrinsics=Intrinsics(
-                   intr["fx"], intr["fy"], intr["cx"], intr["cy"], intr["width"], intr["height"])))
-    from vrmi.cli.process import refine_frames
-
+    tr, refined_frames, n_refined, chosen, sec_refine = estimate(sample, intr)
     est_rest = tr.model.rest(tr.shape)
-    cv2.setRNGSeed(0)  # GrabCut's start: the same refinement whatever ran before in this process
-    start = time.perf_counter()
-    # As `vrmi process` refines: every 6th frame and the texture's key frames.
-    refined_frames, n_refined, chosen = refine_frames(tr, str(sample / "video.mp4"), lambda *a: None)
-    sec_refine = time.perf_counter() - start
     times = [f.time_s for f in tr.frames]
     est = {}
     for refine, track_frames in ((False, tr.frames), (True, refined_frames)):
@@ -173,9 +191,7 @@ def main() -> int:
                        vertex_error_px(tr.model, est_rest, track_frames, model, rest, truth_npz, K))
     q = [f.quats if f.tracked else None for f in tr.frames]
     t = [f.translation if f.tracked else None for f in tr.frames]
-    bg = live_ratio(frames, tr, K, q, t, times, TrackOptions(
-        hand_length_mm=182.0, intrinsics=Intrinsics(intr["fx"], intr["fy"], intr["cx"], intr["cy"],
-                                                    intr["width"], intr["height"])))
+    bg = live_ratio(frames, tr, K, q, t, times, track_options(intr))
     e0, e1 = est[False][0], est[True][0]
     res.update(psnr_est_pose_db=e1["psnr_db"], psnr_est_pose_abs_db=e1["psnr_abs_db"],
                mse_est_pose=e1["mse"], ssim_est_pose=e1["ssim"],
@@ -202,19 +218,10 @@ def main() -> int:
           f"({bg['key_frames_background']} key frames merged)")
 
     # 2. detail contrast
-    from vrmi.render import RayCaster, shade
-
     rng = np.random.default_rng(3)
     dtex, centres, radius = detail_texture(truth, fu.atlas, rng)
-    caster = RayCaster(K, intr["width"], intr["height"])
-    bg = frames[0] * 0 + 110
     step = 4 if args.quick else 2
-    dframes, idx = [], range(0, n, step)
-    for i in idx:
-        v, _ = model.pose(rest, truth_npz["quats"][i], truth_npz["translations"][i])
-        img = shade(caster.cast(v, model.faces), v, model.faces, model.uvs, dtex, bg)
-        img = cv2.GaussianBlur(img, (3, 3), 0.6)
-        dframes.append(np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8))
+    dframes = render_along(model, rest, K, truth_npz, dtex, frames[0] * 0 + 110, rng, step)
     fu_d, tex_d, _, _ = fuse(model, rest, K, dframes, truth_npz["quats"][::step],
                              truth_npz["translations"][::step], truth_npz["times"][::step])
     seen_d = fu_d.atlas.scatter(fu_d.state.seen())
@@ -256,6 +263,18 @@ def main() -> int:
     (OUT / "texture.json").write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {OUT / 'texture.json'}")
     return 0
+
+
+def render_along(model, rest, K, truth, texture, background, rng, step: int = 1) -> list:
+    """The sample's camera (synth.sample.render_frame; rng None: exact shading, no softness or
+    noise) along its true poses, every step-th frame, with another texture, not encoded."""
+    from vrmi.render import RayCaster
+    from vrmi.synth.sample import render_frame
+
+    h, w = background.shape[:2]
+    caster = RayCaster(K, w, h)
+    return [render_frame(caster, model, model.pose(rest, q, t)[0], texture, background, rng)
+            for q, t in zip(truth["quats"][::step], truth["translations"][::step])]
 
 
 def highlight_found(light) -> dict:

@@ -79,6 +79,19 @@ def motion(times: np.ndarray, duration: float, lower: np.ndarray, upper: np.ndar
     return np.clip(p, lower, upper)
 
 
+def render_frame(caster: RayCaster, model: HandModel, vertices: np.ndarray, texture: np.ndarray,
+                 background: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+    """One frame of the sample as its camera takes it: the posed mesh vertices (V, 3) shaded with
+    texture (T, T, 3) over background (H, W, 3), softened and with sensor noise (rng; None: the
+    exact shaded image) -> (H, W, 3) uint8 BGR, before the video codec."""
+    frame = shade(caster.cast(vertices, model.faces), vertices, model.faces, model.uvs, texture,
+                  background)
+    if rng is None:
+        return frame
+    frame = cv2.GaussianBlur(frame, (3, 3), 0.6)  # a camera's softness
+    return np.clip(frame + rng.normal(0, 2.0, frame.shape), 0, 255).astype(np.uint8)
+
+
 def synthesize(
     out_dir: str | Path,
     seconds: float = 4.0,
@@ -112,11 +125,7 @@ def synthesize(
         for i in range(len(times)):
             verts, kp = model.pose(rest, quats[i], params[i, 3:6])
             kp3d[i] = kp
-            frame = shade(caster.cast(verts, model.faces), verts, model.faces, model.uvs,
-                          texture, bg)
-            frame = cv2.GaussianBlur(frame, (3, 3), 0.6)  # a camera's softness
-            noise = rng.normal(0, 2.0, frame.shape)
-            writer.write(np.clip(frame + noise, 0, 255).astype(np.uint8))
+            writer.write(render_frame(caster, model, verts, texture, bg, rng))
             if progress:
                 progress(i + 1, len(times))
         writer.release()
