@@ -8,7 +8,8 @@ taken away at a time:
 
 1. True poses, the input's quality: the sample's video as decoded (what bench/texture.py
    scores); the same camera's frames not encoded (softness and sensor noise kept, another
-   draw of the noise: what the video codec costs); the exact shaded frames (what the camera's softness and noise cost).
+   draw of the noise: what the video codec costs); the exact shaded frames (what the
+   camera's softness and noise cost).
 2. Estimated poses (refined, as `vrmi process` stores them), the geometry: each view's
    texels as placed and oriented by the estimated mesh; sampled where the true mesh puts
    them in the image (true placement: what the misregistration costs); delit with the true
@@ -53,7 +54,8 @@ def geometry_oracles(model, est_rest, frames, est_frames, chosen, rest, truth_np
                      truth) -> dict:
     """Fusion of the key frames with the estimated mesh, and with the true mesh's placement
     and/or normals in its place, texel by texel (same topology); TextureState as the fuser
-    fills it (the key frame's weight by its relative sharpness, as TextureFuser._extract)."""
+    fills it (the key frame's weight by its relative sharpness, as TextureFuser._extract).
+    model: the hand model of both meshes (the pipeline loads the sample's own)."""
     atlas = build_atlas(model, 1024)
     views, angles, offsets = [], [], []
     for i in sorted(chosen):
