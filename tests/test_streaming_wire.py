@@ -152,17 +152,29 @@ def test_javascript_decoder_matches_python():
 
 
 @pytest.mark.skipif(shutil.which("node") is None, reason="node is not installed")
-def test_meshes_blob_round_trips_through_the_javascript_decoder():
-    meshes = [(0, b"draco-0"), (33_333, b""), (2**40, bytes(range(256)) * 3)]
-    blob = wire.pack_meshes(meshes)
-    assert len(blob) == sum(12 + len(d) for _, d in meshes)
-    items = [{"hex": blob.hex(), "as": "meshes"}, {"hex": blob[:-1].hex(), "as": "meshes"},
-             {"hex": blob[:5].hex(), "as": "meshes"}]
-    r = subprocess.run(["node", str(JS)], input=json.dumps(items), capture_output=True, text=True,
+@pytest.mark.parametrize("blob", ["meshes", "keyframes"])
+def test_timed_blob_round_trips_through_the_javascript_decoder(blob):
+    items = [(0, b"item-0"), (33_333, b""), (2**40, bytes(range(256)) * 3)]
+    packed = wire.pack_timed(blob, items)
+    assert len(packed) == sum(12 + len(d) for _, d in items)
+    checks = [{"hex": packed.hex(), "as": blob}, {"hex": packed[:-1].hex(), "as": blob},
+              {"hex": packed[:5].hex(), "as": blob}]
+    r = subprocess.run(["node", str(JS)], input=json.dumps(checks), capture_output=True, text=True,
                        timeout=30, check=True)
     whole, cut, stub = json.loads(r.stdout)
-    assert [(m["captureUs"], bytes.fromhex(m["hex"])) for m in whole] == meshes
-    assert cut["wireError"] and "runs past the end" in cut["error"]
+    assert [(m["captureUs"], bytes.fromhex(m["hex"])) for m in whole] == items
+    assert cut["wireError"] and cut["error"].startswith(blob) and "runs past the end" in cut["error"]
     assert stub["wireError"] and "truncated" in stub["error"]
-    with pytest.raises(wire.WireError, match="at most"):
-        wire.pack_meshes([(0, bytes(wire.MAX_BLOB))])
+    with pytest.raises(wire.WireError, match=f"{blob}: .* at most"):
+        wire.pack_timed(blob, [(0, bytes(wire.MAX_BLOB))])
+
+
+def test_upload_thins_a_long_recordings_key_frames_to_fit_one_blob(monkeypatch):
+    from vrmi.cli.upload import keyframes_blob
+
+    monkeypatch.setattr(wire, "MAX_BLOB", 1000)
+    partials = [(k / 10, {"index": k}, bytes([k]) * 300) for k in range(10)]  # 3120 bytes packed
+    timed = lambda kept: wire.pack_timed("keyframes", [(round(t * 1e6), d) for t, _, d in kept])  # noqa: E731
+    assert keyframes_blob(partials[:3]) == (timed(partials[:3]), 1)
+    blob, step = keyframes_blob(partials)
+    assert step == 4 and blob == timed(partials[::4]) and len(blob) <= 1000

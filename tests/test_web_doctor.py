@@ -201,3 +201,57 @@ def test_reconstruction_meshes_uploaded_play_on_the_page(server, tmp_path):
     red_px = (a[view, :, 0] > a[view, :, 2] + 60) & (a[view, :, 0] > 80)
     assert red_px.sum() > 2000, "the red mesh is not drawn"
     assert (np.abs(a[view] - b[view]).sum(axis=2) > 30).sum() > 200, "the mesh did not move"
+
+
+def test_recording_shows_the_skin_as_each_key_frame_saw_it(server, tmp_path):
+    """`vrmi upload` of a session with the texture's per-key-frame partials: on the page's
+    "skin at this moment" surface the recording wears, over its fused texture, the partial of
+    the last key frame at or before the playback time. Here the fused texture is blue, the key
+    frame at 1 s red and the one at 2 s green, each seen everywhere (alpha 255)."""
+    import cv2
+
+    from vrmi.hand import load_hand_model
+    from vrmi.recording import Intrinsics, PoseFrame, SessionHeader, SessionWriter
+    from vrmi.texture import formats
+
+    model = load_hand_model("right")
+    quats = np.tile([0.0, 0.0, 0.0, 1.0], (model.num_joints, 1))
+    quats[0] = [0.0, 0.0, 1.0, 0.0]  # the palm to the camera
+    header = SessionHeader("anny", "right", np.zeros(model.num_betas), 1.0, "model-average",
+                           model.joint_names, model.parents, Intrinsics(560, 560, 320, 240, 640, 480), 30.0)
+    path = tmp_path / "session.mcap"
+
+    def plain(bgr, alpha=None):
+        img = np.zeros((1024, 1024, 3 if alpha is None else 4), np.uint8)
+        img[...] = bgr if alpha is None else (*bgr, alpha)
+        return img
+
+    with SessionWriter(path, header) as w:
+        for i in range(90):  # 3 s, still: only the skin changes
+            w.write_pose(PoseFrame(i, i / 30, True, 1.0, quats, np.array([0.0, 0.05, 0.45])))
+        w.write_blob(formats.TEXTURE, 3.0, formats.encode(plain((200, 60, 20)), "png"), {"format": "png", "size": 1024})
+        for t, bgr in ((1.0, (30, 30, 220)), (2.0, (40, 200, 40))):
+            w.write_blob(formats.KEYFRAME, t, formats.encode(plain(bgr, 255), "webp"), {"format": "webp", "size": 1024})
+
+    room = create_room(server)
+    up = vrmi("upload", str(path), "--join", room["invite"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    log = up.communicate(timeout=60)[0]
+    assert up.returncode == 0 and "2 texture key frames" in log, log
+    times = [[0.5, None], [1.5, 1_000_000], [2.5, 2_000_000]]
+    r = subprocess.run(["node", str(PAGE_JS), room["doctor_link"], str(tmp_path), "--moment", json.dumps(times)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["pageErrors"] == []
+    assert [m["momentShownUs"] for m in out["moments"]] == [None, 1_000_000, 2_000_000]
+    colours = []
+    for k in range(3):
+        shot = cv2.cvtColor(cv2.imread(str(tmp_path / f"moment-{k}.png")), cv2.COLOR_BGR2RGB).astype(int)
+        view = shot[: shot.shape[0] - 70]
+        drawn = np.abs(view - BACKGROUND).sum(axis=2) > 40
+        assert drawn.sum() > 2000, f"no hand drawn at {times[k][0]} s"
+        colours.append(view[drawn].mean(axis=0))  # R, G, B
+    (r0, g0, b0), (r1, g1, b1), (r2, g2, b2) = colours
+    assert b0 > r0 + 40 and b0 > g0, f"before the first key frame: not the fused (blue) texture: {colours[0]}"
+    assert r1 > b1 + 40 and r1 > g1 + 40, f"at 1.5 s: not the red key frame: {colours[1]}"
+    assert g2 > r2 + 40 and g2 > b2 + 40, f"at 2.5 s: not the green key frame: {colours[2]}"

@@ -1,4 +1,5 @@
 // Usage: node tests/js/doctor_page.mjs URL OUTDIR [--wait-frames N] [--gap-ms MS] [--texture] [--meshes] [--xr]
+//        node tests/js/doctor_page.mjs URL OUTDIR --moment '[[SECONDS, US], ...]'
 //
 // Opens the doctor page (URL, with its #doctor= token) in headless Debian Chromium
 // (/usr/bin/chromium via playwright-core; the server's self-signed certificate is
@@ -7,6 +8,10 @@
 // line: {before, after} = window.vrmi.stats() at each shot, and pageErrors.
 // --meshes: wait for a reconstruction's meshes (vrmi upload of a vrmi reconstruct session)
 // instead of a live hand.
+// --moment '[[SECONDS, US], ...]': a recording uploaded with the texture's key frames: the page
+// plays it with the "skin at this moment" surface, scrubbed to each time in turn, and is shot
+// (OUTDIR/moment-K.png) once it shows the key frame captured at US (null: none, the fused
+// texture); prints {moments: [stats at each shot], pageErrors}.
 // --xr: URL asks for the IWER emulator (&xr=emulate); the page's Enter VR button is
 // clicked and the shots are taken inside the immersive-vr session, after 30 XR frames;
 // then the emulated right controller grabs the hand and moves it (grab: handRoot before, after).
@@ -25,21 +30,21 @@ if (!url || !outDir) { console.error('usage: doctor_page.mjs URL OUTDIR'); proce
 
 const timer = setTimeout(() => { console.error('doctor_page: timed out'); process.exit(2); }, timeoutMs + 10_000);
 const { browser, page, pageErrors } = await openDoctorPage(url);
-try {
+const waitFor = (fn, arg) => page.waitForFunction(fn, arg, { timeout: timeoutMs, polling: 100 });
+
+async function watch() {
   if (args.includes('--meshes')) {
-    await page.waitForFunction(() => window.vrmi && window.vrmi.stats().scanShownUs !== null,
-      null, { timeout: timeoutMs, polling: 100 });
+    await waitFor(() => window.vrmi && window.vrmi.stats().scanShownUs !== null);
   } else {
-    await page.waitForFunction((n) => window.vrmi && window.vrmi.stats().modelLoads > 0
-      && window.vrmi.stats().received >= n, waitFrames, { timeout: timeoutMs, polling: 100 });
+    await waitFor((n) => window.vrmi && window.vrmi.stats().modelLoads > 0
+      && window.vrmi.stats().received >= n, waitFrames);
   }
   if (args.includes('--texture')) {
-    await page.waitForFunction(() => window.vrmi.stats().textureSha !== null, null, { timeout: timeoutMs, polling: 100 });
+    await waitFor(() => window.vrmi.stats().textureSha !== null);
   }
   if (args.includes('--xr')) {
     await page.click('#VRButton');
-    await page.waitForFunction(() => window.vrmi.stats().xrPresenting && window.vrmi.stats().xrFrames >= 30,
-      null, { timeout: timeoutMs, polling: 100 });
+    await waitFor(() => window.vrmi.stats().xrPresenting && window.vrmi.stats().xrFrames >= 30);
   }
   await page.waitForTimeout(300); // a few renders with the texture and a pose in place
   const before = await page.evaluate(() => window.vrmi.stats());
@@ -60,7 +65,37 @@ try {
     await settle();
     return { start, end: window.vrmi.stats().handRoot.position };
   }) : null;
-  process.stdout.write(JSON.stringify({ before, after, grab, pageErrors, browser: browser.version() }) + '\n');
+  return { before, after, grab };
+}
+
+async function moments(times) {
+  await waitFor(() => window.vrmi && window.vrmi.stats().modelLoads > 0 && window.vrmi.stats().recordingFrames > 0
+    && window.vrmi.stats().keyframes > 0 && window.vrmi.stats().textureSha !== null);
+  await page.evaluate(() => {
+    for (const [id, value] of [['source', 'recording'], ['surface', 'moment']]) {
+      const el = document.getElementById(id);
+      el.value = value;
+      el.dispatchEvent(new Event('change'));
+    }
+  });
+  const shots = [];
+  for (const [k, [seconds, us]] of times.entries()) {
+    await page.evaluate((t) => { // the scrub bar runs over the recording, 0-1000
+      const el = document.getElementById('scrub');
+      el.value = String(Math.round(1000 * t * 1e6 / window.vrmi.stats().recordingEndUs));
+      el.dispatchEvent(new Event('input'));
+    }, seconds);
+    await waitFor((want) => window.vrmi.stats().momentShownUs === want, us);
+    await page.waitForTimeout(300); // renders with it in place
+    await page.screenshot({ path: path.join(outDir, `moment-${k}.png`) });
+    shots.push(await page.evaluate(() => window.vrmi.stats()));
+  }
+  return { moments: shots };
+}
+
+try {
+  const got = args.includes('--moment') ? await moments(JSON.parse(args[args.indexOf('--moment') + 1])) : await watch();
+  process.stdout.write(JSON.stringify({ ...got, pageErrors, browser: browser.version() }) + '\n');
 } catch (e) {
   console.error(`doctor_page: ${e && e.stack ? e.stack : e}`);
   process.exitCode = 2;

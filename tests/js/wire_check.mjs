@@ -2,7 +2,7 @@
 //
 // Decodes messages with the browser's decoder (src/vrmi/web/wire.js), so the
 // tests can hold it to the Python encoder. stdin: a JSON list of
-// {"hex": "...", "as": "pose" | "recording" | "control" | "meshes" | "encode-control"}; stdout: a JSON list of
+// {"hex": "...", "as": "pose" | "recording" | "control" | "meshes" | "keyframes" | "encode-control"}; stdout: a JSON list of
 // results, each the decoded value or {"error": message}.
 import { readFileSync } from 'node:fs';
 import path from 'node:path';
@@ -18,7 +18,7 @@ const out = items.map(({ hex, as }) => {
     if (as === 'pose') { const f = wire.decodePose(buffer); return { ...f, quats: Array.from(f.quats) }; }
     if (as === 'recording') return wire.decodeRecording(buffer).map((f) => ({ ...f, quats: Array.from(f.quats) }));
     if (as === 'control') return wire.decodeControl(buffer);
-    if (as === 'meshes') return wire.decodeMeshes(buffer).map((m) => ({ captureUs: m.captureUs, hex: Buffer.from(m.draco).toString('hex') }));
+    if (as === 'meshes' || as === 'keyframes') return wire.decodeTimed(buffer, as).map((m) => ({ captureUs: m.captureUs, hex: Buffer.from(m.data).toString('hex') }));
     if (as === 'encode-control') return Buffer.from(wire.encodeControl(JSON.parse(bytes.toString()))).toString('hex');
     return { error: `unknown kind ${as}` };
   } catch (e) {

@@ -9,7 +9,8 @@ from vrmi.cli.patient import JOIN_HELP, add_connection_args, connect
 
 def add_parser(sub) -> None:
     p = sub.add_parser("upload", help="send a recorded session to a doctor's room",
-                       description="Send a session's hand model, texture and poses (or, from "
+                       description="Send a session's hand model, texture (with the skin as each key "
+                                   "frame saw it) and poses (or, from "
                                    "vrmi reconstruct, its per-frame meshes) to a room. "
                                    "A broken connection is resumed where it stopped.")
     p.add_argument("session", help="session file (.mcap) from vrmi process")
@@ -33,6 +34,22 @@ def recording_blob(session, moving) -> bytes:
     return bytes(out)
 
 
+def keyframes_blob(keyframes: list[tuple[float, dict, bytes]]) -> tuple[bytes, int]:
+    """The texture's key-frame partials (session blobs: time s, meta, WebP) as a "keyframes"
+    blob, and the step it takes them at: every one, or every step-th where all of them would
+    pass a blob's limit (a long recording keeps its poses and texture and a thinner skin
+    history rather than none)."""
+    from vrmi.streaming.wire import MAX_BLOB, WireError, pack_timed
+
+    step = max(1, -(-sum(12 + len(data) for _, _, data in keyframes) // MAX_BLOB))
+    while True:
+        try:
+            return pack_timed("keyframes", [(round(t * 1e6), data)
+                                            for t, _, data in keyframes[::step]]), step
+        except WireError:
+            step += 1
+
+
 def run(args) -> int:
     return asyncio.run(_main(args))
 
@@ -45,7 +62,8 @@ async def _main(args) -> int:
     from vrmi.reconstruct.storage import MESH_CHANNEL
     from vrmi.streaming.live import model_glb, stream_info
     from vrmi.streaming.texture import session_texture
-    from vrmi.streaming.wire import WireError, pack_meshes
+    from vrmi.streaming.wire import MAX_BLOB, WireError, pack_timed
+    from vrmi.texture.formats import KEYFRAME
 
     s = open_session(args.session)
     h = s.header
@@ -60,12 +78,20 @@ async def _main(args) -> int:
     meshes = s.blobs(MESH_CHANNEL)
     if meshes:  # a reconstruction session (vrmi reconstruct): its per-frame Draco meshes
         try:
-            blobs["meshes"] = pack_meshes([(round(t * 1e6), data) for t, _, data in meshes])
+            blobs["meshes"] = pack_timed("meshes", [(round(t * 1e6), data) for t, _, data in meshes])
         except WireError as e:
             raise VrmiError(f"{args.session}: {e}; reconstruct fewer frames") from None
     texture = session_texture(s)
     if texture is not None:
         blobs["texture"] = texture[0]
+    # The skin as each key frame saw it, for the page's "skin at this moment" (docs/texture.md).
+    keyframes = s.blobs(KEYFRAME) if "recording" in blobs else []
+    if keyframes:
+        blobs["keyframes"], step = keyframes_blob(keyframes)
+        if step > 1:
+            print(f"upload: {args.session}: every {step}th of its {len(keyframes)} texture key "
+                  f"frames is sent (a blob holds at most {MAX_BLOB >> 20} MiB)", flush=True)
+        keyframes = keyframes[::step]
     if not blobs:
         raise VrmiError(f"{args.session}: no poses, meshes or texture to send")
     publisher = await connect(args)
@@ -86,5 +112,6 @@ async def _main(args) -> int:
         await asyncio.gather(runner, return_exceptions=True)
     sizes = ", ".join(f"{k} {len(v)} B" for k, v in blobs.items())
     print(f"upload: {args.session} delivered ({sizes}; {len(s)} pose frames, {len(meshes)} meshes, "
+          f"{len(keyframes) if 'keyframes' in blobs else 0} texture key frames, "
           f"{publisher.stats['connections']} connection(s))", flush=True)
     return 0

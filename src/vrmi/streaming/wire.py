@@ -110,7 +110,7 @@ MAX_CONTROL = 16 * 1024
 MAX_BLOB = 64 * 1024 * 1024  # a 4k texture PNG is ~20 MB; a session's poses far less
 # Largest message either transport accepts; anything longer is refused unread.
 MAX_MESSAGE = CHUNK_SIZE + 80
-BLOB_KINDS = {"model": 1, "texture": 2, "recording": 3, "meshes": 4}
+BLOB_KINDS = {"model": 1, "texture": 2, "recording": 3, "meshes": 4, "keyframes": 5}
 _BLOB_NAMES = {v: k for k, v in BLOB_KINDS.items()}
 _CHUNK_HEAD = struct.Struct("<BBBBIII32s32s")
 _LEN = struct.Struct("<I")
@@ -216,17 +216,18 @@ def _check_head(data: bytes, kind: int, size: int, what: str) -> None:
         raise WireError(f"{what}: message type {data[1]} is not a {what}")
 
 
-_MESH_HEAD = struct.Struct("<qI")
+_TIMED_HEAD = struct.Struct("<qI")
 
 
-def pack_meshes(meshes: list[tuple[int, bytes]]) -> bytes:
-    """A "meshes" blob: per frame, capture time (int64 µs from the session's start), the
-    Draco mesh's length (uint32) and the Draco bytes, frames back to back."""
+def pack_timed(blob: str, items: list[tuple[int, bytes]]) -> bytes:
+    """A blob of timed items ("meshes": a reconstruction's Draco meshes; "keyframes": the
+    texture's per-key-frame partials, WebP): per item, its capture time (int64 µs from the
+    session's start), its length (uint32) and its bytes, items back to back."""
     out = bytearray()
-    for capture_us, draco in meshes:
-        out += _MESH_HEAD.pack(int(capture_us), len(draco)) + draco
+    for capture_us, data in items:
+        out += _TIMED_HEAD.pack(int(capture_us), len(data)) + data
     if len(out) > MAX_BLOB:
-        raise WireError(f"meshes: {len(out)} bytes, a blob may hold at most {MAX_BLOB}")
+        raise WireError(f"{blob}: {len(out)} bytes, a blob may hold at most {MAX_BLOB}")
     return bytes(out)
 
 

@@ -63,6 +63,13 @@ handRoot.add(scanRoot);
 let scans = []; // [{captureUs, geometry}]
 let scanShown = null;
 
+// The skin as each key frame of a recording saw it (vrmi upload's "keyframes" blob): the
+// "skin at this moment" surface shows the last key frame at or before the playback time over
+// the fused texture, blended in by its confidence (its alpha), so where that frame did not see
+// the skin the fused texture shows (docs/texture.md). One key frame is decoded at a time.
+let keyframes = []; // [{captureUs, data: ArrayBuffer}]
+const moment = { index: -1, loading: false, texture: null, map: { value: null }, mix: { value: 0 } };
+
 // --- received frames, playback state ----------------------------------------------------
 const live = []; // frames as received (newest last), each with arrivalMs
 let recording = [];
@@ -99,6 +106,7 @@ async function loadModel() {
   if (hand.helper) scene.remove(hand.helper);
   gltf.scene.traverse((o) => { if (o.isSkinnedMesh) hand.mesh = o; });
   hand.mesh.frustumCulled = false; // its bounds are the bind pose's
+  withMoment(hand.mesh.material);
   hand.base = hand.mesh.material.map;
   hand.scene = gltf.scene;
   const byName = Object.fromEntries(hand.mesh.skeleton.bones.map((b) => [b.name, b]));
@@ -164,6 +172,61 @@ function confidenceMap(bitmap) {
   tex.flipY = false;
   tex.colorSpace = THREE.SRGBColorSpace;
   return tex;
+}
+
+// The GLB's material samples the key frame's partial beside its texture (a uniform pair, so
+// showing another key frame swaps a texture and recompiles nothing).
+function withMoment(material) {
+  material.onBeforeCompile = (shader) => {
+    shader.uniforms.momentMap = moment.map;
+    shader.uniforms.momentMix = moment.mix;
+    shader.fragmentShader = 'uniform sampler2D momentMap;\nuniform float momentMix;\n'
+      + shader.fragmentShader.replace('#include <map_fragment>', `#ifdef USE_MAP
+  vec4 sampledDiffuseColor = texture2D( map, vMapUv );
+  vec4 momentColor = texture2D( momentMap, vMapUv );
+  diffuseColor.rgb *= mix( sampledDiffuseColor.rgb, momentColor.rgb, momentMix * momentColor.a );
+#endif`);
+  };
+}
+
+async function loadKeyframes() {
+  keyframes = wire.decodeTimed(await fetchBlob('keyframes'), 'keyframes');
+  moment.index = -1;
+  const opt = $('surface').querySelector('option[value=moment]');
+  opt.disabled = keyframes.length === 0;
+  opt.textContent = `skin at this moment (${keyframes.length} key frames)`;
+}
+
+// Each frame: the key frame for the playback time (none before the first: the fused texture).
+function updateMoment() {
+  let k = -1;
+  if ($('surface').value === 'moment' && view.source === 'recording') {
+    for (let hi = keyframes.length; hi - k > 1;) {
+      const mid = (k + hi) >> 1;
+      if (keyframes[mid].captureUs <= view.playUs) k = mid; else hi = mid;
+    }
+  }
+  if (k >= 0 && k !== moment.index && !moment.loading) showMoment(k).catch(fail);
+  moment.mix.value = k >= 0 && k === moment.index ? 1 : 0;
+}
+
+async function showMoment(k) {
+  moment.loading = true;
+  try {
+    const data = keyframes[k].data;
+    const bitmap = await createImageBitmap(new Blob([data], { type: imageType(data) }),
+      { premultiplyAlpha: 'none', colorSpaceConversion: 'none' });
+    const tex = new THREE.Texture(bitmap);
+    tex.flipY = false;
+    tex.colorSpace = THREE.SRGBColorSpace;
+    tex.needsUpdate = true;
+    if (moment.texture) { moment.texture.dispose(); moment.texture.image.close(); }
+    moment.texture = tex;
+    moment.map.value = tex;
+    moment.index = k;
+  } finally {
+    moment.loading = false;
+  }
 }
 
 function applyViews() {
@@ -258,11 +321,13 @@ function onControl(msg) {
     if (blobs.texture) loadTexture(blobs.texture.sha256).catch(fail);
     if (blobs.recording) loadRecording().catch(fail);
     if (blobs.meshes) loadMeshes().catch(fail);
+    if (blobs.keyframes) loadKeyframes().catch(fail);
   } else if (msg.kind === 'blob') {
     if (msg.blob === 'model' && stream) loadModel().catch(fail);
     if (msg.blob === 'texture') loadTexture(msg.sha256).catch(fail);
     if (msg.blob === 'recording') loadRecording().catch(fail);
     if (msg.blob === 'meshes') loadMeshes().catch(fail);
+    if (msg.blob === 'keyframes') loadKeyframes().catch(fail);
   } else if (msg.kind === 'closed') {
     stats.patient = 'room closed';
   }
@@ -278,10 +343,10 @@ async function loadRecording() {
 const draco = new DRACOLoader().setDecoderPath('/three/examples/jsm/libs/draco/');
 
 async function loadMeshes() {
-  const meshes = wire.decodeMeshes(await fetchBlob('meshes'));
+  const meshes = wire.decodeTimed(await fetchBlob('meshes'), 'meshes');
   const loaded = [];
   for (const m of meshes) {
-    const geometry = await new Promise((resolve, reject) => draco.parse(m.draco, resolve, reject));
+    const geometry = await new Promise((resolve, reject) => draco.parse(m.data, resolve, reject));
     if (!geometry.attributes.normal) geometry.computeVertexNormals();
     loaded.push({ captureUs: m.captureUs, geometry });
   }
@@ -584,6 +649,7 @@ renderer.setAnimationLoop(() => {
       pendingLatency.push(pick[1]);
     }
   }
+  updateMoment();
   if (!view.following && frames().length > 1 && document.activeElement !== $('scrub')) {
     const list = frames();
     const first = list[0].captureUs, last = list[list.length - 1].captureUs;
@@ -613,8 +679,11 @@ window.vrmi = {
     latencies: [...stats.latencies], latencyMedianMs: median(stats.latencies), lossPercent: lossPercent(),
     arrivalMedianMs: median(stats.arrivals),
     fps: fps(), lastSeq: live.length ? live[live.length - 1].seq : null, lastDisplayed: stats.lastDisplayed,
-    recordingFrames: recording.length, scans: scans.length,
+    recordingFrames: recording.length, recordingEndUs: recording.length ? recording[recording.length - 1].captureUs : null,
+    scans: scans.length,
     scanShownUs: scanShown ? scanShown.captureUs : null,
+    keyframes: keyframes.length,
+    momentShownUs: moment.mix.value > 0 && moment.index >= 0 ? keyframes[moment.index].captureUs : null,
     scanVertices: scanShown ? scanShown.geometry.attributes.position.count : 0, xrPresenting: renderer.xr.isPresenting, error: stats.error,
     status: $('status').textContent, bones: hand.bones.length,
     handRoot: { position: handRoot.position.toArray(), scale: handRoot.scale.x, grabbed: handRoot.parent !== scene },

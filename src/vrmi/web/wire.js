@@ -92,16 +92,17 @@ export function encodeControl(msg) {
   return out.buffer;
 }
 
-/** A "meshes" blob -> [{captureUs, draco: ArrayBuffer}, ...] (protocol.md). Throws WireError. */
-export function decodeMeshes(buffer) {
+/** A blob of timed items ("meshes": Draco meshes; "keyframes": the texture's key-frame partials)
+ * -> [{captureUs, data: ArrayBuffer}, ...] (protocol.md). Throws WireError naming the blob. */
+export function decodeTimed(buffer, blob) {
   const dv = new DataView(buffer);
-  const meshes = [];
+  const items = [];
   for (let o = 0; o < buffer.byteLength;) {
-    if (o + 12 > buffer.byteLength) throw new WireError(`meshes: truncated header at byte ${o}`);
+    if (o + 12 > buffer.byteLength) throw new WireError(`${blob}: truncated header at byte ${o}`);
     const n = dv.getUint32(o + 8, true);
-    if (o + 12 + n > buffer.byteLength) throw new WireError(`meshes: a ${n}-byte mesh at byte ${o} runs past the end`);
-    meshes.push({ captureUs: Number(dv.getBigInt64(o, true)), draco: buffer.slice(o + 12, o + 12 + n) });
+    if (o + 12 + n > buffer.byteLength) throw new WireError(`${blob}: a ${n}-byte item at byte ${o} runs past the end`);
+    items.push({ captureUs: Number(dv.getBigInt64(o, true)), data: buffer.slice(o + 12, o + 12 + n) });
     o += 12 + n;
   }
-  return meshes;
+  return items;
 }
