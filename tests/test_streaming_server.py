@@ -424,7 +424,10 @@ def test_vrmi_upload_delivers_a_session(tls, tmp_path):
         out, _ = await proc.communicate()
         assert proc.returncode == 0, out
         r = await http.get(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["doctor_token"]))
-        assert set((await r.json())["blobs"]) == {"model", "texture", "recording"}
+        assert set((await r.json())["blobs"]) == {"model", "texture", "recording", "keyframes"}
+        # This session has no key frames: an empty list goes, replacing any earlier upload's.
+        r = await http.get(f"{server.base_url}/api/room/blob/keyframes", ssl=pin, headers=auth(room["doctor_token"]))
+        assert r.status == 200 and await r.read() == b""
         # The texture travels as WebP within the budget, confidence as its alpha.
         r = await http.get(f"{server.base_url}/api/room/blob/texture", ssl=pin, headers=auth(room["doctor_token"]))
         sent = await r.read()

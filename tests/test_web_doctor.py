@@ -207,7 +207,8 @@ def test_recording_shows_the_skin_as_each_key_frame_saw_it(server, tmp_path):
     """`vrmi upload` of a session with the texture's per-key-frame partials: on the page's
     "skin at this moment" surface the recording wears, over its fused texture, the partial of
     the last key frame at or before the playback time. Here the fused texture is blue, the key
-    frame at 1 s red and the one at 2 s green, each seen everywhere (alpha 255)."""
+    frame at 1 s red and the one at 2 s green, each seen everywhere (alpha 255); a photo's
+    partial (yellow) is not one of the recording's moments."""
     import cv2
 
     from vrmi.hand import load_hand_model
@@ -230,8 +231,10 @@ def test_recording_shows_the_skin_as_each_key_frame_saw_it(server, tmp_path):
         for i in range(90):  # 3 s, still: only the skin changes
             w.write_pose(PoseFrame(i, i / 30, True, 1.0, quats, np.array([0.0, 0.05, 0.45])))
         w.write_blob(formats.TEXTURE, 3.0, formats.encode(plain((200, 60, 20)), "png"), {"format": "png", "size": 1024})
-        for t, bgr in ((1.0, (30, 30, 220)), (2.0, (40, 200, 40))):
-            w.write_blob(formats.KEYFRAME, t, formats.encode(plain(bgr, 255), "webp"), {"format": "webp", "size": 1024})
+        for t, bgr, source in ((1.0, (30, 30, 220), "video"), (2.0, (40, 200, 40), "video"),
+                               (2.9, (20, 220, 220), "palm.jpg")):  # a photo's: no moment of the video
+            w.write_blob(formats.KEYFRAME, t, formats.encode(plain(bgr, 255), "webp"),
+                         {"format": "webp", "size": 1024, "source": source})
 
     room = create_room(server)
     up = vrmi("upload", str(path), "--join", room["invite"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -244,6 +247,9 @@ def test_recording_shows_the_skin_as_each_key_frame_saw_it(server, tmp_path):
     out = json.loads(r.stdout)
     assert out["pageErrors"] == []
     assert [m["momentShownUs"] for m in out["moments"]] == [None, 1_000_000, 2_000_000]
+    # The uploader has gone: the recording plays on, nothing is "frozen".
+    status = out["moments"][-1]["status"]
+    assert "patient offline" in status and "recording" in status and "frozen" not in status, status
     colours = []
     for k in range(3):
         shot = cv2.cvtColor(cv2.imread(str(tmp_path / f"moment-{k}.png")), cv2.COLOR_BGR2RGB).astype(int)

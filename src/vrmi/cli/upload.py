@@ -41,13 +41,17 @@ def keyframes_blob(keyframes: list[tuple[float, dict, bytes]]) -> tuple[bytes, i
     history rather than none)."""
     from vrmi.streaming.wire import MAX_BLOB, WireError, pack_timed
 
+    from vrmi.errors import VrmiError
+
     step = max(1, -(-sum(12 + len(data) for _, _, data in keyframes) // MAX_BLOB))
-    while True:
+    while step <= max(len(keyframes), 1):
         try:
             return pack_timed("keyframes", [(round(t * 1e6), data)
                                             for t, _, data in keyframes[::step]]), step
         except WireError:
             step += 1
+    raise VrmiError(f"a texture key frame of {len(keyframes[0][2])} bytes: a blob holds at most "
+                    f"{MAX_BLOB} (a smaller --texture-size)")
 
 
 def run(args) -> int:
@@ -84,12 +88,18 @@ async def _main(args) -> int:
     texture = session_texture(s)
     if texture is not None:
         blobs["texture"] = texture[0]
-    # The skin as each key frame saw it, for the page's "skin at this moment" (docs/texture.md).
-    keyframes = s.blobs(KEYFRAME) if "recording" in blobs else []
-    if keyframes:
-        blobs["keyframes"], step = keyframes_blob(keyframes)
+    # The skin as each key frame of the video saw it, for the page's "skin at this moment"
+    # (docs/texture.md); photos' partials are no moments of the recording. Sent, empty if need
+    # be, with every recording: the room must not keep an earlier upload's key frames.
+    keyframes = []
+    if "recording" in blobs:
+        keyframes = [k for k in s.blobs(KEYFRAME) if k[1].get("source") == "video"]
+        try:
+            blobs["keyframes"], step = keyframes_blob(keyframes)
+        except VrmiError as e:
+            raise VrmiError(f"{args.session}: {e}") from None
         if step > 1:
-            print(f"upload: {args.session}: every {step}th of its {len(keyframes)} texture key "
+            print(f"upload: {args.session}: one in {step} of its {len(keyframes)} texture key "
                   f"frames is sent (a blob holds at most {MAX_BLOB >> 20} MiB)", flush=True)
         keyframes = keyframes[::step]
     if not blobs:
@@ -112,6 +122,6 @@ async def _main(args) -> int:
         await asyncio.gather(runner, return_exceptions=True)
     sizes = ", ".join(f"{k} {len(v)} B" for k, v in blobs.items())
     print(f"upload: {args.session} delivered ({sizes}; {len(s)} pose frames, {len(meshes)} meshes, "
-          f"{len(keyframes) if 'keyframes' in blobs else 0} texture key frames, "
+          f"{len(keyframes)} texture key frames, "
           f"{publisher.stats['connections']} connection(s))", flush=True)
     return 0

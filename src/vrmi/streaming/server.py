@@ -12,7 +12,7 @@ URL, so no access log can hold one):
     GET    /api/room             room state and counters (doctor)
     POST   /api/room/invite      revoke the patient's tokens, issue new ones (doctor)
     DELETE /api/room             close the room, revoke every token (doctor)
-    GET    /api/room/blob/NAME   the latest model / texture / recording / meshes (doctor)
+    GET    /api/room/blob/NAME   the latest model / texture / recording / meshes / keyframes (doctor)
     GET    /ws/patient           the uplink (patient token)
     GET    /ws/doctor            the downlink (doctor token)
 """

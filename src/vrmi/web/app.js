@@ -66,9 +66,11 @@ let scanShown = null;
 // The skin as each key frame of a recording saw it (vrmi upload's "keyframes" blob): the
 // "skin at this moment" surface shows the last key frame at or before the playback time over
 // the fused texture, blended in by its confidence (its alpha), so where that frame did not see
-// the skin the fused texture shows (docs/texture.md). One key frame is decoded at a time.
+// the skin the fused texture shows (docs/texture.md). One key frame is decoded at a time; the
+// one before stays shown meanwhile.
 let keyframes = []; // [{captureUs, data: ArrayBuffer}]
-const moment = { index: -1, loading: false, texture: null, map: { value: null }, mix: { value: 0 } };
+const moment = { sha: null, loads: 0, index: -1, failed: -1, loading: false, texture: null,
+  map: { value: null }, mix: { value: 0 } };
 
 // --- received frames, playback state ----------------------------------------------------
 const live = []; // frames as received (newest last), each with arrivalMs
@@ -176,25 +178,33 @@ function confidenceMap(bitmap) {
 
 // The GLB's material samples the key frame's partial beside its texture (a uniform pair, so
 // showing another key frame swaps a texture and recompiles nothing).
+// The partial is premultiplied by its alpha (decoded so): filtering and mipmaps then blend a
+// seen texel with an unseen neighbour without the unseen one's black.
+const MAP_CHUNK = '#include <map_fragment>';
 function withMoment(material) {
   material.onBeforeCompile = (shader) => {
+    if (!shader.fragmentShader.includes(MAP_CHUNK)) { fail('skin at this moment: three.js has no map_fragment chunk'); return; }
     shader.uniforms.momentMap = moment.map;
     shader.uniforms.momentMix = moment.mix;
     shader.fragmentShader = 'uniform sampler2D momentMap;\nuniform float momentMix;\n'
-      + shader.fragmentShader.replace('#include <map_fragment>', `#ifdef USE_MAP
+      + shader.fragmentShader.replace(MAP_CHUNK, `#ifdef USE_MAP
   vec4 sampledDiffuseColor = texture2D( map, vMapUv );
-  vec4 momentColor = texture2D( momentMap, vMapUv );
-  diffuseColor.rgb *= mix( sampledDiffuseColor.rgb, momentColor.rgb, momentMix * momentColor.a );
+  vec4 momentColor = momentMix * texture2D( momentMap, vMapUv );
+  diffuseColor *= vec4( sampledDiffuseColor.rgb * ( 1.0 - momentColor.a ) + momentColor.rgb, sampledDiffuseColor.a );
 #endif`);
   };
 }
 
-async function loadKeyframes() {
-  keyframes = wire.decodeTimed(await fetchBlob('keyframes'), 'keyframes');
-  moment.index = -1;
+async function loadKeyframes(sha) {
+  if (sha === moment.sha) return; // a reconnect's state names the blob the page has
+  const load = ++moment.loads;
+  const got = wire.decodeTimed(await fetchBlob('keyframes'), 'keyframes');
+  if (load !== moment.loads) return; // a newer blob's load began meanwhile
+  keyframes = got;
+  Object.assign(moment, { sha, index: -1, failed: -1 });
   const opt = $('surface').querySelector('option[value=moment]');
   opt.disabled = keyframes.length === 0;
-  opt.textContent = `skin at this moment (${keyframes.length} key frames)`;
+  opt.textContent = keyframes.length ? `skin at this moment (${keyframes.length} key frames)` : 'skin at this moment';
 }
 
 // Each frame: the key frame for the playback time (none before the first: the fused texture).
@@ -206,16 +216,18 @@ function updateMoment() {
       if (keyframes[mid].captureUs <= view.playUs) k = mid; else hi = mid;
     }
   }
-  if (k >= 0 && k !== moment.index && !moment.loading) showMoment(k).catch(fail);
-  moment.mix.value = k >= 0 && k === moment.index ? 1 : 0;
+  if (k >= 0 && k !== moment.index && k !== moment.failed && !moment.loading) showMoment(k);
+  moment.mix.value = k >= 0 && moment.index >= 0 ? 1 : 0;
 }
 
 async function showMoment(k) {
   moment.loading = true;
+  const list = keyframes;
   try {
-    const data = keyframes[k].data;
+    const data = list[k].data;
     const bitmap = await createImageBitmap(new Blob([data], { type: imageType(data) }),
-      { premultiplyAlpha: 'none', colorSpaceConversion: 'none' });
+      { premultiplyAlpha: 'premultiply', colorSpaceConversion: 'none' });
+    if (list !== keyframes) { bitmap.close(); return; } // the key frames were replaced meanwhile
     const tex = new THREE.Texture(bitmap);
     tex.flipY = false;
     tex.colorSpace = THREE.SRGBColorSpace;
@@ -224,6 +236,9 @@ async function showMoment(k) {
     moment.texture = tex;
     moment.map.value = tex;
     moment.index = k;
+  } catch (e) {
+    if (list === keyframes) moment.failed = k; // not retried every frame
+    fail(`key frame at ${(list[k].captureUs / 1e6).toFixed(2)} s: ${e.message}`);
   } finally {
     moment.loading = false;
   }
@@ -321,13 +336,13 @@ function onControl(msg) {
     if (blobs.texture) loadTexture(blobs.texture.sha256).catch(fail);
     if (blobs.recording) loadRecording().catch(fail);
     if (blobs.meshes) loadMeshes().catch(fail);
-    if (blobs.keyframes) loadKeyframes().catch(fail);
+    if (blobs.keyframes) loadKeyframes(blobs.keyframes.sha256).catch(fail);
   } else if (msg.kind === 'blob') {
     if (msg.blob === 'model' && stream) loadModel().catch(fail);
     if (msg.blob === 'texture') loadTexture(msg.sha256).catch(fail);
     if (msg.blob === 'recording') loadRecording().catch(fail);
     if (msg.blob === 'meshes') loadMeshes().catch(fail);
-    if (msg.blob === 'keyframes') loadKeyframes().catch(fail);
+    if (msg.blob === 'keyframes') loadKeyframes(msg.sha256).catch(fail);
   } else if (msg.kind === 'closed') {
     stats.patient = 'room closed';
   }
@@ -460,7 +475,8 @@ function statusText() {
   const newest = live[live.length - 1];
   const parts = [];
   if (stats.patient === 'live') parts.push('patient live');
-  else if (stats.patient === 'offline') parts.push('PATIENT DISCONNECTED — hand frozen at the last pose received');
+  // Frozen only if the doctor watches the live stream: a recording or a scan plays on without the patient.
+  else if (stats.patient === 'offline') parts.push(view.source === 'live' ? 'PATIENT DISCONNECTED — hand frozen at the last pose received' : 'patient offline');
   else parts.push(`patient: ${stats.patient}`);
   if (newest && !newest.tracked && stats.patient === 'live') parts.push('hand not in view');
   const lat = median(stats.latencies);
