@@ -42,19 +42,20 @@ from vrmi.hand import lbs  # noqa: E402
 from vrmi.synth.skin import background as sample_background  # noqa: E402
 from vrmi.render.raycast import vertex_normals  # noqa: E402
 from vrmi.texture.atlas import build_atlas  # noqa: E402
-from vrmi.texture.fusion import TextureState  # noqa: E402
+from vrmi.texture.fusion import TextureState, sharpness_factor  # noqa: E402
 from vrmi.texture.view import _remap, extract_view  # noqa: E402
 
 
-def psnr_of(fu, tex, truth) -> float:
-    return scores(tex, truth, fu.atlas.scatter(fu.state.seen()))["psnr_db"]
+def psnr_of(state: TextureState, tex, truth) -> float:
+    """The headline PSNR of tex over the texels state saw."""
+    return scores(tex, truth, state.atlas.scatter(state.seen()))["psnr_db"]
 
 
 def geometry_oracles(model, est_rest, frames, est_frames, chosen, rest, truth_npz, K,
                      truth) -> dict:
     """Fusion of the key frames with the estimated mesh, and with the true mesh's placement
     and/or normals in its place, texel by texel (same topology); TextureState as the fuser
-    fills it (the key frame's weight by its relative sharpness, as TextureFuser._extract).
+    fills it (the key frame's weight by its relative sharpness: sharpness_factor).
     model: the hand model of both meshes (the pipeline loads the sample's own)."""
     atlas = build_atlas(model, 1024)
     views, angles, offsets = [], [], []
@@ -69,7 +70,7 @@ def geometry_oracles(model, est_rest, frames, est_frames, chosen, rest, truth_np
         n_true = atlas.points(vertex_normals(true, model.faces))[view.texels]
         n_true = (n_true / np.linalg.norm(n_true, axis=1, keepdims=True)).astype(np.float32)
         colour_true = _remap(frames[i], at_true, cv2.INTER_CUBIC)
-        weight = view.weight * float(np.clip(chosen[i], 0.7, 1.3))
+        weight = view.weight * sharpness_factor(chosen[i])
         views.append((view, colour_true, n_true, weight))
         angles.append(np.degrees(np.arccos(np.clip(np.sum(n_true * view.normal, 1), -1, 1))))
         offsets.append(np.linalg.norm(at_true - view.pixels, axis=1))
@@ -83,7 +84,7 @@ def geometry_oracles(model, est_rest, frames, est_frames, chosen, rest, truth_np
         for view, colour_true, n_true, weight in views:
             state.add(view.texels, colour_true if placement else view.colour,
                       n_true if normals else view.normal, weight)
-        out[name] = scores(state.texture(), truth, atlas.scatter(state.seen()))["psnr_db"]
+        out[name] = psnr_of(state, state.texture(), truth)
     return out
 
 
@@ -107,7 +108,7 @@ def estimated_on_true_shape(sample, intr, K, frames, truth, truth_npz) -> float:
     fu, tex, _, _ = fuse(tr.model, tr.model.rest(tr.shape), K, frames,
                          [f.quats if f.tracked else None for f in refined],
                          [f.translation for f in refined], [f.time_s for f in refined], chosen)
-    return psnr_of(fu, tex, truth)
+    return psnr_of(fu.state, tex, truth)
 
 
 def main() -> int:
@@ -124,7 +125,7 @@ def main() -> int:
             ("psnr_gt_pose_exact_frames_db",
              render_along(model, rest, K, truth_npz, truth, background, None))):
         fu, tex, _, _ = fuse(model, rest, K, images, *poses)
-        res[key] = psnr_of(fu, tex, truth)
+        res[key] = psnr_of(fu.state, tex, truth)
         print(f"true poses, {key}: {res[key]:.2f} dB", flush=True)
 
     tr, refined, _, chosen, _ = estimate(sample, intr)
@@ -134,7 +135,7 @@ def main() -> int:
     # The true poses on the estimated shape: each joint rotation as true, the mesh the
     # estimated one (its joints where the estimated shape puts them).
     fu, tex, _, _ = fuse(model, est_rest, K, frames, *poses)
-    res["psnr_gt_pose_est_shape_db"] = psnr_of(fu, tex, truth)
+    res["psnr_gt_pose_est_shape_db"] = psnr_of(fu.state, tex, truth)
     res["psnr_est_pose_true_shape_db"] = estimated_on_true_shape(sample, intr, K, frames, truth,
                                                                  truth_npz)
     res["seconds"] = time.perf_counter() - start

@@ -39,9 +39,8 @@ def keyframes_blob(keyframes: list[tuple[float, dict, bytes]]) -> tuple[bytes, i
     blob, and the step it takes them at: every one, or every step-th where all of them would
     pass a blob's limit (a long recording keeps its poses and texture and a thinner skin
     history rather than none)."""
-    from vrmi.streaming.wire import MAX_BLOB, WireError, pack_timed
-
     from vrmi.errors import VrmiError
+    from vrmi.streaming.wire import MAX_BLOB, WireError, pack_timed
 
     step = max(1, -(-sum(12 + len(data) for _, _, data in keyframes) // MAX_BLOB))
     while step <= max(len(keyframes), 1):

@@ -260,6 +260,12 @@ def sharpness(image: np.ndarray, box: tuple[int, int, int, int]) -> float:
     return float(cv2.Laplacian(grey, cv2.CV_32F).var())
 
 
+def sharpness_factor(rel_sharp: float) -> float:
+    """What a key frame's view weights are multiplied by, from its sharpness over the recent
+    median: a sharper-than-usual frame wins ties against a softer one, within 0.7-1.3."""
+    return float(np.clip(rel_sharp, 0.7, 1.3))
+
+
 def _rotation_deg(q1: np.ndarray, q2: np.ndarray) -> float:
     """Angle between two unit quaternions (x, y, z, w), degrees."""
     d = abs(float(np.dot(q1 / np.linalg.norm(q1), q2 / np.linalg.norm(q2))))
@@ -457,8 +463,7 @@ class TextureFuser:
         view = extract_view(self.atlas, vertices, K, image, self.options.edge_px, mask)
         if len(view.texels) < 50:
             return view
-        # A sharper-than-usual frame wins ties against a softer one.
-        weight = view.weight * float(np.clip(rel_sharp, 0.7, 1.3))
+        weight = view.weight * sharpness_factor(rel_sharp)
         self.state.add(view.texels, view.colour, view.normal, weight)
         if self.options.keep_keyframes:
             albedo = self.state.lighting.model.albedo(view.colour, view.normal)
