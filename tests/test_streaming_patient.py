@@ -36,7 +36,7 @@ class FakePublisher:
         self._stopped.set()
 
     def publish_blob(self, name, data):
-        return asyncio.Event()
+        return asyncio.get_running_loop().create_future()
 
     def set_stream(self, stream):
         pass

@@ -15,7 +15,7 @@ from vrmi.streaming import wire
 from vrmi.streaming.rooms import Registry, Room, Viewer
 from vrmi.streaming.server import RelayServer, setup_logging
 from vrmi.streaming.tls import ensure_self_signed
-from vrmi.streaming.uplink import Publisher, parse_invitation, redeem, tls_for
+from vrmi.streaming.uplink import BlobRefused, Publisher, parse_invitation, redeem, tls_for
 
 STREAM = {"hand_model": "anny", "side": "right", "joint_names": [f"j{i}" for i in range(21)],
           "moving": list(range(16)), "fps": 30.0}
@@ -163,7 +163,7 @@ def test_live_relay_late_joiner_and_patient_disconnect(tls):
         for i in range(10):
             pub.publish_pose(pose(i, pub, x=i / 100))
             await asyncio.sleep(0.02)
-        await asyncio.wait_for(done.wait(), 5)
+        await asyncio.wait_for(done, 5)
         # A doctor joining now sees the stream, the blobs and the newest pose at once.
         ws = await doctor(server, http, pin, room["doctor_token"])
         state = await until(ws, lambda k, v: k == "state")
@@ -292,7 +292,7 @@ def test_upload_resumes_after_a_broken_connection(tls):
         blob = np.random.default_rng(0).bytes(600_000)
         done = pub.publish_blob("recording", blob)
         task = asyncio.create_task(pub.run())
-        await asyncio.wait_for(done.wait(), 20)
+        await asyncio.wait_for(done, 20)
         pub.stop()
         await task
         proxy.close()
@@ -369,7 +369,7 @@ def test_quic_uplink_datagrams_reach_a_wss_doctor(tls):
                 p = await until(ws, lambda k, v: k == "pose")
                 lat.append(time.time_ns() // 1000 - p.capture_us)
                 await asyncio.sleep(0.01)
-            await asyncio.wait_for(done.wait(), 5)
+            await asyncio.wait_for(done, 5)
             assert np.median(lat) < 50_000
             pub.stop()
             await task
@@ -386,10 +386,9 @@ def test_quic_uplink_datagrams_reach_a_wss_doctor(tls):
             quic.stop()
 
 
-def test_vrmi_upload_delivers_a_session(tls, tmp_path):
-    import subprocess
-    import sys
-
+def pose_session(path):
+    """A 40-frame pose session at path with a 1024² texture with grain (~2 MB as the session's
+    PNG) and its confidence -> (texture, confidence, the PNG)."""
     from vrmi.hand import load_hand_model
     from vrmi.recording import SessionWriter
     from vrmi.recording.frames import Intrinsics, PoseFrame, SessionHeader
@@ -399,30 +398,44 @@ def test_vrmi_upload_delivers_a_session(tls, tmp_path):
     J = model.num_joints
     header = SessionHeader("anny", "right", np.zeros(model.num_betas), 1.0, "model-average",
                            model.joint_names, model.parents, Intrinsics(500, 500, 320, 240, 640, 480), 30.0)
-    path = tmp_path / "s.mcap"
     with SessionWriter(path, header) as w:
         for i in range(40):
             tracked = i != 7
             w.write_pose(PoseFrame(i, i / 30, tracked, 0.9 if tracked else 0.0,
                                    np.tile([0, 0, 0, 1.0], (J, 1)) if tracked else None,
                                    np.array([0, 0, 0.4]) if tracked else None))
-        # A 1024² texture with grain: ~2 MB as the session's PNG.
         rng = np.random.default_rng(0)
         texture = np.clip(rng.normal([150, 175, 220], 6, (1024, 1024, 3)), 0, 255).astype(np.uint8)
         confidence = np.tile(np.linspace(0, 255, 1024).astype(np.uint8), (1024, 1))
         png = formats.encode(texture, "png")
         w.write_blob(formats.CONFIDENCE, 0.0, formats.encode(confidence, "png"), {"format": "png"})
         w.write_blob(formats.TEXTURE, 0.0, png, {"format": "png"})
-    cli = ("import argparse, sys; from vrmi.cli import upload as c; p = argparse.ArgumentParser(); "
-           "s = p.add_subparsers(dest='command'); c.add_parser(s); sys.exit(c.run(p.parse_args(sys.argv[1:])))")
+    return texture, confidence, png
+
+
+async def vrmi_upload(path, invite, *more):
+    """`vrmi upload path --join invite` in a child process -> (exit status, stdout, stderr)."""
+    import subprocess
+    import sys
+
+    proc = await asyncio.create_subprocess_exec(sys.executable, "-m", "vrmi.cli", "upload", str(path),
+                                                "--join", invite, *more, stdout=subprocess.PIPE,
+                                                stderr=subprocess.PIPE)
+    out, err = await proc.communicate()
+    return proc.returncode, out.decode(), err.decode()
+
+
+def test_vrmi_upload_delivers_a_session(tls, tmp_path):
+    from vrmi.texture import formats
+
+    path = tmp_path / "s.mcap"
+    texture, confidence, png = pose_session(path)
 
     @serve(tls)
     async def body(server, http, pin):
         room = await new_room(server, http, pin)
-        proc = await asyncio.create_subprocess_exec(sys.executable, "-c", cli, "upload", str(path),
-                                                    "--join", room["invite"], stdout=subprocess.PIPE)
-        out, _ = await proc.communicate()
-        assert proc.returncode == 0, out
+        rc, out, err = await vrmi_upload(path, room["invite"])
+        assert rc == 0, (out, err)
         r = await http.get(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["doctor_token"]))
         assert set((await r.json())["blobs"]) == {"model", "texture", "recording", "keyframes"}
         # This session has no key frames: an empty list goes, replacing any earlier upload's.
@@ -597,3 +610,76 @@ def test_a_newer_blob_drops_the_chunks_still_queued_of_the_older():
         assert list(pub._chunks) == [("model", b"model chunk")]
 
     asyncio.run(body())
+
+
+def test_uploads_past_the_relays_memory_are_refused_until_a_room_closes(tls):
+    """All rooms share the relay's upload memory (1 MiB here). A second room's 700 kB texture
+    is refused at its offer, with the reason, while that room's poses go on; closing the first
+    room gives its memory back, and the same texture is then taken."""
+    @serve(tls, blob_memory=1 << 20)
+    async def body(server, http, pin):
+        first, second = await new_room(server, http, pin), await new_room(server, http, pin)
+        pub_a, task_a = start_publisher(first)
+        await asyncio.wait_for(pub_a.publish_blob("texture", bytes(700_000)), 10)
+        pub_b, task_b = start_publisher(second)
+        texture = b"\x01" * 700_000
+        with pytest.raises(BlobRefused, match=r"the texture \(700000 bytes\) was refused: the relay "
+                                              r"has no room for 0\.7 MiB more \(it holds 1 of its 1 MiB"):
+            await asyncio.wait_for(pub_b.publish_blob("texture", texture), 10)
+        assert pub_b.stats["chunks_sent"] == 0  # refused whole, at the offer
+        ws = await doctor(server, http, pin, second["doctor_token"])
+        pub_b.publish_pose(pose(1, pub_b))
+        assert (await until(ws, lambda k, v: k == "pose")).seq == 1
+        r = await http.delete(f"{server.base_url}/api/room", ssl=pin, headers=auth(first["doctor_token"]))
+        assert r.status == 200
+        assert server.registry.blob_memory.used == 0
+        await asyncio.wait_for(pub_b.publish_blob("texture", texture), 10)
+        assert server.registry.blob_memory.used == len(texture)
+        r = await http.get(f"{server.base_url}/api/room/blob/texture", ssl=pin, headers=auth(second["doctor_token"]))
+        assert await r.read() == texture
+        for pub, task in ((pub_a, task_a), (pub_b, task_b)):
+            pub.stop()
+            await asyncio.gather(task, return_exceptions=True)
+
+
+def test_a_room_holds_each_blob_once_in_the_relays_memory():
+    """A newer version is reserved whole beside the stored one while it arrives, the older is
+    given back once the newer is stored, and an upload abandoned for a newer one frees its
+    reservation."""
+    registry = Registry(blob_memory=1 << 20)
+    room, *_ = registry.create_room()
+    room.on_patient_message(wire.encode_control({"kind": "hello", "stream": STREAM}))
+
+    def upload(data, whole=True):
+        digest = hashlib.sha256(data).digest()
+        need = wire.decode_control(room.on_patient_message(wire.encode_control(
+            {"kind": "offer", "blob": "texture", "size": len(data), "sha256": digest.hex()}))[0])
+        assert need["kind"] == "need"
+        for i, chunk in enumerate(wire.split_blob("texture", data)):
+            if whole or i == 0:
+                room.on_patient_message(chunk)
+
+    upload(bytes(300_000))
+    assert registry.blob_memory.used == 300_000
+    upload(b"\x01" * 200_000, whole=False)  # arriving beside the stored one
+    assert registry.blob_memory.used == 500_000
+    upload(b"\x02" * 100_000)  # replaces both
+    assert registry.blob_memory.used == 100_000 and len(room.blobs["texture"].data) == 100_000
+    registry.close_room(room)
+    assert registry.blob_memory.used == 0
+
+
+def test_vrmi_upload_says_the_relay_refused_it(tls, tmp_path):
+    """A relay without the memory for a session: upload names the session, the blob and the
+    reason, and exits non-zero at once instead of waiting out its timeout."""
+    path = tmp_path / "s.mcap"
+    pose_session(path)
+
+    @serve(tls, blob_memory=64 << 10)
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        start = time.monotonic()
+        rc, out, err = await vrmi_upload(path, room["invite"], "--timeout", "25")
+        assert rc == 2 and time.monotonic() - start < 20, (rc, out, err)
+        assert err.startswith(f"vrmi upload: error: {path}: not delivered: the "), err
+        assert ") was refused: the relay has no room for" in err and len(err.splitlines()) == 1, err

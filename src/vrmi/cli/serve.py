@@ -17,6 +17,9 @@ def add_parser(sub) -> None:
     p.add_argument("--key", help="PEM private key for --cert")
     p.add_argument("--no-quic", action="store_true", help="do not open the QUIC (UDP) uplink")
     p.add_argument("--token-ttl-h", type=float, default=12.0, help="room token lifetime, hours")
+    p.add_argument("--upload-memory-mib", type=int, default=2048,
+                   help="memory for what patients upload (hand model, texture, recording, key "
+                        "frames), all rooms together; an upload past it is refused (default 2048)")
     p.add_argument("--create-room", action="store_true",
                    help="create one room at start and print its doctor link and invitation")
 
@@ -28,6 +31,8 @@ def run(args) -> int:
         raise VrmiError("--cert and --key go together")
     if not 0 <= args.port <= 65535:
         raise VrmiError(f"--port {args.port}: not a port")
+    if args.upload_memory_mib < 1:
+        raise VrmiError(f"--upload-memory-mib {args.upload_memory_mib}: at least 1")
     asyncio.run(_serve(args))
     return 0
 
@@ -42,8 +47,8 @@ async def _serve(args) -> None:
     setup_logging()
     hosts = tuple(h for h in (args.host, args.public_host) if h and h not in ("0.0.0.0", "::"))
     cert, key = (Path(args.cert), Path(args.key)) if args.cert else ensure_self_signed(hosts=hosts)
-    server = RelayServer(cert, key, args.host, args.port, Registry(args.token_ttl_h * 3600),
-                         public_host=args.public_host)
+    registry = Registry(args.token_ttl_h * 3600, blob_memory=args.upload_memory_mib << 20)
+    server = RelayServer(cert, key, args.host, args.port, registry, public_host=args.public_host)
     await server.start()
     quic = None
     if not args.no_quic:

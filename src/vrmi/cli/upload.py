@@ -65,6 +65,7 @@ async def _main(args) -> int:
     from vrmi.reconstruct.storage import MESH_CHANNEL
     from vrmi.streaming.live import model_glb, stream_info
     from vrmi.streaming.texture import session_texture
+    from vrmi.streaming.uplink import BlobRefused
     from vrmi.streaming.wire import MAX_BLOB, WireError, pack_timed
     from vrmi.texture.formats import KEYFRAME
 
@@ -108,13 +109,17 @@ async def _main(args) -> int:
         publisher.set_stream(stream_info(model, art, h.source_fps))
     done = [publisher.publish_blob(name, data) for name, data in blobs.items()]
     runner = asyncio.create_task(publisher.run())
-    waiting = asyncio.gather(*(d.wait() for d in done))
+    waiting = asyncio.gather(*done)
     try:
         await asyncio.wait({runner, waiting}, timeout=args.timeout, return_when=asyncio.FIRST_COMPLETED)
         if runner.done():
             runner.result()
         if not waiting.done():
             raise VrmiError(f"{args.session}: not delivered within {args.timeout:g} s")
+        try:
+            waiting.result()
+        except BlobRefused as e:
+            raise VrmiError(f"{args.session}: not delivered: {e}") from None
     finally:
         waiting.cancel()
         publisher.stop()

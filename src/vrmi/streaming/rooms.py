@@ -24,6 +24,7 @@ CODE_ALPHABET = "ABCDEFGHJKMNPQRSTVWXYZ23456789"
 CODE_FAILURES_PER_MINUTE = 20  # from one client address
 CODE_FAILURES_TOTAL_PER_MINUTE = 200  # from all of them together
 STREAM_FIELDS = ("hand_model", "side", "joint_names", "moving", "fps")
+BLOB_MEMORY = 2 << 30  # bytes all rooms' blobs may hold together, by default
 
 
 def now_us() -> int:
@@ -106,11 +107,33 @@ class Blob:
     data: bytes
 
 
+class BlobMemory:
+    """The bytes the rooms' blobs hold, stored or arriving, against one limit for the relay.
+
+    A room may hold up to MAX_BLOB per blob kind, and as much again arriving; many rooms
+    together would run a relay out of memory. An offer is reserved its whole size when it is
+    accepted, so the relay answers one it cannot hold at once (`refused`), not halfway.
+    """
+
+    def __init__(self, limit: int = BLOB_MEMORY) -> None:
+        self.limit, self.used = int(limit), 0
+
+    def reserve(self, size: int) -> bool:
+        if self.used + size > self.limit:
+            return False
+        self.used += size
+        return True
+
+    def release(self, size: int) -> None:
+        self.used -= size
+
+
 class Room:
     """The latest stream header, pose and blobs of one patient, and its doctors."""
 
-    def __init__(self, room_id: str) -> None:
+    def __init__(self, room_id: str, memory: BlobMemory | None = None) -> None:
         self.id = room_id
+        self.memory = memory or BlobMemory()
         self.created = time.time()
         self.stream: dict | None = None
         self.latest_pose: bytes | None = None
@@ -232,7 +255,10 @@ class Room:
             fresh = self._partial[(c.blob, c.digest)] = _Partial(part.size, part.count)
             return [wire.encode_control({"kind": "need", "blob": c.blob, "sha256": c.digest.hex(),
                                          "missing": fresh.missing()})]
+        old = self.blobs.get(c.blob)
         self.blobs[c.blob] = Blob(c.digest.hex(), whole)
+        if old is not None:  # the new version's bytes were reserved with its offer
+            self.memory.release(len(old.data))
         self.stats[f"blobs_stored:{c.blob}"] += 1
         self.broadcast(wire.encode_control({"kind": "blob", "blob": c.blob,
                                             "sha256": c.digest.hex(), "size": len(whole)}))
@@ -270,11 +296,26 @@ class Room:
             if key not in self._partial:
                 # One pending version per blob: a newer texture drops an older partial one.
                 for k in [k for k in self._partial if k[0] == name]:
-                    del self._partial[k]
+                    self.memory.release(self._partial.pop(k).size)
+                if not self.memory.reserve(size):
+                    self.stats["blobs_refused"] += 1
+                    return wire.encode_control({
+                        "kind": "refused", "blob": name, "sha256": digest_hex,
+                        "reason": f"the relay has no room for {size / 2**20:.1f} MiB more (it "
+                                  f"holds {self.memory.used / 2**20:.0f} of its "
+                                  f"{self.memory.limit / 2**20:.0f} MiB for uploads); try again "
+                                  f"once a room is closed"})
                 self._partial[key] = _Partial(size, wire.chunk_count(size))
             missing = self._partial[key].missing()
         return wire.encode_control({"kind": "need", "blob": name, "sha256": digest_hex,
                                     "missing": missing})
+
+    def drop_blobs(self) -> None:
+        """Forget every blob, stored or arriving, and give their memory back (the room closes)."""
+        self.memory.release(sum(len(b.data) for b in self.blobs.values())
+                            + sum(p.size for p in self._partial.values()))
+        self.blobs.clear()
+        self._partial.clear()
 
 
 def pong(ping: dict) -> bytes:
@@ -299,8 +340,10 @@ def _check_stream(stream) -> dict:
 class Registry:
     """All rooms and their tokens. Tokens: 256-bit random, expiring, revocable."""
 
-    def __init__(self, token_ttl_s: float = 12 * 3600, code_ttl_s: float = 15 * 60) -> None:
+    def __init__(self, token_ttl_s: float = 12 * 3600, code_ttl_s: float = 15 * 60,
+                 blob_memory: int = BLOB_MEMORY) -> None:
         self.token_ttl_s, self.code_ttl_s = token_ttl_s, code_ttl_s
+        self.blob_memory = BlobMemory(blob_memory)  # shared by all rooms
         self.rooms: dict[str, Room] = {}
         self._grants: dict[str, Grant] = {}  # sha256(token) -> grant
         self._codes: dict[str, tuple[str, float]] = {}  # code -> (room id, expires)
@@ -320,7 +363,7 @@ class Registry:
 
     def create_room(self) -> tuple[Room, str, str, str]:
         """-> (room, doctor token, patient token, patient short code)."""
-        room = Room(secrets.token_hex(8))
+        room = Room(secrets.token_hex(8), self.blob_memory)
         self.rooms[room.id] = room
         return room, self._issue(room.id, DOCTOR), self._issue(room.id, PATIENT), self._new_code(room.id)
 
@@ -380,7 +423,8 @@ class Registry:
     def close_room(self, room: Room) -> None:
         self.revoke(room, PATIENT)
         self.revoke(room, DOCTOR)
-        self.rooms.pop(room.id, None)
+        if self.rooms.pop(room.id, None) is not None:
+            room.drop_blobs()
 
     def prune(self) -> list[Room]:
         """Forget expired grants and codes (a revoked one answers 403 until it expires), and

@@ -381,6 +381,8 @@ class RelayServer:
                     continue
                 for reply in room.on_patient_message(msg.data):
                     await ws.send_bytes(reply)
+        except ConnectionResetError:  # the patient left while a reply was going out
+            pass
         finally:
             room.connections.pop(ws, None)
             room.detach_patient(ws)

@@ -78,6 +78,10 @@ class Refused(VrmiError):
     """The server turned the token away (401/403): retrying cannot help."""
 
 
+class BlobRefused(VrmiError):
+    """The relay would not take a blob (it has no memory left for it); the stream goes on."""
+
+
 class WSLink:
     """A WebSocket over TLS: everything reliable and in order, poses too."""
 
@@ -137,7 +141,7 @@ class Publisher:
         self._blobs: dict[str, bytes] = {}  # name -> data, until the server has stored it
         self._chunks: deque[tuple[str, bytes]] = deque()  # (blob name, chunk message)
         self._work = asyncio.Event()
-        self._stored: dict[str, asyncio.Event] = {}
+        self._stored: dict[str, asyncio.Future] = {}
         self._to_offer: set[str] = set()
         self._stop = asyncio.Event()
 
@@ -157,12 +161,17 @@ class Publisher:
         self._pose = wire.encode_pose(pose)
         self._work.set()
 
-    def publish_blob(self, name: str, data: bytes) -> asyncio.Event:
-        """Send a blob whole (resuming after breaks); the event is set once stored. A newer
-        blob of the same name replaces one still being sent: its queued chunks are dropped."""
+    def publish_blob(self, name: str, data: bytes) -> asyncio.Future:
+        """Send a blob whole (resuming after breaks) -> a future done once it is stored, or
+        failed with BlobRefused. A newer blob of the same name replaces one still being sent:
+        its queued chunks are dropped and its future cancelled. Call on the event loop."""
         self._chunks = deque(c for c in self._chunks if c[0] != name)
         self._blobs[name] = data
-        done = self._stored[name] = asyncio.Event()
+        if name in self._stored:
+            self._stored[name].cancel()
+        done = self._stored[name] = asyncio.get_running_loop().create_future()
+        # A refusal is also told as an event: no "exception never retrieved" when nobody awaits.
+        done.add_done_callback(lambda f: f.cancelled() or f.exception())
         self._to_offer.add(name)
         self._work.set()
         return done
@@ -281,14 +290,29 @@ class Publisher:
                     self._work.set()
             elif msg["kind"] == "stored":
                 self._mark_stored(msg["blob"], msg["sha256"])
+            elif msg["kind"] == "refused":
+                self._mark_stored(msg["blob"], msg["sha256"], refused=str(msg.get("reason")))
 
-    def _mark_stored(self, name: str, digest: str) -> None:
+    def _mark_stored(self, name: str, digest: str, refused: str | None = None) -> None:
+        """The blob being sent as name, if its digest is this one, is done with: stored, or
+        refused for the reason given (and not offered again)."""
         data = self._blobs.get(name)
-        if data is not None and hashlib.sha256(data).hexdigest() == digest:
-            del self._blobs[name]
+        if data is None or hashlib.sha256(data).hexdigest() != digest:
+            return
+        del self._blobs[name]
+        done = self._stored[name]
+        if refused is None:
             self.stats["blobs_stored"] += 1
             self.on_event("blob_stored", blob=name, bytes=len(data))
-            self._stored[name].set()
+            if not done.done():
+                done.set_result(None)
+        else:
+            self._chunks = deque(c for c in self._chunks if c[0] != name)
+            self.stats["blobs_refused"] += 1
+            self.on_event("blob_refused", blob=name, bytes=len(data), reason=refused)
+            if not done.done():
+                done.set_exception(BlobRefused(f"the {name} ({len(data)} bytes) was refused: "
+                                               f"{refused}"))
 
 
 def _offer(name: str, data: bytes) -> bytes:
