@@ -13,7 +13,8 @@ import pytest
 
 from vrmi.streaming import wire
 from vrmi.streaming.rooms import Registry, Room, Viewer
-from vrmi.streaming.server import RelayServer, setup_logging
+from vrmi.streaming.log import setup_logging
+from vrmi.streaming.server import RelayServer
 from vrmi.streaming.tls import ensure_self_signed
 from vrmi.streaming.uplink import BlobRefused, Publisher, parse_invitation, redeem, tls_for
 
@@ -623,8 +624,8 @@ def test_uploads_past_the_relays_memory_are_refused_until_a_room_closes(tls):
         await asyncio.wait_for(pub_a.publish_blob("texture", bytes(700_000)), 10)
         pub_b, task_b = start_publisher(second)
         texture = b"\x01" * 700_000
-        with pytest.raises(BlobRefused, match=r"the texture \(700000 bytes\) was refused: the relay "
-                                              r"has no room for 0\.7 MiB more \(it holds 1 of its 1 MiB"):
+        with pytest.raises(BlobRefused, match=r"the texture \(700000 bytes\) was refused: the relay's "
+                                              r"memory for uploads is full; try again later$"):
             await asyncio.wait_for(pub_b.publish_blob("texture", texture), 10)
         assert pub_b.stats["chunks_sent"] == 0  # refused whole, at the offer
         ws = await doctor(server, http, pin, second["doctor_token"])
@@ -642,31 +643,48 @@ def test_uploads_past_the_relays_memory_are_refused_until_a_room_closes(tls):
             await asyncio.gather(task, return_exceptions=True)
 
 
-def test_a_room_holds_each_blob_once_in_the_relays_memory():
+def test_a_room_holds_each_blob_once_in_the_relays_memory(monkeypatch):
     """A newer version is reserved whole beside the stored one while it arrives, the older is
-    given back once the newer is stored, and an upload abandoned for a newer one frees its
-    reservation."""
+    given back once the newer is stored; an upload given up for a newer one, or for the stored
+    one offered again, or left without a chunk for PARTIAL_IDLE_S frees its reservation; a
+    closed room gives back everything, and messages that reach it while its connections are
+    being ended hold nothing again."""
+    import vrmi.streaming.rooms as rooms
+
     registry = Registry(blob_memory=1 << 20)
     room, *_ = registry.create_room()
     room.on_patient_message(wire.encode_control({"kind": "hello", "stream": STREAM}))
 
-    def upload(data, whole=True):
+    def upload(data, whole=True, name="texture", into=room):
         digest = hashlib.sha256(data).digest()
-        need = wire.decode_control(room.on_patient_message(wire.encode_control(
-            {"kind": "offer", "blob": "texture", "size": len(data), "sha256": digest.hex()}))[0])
-        assert need["kind"] == "need"
-        for i, chunk in enumerate(wire.split_blob("texture", data)):
-            if whole or i == 0:
-                room.on_patient_message(chunk)
+        replies = into.on_patient_message(wire.encode_control(
+            {"kind": "offer", "blob": name, "size": len(data), "sha256": digest.hex()}))
+        missing = wire.decode_control(replies[0])["missing"] if replies else []
+        chunks = wire.split_blob(name, data)
+        for i in missing if whole else missing[:1]:
+            into.on_patient_message(chunks[i])
+        return replies
 
-    upload(bytes(300_000))
+    stored = bytes(300_000)
+    upload(stored)
     assert registry.blob_memory.used == 300_000
     upload(b"\x01" * 200_000, whole=False)  # arriving beside the stored one
     assert registry.blob_memory.used == 500_000
+    upload(stored)  # the stored version again: the other is given up
+    assert registry.blob_memory.used == 300_000
+    upload(b"\x01" * 200_000, whole=False)
     upload(b"\x02" * 100_000)  # replaces both
     assert registry.blob_memory.used == 100_000 and len(room.blobs["texture"].data) == 100_000
+    upload(bytes(150_000), whole=False, name="recording")
+    registry.prune()
+    assert registry.blob_memory.used == 250_000  # not idle yet
+    monkeypatch.setattr(rooms, "PARTIAL_IDLE_S", 0.0)
+    registry.prune()
+    assert registry.blob_memory.used == 100_000 and room.stats["rejected"] == 0
     registry.close_room(room)
     assert registry.blob_memory.used == 0
+    assert upload(bytes(1000), name="model") == [] and registry.blob_memory.used == 0
+    assert room.blobs == {}
 
 
 def test_vrmi_upload_says_the_relay_refused_it(tls, tmp_path):
@@ -682,4 +700,5 @@ def test_vrmi_upload_says_the_relay_refused_it(tls, tmp_path):
         rc, out, err = await vrmi_upload(path, room["invite"], "--timeout", "25")
         assert rc == 2 and time.monotonic() - start < 20, (rc, out, err)
         assert err.startswith(f"vrmi upload: error: {path}: not delivered: the "), err
-        assert ") was refused: the relay has no room for" in err and len(err.splitlines()) == 1, err
+        assert ") was refused: larger than this relay takes for uploads (0.0625 MiB)" in err, err
+        assert len(err.splitlines()) == 1, err

@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from vrmi.streaming.server import RelayServer, setup_logging
+from vrmi.streaming.log import setup_logging
+from vrmi.streaming.server import RelayServer
 from vrmi.streaming.tls import ensure_self_signed
 
 REPO = Path(__file__).resolve().parent.parent

@@ -115,12 +115,13 @@ def _frames(args, source=None):
 
 def _sender(loop, publisher, name: str, runner: asyncio.Task):
     """send(data) for another thread: publishes the blob on the loop; -> a
-    concurrent.futures.Future, done once the server has stored (or refused) it or the
-    publisher's runner has ended (so nothing waits on a delivery that cannot come)."""
+    concurrent.futures.Future, done once the server has stored it (failed with BlobRefused
+    when it refused it) or the publisher's runner has ended (so nothing waits on a delivery that cannot come)."""
     async def publish(data: bytes) -> None:
-        # A refused update is told by the publisher's blob_refused event; the next may fit.
         stored = publisher.publish_blob(name, data)
         await asyncio.wait({stored, runner}, return_when=asyncio.FIRST_COMPLETED)
+        if stored.done() and not stored.cancelled():
+            stored.result()  # BlobRefused: the caller's future fails with it
 
     return lambda data: asyncio.run_coroutine_threadsafe(publish(data), loop)
 

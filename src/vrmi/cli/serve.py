@@ -40,8 +40,9 @@ def run(args) -> int:
 async def _serve(args) -> None:
     from pathlib import Path
 
+    from vrmi.streaming.log import setup_logging
     from vrmi.streaming.rooms import Registry
-    from vrmi.streaming.server import RelayServer, setup_logging
+    from vrmi.streaming.server import RelayServer
     from vrmi.streaming.tls import ensure_self_signed
 
     setup_logging()

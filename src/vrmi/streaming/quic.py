@@ -23,7 +23,8 @@ from aioquic.quic.events import ConnectionTerminated, DatagramFrameReceived, Str
 
 from vrmi.streaming import wire
 from vrmi.streaming.rooms import PATIENT, AuthError
-from vrmi.streaming.server import RelayServer, event
+from vrmi.streaming.log import event
+from vrmi.streaming.server import RelayServer
 
 ALPN = "vrmi/1"
 IDLE_TIMEOUT_S = 6.0  # a vanished patient is noticed this soon (pings come every 2 s)

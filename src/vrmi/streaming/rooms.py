@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import logging
 import secrets
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from vrmi.streaming import wire
+from vrmi.streaming.log import event
 
 PATIENT, DOCTOR = "patient", "doctor"
 # Short codes: no 0/O, 1/I/L, U (it reads as V); 8 of them is ~39 bits, and a
@@ -25,6 +27,7 @@ CODE_FAILURES_PER_MINUTE = 20  # from one client address
 CODE_FAILURES_TOTAL_PER_MINUTE = 200  # from all of them together
 STREAM_FIELDS = ("hand_model", "side", "joint_names", "moving", "fps")
 BLOB_MEMORY = 2 << 30  # bytes all rooms' blobs may hold together, by default
+PARTIAL_IDLE_S = 300.0  # a blob that got no chunk for this long is abandoned (prune)
 
 
 def now_us() -> int:
@@ -96,6 +99,7 @@ class _Partial:
     size: int
     count: int
     chunks: dict[int, bytes] = field(default_factory=dict)
+    touched: float = field(default_factory=time.monotonic)  # its offer or last chunk
 
     def missing(self) -> list[int]:
         return [i for i in range(self.count) if i not in self.chunks]
@@ -112,7 +116,9 @@ class BlobMemory:
 
     A room may hold up to MAX_BLOB per blob kind, and as much again arriving; many rooms
     together would run a relay out of memory. An offer is reserved its whole size when it is
-    accepted, so the relay answers one it cannot hold at once (`refused`), not halfway.
+    accepted, so the relay answers one it cannot hold at once (`refused`), not halfway; a
+    reservation ends with the blob's next version, a room's closing, or PARTIAL_IDLE_S
+    without a chunk (Registry.prune).
     """
 
     def __init__(self, limit: int = BLOB_MEMORY) -> None:
@@ -134,6 +140,7 @@ class Room:
     def __init__(self, room_id: str, memory: BlobMemory | None = None) -> None:
         self.id = room_id
         self.memory = memory or BlobMemory()
+        self.closed = False  # drop_blobs() ran: late messages must not hold memory again
         self.created = time.time()
         self.stream: dict | None = None
         self.latest_pose: bytes | None = None
@@ -208,6 +215,8 @@ class Room:
 
     def on_patient_message(self, data: bytes) -> list[bytes]:
         """One message from the publisher -> the replies to send it. Never raises on bad input."""
+        if self.closed:  # while its connections are being ended
+            return []
         try:
             kind = wire.message_type(data)
             if kind == wire.POSE:
@@ -245,6 +254,7 @@ class Room:
         if part.size != c.size:
             raise wire.WireError(f"chunk: size {c.size} differs from the offer's {part.size}")
         part.chunks[c.index] = c.data
+        part.touched = time.monotonic()
         if part.missing():
             return []
         del self._partial[(c.blob, c.digest)]
@@ -289,29 +299,44 @@ class Room:
         if len(digest) != 32:
             raise wire.WireError("control: offer needs a hex SHA-256")
         have = self.blobs.get(name)
+        key = (name, digest)
+        # One pending version per blob: offering another (the stored one too) drops the older.
+        for k in [k for k in self._partial if k[0] == name and k != key]:
+            self.memory.release(self._partial.pop(k).size)
         if have is not None and have.digest == digest_hex:
             missing: list[int] = []
         else:
-            key = (name, digest)
             if key not in self._partial:
-                # One pending version per blob: a newer texture drops an older partial one.
-                for k in [k for k in self._partial if k[0] == name]:
-                    self.memory.release(self._partial.pop(k).size)
                 if not self.memory.reserve(size):
-                    self.stats["blobs_refused"] += 1
-                    return wire.encode_control({
-                        "kind": "refused", "blob": name, "sha256": digest_hex,
-                        "reason": f"the relay has no room for {size / 2**20:.1f} MiB more (it "
-                                  f"holds {self.memory.used / 2**20:.0f} of its "
-                                  f"{self.memory.limit / 2**20:.0f} MiB for uploads); try again "
-                                  f"once a room is closed"})
+                    return self._refuse(name, digest_hex, size)
                 self._partial[key] = _Partial(size, wire.chunk_count(size))
             missing = self._partial[key].missing()
         return wire.encode_control({"kind": "need", "blob": name, "sha256": digest_hex,
                                     "missing": missing})
 
+    def _refuse(self, name: str, digest_hex: str, size: int) -> bytes:
+        """The answer to an offer the relay's memory cannot hold. The patient learns why, not
+        how much the relay holds (that would tell of other rooms); the operator's log says."""
+        self.stats["blobs_refused"] += 1
+        event("blob_refused", logging.WARNING, room=self.id, blob=name, bytes=size,
+              used=self.memory.used, limit=self.memory.limit)
+        if size > self.memory.limit:
+            reason = f"larger than this relay takes for uploads ({self.memory.limit / 2**20:g} MiB)"
+        else:
+            reason = "the relay's memory for uploads is full; try again later"
+        return wire.encode_control({"kind": "refused", "blob": name, "sha256": digest_hex,
+                                    "reason": reason})
+
+    def drop_idle_partials(self, idle_s: float) -> None:
+        """Give back the memory of blobs whose upload got no chunk for idle_s (abandoned)."""
+        now = time.monotonic()
+        for k in [k for k, p in self._partial.items() if now - p.touched > idle_s]:
+            self.memory.release(self._partial.pop(k).size)
+
     def drop_blobs(self) -> None:
-        """Forget every blob, stored or arriving, and give their memory back (the room closes)."""
+        """Forget every blob, stored or arriving, and give their memory back (the room closes);
+        messages from here on are ignored."""
+        self.closed = True
         self.memory.release(sum(len(b.data) for b in self.blobs.values())
                             + sum(p.size for p in self._partial.values()))
         self.blobs.clear()
@@ -427,9 +452,9 @@ class Registry:
             room.drop_blobs()
 
     def prune(self) -> list[Room]:
-        """Forget expired grants and codes (a revoked one answers 403 until it expires), and
-        rooms that no unexpired, unrevoked token opens any more; -> the rooms removed (the
-        caller closes their connections)."""
+        """Forget expired grants and codes (a revoked one answers 403 until it expires), rooms
+        that no unexpired, unrevoked token opens any more, and abandoned uploads; -> the rooms
+        removed (the caller closes their connections)."""
         now = time.time()
         self._grants = {h: g for h, g in self._grants.items() if g.expires > now}
         self._codes = {c: v for c, v in self._codes.items() if v[1] > now}
@@ -438,4 +463,6 @@ class Registry:
         gone = [r for rid, r in self.rooms.items() if rid not in live]
         for room in gone:
             self.close_room(room)
+        for room in self.rooms.values():
+            room.drop_idle_partials(PARTIAL_IDLE_S)
         return gone

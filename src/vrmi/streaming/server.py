@@ -27,43 +27,18 @@ import logging
 import os
 import re
 import secrets
-import sys
 from pathlib import Path
 
 from aiohttp import WSMsgType, web
 
 from vrmi.errors import VrmiError
 from vrmi.streaming import wire
+from vrmi.streaming.log import event
 from vrmi.streaming.rooms import DOCTOR, PATIENT, AuthError, Registry, Room
 from vrmi.streaming.tls import fingerprint, server_context
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 IWER_MODULE = "build/iwer.module.js"
-log = logging.getLogger("vrmi.serve")
-
-
-class JsonFormatter(logging.Formatter):
-    """One JSON object per line: time, level, event and the event's fields."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        entry = {"t": round(record.created, 3), "level": record.levelname.lower(), "event": record.getMessage()}
-        entry.update(getattr(record, "fields", {}))
-        return json.dumps(entry, separators=(",", ":"))
-
-
-def setup_logging(stream=sys.stderr, level: int = logging.INFO) -> None:
-    handler = logging.StreamHandler(stream)
-    handler.setFormatter(JsonFormatter())
-    log.handlers[:] = [handler]
-    log.setLevel(level)
-    log.propagate = False
-
-
-def event(name: str, level: int = logging.INFO, **fields) -> None:
-    """A structured log line. Callers pass room ids and counts, never tokens or codes."""
-    log.log(level, name, extra={"fields": fields})
-
-
 def find_node_package(name: str, marker: str) -> Path | None:
     """node_modules/NAME, installed by `npm ci` (no CDN): $VRMI_<NAME>_DIR, the working
     folder, or the source checkout this package runs from; None when not installed."""

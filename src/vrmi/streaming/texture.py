@@ -62,6 +62,7 @@ def session_texture(session) -> tuple[bytes, int] | None:
 MIN_GAIN = 0.05  # share of the hand's surface an update must add to the last one sent
 MIN_INTERVAL_S = 2.0  # between two updates: each is up to 300 KB on the patient's uplink
 CHECK_S = 1.0  # how often the coverage is looked at
+REFUSED_RETRY_S = 30.0  # after the relay refused an update (its memory was full)
 # At most two key frames a second: the texture grows over seconds, and the worker must leave
 # the pose pipeline (and, on one machine, the relay and the viewer) their share of the CPU.
 KEY_FRAME_GAP_S = 0.5
@@ -80,7 +81,8 @@ class LiveTexture:
     more), checking the coverage and building and encoding an update (~0.5-1.7 s for
     1024² with 16 views per texel, on two busy cores, measured before each view's level was
     matched, which adds ~0.7 s with 30 key frames) run on one thread of their own. An update goes to send(data), which
-    returns a concurrent Future done once the server has stored it, when the coverage
+    returns a concurrent Future done once the server has stored it (failed if the relay
+    refused it: then it is due again, REFUSED_RETRY_S later), when the coverage
     has grown by min_gain since the last one and min_interval_s have passed. One update is in flight at a
     time and the next is built from the then newest state, so a slow uplink gets fewer
     updates rather than half-sent ones abandoned for newer ones. While a result is
@@ -98,6 +100,7 @@ class LiveTexture:
         self.send, self.min_gain, self.min_interval_s = send, min_gain, min_interval_s
         self.fuser = None  # once built (off the frame loop); frames before that are skipped
         self.coverage_sent = 0.0  # coverage()['total'] of the last update sent
+        self._coverage_stored = 0.0  # ... of the last one the server took
         self.updates = 0
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="vrmi-texture")
         self._job = self._pool.submit(lambda: TextureFuser(model, model.rest(shape), K, width,
@@ -160,6 +163,12 @@ class LiveTexture:
 
     def _update(self, min_gain: float) -> None:
         """On the update thread: send an update if the coverage grew by min_gain."""
+        if self._sent is not None and self._sent.done():
+            if self._sent.exception() is None:
+                self._coverage_stored = self.coverage_sent
+            else:  # refused: due again now, and the one after not before REFUSED_RETRY_S
+                self.coverage_sent = self._coverage_stored
+                self._due = max(self._due, time.monotonic() + REFUSED_RETRY_S)
         coverage = self.fuser.coverage()["total"]
         if coverage < self.coverage_sent + min_gain:
             return
