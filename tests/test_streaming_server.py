@@ -439,9 +439,12 @@ def test_vrmi_upload_delivers_a_session(tls, tmp_path):
         assert rc == 0, (out, err)
         r = await http.get(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["doctor_token"]))
         assert set((await r.json())["blobs"]) == {"model", "texture", "recording", "keyframes"}
-        # This session has no key frames: an empty list goes, replacing any earlier upload's.
+        # This session has no key frames: an empty list of the recording's goes, replacing any
+        # earlier upload's.
+        r = await http.get(f"{server.base_url}/api/room/blob/recording", ssl=pin, headers=auth(room["doctor_token"]))
+        poses = await r.read()
         r = await http.get(f"{server.base_url}/api/room/blob/keyframes", ssl=pin, headers=auth(room["doctor_token"]))
-        assert r.status == 200 and await r.read() == b""
+        assert r.status == 200 and await r.read() == hashlib.sha256(poses).digest()
         # The texture travels as WebP within the budget, confidence as its alpha.
         r = await http.get(f"{server.base_url}/api/room/blob/texture", ssl=pin, headers=auth(room["doctor_token"]))
         sent = await r.read()

@@ -154,14 +154,23 @@ def test_javascript_decoder_matches_python():
 @pytest.mark.skipif(shutil.which("node") is None, reason="node is not installed")
 @pytest.mark.parametrize("blob", ["meshes", "keyframes"])
 def test_timed_blob_round_trips_through_the_javascript_decoder(blob):
+    """Meshes are timed items; keyframes the same after the SHA-256 of their recording."""
     items = [(0, b"item-0"), (33_333, b""), (2**40, bytes(range(256)) * 3)]
-    packed = wire.pack_timed(blob, items)
-    assert len(packed) == sum(12 + len(d) for _, d in items)
+    recording = b"the recording's pose frames"
+    packed = wire.pack_timed(blob, items) if blob == "meshes" else wire.pack_keyframes(recording, items)
+    head = 0 if blob == "meshes" else 32
+    assert len(packed) == head + sum(12 + len(d) for _, d in items)
     checks = [{"hex": packed.hex(), "as": blob}, {"hex": packed[:-1].hex(), "as": blob},
-              {"hex": packed[:5].hex(), "as": blob}]
+              {"hex": packed[:head + 5].hex(), "as": blob}]
+    if blob == "keyframes":
+        checks.append({"hex": packed[:31].hex(), "as": blob})
     r = subprocess.run(["node", str(JS)], input=json.dumps(checks), capture_output=True, text=True,
                        timeout=30, check=True)
-    whole, cut, stub = json.loads(r.stdout)
+    whole, cut, stub, *headless = json.loads(r.stdout)
+    if blob == "keyframes":
+        assert whole["recording"] == hashlib.sha256(recording).hexdigest()
+        whole = whole["items"]
+        assert headless[0]["wireError"] and "no recording's SHA-256" in headless[0]["error"]
     assert [(m["captureUs"], bytes.fromhex(m["hex"])) for m in whole] == items
     assert cut["wireError"] and cut["error"].startswith(blob) and "runs past the end" in cut["error"]
     assert stub["wireError"] and "truncated" in stub["error"]
@@ -174,7 +183,7 @@ def test_upload_thins_a_long_recordings_key_frames_to_fit_one_blob(monkeypatch):
 
     monkeypatch.setattr(wire, "MAX_BLOB", 1000)
     partials = [(k / 10, {"index": k}, bytes([k]) * 300) for k in range(10)]  # 3120 bytes packed
-    timed = lambda kept: wire.pack_timed("keyframes", [(round(t * 1e6), d) for t, _, d in kept])  # noqa: E731
-    assert keyframes_blob(partials[:3]) == (timed(partials[:3]), 1)
-    blob, step = keyframes_blob(partials)
+    timed = lambda kept: wire.pack_keyframes(b"poses", [(round(t * 1e6), d) for t, _, d in kept])  # noqa: E731
+    assert keyframes_blob(partials[:3], b"poses") == (timed(partials[:3]), 1)
+    blob, step = keyframes_blob(partials, b"poses")
     assert step == 4 and blob == timed(partials[::4]) and len(blob) <= 1000

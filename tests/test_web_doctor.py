@@ -13,6 +13,7 @@ import ssl
 import subprocess
 import sys
 import threading
+import types
 import urllib.request
 from pathlib import Path
 
@@ -262,3 +263,34 @@ def test_recording_shows_the_skin_as_each_key_frame_saw_it(server, tmp_path):
     assert b0 > r0 + 40 and b0 > g0, f"before the first key frame: not the fused (blue) texture: {colours[0]}"
     assert r1 > b1 + 40 and r1 > g1 + 40, f"at 1.5 s: not the red key frame: {colours[1]}"
     assert g2 > r2 + 40 and g2 > b2 + 40, f"at 2.5 s: not the green key frame: {colours[2]}"
+    assert all(m["keyframesOfRecording"] for m in out["moments"])
+
+    # An upload stopped halfway: a newer recording, but not its key frames. The room's key
+    # frames are of the other recording, so this one wears its fused texture throughout.
+    from vrmi.cli.upload import recording_blob
+    from vrmi.hand.articulation import build_articulation
+    from vrmi.streaming.uplink import Publisher, parse_invitation, tls_for
+
+    frames = [PoseFrame(i, i / 30, True, 1.0, quats, np.array([0.0, 0.05, 0.45])) for i in range(60)]
+    newer = recording_blob(types.SimpleNamespace(frames=frames), build_articulation(model).moving_joints)
+
+    async def send_recording():
+        inv = parse_invitation(room["invite"])
+        pub = Publisher(inv, tls_for(inv))
+        task = asyncio.create_task(pub.run())
+        await asyncio.wait_for(pub.publish_blob("recording", newer), 20)
+        pub.stop()
+        await task
+
+    asyncio.run(send_recording())
+    r = subprocess.run(["node", str(PAGE_JS), room["doctor_link"], str(tmp_path), "--moment", "[[1.5, null]]"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    shown = got["moments"][0]
+    assert got["pageErrors"] == [] and shown["recordingFrames"] == 60 and shown["keyframes"] == 2
+    assert not shown["keyframesOfRecording"] and shown["momentShownUs"] is None
+    shot = cv2.cvtColor(cv2.imread(str(tmp_path / "moment-0.png")), cv2.COLOR_BGR2RGB).astype(int)
+    view = shot[: shot.shape[0] - 70]
+    r3, g3, b3 = view[np.abs(view - BACKGROUND).sum(axis=2) > 40].mean(axis=0)
+    assert b3 > r3 + 40 and b3 > g3, f"another recording's key frame on this one: {(r3, g3, b3)}"

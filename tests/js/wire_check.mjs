@@ -18,7 +18,9 @@ const out = items.map(({ hex, as }) => {
     if (as === 'pose') { const f = wire.decodePose(buffer); return { ...f, quats: Array.from(f.quats) }; }
     if (as === 'recording') return wire.decodeRecording(buffer).map((f) => ({ ...f, quats: Array.from(f.quats) }));
     if (as === 'control') return wire.decodeControl(buffer);
-    if (as === 'meshes' || as === 'keyframes') return wire.decodeTimed(buffer, as).map((m) => ({ captureUs: m.captureUs, hex: Buffer.from(m.data).toString('hex') }));
+    const timed = (list) => list.map((m) => ({ captureUs: m.captureUs, hex: Buffer.from(m.data).toString('hex') }));
+    if (as === 'meshes') return timed(wire.decodeTimed(buffer, as));
+    if (as === 'keyframes') { const k = wire.decodeKeyframes(buffer); return { recording: k.recording, items: timed(k.items) }; }
     if (as === 'encode-control') return Buffer.from(wire.encodeControl(JSON.parse(bytes.toString()))).toString('hex');
     return { error: `unknown kind ${as}` };
   } catch (e) {

@@ -34,19 +34,19 @@ def recording_blob(session, moving) -> bytes:
     return bytes(out)
 
 
-def keyframes_blob(keyframes: list[tuple[float, dict, bytes]]) -> tuple[bytes, int]:
-    """The texture's key-frame partials (session blobs: time s, meta, WebP) as a "keyframes"
-    blob, and the step it takes them at: every one, or every step-th where all of them would
-    pass a blob's limit (a long recording keeps its poses and texture and a thinner skin
-    history rather than none)."""
+def keyframes_blob(keyframes: list[tuple[float, dict, bytes]], recording: bytes) -> tuple[bytes, int]:
+    """The texture's key-frame partials (session blobs: time s, meta, WebP) of the recording
+    blob recording as a "keyframes" blob, and the step it takes them at: every one, or every
+    step-th where all of them would pass a blob's limit (a long recording keeps its poses and
+    texture and a thinner skin history rather than none)."""
     from vrmi.errors import VrmiError
-    from vrmi.streaming.wire import MAX_BLOB, WireError, pack_timed
+    from vrmi.streaming.wire import MAX_BLOB, WireError, pack_keyframes
 
     step = max(1, -(-sum(12 + len(data) for _, _, data in keyframes) // MAX_BLOB))
     while step <= max(len(keyframes), 1):
         try:
-            return pack_timed("keyframes", [(round(t * 1e6), data)
-                                            for t, _, data in keyframes[::step]]), step
+            return pack_keyframes(recording, [(round(t * 1e6), data)
+                                              for t, _, data in keyframes[::step]]), step
         except WireError:
             step += 1
     raise VrmiError(f"a texture key frame of {len(keyframes[0][2])} bytes: a blob holds at most "
@@ -95,7 +95,7 @@ async def _main(args) -> int:
     if "recording" in blobs:
         keyframes = [k for k in s.blobs(KEYFRAME) if k[1].get("source") == "video"]
         try:
-            blobs["keyframes"], step = keyframes_blob(keyframes)
+            blobs["keyframes"], step = keyframes_blob(keyframes, blobs["recording"])
         except VrmiError as e:
             raise VrmiError(f"{args.session}: {e}") from None
         if step > 1:

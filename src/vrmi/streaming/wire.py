@@ -219,16 +219,27 @@ def _check_head(data: bytes, kind: int, size: int, what: str) -> None:
 _TIMED_HEAD = struct.Struct("<qI")
 
 
-def pack_timed(blob: str, items: list[tuple[int, bytes]]) -> bytes:
+def pack_timed(blob: str, items: list[tuple[int, bytes]], head: bytes = b"") -> bytes:
     """A blob of timed items ("meshes": a reconstruction's Draco meshes; "keyframes": the
-    texture's per-key-frame partials, WebP): per item, its capture time (int64 µs from the
-    session's start), its length (uint32) and its bytes, items back to back."""
-    out = bytearray()
+    texture's per-key-frame partials, WebP, see pack_keyframes): after head, per item its
+    capture time (int64 µs from the session's start), its length (uint32) and its bytes,
+    items back to back."""
+    out = bytearray(head)
     for capture_us, data in items:
         out += _TIMED_HEAD.pack(int(capture_us), len(data)) + data
     if len(out) > MAX_BLOB:
         raise WireError(f"{blob}: {len(out)} bytes, a blob may hold at most {MAX_BLOB}")
     return bytes(out)
+
+
+def pack_keyframes(recording: bytes, items: list[tuple[int, bytes]]) -> bytes:
+    """The "keyframes" blob: the SHA-256 of the recording blob these key frames are of, then
+    the partials as pack_timed lays them out. The page shows them only over that recording, so
+    an upload stopped halfway (a refusal, a lost connection) never puts one recording's skin on
+    another."""
+    import hashlib
+
+    return pack_timed("keyframes", items, hashlib.sha256(recording).digest())
 
 
 def frame_stream(message: bytes) -> bytes:

@@ -67,14 +67,17 @@ let scanShown = null;
 // "skin at this moment" surface shows the last key frame at or before the playback time over
 // the fused texture, blended in by its confidence (its alpha), so where that frame did not see
 // the skin the fused texture shows (docs/texture.md). One key frame is decoded at a time; the
-// one before stays shown meanwhile.
+// one before stays shown meanwhile. They are shown only over the recording they are of (its
+// SHA-256 heads the blob): an upload stopped halfway may leave the room another's.
 let keyframes = []; // [{captureUs, data: ArrayBuffer}]
-const moment = { sha: null, loads: 0, index: -1, failed: -1, loading: false, texture: null,
-  map: { value: null }, mix: { value: 0 } };
+const moment = { sha: null, loads: 0, recording: null, index: -1, failed: -1, loading: false,
+  texture: null, map: { value: null }, mix: { value: 0 } };
 
 // --- received frames, playback state ----------------------------------------------------
 const live = []; // frames as received (newest last), each with arrivalMs
 let recording = [];
+let recordingSha = null; // hex SHA-256 of the recording blob loaded
+let recordingLoads = 0;
 const view = { source: 'live', paused: false, speed: 1, playUs: 0, following: true };
 const stats = { received: 0, rejected: 0, rendered: 0, latencies: [], arrivals: [], frameTimes: [], seqs: [],
   patient: 'connecting', server: 'connecting', offsetUs: 0, rttUs: null, samples: [],
@@ -198,19 +201,26 @@ function withMoment(material) {
 async function loadKeyframes(sha) {
   if (sha === moment.sha) return; // a reconnect's state names the blob the page has
   const load = ++moment.loads;
-  const got = wire.decodeTimed(await fetchBlob('keyframes'), 'keyframes');
+  const got = wire.decodeKeyframes(await fetchBlob('keyframes'));
   if (load !== moment.loads) return; // a newer blob's load began meanwhile
-  keyframes = got;
-  Object.assign(moment, { sha, index: -1, failed: -1 });
+  keyframes = got.items;
+  Object.assign(moment, { sha, recording: got.recording, index: -1, failed: -1 });
+  momentOption();
+}
+
+function momentOption() {
   const opt = $('surface').querySelector('option[value=moment]');
-  opt.disabled = keyframes.length === 0;
-  opt.textContent = keyframes.length ? `skin at this moment (${keyframes.length} key frames)` : 'skin at this moment';
+  const ours = moment.recording === recordingSha;
+  opt.disabled = !ours || keyframes.length === 0;
+  opt.textContent = !keyframes.length ? 'skin at this moment'
+    : ours ? `skin at this moment (${keyframes.length} key frames)`
+    : 'skin at this moment (key frames of another recording)';
 }
 
 // Each frame: the key frame for the playback time (none before the first: the fused texture).
 function updateMoment() {
   let k = -1;
-  if ($('surface').value === 'moment' && view.source === 'recording') {
+  if ($('surface').value === 'moment' && view.source === 'recording' && moment.recording === recordingSha) {
     for (let hi = keyframes.length; hi - k > 1;) {
       const mid = (k + hi) >> 1;
       if (keyframes[mid].captureUs <= view.playUs) k = mid; else hi = mid;
@@ -349,7 +359,14 @@ function onControl(msg) {
 }
 
 async function loadRecording() {
-  recording = wire.decodeRecording(await fetchBlob('recording'));
+  const load = ++recordingLoads;
+  const buffer = await fetchBlob('recording');
+  const frames = wire.decodeRecording(buffer);
+  const sha = wire.toHex(new Uint8Array(await crypto.subtle.digest('SHA-256', buffer)));
+  if (load !== recordingLoads) return; // a newer recording's load began meanwhile
+  recording = frames;
+  recordingSha = sha;
+  momentOption();
   const opt = $('source').querySelector('option[value=recording]');
   opt.disabled = false;
   opt.textContent = `recording (${recording.length} frames)`;
@@ -699,6 +716,7 @@ window.vrmi = {
     scans: scans.length,
     scanShownUs: scanShown ? scanShown.captureUs : null,
     keyframes: keyframes.length,
+    keyframesOfRecording: moment.recording !== null && moment.recording === recordingSha,
     momentShownUs: moment.mix.value > 0 && moment.index >= 0 ? keyframes[moment.index].captureUs : null,
     scanVertices: scanShown ? scanShown.geometry.attributes.position.count : 0, xrPresenting: renderer.xr.isPresenting, error: stats.error,
     status: $('status').textContent, bones: hand.bones.length,

@@ -92,12 +92,12 @@ export function encodeControl(msg) {
   return out.buffer;
 }
 
-/** A blob of timed items ("meshes": Draco meshes; "keyframes": the texture's key-frame partials)
+/** A blob of timed items from byte start ("meshes": Draco meshes; see decodeKeyframes)
  * -> [{captureUs, data: ArrayBuffer}, ...] (protocol.md). Throws WireError naming the blob. */
-export function decodeTimed(buffer, blob) {
+export function decodeTimed(buffer, blob, start = 0) {
   const dv = new DataView(buffer);
   const items = [];
-  for (let o = 0; o < buffer.byteLength;) {
+  for (let o = start; o < buffer.byteLength;) {
     if (o + 12 > buffer.byteLength) throw new WireError(`${blob}: truncated header at byte ${o}`);
     const n = dv.getUint32(o + 8, true);
     if (o + 12 + n > buffer.byteLength) throw new WireError(`${blob}: a ${n}-byte item at byte ${o} runs past the end`);
@@ -105,4 +105,16 @@ export function decodeTimed(buffer, blob) {
     o += 12 + n;
   }
   return items;
+}
+
+/** The "keyframes" blob -> {recording: the hex SHA-256 of the recording blob they are of,
+ * items: decodeTimed's list of the texture's key-frame partials}. Throws WireError. */
+export function decodeKeyframes(buffer) {
+  if (buffer.byteLength < 32) throw new WireError(`keyframes: ${buffer.byteLength} bytes, no recording's SHA-256`);
+  return { recording: toHex(new Uint8Array(buffer, 0, 32)), items: decodeTimed(buffer, 'keyframes', 32) };
+}
+
+/** Bytes (Uint8Array) -> lower-case hex, as the relay names digests. */
+export function toHex(bytes) {
+  return Array.from(bytes, (b) => b.toString(16).padStart(2, '0')).join('');
 }
