@@ -108,7 +108,8 @@ def test_updates_wait_for_a_coverage_gain_and_an_interval(fake_fuser, monkeypatc
 
 def test_a_refused_update_is_due_again_after_a_pause(fake_fuser, monkeypatch):
     """The relay refused an update (its memory was full): it was not delivered, so it goes
-    again without a new gain in coverage, but not before REFUSED_RETRY_S."""
+    again without a new gain in coverage, but not before REFUSED_RETRY_S after the refusal;
+    at the stream's end a refused update goes again at once."""
     import vrmi.streaming.texture as st
     from vrmi.streaming.uplink import BlobRefused
 
@@ -120,25 +121,31 @@ def test_a_refused_update_is_due_again_after_a_pause(fake_fuser, monkeypatch):
         done.set_exception(BlobRefused("the texture was refused"))
         return done
 
-    answers = [refused, refused, stored]
-    sent = []
-    lt = LiveTexture(FakeModel(), None, np.eye(3), 64, 64,
-                     lambda d: sent.append(d) or answers[len(sent) - 1](d), min_interval_s=0.3)
+    def live(answers):
+        sent = []
+        lt = LiveTexture(FakeModel(), None, np.eye(3), 64, 64,
+                         lambda d: sent.append(d) or answers[len(sent) - 1](d), min_interval_s=0.3)
+        wait([lt._job], 5)
+        return lt, sent
+
     frame, quats = np.zeros((64, 64, 3), np.uint8), np.zeros((21, 4))
 
-    def offer(pause=0.0):
+    def offer(lt, sent, pause=0.0):
         time.sleep(pause)
-        fake_fuser[0].total = 0.10
+        fake_fuser[-1].total = 0.10
         lt.add(frame, quats, np.zeros(3), time.monotonic())
         wait([lt._job], 5)
         return len(sent)
 
-    wait([lt._job], 5)
-    assert offer() == 1  # refused
-    assert offer(pause=0.35) == 2  # the same coverage, sent again: refused again
-    assert offer(pause=0.35) == 2  # past min_interval_s, within REFUSED_RETRY_S
-    assert offer(pause=0.35) == 3  # stored
-    assert offer(pause=0.7) == 3 and lt.coverage_sent == 0.10  # delivered: no gain, no update
+    lt, sent = live([refused, refused, stored])
+    counts = [offer(lt, sent, pause) for pause in (0.0, 0.35, 0.35, 0.35, 0.35, 0.7)]
+    # refused; past min_interval_s but within REFUSED_RETRY_S; again (refused); within it;
+    # again (stored); delivered, so no gain and no update.
+    assert counts == [1, 1, 2, 2, 3, 3] and lt.coverage_sent == 0.10
+    lt, sent = live([refused, stored])
+    assert offer(lt, sent) == 1
+    lt.finish(5)
+    assert len(sent) == 2
 
 
 def test_a_fusion_failure_stops_the_texture_not_the_stream(fake_fuser, images, connects,

@@ -649,9 +649,9 @@ def test_uploads_past_the_relays_memory_are_refused_until_a_room_closes(tls):
 def test_a_room_holds_each_blob_once_in_the_relays_memory(monkeypatch):
     """A newer version is reserved whole beside the stored one while it arrives, the older is
     given back once the newer is stored; an upload given up for a newer one, or for the stored
-    one offered again, or left without a chunk for PARTIAL_IDLE_S frees its reservation; a
-    closed room gives back everything, and messages that reach it while its connections are
-    being ended hold nothing again."""
+    one offered again, or left when the patient has been silent for PARTIAL_IDLE_S frees its
+    reservation; a closed room gives back everything, and messages that reach it while its
+    connections are being ended hold nothing again."""
     import vrmi.streaming.rooms as rooms
 
     registry = Registry(blob_memory=1 << 20)
@@ -678,10 +678,17 @@ def test_a_room_holds_each_blob_once_in_the_relays_memory(monkeypatch):
     upload(b"\x01" * 200_000, whole=False)
     upload(b"\x02" * 100_000)  # replaces both
     assert registry.blob_memory.used == 100_000 and len(room.blobs["texture"].data) == 100_000
+    # Two uploads arriving, one waiting its turn behind the other: kept while the patient
+    # is heard from (pings, chunks of the other), dropped once it has been silent too long.
+    monkeypatch.setattr(rooms, "PARTIAL_IDLE_S", 0.3)
     upload(bytes(150_000), whole=False, name="recording")
-    registry.prune()
-    assert registry.blob_memory.used == 250_000  # not idle yet
-    monkeypatch.setattr(rooms, "PARTIAL_IDLE_S", 0.0)
+    upload(bytes(100_000), whole=False, name="model")
+    for _ in range(4):
+        time.sleep(0.15)
+        room.on_patient_message(wire.encode_control({"kind": "ping", "t": 1}))
+        registry.prune()
+    assert registry.blob_memory.used == 350_000
+    time.sleep(0.4)
     registry.prune()
     assert registry.blob_memory.used == 100_000 and room.stats["rejected"] == 0
     registry.close_room(room)

@@ -86,7 +86,8 @@ async function moments(times) {
       el.dispatchEvent(new Event('input'));
     }, seconds);
     await waitFor((want) => window.vrmi.stats().momentShownUs === want, us);
-    await page.waitForTimeout(300); // renders with it in place
+    // Renders with it in place; with none due, long enough for one to be decoded if it were.
+    await page.waitForTimeout(us === null ? 1500 : 300);
     await page.screenshot({ path: path.join(outDir, `moment-${k}.png`) });
     shots.push(await page.evaluate(() => window.vrmi.stats()));
   }

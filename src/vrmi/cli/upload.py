@@ -89,8 +89,8 @@ async def _main(args) -> int:
     if texture is not None:
         blobs["texture"] = texture[0]
     # The skin as each key frame of the video saw it, for the page's "skin at this moment"
-    # (docs/texture.md); photos' partials are no moments of the recording. Sent, empty if need
-    # be, with every recording: the room must not keep an earlier upload's key frames.
+    # (docs/texture.md); photos' partials are no moments of the recording. Sent with every
+    # recording, with no partials if need be, so the room's key frames are this recording's.
     keyframes = []
     if "recording" in blobs:
         keyframes = [k for k in s.blobs(KEYFRAME) if k[1].get("source") == "video"]

@@ -27,7 +27,7 @@ CODE_FAILURES_PER_MINUTE = 20  # from one client address
 CODE_FAILURES_TOTAL_PER_MINUTE = 200  # from all of them together
 STREAM_FIELDS = ("hand_model", "side", "joint_names", "moving", "fps")
 BLOB_MEMORY = 2 << 30  # bytes all rooms' blobs may hold together, by default
-PARTIAL_IDLE_S = 300.0  # a blob that got no chunk for this long is abandoned (prune)
+PARTIAL_IDLE_S = 300.0  # uploads whose patient sent nothing for this long are abandoned (prune)
 
 
 def now_us() -> int:
@@ -99,7 +99,6 @@ class _Partial:
     size: int
     count: int
     chunks: dict[int, bytes] = field(default_factory=dict)
-    touched: float = field(default_factory=time.monotonic)  # its offer or last chunk
 
     def missing(self) -> list[int]:
         return [i for i in range(self.count) if i not in self.chunks]
@@ -118,7 +117,7 @@ class BlobMemory:
     together would run a relay out of memory. An offer is reserved its whole size when it is
     accepted, so the relay answers one it cannot hold at once (`refused`), not halfway; a
     reservation ends with the blob's next version, a room's closing, or PARTIAL_IDLE_S
-    without a chunk (Registry.prune).
+    without a message from the room's patient (Registry.prune).
     """
 
     def __init__(self, limit: int = BLOB_MEMORY) -> None:
@@ -141,6 +140,8 @@ class Room:
         self.id = room_id
         self.memory = memory or BlobMemory()
         self.closed = False  # drop_blobs() ran: late messages must not hold memory again
+        # A connected patient pings every 2 s: uploads go idle only once it has gone.
+        self._patient_heard = time.monotonic()
         self.created = time.time()
         self.stream: dict | None = None
         self.latest_pose: bytes | None = None
@@ -217,6 +218,7 @@ class Room:
         """One message from the publisher -> the replies to send it. Never raises on bad input."""
         if self.closed:  # while its connections are being ended
             return []
+        self._patient_heard = time.monotonic()
         try:
             kind = wire.message_type(data)
             if kind == wire.POSE:
@@ -254,7 +256,6 @@ class Room:
         if part.size != c.size:
             raise wire.WireError(f"chunk: size {c.size} differs from the offer's {part.size}")
         part.chunks[c.index] = c.data
-        part.touched = time.monotonic()
         if part.missing():
             return []
         del self._partial[(c.blob, c.digest)]
@@ -328,10 +329,12 @@ class Room:
                                     "reason": reason})
 
     def drop_idle_partials(self, idle_s: float) -> None:
-        """Give back the memory of blobs whose upload got no chunk for idle_s (abandoned)."""
-        now = time.monotonic()
-        for k in [k for k, p in self._partial.items() if now - p.touched > idle_s]:
-            self.memory.release(self._partial.pop(k).size)
+        """Give back the memory of the blobs still arriving when the patient has sent nothing
+        for idle_s: it has gone and not come back to resume them (each waits its turn behind
+        the others while it is there)."""
+        if time.monotonic() - self._patient_heard > idle_s:
+            for k in list(self._partial):
+                self.memory.release(self._partial.pop(k).size)
 
     def drop_blobs(self) -> None:
         """Forget every blob, stored or arriving, and give their memory back (the room closes);

@@ -39,6 +39,8 @@ from vrmi.streaming.tls import fingerprint, server_context
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 IWER_MODULE = "build/iwer.module.js"
+
+
 def find_node_package(name: str, marker: str) -> Path | None:
     """node_modules/NAME, installed by `npm ci` (no CDN): $VRMI_<NAME>_DIR, the working
     folder, or the source checkout this package runs from; None when not installed."""

@@ -80,12 +80,13 @@ class LiveTexture:
     extracts them in its own worker; building it (its atlas and worker: ~0.5 s or
     more), checking the coverage and building and encoding an update (~0.5-1.7 s for
     1024² with 16 views per texel, on two busy cores, measured before each view's level was
-    matched, which adds ~0.7 s with 30 key frames) run on one thread of their own. An update goes to send(data), which
-    returns a concurrent Future done once the server has stored it (failed if the relay
-    refused it: then it is due again, REFUSED_RETRY_S later), when the coverage
-    has grown by min_gain since the last one and min_interval_s have passed. One update is in flight at a
-    time and the next is built from the then newest state, so a slow uplink gets fewer
-    updates rather than half-sent ones abandoned for newer ones. While a result is
+    matched, which adds ~0.7 s with 30 key frames) run on one thread of their own. An
+    update is sent when the coverage has grown by min_gain since the last one and
+    min_interval_s have passed: send(data) returns a concurrent Future done once the
+    server has stored it, or failed if the relay refused it (its memory was full; the
+    update is then due again REFUSED_RETRY_S after the refusal, or at finish()). One update
+    is in flight at a time and the next is built from the then newest state, so a slow
+    uplink gets fewer updates rather than half-sent ones abandoned for newer ones. While a result is
     being read from the fuser's worker, the key frames offered to it are dropped
     (TextureFuser.add never waits); the poses go on.
     """
@@ -106,6 +107,7 @@ class LiveTexture:
         self._job = self._pool.submit(lambda: TextureFuser(model, model.rest(shape), K, width,
                                                            height, options=options))
         self._sent = None  # the last update's delivery (a Future)
+        self._sent_done_at = 0.0  # time.monotonic() when it was stored or refused
         self._due = 0.0  # time.monotonic() from which the next check may run
 
     def add(self, image: np.ndarray, quats: np.ndarray, translation: np.ndarray,
@@ -133,7 +135,7 @@ class LiveTexture:
             return
         if self._sent is not None:
             wait([self._sent], max(0.0, end - time.monotonic()))
-        self._job = self._pool.submit(self._update, 1e-6)
+        self._job = self._pool.submit(self._update, 1e-6, True)
         wait([self._job], max(0.0, end - time.monotonic()))
         if self._collect() and self._sent is not None:
             wait([self._sent], max(0.0, end - time.monotonic()))
@@ -161,14 +163,17 @@ class LiveTexture:
             self.fuser = result
         return True
 
-    def _update(self, min_gain: float) -> None:
-        """On the update thread: send an update if the coverage grew by min_gain."""
+    def _update(self, min_gain: float, last: bool = False) -> None:
+        """On the update thread: send an update if the coverage grew by min_gain (last: the
+        stream's end, when a refused one goes again at once)."""
         if self._sent is not None and self._sent.done():
-            if self._sent.exception() is None:
+            if self._sent.cancelled() or self._sent.exception() is None:
                 self._coverage_stored = self.coverage_sent
-            else:  # refused: due again now, and the one after not before REFUSED_RETRY_S
+            elif self.coverage_sent != self._coverage_stored:  # refused: not delivered
                 self.coverage_sent = self._coverage_stored
-                self._due = max(self._due, time.monotonic() + REFUSED_RETRY_S)
+                self._due = max(self._due, self._sent_done_at + REFUSED_RETRY_S)
+                if not last:
+                    return
         coverage = self.fuser.coverage()["total"]
         if coverage < self.coverage_sent + min_gain:
             return
@@ -177,4 +182,5 @@ class LiveTexture:
         data, _ = transmission_texture(bgr, confidence)
         self.coverage_sent, self.updates = coverage, self.updates + 1
         self._sent = self.send(data)
+        self._sent.add_done_callback(lambda _: setattr(self, "_sent_done_at", time.monotonic()))
         self._due = max(self._due, time.monotonic() + self.min_interval_s)

@@ -210,9 +210,9 @@ async function loadKeyframes(sha) {
 
 function momentOption() {
   const opt = $('surface').querySelector('option[value=moment]');
-  const ours = moment.recording === recordingSha;
+  const ours = recordingSha !== null && moment.recording === recordingSha;
   opt.disabled = !ours || keyframes.length === 0;
-  opt.textContent = !keyframes.length ? 'skin at this moment'
+  opt.textContent = !keyframes.length || recordingSha === null ? 'skin at this moment'
     : ours ? `skin at this moment (${keyframes.length} key frames)`
     : 'skin at this moment (key frames of another recording)';
 }
