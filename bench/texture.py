@@ -248,9 +248,13 @@ def main() -> int:
                seconds_two_photos_after_fit=float(np.median([x.seconds - x.seconds_fit
                                                              for x in runs])),
                psnr_two_photos_db=sp["psnr_db"], coverage_two_photos=r.coverage)
+    # The same machine's speed in this run, for the absolute target: the time in MediaPipe
+    # tracking frames (~12 ms each on a quiet machine of this kind).
+    res["two_photos_in_mediapipe_frames"] = res["seconds_two_photos"] * res["mediapipe_fps"]
     print(f"two photos: {res['seconds_two_photos']:.2f} s (after detection+fit "
-          f"{res['seconds_two_photos_after_fit']:.2f} s), PSNR {sp['psnr_db']:.2f} dB, "
-          f"coverage {r.coverage}")
+          f"{res['seconds_two_photos_after_fit']:.2f} s; the time of "
+          f"{res['two_photos_in_mediapipe_frames']:.0f} MediaPipe frames in this run), PSNR "
+          f"{sp['psnr_db']:.2f} dB, coverage {r.coverage}")
 
     # 4. real video: re-render error on held-out frames
     video = TESTDATA / "video" / "mediapipe_samples" / "hand_landmarker_test_video.mp4"
