@@ -212,8 +212,8 @@ def test_lighting_leaves_coloured_light_to_the_diffuse_fit():
     assert lit.ks == 0 or np.degrees(np.arccos(-lit.h[2])) <= MAX_HIGHLIGHT_DEG + 0.5
 
 
-def test_lighting_refits_as_views_come_and_when_asked():
-    from vrmi.texture.shading import REFIT_GROWTH, SAMPLES
+def test_lighting_refits_when_asked_and_only_then():
+    from vrmi.texture.shading import SAMPLES
 
     rng = np.random.default_rng(4)
     n, _, _, _, colour = _skin_under_light(rng, count=40000)
@@ -221,9 +221,8 @@ def test_lighting_refits_as_views_come_and_when_asked():
     with pytest.raises(ValueError, match="no view"):
         lit.refit()
     lit.add(colour[:2000], n[:2000])
-    first = lit.model
-    lit.add(colour[2000:2000 + int(2000 * REFIT_GROWTH) - 10], n[2000:2000 + int(2000 * REFIT_GROWTH) - 10])
-    assert lit.model is first, "a view that adds little is delit with the light known"
+    first = lit.refit()
+    lit.add(colour[2000:2100], n[2000:2100])
     assert lit.refit() is not first, "refit() takes every sample in"
     assert lit.refit() is lit.refit(), "and only once"
     for part in np.array_split(np.arange(4000, 40000), 6):
@@ -344,6 +343,21 @@ def test_fusion_ground_truth_poses(sample):
     kf = fu.keyframes()
     assert len(kf) == sum(keys) and kf[0].image(fu.atlas).shape == (512, 512, 4)
     assert kf[-1].time_s > kf[0].time_s
+    # The first key frame's partial is delit with the light of all the views, as the fused
+    # texture is, not with the one known when it came (fitted on that view alone).
+    from vrmi.texture.shading import Lighting
+    from vrmi.texture.view import extract_view
+
+    first = int(np.argmin(np.abs(tr["times"] - kf[0].time_s)))
+    view = extract_view(fu.atlas, s["model"].pose(s["rest"], tr["quats"][first], tr["translations"][first])[0],
+                        K, s["frames"][first])
+    assert np.array_equal(view.texels, kf[0].texels)
+    whole = np.clip(fu.state.lighting.refit().albedo(view.colour, view.normal), 0, 255)
+    alone = Lighting()
+    alone.add(view.colour, view.normal, view.weight)
+    own = np.clip(alone.refit().albedo(view.colour, view.normal), 0, 255)
+    err = np.abs(kf[0].albedo - whole).mean()
+    assert err < 1.0 and err < 0.2 * np.abs(kf[0].albedo - own).mean(), (err, np.abs(kf[0].albedo - own).mean())
 
 
 def test_key_frames_skip_still_and_blurred_frames(sample):

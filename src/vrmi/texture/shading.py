@@ -59,7 +59,6 @@ MAX_EXPONENT = 128.0
 SAMPLES = 8000  # texels the fit keeps (uniform over every view added)
 SAMPLES_PER_VIEW = 8000  # one view alone (a held-out frame, a photo) is fitted as well
 LUT_SIZE = 256  # the evaluation table's side (1.4 degrees of normal per cell)
-REFIT_GROWTH = 0.5  # between explicit refits, refit once the samples offered grew by this share
 
 
 def sh_basis(normals: np.ndarray, order: int = ORDER) -> np.ndarray:
@@ -305,12 +304,8 @@ def fit_light(colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | Non
 
 
 class Lighting:
-    """One session's light, fitted over every view added so far (see the module docstring).
-
-    `model` refits when the samples offered have grown by REFIT_GROWTH since the last fit
-    (key frames' partial textures are delit with the light known then); `refit()` brings it
-    up to date (the fused texture).
-    """
+    """One session's light, fitted over every view added so far (see the module docstring):
+    `refit()` brings it up to date when a texture or key-frame partial is asked for."""
 
     def __init__(self, order: int = ORDER, samples: int = SAMPLES, seed: int = 0):
         self.order, self.samples = order, samples
@@ -350,12 +345,6 @@ class Lighting:
         self._normal[slot[keep]] = n[rest[keep]]
         self._weight[slot[keep]] = w[rest[keep]]
         self._offered += len(c)
-
-    @property
-    def model(self) -> LightModel:
-        if self._model is None or self._offered > (1 + REFIT_GROWTH) * self._fitted_at:
-            self.refit()
-        return self._model
 
     def refit(self) -> LightModel:
         """Fit over every sample kept (a no-op when nothing was added since the last fit)."""
