@@ -408,18 +408,26 @@ def rerender_real(video: Path, quick: bool) -> dict:
     for f in held:
         v, _ = tr.model.pose(rest, f.quats, f.translation)
         photo = frames[f.index]
-        # The held-out frame's own light level (27 numbers) is fitted: the texture is not.
+        # The held-out frame's own light is fitted, the texture is not: the light's shape (27
+        # numbers) on the photo divided by the texture, as if the skin were of its mean colour,
+        # then its level (3). Fitted on the photo's colours alone, the skin's own variation went
+        # into the light, and its level was set where the shading peaked over normals the frame
+        # may not show: the first held-out frames re-rendered at 13-22 dB (27.9 at the median).
         light = Lighting()
         from vrmi.texture.view import extract_view
 
         view = extract_view(fu.atlas, v, K, photo)
         if len(view.texels) < 100:
             continue
-        light.add(view.colour, view.normal, view.weight)
+        albedo = fu.atlas.gather(tex)[view.texels].astype(np.float32)
+        light.add(view.colour / np.maximum(albedo, 1) * albedo.mean(0), view.normal, view.weight)
         img, mask = Q.render(K, w, h, v, tr.model.faces, tr.model.uvs, tex, light.refit())
         mask = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         if mask.sum() < 500:
             continue
+        drawn, seen_px = img[mask].astype(np.float64), photo[mask].astype(np.float64)
+        level = (drawn * seen_px).sum(0) / np.maximum((drawn * drawn).sum(0), 1e-9)
+        img = np.clip(np.rint(img * level), 0, 255).astype(np.uint8)
         ps.append(Q.psnr(img, photo, mask))
         ss.append(Q.ssim(img, photo, mask))
         if len(pics) < 3:
