@@ -17,7 +17,10 @@
 3. Two photos (a palm and a back frame of the sample): seconds (median of 3)
    and PSNR.
 4. Real video (../shared/testdata): texture from even key frames, re-rendered
-   into held-out frames; PSNR / SSIM inside the hand's mask; pictures saved.
+   into held-out frames under each one's own light, fitted on the frame divided by the
+   texture and levelled per channel (rerender_psnr_real_db; a tint of the whole texture
+   does not show in it), or fitted on the frame alone (rerender_psnr_real_photo_light_db);
+   PSNR / SSIM inside the hand's mask; pictures saved.
 """
 
 from __future__ import annotations
@@ -404,30 +407,35 @@ def rerender_real(video: Path, quick: bool) -> dict:
                          chooser.chosen)
     held = [f for f in tr.frames[1::2] if f.tracked]
     held = held[:: max(1, len(held) // (4 if quick else 12))]
-    ps, ss, pics = [], [], []
+    ps, ss, ps_alone, pics = [], [], [], []
     for f in held:
         v, _ = tr.model.pose(rest, f.quats, f.translation)
         photo = frames[f.index]
-        # The held-out frame's own light is fitted, the texture is not: the light's shape (27
-        # numbers) on the photo divided by the texture, as if the skin were of its mean colour,
-        # then its level (3). Fitted on the photo's colours alone, the skin's own variation went
-        # into the light, and its level was set where the shading peaked over normals the frame
-        # may not show: the first held-out frames re-rendered at 13-22 dB (27.9 at the median).
-        light = Lighting()
         from vrmi.texture.view import extract_view
 
         view = extract_view(fu.atlas, v, K, photo)
-        if len(view.texels) < 100:
+        saw = fu.state.seen()[view.texels]
+        if saw.sum() < 100:
             continue
+        # The held-out frame's light is fitted, the texture never is. Headline: the light's
+        # harmonics on the photo divided by the texture (over texels the texture saw), as if
+        # the skin were all of its mean colour, then one level per channel (exposure_matched,
+        # over the pixels scored): a tint of the whole texture cannot show in it. Also, as
+        # measured before: the light fitted on the photo's colours alone at the fit's own
+        # level, so the skin's own variation goes into the light, and a frame that shows few
+        # of the normals where the fitted shading peaks renders too dark or tinted.
         albedo = fu.atlas.gather(tex)[view.texels].astype(np.float32)
-        light.add(view.colour / np.maximum(albedo, 1) * albedo.mean(0), view.normal, view.weight)
-        img, mask = Q.render(K, w, h, v, tr.model.faces, tr.model.uvs, tex, light.refit())
+        against_texture, photo_alone = Lighting(), Lighting()
+        against_texture.add((view.colour / np.maximum(albedo, 10) * albedo[saw].mean(0))[saw],
+                            view.normal[saw], view.weight[saw])
+        photo_alone.add(view.colour, view.normal, view.weight)
+        img, mask = Q.render(K, w, h, v, tr.model.faces, tr.model.uvs, tex, against_texture.refit())
         mask = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         if mask.sum() < 500:
             continue
-        drawn, seen_px = img[mask].astype(np.float64), photo[mask].astype(np.float64)
-        level = (drawn * seen_px).sum(0) / np.maximum((drawn * drawn).sum(0), 1e-9)
-        img = np.clip(np.rint(img * level), 0, 255).astype(np.uint8)
+        img = np.rint(Q.exposure_matched(img, photo, mask)).astype(np.uint8)
+        alone, _ = Q.render(K, w, h, v, tr.model.faces, tr.model.uvs, tex, photo_alone.refit())
+        ps_alone.append(Q.psnr(alone, photo, mask))
         ps.append(Q.psnr(img, photo, mask))
         ss.append(Q.ssim(img, photo, mask))
         if len(pics) < 3:
@@ -439,10 +447,12 @@ def rerender_real(video: Path, quick: bool) -> dict:
     for i, p in enumerate(pics):
         cv2.imwrite(str(OUT / f"texture_rerender_{i}.png"), p)
     out = {"rerender_psnr_real_db": float(np.median(ps)) if ps else None,
+           "rerender_psnr_real_photo_light_db": float(np.median(ps_alone)) if ps else None,
            "rerender_ssim_real": float(np.median(ss)) if ss else None,
            "rerender_frames": len(ps), "coverage_real": fu.coverage()}
     print(f"real video: re-render PSNR {out['rerender_psnr_real_db']} dB, SSIM "
-          f"{out['rerender_ssim_real']} over {len(ps)} held-out frames")
+          f"{out['rerender_ssim_real']} over {len(ps)} held-out frames (the light fitted on "
+          f"the photo alone: {out['rerender_psnr_real_photo_light_db']} dB)")
     return out
 
 

@@ -296,7 +296,7 @@ class _SeenKeyFrame:
     """A key frame as the camera saw it, kept until its partial is asked for: it is delit
     then, with the lighting fitted over every view so far. The lighting known when it came
     rests, early in a video, on a view or two; delit with it, the sample's first five key
-    frames' partials were 1.9 dB further from the true skin (26.7 against 28.5 dB, without
+    frames' partials were 1.9 dB further from the true skin (26.6 against 28.5 dB, without
     exposure matching), all of them 0.8 dB (median 30.2 against 31.0)."""
 
     time_s: float
