@@ -360,6 +360,24 @@ def test_fusion_ground_truth_poses(sample):
     assert err < 1.0 and err < 0.2 * np.abs(kf[0].albedo - own).mean(), (err, np.abs(kf[0].albedo - own).mean())
 
 
+def test_kept_key_frames_are_thinned_evenly_past_their_limit(sample, monkeypatch):
+    """A long recording keeps at most KEYFRAMES_KEPT partials, every k-th key frame (k a power
+    of two), while the fused texture still takes every key frame."""
+    import vrmi.texture.fusion as fusion
+
+    monkeypatch.setattr(fusion, "KEYFRAMES_KEPT", 4)
+    s, tr = sample, sample["truth"]
+    fu = TextureFuser(s["model"], s["rest"], K, 640, 480, size=256)
+    for f, q, t, ts in zip(s["frames"], tr["quats"], tr["translations"], tr["times"]):
+        fu.add_key(f, q, t, ts)
+    merged = fu.state.views
+    assert merged == len(s["frames"]) > 16
+    step = 1
+    while -(-merged // step) > 4:
+        step *= 2
+    assert [k.time_s for k in fu.keyframes()] == list(tr["times"][::step])
+
+
 def test_key_frames_skip_still_and_blurred_frames(sample):
     s, tr = sample, sample["truth"]
     fu = TextureFuser(s["model"], s["rest"], K, 640, 480, size=256)

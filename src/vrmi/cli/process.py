@@ -98,8 +98,9 @@ def fuse_texture(track, spec: str, size: int, progress, keys: dict | None = None
         progress("texture", frame.index + 1, len(track.frames))
     fuser.close()
     tex = fuser.texture()
-    keys = [(k.time_s, k.image(fuser.atlas), {"index": i, "source": "video", "sharpness": k.sharpness})
-            for i, k in enumerate(fuser.keyframes())]
+    # One T x T partial at a time (4 MiB at 1024^2), made as the session is written.
+    keys = ((k.time_s, k.image(fuser.atlas), {"index": i, "source": "video", "sharpness": k.sharpness})
+            for i, k in enumerate(fuser.keyframes()))
     meta = {"method": "video", "coverage": fuser.coverage(), "jpeg_bytes": len(compact_jpeg(tex)[0])}
     return tex, fuser.confidence(), meta, keys
 

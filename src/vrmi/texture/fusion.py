@@ -51,6 +51,10 @@ GAIN_SUPPORT = 0.3
 GAIN_RANGE = (0.5, 2.0)
 STATE_BYTES_MAX = 512 << 20  # the views kept per texel are cut to stay within this ...
 MIN_SLOTS = 4  # ... but not below this many
+# Key frames kept for their partial textures (~2 MB each at 1024^2): past this many (a minute
+# or more of a moving hand) every other one is let go, evenly, and from then on only every
+# second (fourth, ...) is kept. The fused texture still takes every key frame.
+KEYFRAMES_KEPT = 600
 
 
 class TextureState:
@@ -419,6 +423,7 @@ class TextureFuser:
         else:
             self.state = TextureState(self.atlas, o.slots, o.agree, o.sharpen)
             self._keys: list[_SeenKeyFrame] = []
+            self._key_count, self._key_step = 0, 1  # key frames merged; one in _key_step kept
 
     # ---------------------------------------------------------------- key frames
 
@@ -488,11 +493,15 @@ class TextureFuser:
         weight = view.weight * sharpness_factor(rel_sharp)
         self.state.add(view.texels, view.colour, view.normal, weight)
         if self.options.keep_keyframes:
-            self._keys.append(_SeenKeyFrame(
-                float(time_s), view.texels.astype(np.int32),
-                np.clip(np.rint(view.colour), 0, 255).astype(np.uint8),
-                np.rint(view.normal * 127).astype(np.int8), weight, float(rel_sharp),
-                self.state.coverage()))
+            if self._key_count % self._key_step == 0:
+                self._keys.append(_SeenKeyFrame(
+                    float(time_s), view.texels.astype(np.int32),
+                    np.clip(np.rint(view.colour), 0, 255).astype(np.uint8),
+                    np.rint(view.normal * 127).astype(np.int8), weight, float(rel_sharp),
+                    self.state.coverage()))
+                if len(self._keys) > KEYFRAMES_KEPT:
+                    self._keys, self._key_step = self._keys[::2], 2 * self._key_step
+            self._key_count += 1
         return view
 
     def _check_open(self, what: str) -> None:
