@@ -387,6 +387,7 @@ def rerender_real(video: Path, quick: bool) -> dict:
     from vrmi.texture.alignment import refine_track
     from vrmi.texture.fusion import KeyFrameChooser
     from vrmi.texture.shading import Lighting
+    from vrmi.texture.view import extract_view
 
     tr = track(open_source(str(video)), TrackOptions())
     frames = read_frames(video)
@@ -411,8 +412,6 @@ def rerender_real(video: Path, quick: bool) -> dict:
     for f in held:
         v, _ = tr.model.pose(rest, f.quats, f.translation)
         photo = frames[f.index]
-        from vrmi.texture.view import extract_view
-
         view = extract_view(fu.atlas, v, K, photo)
         saw = fu.state.seen()[view.texels]
         if saw.sum() < 100:

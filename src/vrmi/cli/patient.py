@@ -116,7 +116,8 @@ def _frames(args, source=None):
 def _sender(loop, publisher, name: str, runner: asyncio.Task):
     """send(data) for another thread: publishes the blob on the loop; -> a
     concurrent.futures.Future, done once the server has stored it (failed with BlobRefused
-    when it refused it) or the publisher's runner has ended (so nothing waits on a delivery that cannot come)."""
+    when it refused it) or the publisher's runner has ended (so nothing waits on a delivery
+    that cannot come)."""
     async def publish(data: bytes) -> None:
         stored = publisher.publish_blob(name, data)
         await asyncio.wait({stored, runner}, return_when=asyncio.FIRST_COMPLETED)

@@ -562,9 +562,17 @@ class TextureFuser:
         return self._result("views")
 
 
+def _delit_keyframes(fuser: TextureFuser) -> list[KeyFrame]:
+    """The kept key frames' partials, all delit with one light: the session's, as it is now
+    (none is fitted before a view has been merged, nor needed)."""
+    if not fuser._keys:
+        return []
+    light = fuser.state.lighting.refit()
+    return [k.delit(light) for k in fuser._keys]
+
+
 _RESULTS = {"texture": lambda f: f.state.texture(), "confidence": lambda f: f.state.confidence(),
-            "coverage": lambda f: f.state.coverage(),
-            "keyframes": lambda f: [k.delit(f.state.lighting.refit()) for k in f._keys],
+            "coverage": lambda f: f.state.coverage(), "keyframes": _delit_keyframes,
             "views": lambda f: f.state.views}
 
 
