@@ -8,7 +8,7 @@ APT_PACKAGES := python3.11-venv libusb-1.0-0 chromium chromium-driver blender py
 export GLOG_minloglevel := 2
 export TF_CPP_MIN_LOG_LEVEL := 2
 
-.PHONY: setup system demo test bench clean
+.PHONY: setup system check demo test bench clean
 
 setup: system $(VENV)/.installed node_modules/.installed
 
@@ -33,6 +33,12 @@ node_modules/.installed: package.json package-lock.json
 
 demo: setup
 	$(PY) -m vrmi.demo out/demo
+
+# The code's own checks: lint and import order, types, the layering contracts.
+check: setup
+	$(VENV)/bin/ruff check src tests bench
+	$(VENV)/bin/mypy
+	$(VENV)/bin/lint-imports
 
 test: setup
 	$(PY) -m pytest -q

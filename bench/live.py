@@ -239,7 +239,7 @@ async def concurrent_rooms(server: Server, rooms: int, seconds: float) -> dict:
             while time.monotonic() < end:
                 try:
                     m = await asyncio.wait_for(ws.receive(), max(0.01, end - time.monotonic()))
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     break
                 if m.type == aiohttp.WSMsgType.BINARY and wire.message_type(m.data) == wire.POSE:
                     f = wire.decode_pose(m.data)

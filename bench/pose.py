@@ -28,11 +28,10 @@ import numpy as np
 from vrmi.capture import FrameSource, default_intrinsics, load_intrinsics, open_source
 from vrmi.capture.source import Frame
 from vrmi.evaluate import pa_mpjpe
-from vrmi.hand import load_hand_model, lbs
-from vrmi.hand.articulation import build_articulation
+from vrmi.hand import lbs, load_hand_model
 from vrmi.pose import TrackOptions, track
 from vrmi.pose.detector import HandDetector
-from vrmi.pose.fit import PoseFitter
+from vrmi.pose.fit import make_fitter
 from vrmi.synth import synthesize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -106,7 +105,7 @@ def real_photos() -> dict:
                 continue
             model = models[d.side]
             intr = default_intrinsics(image.shape[1], image.shape[0])
-            fitter = PoseFitter(model, build_articulation(model), model.mean_shape(), intr.K)
+            fitter = make_fitter(model, intr.K)
             p = fitter.fit(d.keypoints2d, d.world)
             proj = lbs.project(fitter.keypoints_camera(p), intr.K)
             fitted.append(np.linalg.norm(proj - gt, axis=1)[visible].mean() / box)

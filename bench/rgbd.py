@@ -25,11 +25,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from vrmi.reconstruct import (ReconstructParams, load_intrinsics, open_recording,  # noqa: E402
-                              reconstruct, reconstruct_frame, reconstruct_views)
+from vrmi.reconstruct import (  # noqa: E402
+    ReconstructParams,
+    load_intrinsics,
+    open_recording,
+    reconstruct,
+    reconstruct_frame,
+    reconstruct_views,
+)
 from vrmi.reconstruct.accuracy import evaluate, visible_samples  # noqa: E402
 from vrmi.reconstruct.synthetic import look_at, posed_hand, render_depth  # noqa: E402
-from vrmi.recording.frames import Intrinsics  # noqa: E402
+from vrmi.records import Intrinsics  # noqa: E402
 
 ORIGINAL_S, ORIGINAL_BYTES = 1.8, 2.6e6
 RGBD = ROOT.parent / "shared" / "testdata" / "rgbd"
@@ -57,7 +63,7 @@ def timed(frame, method: str, runs: int):
 
 def noisy(frame, sigma_m: float, seed: int):
     """Depth plus Gaussian noise growing with z^2 (structured light / stereo), 0.1 mm steps."""
-    from vrmi.reconstruct.frames import make_frame
+    from vrmi.reconstruct.rgbd import make_frame
 
     rng = np.random.default_rng(seed)
     z = frame.depth

@@ -72,7 +72,7 @@ def load_sample():
 
 def track_options(intr):
     from vrmi.pose import TrackOptions
-    from vrmi.recording.frames import Intrinsics
+    from vrmi.records import Intrinsics
 
     return TrackOptions(hand_length_mm=182.0, intrinsics=Intrinsics(
         intr["fx"], intr["fy"], intr["cx"], intr["cy"], intr["width"], intr["height"]))
@@ -178,7 +178,7 @@ def main() -> int:
           f"({SPECULAR_PEAK:.0f}) grey levels")
 
     # 1b. estimated poses (the pose pipeline on the same video)
-    from vrmi.recording.frames import Intrinsics, PoseFrame
+    from vrmi.records import Intrinsics, PoseFrame
 
     tr, refined_frames, n_refined, chosen, sec_refine = estimate(sample, intr)
     est_rest = tr.model.rest(tr.shape)

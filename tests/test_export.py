@@ -22,8 +22,8 @@ from vrmi.errors import VrmiError
 from vrmi.export import write_frames_json, write_glb
 from vrmi.export.gltf import top_influences
 from vrmi.export.skin_texture import neutral_skin_png
-from vrmi.hand import KEYPOINT_NAMES, HandShape, load_hand_model, lbs
-from vrmi.recording.frames import Intrinsics
+from vrmi.hand import KEYPOINT_NAMES, HandShape, lbs, load_hand_model
+from vrmi.records import Intrinsics
 
 REPO = Path(__file__).resolve().parents[1]
 JS = REPO / "tests" / "js"

@@ -8,9 +8,16 @@ import numpy as np
 import pytest
 
 from vrmi.errors import VrmiError
-from vrmi.reconstruct import (ReconstructParams, export_meshes, load_intrinsics, open_recording, read_meshes,
-                              reconstruct, reconstruct_frame)
-from vrmi.recording.frames import Intrinsics
+from vrmi.reconstruct import (
+    ReconstructParams,
+    export_meshes,
+    load_intrinsics,
+    open_recording,
+    read_meshes,
+    reconstruct,
+    reconstruct_frame,
+)
+from vrmi.records import Intrinsics
 
 TESTDATA = Path(__file__).resolve().parents[1].parent / "shared" / "testdata"
 RGBD = TESTDATA / "rgbd"

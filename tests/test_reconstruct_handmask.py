@@ -5,10 +5,10 @@ import json
 import cv2
 import numpy as np
 
-from vrmi.recording import Intrinsics
-from vrmi.reconstruct.frames import RGBDFrame
 from vrmi.reconstruct.handmask import HandMasker
 from vrmi.reconstruct.pointcloud import CloudParams, foreground_mask
+from vrmi.reconstruct.rgbd import RGBDFrame
+from vrmi.recording import Intrinsics
 from vrmi.render import RayCaster
 
 

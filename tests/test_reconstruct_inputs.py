@@ -8,11 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
+from vrmi.capture import load_intrinsics
 from vrmi.errors import VrmiError
 from vrmi.reconstruct import EmptyFrameError, ReconstructParams, make_frame, open_recording, reconstruct_frame
-from vrmi.reconstruct.frames import depth_unit, load_intrinsics
 from vrmi.reconstruct.pointcloud import CloudParams
-from vrmi.recording.frames import Intrinsics
+from vrmi.reconstruct.rgbd import depth_unit
+from vrmi.records import Intrinsics
 
 K = Intrinsics(600.0, 600.0, 319.5, 239.5, 640, 480)
 

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vrmi.reconstruct import Mesh, ReconstructParams, decode_mesh, encode_mesh, reconstruct_frame, reconstruct_views
+from vrmi.reconstruct import (
+    Mesh,
+    ReconstructParams,
+    decode_mesh,
+    encode_mesh,
+    reconstruct_frame,
+    reconstruct_views,
+)
 from vrmi.reconstruct.accuracy import evaluate, visible_samples
 from vrmi.reconstruct.pointcloud import frame_cloud
 from vrmi.reconstruct.registration import register

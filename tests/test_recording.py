@@ -11,9 +11,16 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from vrmi.errors import VrmiError
-from vrmi.recording import (Intrinsics, PoseFrame, Session, SessionError, SessionHeader,
-                            SessionWriter, open_session)
-from vrmi.recording import codec
+from vrmi.recording import (
+    Intrinsics,
+    PoseFrame,
+    Session,
+    SessionError,
+    SessionHeader,
+    SessionWriter,
+    codec,
+    open_session,
+)
 
 J = 5
 

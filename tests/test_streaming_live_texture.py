@@ -28,7 +28,7 @@ from vrmi.texture import FusionOptions, formats
 class FakeFuser:
     """A TextureFuser whose coverage the test sets (or makes fail); 64² results."""
 
-    made: list["FakeFuser"] = []
+    made: list[FakeFuser] = []
     fail: Exception | None = None
 
     def __init__(self, *args, **kw):

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from vrmi.streaming import wire
-from vrmi.streaming.rooms import Registry, Room, Viewer
 from vrmi.streaming.log import setup_logging
+from vrmi.streaming.rooms import Registry, Room, Viewer
 from vrmi.streaming.server import RelayServer
 from vrmi.streaming.tls import ensure_self_signed
 from vrmi.streaming.uplink import BlobRefused, Publisher, parse_invitation, redeem, tls_for
@@ -392,7 +392,7 @@ def pose_session(path):
     PNG) and its confidence -> (texture, confidence, the PNG)."""
     from vrmi.hand import load_hand_model
     from vrmi.recording import SessionWriter
-    from vrmi.recording.frames import Intrinsics, PoseFrame, SessionHeader
+    from vrmi.records import Intrinsics, PoseFrame, SessionHeader
     from vrmi.texture import formats
 
     model = load_hand_model("right")

@@ -19,12 +19,10 @@ import pytest
 from vrmi.capture import open_source
 from vrmi.errors import VrmiError
 from vrmi.hand import HandShape, load_hand_model
-from vrmi.texture import FusionOptions, TextureFuser, build_atlas
+from vrmi.texture import FusionOptions, TextureFuser, build_atlas, formats
 from vrmi.texture import quality as Q
 from vrmi.texture.fill import push_pull
-from vrmi.texture import formats
-from vrmi.texture.formats import (CONFIDENCE, KEYFRAME, TEXTURE, best_within, compact_jpeg,
-                                  decode, encode)
+from vrmi.texture.formats import CONFIDENCE, KEYFRAME, TEXTURE, best_within, compact_jpeg, decode, encode
 from vrmi.texture.shading import Lighting, fit_light, sh_basis
 from vrmi.texture.view import extract_view
 
@@ -620,7 +618,7 @@ def test_cli_folder_encodes_the_jpeg_once(sample, tmp_path, monkeypatch):
 
 def test_cli_refuses_a_session_of_another_hand_model(sample, tmp_path):
     from vrmi.recording import PoseFrame, SessionWriter, open_session
-    from vrmi.recording.frames import Intrinsics, SessionHeader
+    from vrmi.records import Intrinsics, SessionHeader
 
     m = sample["model"]
     out = tmp_path / "mano.mcap"
@@ -647,7 +645,7 @@ def test_pose_refinement_pulls_the_fitted_hand_onto_the_photo(sample):
     the silhouette, the mesh comes nearer where the true pose puts it (a truth it never sees)."""
     from vrmi.hand import lbs
     from vrmi.pose import TrackOptions, track
-    from vrmi.recording.frames import Intrinsics
+    from vrmi.records import Intrinsics
     from vrmi.texture.alignment import refine_pose
 
     s, tr = sample, sample["truth"]
@@ -675,7 +673,7 @@ def test_pose_refinement_pulls_the_fitted_hand_onto_the_photo(sample):
 def test_track_refinement_carries_corrections_to_the_frames_between(sample):
     """A whole recording fitted 5 mm off: refining every 3rd frame corrects the others too."""
     from vrmi.hand import lbs
-    from vrmi.recording.frames import PoseFrame
+    from vrmi.records import PoseFrame
     from vrmi.texture.alignment import refine_track
 
     s, tr = sample, sample["truth"]
@@ -707,7 +705,7 @@ def test_track_refinement_also_refines_the_frames_it_is_asked_to(sample):
     `also` is asked of every tracked frame in order, and the frames it picks are refined."""
     from vrmi.hand import lbs
     from vrmi.hand.articulation import build_articulation
-    from vrmi.recording.frames import PoseFrame
+    from vrmi.records import PoseFrame
     from vrmi.texture.alignment import refine_track
 
     s, tr = sample, sample["truth"]

@@ -173,7 +173,7 @@ def test_reconstruction_meshes_uploaded_play_on_the_page(server, tmp_path):
     from vrmi.reconstruct.geometry import Mesh
     from vrmi.reconstruct.pipeline import FrameResult
     from vrmi.reconstruct.storage import MeshSessionWriter
-    from vrmi.recording.frames import Intrinsics
+    from vrmi.records import Intrinsics
 
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.04)
     red = np.tile(np.array([[220, 30, 30]], np.uint8), (len(sphere.vertices), 1))

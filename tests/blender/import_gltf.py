@@ -1,5 +1,6 @@
 """Run inside Blender: import a glTF file and print what came in, as one JSON line."""
 import numpy
+
 if not hasattr(numpy, "bool"):  # Debian's Blender 3.4 importer predates numpy 1.24
     numpy.bool = bool
 import json

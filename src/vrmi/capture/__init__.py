@@ -5,8 +5,7 @@ Entry points: ``open_source(spec) -> FrameSource`` and
 ``load_intrinsics(path, width, height) -> Intrinsics``.
 """
 
-from vrmi.capture.intrinsics import (DEFAULT_HFOV_DEG, check_intrinsics, default_intrinsics,
-                                     load_intrinsics)
+from vrmi.capture.intrinsics import DEFAULT_HFOV_DEG, check_intrinsics, default_intrinsics, load_intrinsics
 from vrmi.capture.source import Frame, FrameSource, open_source, sorted_images
 
 __all__ = ["open_source", "Frame", "FrameSource", "load_intrinsics", "default_intrinsics",

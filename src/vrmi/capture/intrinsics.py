@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import numpy as np
+
 from vrmi.errors import VrmiError
-from vrmi.recording.frames import Intrinsics
+from vrmi.records import Intrinsics
 
 # A typical phone or laptop camera's horizontal field of view, used when the user
 # gives no calibration; every output that relies on it says so ("default-fov").
@@ -30,27 +34,62 @@ def check_intrinsics(intr: Intrinsics, where: str | Path) -> Intrinsics:
     return intr
 
 
-def load_intrinsics(path: str | Path, width: int, height: int) -> Intrinsics:
-    """Read {"fx", "fy", "cx", "cy"[, "width", "height"]} or {"K": 3x3}.
+def load_intrinsics(path: str | Path, width: int | None = None, height: int | None = None) -> Intrinsics:
+    """Read a camera file: JSON {"fx", "fy", "cx", "cy"[, "width", "height"]}, {"K": 3x3},
+    Open3D's PinholeCameraIntrinsic JSON ("intrinsic_matrix", column-major), or PCL's
+    grabber XML (which stores no image size: 640x480).
 
-    A calibration made at another resolution is rescaled to (width, height).
+    Given (width, height), a calibration made at another resolution is rescaled to it;
+    without them the file must name its size. VrmiError names the file and the cause.
     """
     p = Path(path)
     try:
-        d = json.loads(p.read_text())
+        text = p.read_text()
     except (OSError, UnicodeDecodeError) as e:
-        raise VrmiError(f"{p}: cannot read intrinsics ({e.strerror or e})") from None
+        raise VrmiError(f"{p}: cannot read intrinsics ({getattr(e, 'strerror', None) or e})") from None
+    try:
+        fx, fy, cx, cy, size = _pcl_xml(text) if p.suffix.lower() == ".xml" else _json(text)
+        w0, h0 = (int(v) if v is not None else None for v in size)
+        w0, h0 = w0 or width, h0 or height
+        if w0 is None or h0 is None:
+            raise KeyError("width and height")
     except json.JSONDecodeError as e:
         raise VrmiError(f"{p}: not JSON ({e.msg} at line {e.lineno})") from None
-    try:
-        if "K" in d:
-            K = d["K"]
-            fx, fy, cx, cy = float(K[0][0]), float(K[1][1]), float(K[0][2]), float(K[1][2])
-        else:
-            fx, fy, cx, cy = (float(d[k]) for k in ("fx", "fy", "cx", "cy"))
-        w0, h0 = int(d.get("width", width)), int(d.get("height", height))
-    except (KeyError, TypeError, ValueError, IndexError) as e:
-        raise VrmiError(f"{p}: bad intrinsics, need fx, fy, cx, cy or K ({e})") from None
-    check_intrinsics(Intrinsics(fx, fy, cx, cy, w0, h0), p)
+    except (KeyError, TypeError, ValueError, IndexError, ET.ParseError) as e:
+        raise VrmiError(f"{p}: not a camera intrinsics file, need fx, fy, cx, cy or K or "
+                        f"intrinsic_matrix, and the image size ({type(e).__name__}: {e})") from None
+    intr = check_intrinsics(Intrinsics(fx, fy, cx, cy, w0, h0), p)
+    if width is None or height is None or (width, height) == (w0, h0):
+        return intr
     sx, sy = width / w0, height / h0
     return Intrinsics(fx * sx, fy * sy, cx * sx, cy * sy, width, height, source="file")
+
+
+def _json(text: str) -> tuple[float, float, float, float, tuple]:
+    """(fx, fy, cx, cy, (width or None, height or None)) from any of the JSON forms."""
+    d = json.loads(text)
+    if "intrinsic_matrix" in d:  # Open3D: column-major 3x3
+        K = np.asarray(d["intrinsic_matrix"], dtype=float).reshape(3, 3).T
+    elif "K" in d:
+        K = np.asarray(d["K"], dtype=float).reshape(3, 3)
+    else:
+        K = np.array([[float(d["fx"]), 0, float(d["cx"])], [0, float(d["fy"]), float(d["cy"])], [0, 0, 1]])
+    return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), (d.get("width"), d.get("height"))
+
+
+def _pcl_xml(text: str) -> tuple[float, float, float, float, tuple]:
+    body = re.sub(r"<\?xml[^>]*\?>", "", text)  # a declaration may not sit inside <root>
+    root = ET.fromstring("<root>" + body + "</root>")
+    node = root.find("depth") if root.find("depth") is not None else root.find("rgb")
+    if node is None:
+        raise ValueError("no <depth> or <rgb> element")
+
+    def get(tag: str) -> float:
+        el = node.find(tag)
+        if el is None or el.text is None:
+            raise KeyError(tag)
+        return float(el.text)
+
+    # PCL's grabber files do not store the image size; they are 640x480 (Kinect/OpenNI).
+    return (get("focal_length_x"), get("focal_length_y"), get("principal_point_x"),
+            get("principal_point_y"), (640, 480))

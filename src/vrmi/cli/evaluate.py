@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from vrmi.evaluate import evaluate
-    from vrmi.export import write_atomic
+    from vrmi.files import write_atomic
     from vrmi.recording import open_session
 
     result = evaluate(open_session(args.session), args.truth)

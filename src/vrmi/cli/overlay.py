@@ -21,7 +21,7 @@ def run(args) -> int:
 
     from vrmi.capture import open_source
     from vrmi.errors import VrmiError
-    from vrmi.export import write_atomic
+    from vrmi.files import write_atomic
     from vrmi.hand import HandShape, load_hand_model
     from vrmi.recording import open_session
     from vrmi.render.overlay import contact_sheet, draw_hand, label, write_video

@@ -75,10 +75,9 @@ async def connect(args):
 
 
 def run(args) -> int:
-    from vrmi.errors import VrmiError
+    from vrmi.hand import check_hand_length_mm
 
-    if args.hand_length_mm is not None and not 80 <= args.hand_length_mm <= 300:
-        raise VrmiError(f"--hand-length-mm {args.hand_length_mm}: not a hand length (80-300 mm)")
+    check_hand_length_mm(args.hand_length_mm)
     return asyncio.run(_main(args))
 
 

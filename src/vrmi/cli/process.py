@@ -107,6 +107,7 @@ def fuse_texture(track, spec: str, size: int, progress, keys: dict | None = None
 
 def run(args) -> int:
     from vrmi.capture import load_intrinsics, open_source
+    from vrmi.hand import check_hand_length_mm
     from vrmi.pose import TrackOptions, track
     from vrmi.pose.smoothing import OneEuroSettings
     from vrmi.recording import SessionWriter, check_writable
@@ -117,8 +118,7 @@ def run(args) -> int:
 
         # A bad model file should fail now, not after the whole video is tracked.
         load_mano(args.mano, "left" if "LEFT" in str(args.mano).upper() else "right")
-    if args.hand_length_mm is not None and not 80 <= args.hand_length_mm <= 300:
-        raise VrmiError(f"--hand-length-mm {args.hand_length_mm}: not a hand length (80-300 mm)")
+    check_hand_length_mm(args.hand_length_mm)
     source = open_source(args.input)
     intr = load_intrinsics(args.intrinsics, source.width, source.height) if args.intrinsics else None
     options = TrackOptions(
@@ -169,7 +169,7 @@ def run(args) -> int:
             write_session_blobs(w, *texture, t.frames[-1].time_s)
         w.write_summary({"report": report, "created_unix": time.time()})
     if args.report:
-        from vrmi.export import write_atomic
+        from vrmi.files import write_atomic
 
         write_atomic(args.report, (json.dumps(report, indent=2) + "\n").encode())
     print(f"{args.output}: {tracked}/{len(t.frames)} frames tracked, {t.header.side} hand, "

@@ -59,7 +59,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _source(args):
-    from vrmi.reconstruct.frames import load_intrinsics
+    from vrmi.capture import load_intrinsics
 
     intr = load_intrinsics(args.intrinsics) if args.intrinsics else None
     if args.input in ("oakd", "realsense"):
@@ -83,8 +83,14 @@ def _source(args):
 
 
 def _params(args):
-    from vrmi.reconstruct import (BallPivotingParams, CloudParams, CodecParams, PoissonParams,
-                                  RealtimeParams, ReconstructParams)
+    from vrmi.reconstruct import (
+        BallPivotingParams,
+        CloudParams,
+        CodecParams,
+        PoissonParams,
+        RealtimeParams,
+        ReconstructParams,
+    )
 
     return ReconstructParams(
         method=args.method,

@@ -28,7 +28,7 @@ def add_parser(sub) -> None:
 
 
 def _header(result):
-    from vrmi.recording.frames import SessionHeader
+    from vrmi.records import SessionHeader
 
     m = result.model
     return SessionHeader(hand_model=m.name, side=m.side, betas=result.shape.betas,
@@ -87,13 +87,13 @@ def _write_session(path: Path, result, meta: dict) -> None:
 
 def run(args) -> int:
     from vrmi.capture import load_intrinsics
+    from vrmi.hand import check_hand_length_mm
     from vrmi.texture.formats import compact_jpeg, write_folder
     from vrmi.texture.photos import load_photo, texture_from_photos
 
     if not 64 <= args.size <= 8192:
         raise VrmiError(f"--size {args.size}: must be 64 to 8192 texels")
-    if args.hand_length_mm is not None and not 80 <= args.hand_length_mm <= 300:
-        raise VrmiError(f"--hand-length-mm {args.hand_length_mm}: not a hand length (80-300 mm)")
+    check_hand_length_mm(args.hand_length_mm)
     out = Path(args.output)
     session = out.suffix.lower() == ".mcap"
     if session:

@@ -61,8 +61,8 @@ async def _main(args) -> int:
     from vrmi.errors import VrmiError
     from vrmi.hand import HandShape, load_hand_model
     from vrmi.hand.articulation import build_articulation
-    from vrmi.recording import open_session
     from vrmi.reconstruct.storage import MESH_CHANNEL
+    from vrmi.recording import open_session
     from vrmi.streaming.live import model_glb, stream_info
     from vrmi.streaming.texture import session_texture
     from vrmi.streaming.uplink import BlobRefused

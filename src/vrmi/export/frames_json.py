@@ -32,10 +32,10 @@ import os
 import numpy as np
 
 from vrmi.errors import VrmiError
-from vrmi.export import write_atomic
+from vrmi.files import write_atomic
 from vrmi.hand import lbs
 from vrmi.hand.model import KEYPOINT_NAMES, HandModel, HandShape
-from vrmi.recording.frames import Intrinsics
+from vrmi.records import Intrinsics
 
 FORMAT = "vrmi.frames/1"
 _M_DECIMALS = 7

@@ -26,7 +26,7 @@ import os
 import numpy as np
 
 from vrmi.errors import VrmiError
-from vrmi.export import write_atomic
+from vrmi.files import write_atomic
 from vrmi.hand.model import HandModel, HandShape
 
 # glTF enums
@@ -145,7 +145,7 @@ def glb_bytes(
         blob.append(0)
 
     # Nodes: 0 = camera_space, 1 + j = joint j, 1 + J = the mesh.
-    def joint_node(j: int) -> "g.Node":
+    def joint_node(j: int) -> g.Node:
         offset = rest.joints[j] - (rest.joints[parents[j]] if parents[j] >= 0 else 0.0)
         node = g.Node(name=model.joint_names[j],
                       children=[1 + int(c) for c in np.flatnonzero(parents == j)])

@@ -15,7 +15,10 @@ import numpy as np
 from vrmi.hand.model import FINGERS, KEYPOINT_BONES, KEYPOINT_NAMES, HandModel, HandShape, RestHand
 
 __all__ = ["load_hand_model", "HandModel", "HandShape", "KEYPOINT_NAMES", "KEYPOINT_BONES",
-           "FINGERS", "RestHand", "cache_dir"]
+           "FINGERS", "RestHand", "cache_dir", "check_hand_length_mm"]
+
+# Wrist crease to middle fingertip, adults and children: outside it, a typo or the wrong unit.
+HAND_LENGTH_RANGE_MM = (80.0, 300.0)
 
 _CACHE_VERSION = 3
 
@@ -25,6 +28,16 @@ def cache_dir() -> Path:
     import platformdirs
 
     return Path(os.environ.get("VRMI_CACHE_DIR") or platformdirs.user_cache_dir("vrmi"))
+
+
+def check_hand_length_mm(value: float | None, what: str = "--hand-length-mm") -> float | None:
+    """value, if it is a hand's length in millimetres (or None: not given); else VrmiError."""
+    from vrmi.errors import VrmiError
+
+    lo, hi = HAND_LENGTH_RANGE_MM
+    if value is not None and not lo <= value <= hi:
+        raise VrmiError(f"{what} {value}: not a hand length ({lo:.0f}-{hi:.0f} mm)")
+    return value
 
 
 def load_hand_model(side: str = "right", mano_path: str | Path | None = None) -> HandModel:

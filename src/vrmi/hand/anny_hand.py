@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vrmi.hand.frames import (
+from vrmi.hand.canonical import (
     canonical_frame,
     fingertip_vertices,
     linear_shape_space,

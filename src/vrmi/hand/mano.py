@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from vrmi.errors import VrmiError
-from vrmi.hand.frames import canonical_frame, fingertip_vertices, pack_uvs_square
+from vrmi.hand.canonical import canonical_frame, fingertip_vertices, pack_uvs_square
 from vrmi.hand.model import HandModel
 
 NUM_BETAS = 10  # MANO ships 10 shape coefficients

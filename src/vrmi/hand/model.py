@@ -110,7 +110,7 @@ class HandModel:
     def mean_shape(self) -> HandShape:
         return HandShape(np.zeros(self.num_betas))
 
-    def rest(self, shape: HandShape) -> "RestHand":
+    def rest(self, shape: HandShape) -> RestHand:
         """Shape -> the rest geometry posing needs; compute once per recording."""
         v = lbs.shaped_rest(self.v_template, self.shapedirs, shape.betas, shape.scale)
         j = lbs.shaped_rest(self.j_template, self.j_shapedirs, shape.betas, shape.scale)
@@ -118,7 +118,7 @@ class HandModel:
         kp[4::4] = v[self.tip_vertices]
         return RestHand(v, j, kp + shape.scale * self.keypoint_offsets)
 
-    def keypoints(self, rest: "RestHand", local_rotmats: np.ndarray) -> np.ndarray:
+    def keypoints(self, rest: RestHand, local_rotmats: np.ndarray) -> np.ndarray:
         """Posed 21 keypoints in the model frame, batched.
 
         local_rotmats: (..., J, 3, 3) -> (..., 21, 3). Only the skeleton is posed,
@@ -128,7 +128,7 @@ class HandModel:
         return lbs.transform_attached(rots, pos, rest.joints, rest.keypoints, self._keypoint_joint)
 
     def pose(
-        self, rest: "RestHand", quats: np.ndarray, translation: np.ndarray | None = None
+        self, rest: RestHand, quats: np.ndarray, translation: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """Pose one frame.
 
@@ -148,6 +148,13 @@ class HandModel:
         """Wrist to middle fingertip at rest, metres: the scale users know."""
         kp = self.rest(shape).keypoints
         return float(np.linalg.norm(kp[12] - kp[0]))
+
+    def scale_for(self, hand_length_mm: float | None) -> tuple[float, str]:
+        """(length in metres, its source) for a patient's measured hand length, or the
+        model's average hand when none is given: "user-hand-length" / "model-average"."""
+        if hand_length_mm:
+            return hand_length_mm / 1000, "user-hand-length"
+        return self.hand_length(self.mean_shape()), "model-average"
 
     def with_length(self, shape: HandShape, length_m: float) -> HandShape:
         """The same shape scaled to a given wrist-to-middle-tip length."""
@@ -175,7 +182,7 @@ class HandModel:
         }
 
     @staticmethod
-    def from_arrays(a: dict[str, np.ndarray]) -> "HandModel":
+    def from_arrays(a: dict[str, np.ndarray]) -> HandModel:
         return HandModel(
             name=str(a["name"]),
             side=str(a["side"]),

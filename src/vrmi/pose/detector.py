@@ -90,7 +90,7 @@ class HandDetector:
     def close(self) -> None:
         self._hands.close()
 
-    def __enter__(self) -> "HandDetector":
+    def __enter__(self) -> HandDetector:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -23,7 +23,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from vrmi.hand import HandModel, HandShape, RestHand, lbs
-from vrmi.hand.articulation import NUM_PARAMS, Articulation
+from vrmi.hand.articulation import NUM_PARAMS, Articulation, build_articulation
 from vrmi.pose import solver
 
 PALM = [0, 5, 9, 13, 17]  # wrist and the four finger MCPs: a rigid-ish base
@@ -142,6 +142,16 @@ class PoseFitter:
         """(P,), (21, 2) -> (21,) pixel distance of each fitted keypoint to the detection."""
         kp, _ = solver.keypoints_jacobian(np.asarray(params, dtype=float), *self._kernel)
         return np.linalg.norm(lbs.project(kp, self.K) - kp2d, axis=-1)
+
+
+def make_fitter(model: HandModel, K: np.ndarray, length_m: float | None = None,
+                articulation: Articulation | None = None,
+                weights: FitWeights = FitWeights()) -> PoseFitter:
+    """A fitter of the model's mean shape through camera K (3, 3), scaled to a wrist-to-
+    middle-tip length_m (None: the model's own scale). Pass articulation to share one
+    that is already built for this model."""
+    shape = model.mean_shape() if length_m is None else model.with_length(model.mean_shape(), length_m)
+    return PoseFitter(model, articulation or build_articulation(model), shape, K, weights)
 
 
 def _palm_size(kp: np.ndarray) -> float:

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -19,12 +19,12 @@ import numpy as np
 from vrmi.capture import FrameSource, default_intrinsics
 from vrmi.errors import VrmiError
 from vrmi.hand import HandModel, HandShape, load_hand_model
-from vrmi.hand.articulation import Articulation, build_articulation
+from vrmi.hand.articulation import Articulation
 from vrmi.pose.detector import Detection, HandDetector
-from vrmi.pose.fit import FitWeights, PoseFitter, fit_shape
+from vrmi.pose.fit import FitWeights, fit_shape, make_fitter
 from vrmi.pose.smoothing import OneEuroSettings
 from vrmi.pose.tracking import FrameTracker
-from vrmi.recording.frames import Intrinsics, PoseFrame, SessionHeader
+from vrmi.records import Intrinsics, PoseFrame, SessionHeader
 
 KEY_FRAMES = 8
 
@@ -98,13 +98,8 @@ def track(source: FrameSource, options: TrackOptions = TrackOptions(),
     side = Counter(d.side for d in found).most_common(1)[0][0]
     model = load_hand_model(side, options.mano_path)
     intr = options.intrinsics or default_intrinsics(source.width, source.height)
-    if options.hand_length_mm:
-        length, scale_source = options.hand_length_mm / 1000, "user-hand-length"
-    else:
-        length, scale_source = model.hand_length(model.mean_shape()), "model-average"
-
-    fitter = PoseFitter(model, build_articulation(model), model.with_length(model.mean_shape(), length),
-                        intr.K, options.weights)
+    length, scale_source = model.scale_for(options.hand_length_mm)
+    fitter = make_fitter(model, intr.K, length, weights=options.weights)
     keys = _key_frames(detections, KEY_FRAMES)
     shape, _ = fit_shape(fitter, [(detections[i].keypoints2d, detections[i].world) for i in keys], length)
 

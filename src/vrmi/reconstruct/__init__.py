@@ -8,13 +8,21 @@ Meshes go into the session as Draco blobs on MESH_CHANNEL; ``export_meshes``
 writes them as PLY or GLB. Stages and formats: docs/reconstruction.md.
 """
 
+from vrmi.capture import load_intrinsics
 from vrmi.reconstruct.codec import CodecParams, decode_mesh, encode_mesh
-from vrmi.reconstruct.frames import EmptyFrameError, RGBDFrame, load_intrinsics, make_frame
 from vrmi.reconstruct.geometry import Cloud, Mesh
-from vrmi.reconstruct.pipeline import METHODS, FrameResult, ReconstructParams, Report, reconstruct_frame, reconstruct_views
+from vrmi.reconstruct.pipeline import (
+           METHODS,
+           FrameResult,
+           ReconstructParams,
+           Report,
+           reconstruct_frame,
+           reconstruct_views,
+)
 from vrmi.reconstruct.pointcloud import CloudParams
 from vrmi.reconstruct.realtime import RealtimeParams
 from vrmi.reconstruct.registration import RegistrationParams
+from vrmi.reconstruct.rgbd import EmptyFrameError, RGBDFrame, make_frame
 from vrmi.reconstruct.sources import open_recording
 from vrmi.reconstruct.storage import MESH_CHANNEL, export_meshes, read_meshes, reconstruct
 from vrmi.reconstruct.surface import BallPivotingParams, PoissonParams

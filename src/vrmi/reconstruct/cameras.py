@@ -15,8 +15,8 @@ from collections.abc import Iterator
 import numpy as np
 
 from vrmi.errors import VrmiError
-from vrmi.reconstruct.frames import RGBDFrame, make_frame
-from vrmi.recording.frames import Intrinsics
+from vrmi.reconstruct.rgbd import RGBDFrame, make_frame
+from vrmi.records import Intrinsics
 
 
 def oakd_frame(index: int, time_s: float, depth_mm: np.ndarray, bgr: np.ndarray | None,

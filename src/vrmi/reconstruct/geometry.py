@@ -27,7 +27,7 @@ class Cloud:
     def __len__(self) -> int:
         return len(self.points)
 
-    def transformed(self, T: np.ndarray) -> "Cloud":
+    def transformed(self, T: np.ndarray) -> Cloud:
         """This cloud under a 4x4 rigid transform."""
         R, t = T[:3, :3], T[:3, 3]
         normals = None if self.normals is None else self.normals @ R.T

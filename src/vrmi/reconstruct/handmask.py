@@ -10,12 +10,12 @@ hand is found keep no mask, and foreground_mask falls back to the depth range.
 from __future__ import annotations
 
 import dataclasses
-from typing import Iterable, Iterator
+from collections.abc import Iterable, Iterator
 
 import cv2
 import numpy as np
 
-from vrmi.reconstruct.frames import RGBDFrame
+from vrmi.reconstruct.rgbd import RGBDFrame
 
 
 class HandMasker:
@@ -32,15 +32,14 @@ class HandMasker:
         key = (side, frame.intrinsics)
         if key not in self._trackers:
             from vrmi.hand import load_hand_model
-            from vrmi.hand.articulation import build_articulation
-            from vrmi.pose.fit import PoseFitter
+            from vrmi.pose.fit import make_fitter
             from vrmi.pose.tracking import FrameTracker
             from vrmi.render import RayCaster
 
             model = load_hand_model(side)
             # The silhouette does not depend on the metric scale: a larger hand
             # further away projects the same, so the average hand serves.
-            fitter = PoseFitter(model, build_articulation(model), model.mean_shape(), frame.intrinsics.K)
+            fitter = make_fitter(model, frame.intrinsics.K)
             caster = RayCaster(frame.intrinsics.K, frame.depth.shape[1], frame.depth.shape[0])
             # Unsmoothed: a mask must follow this frame, not a filtered past.
             self._trackers[key] = (FrameTracker(fitter, None), caster)

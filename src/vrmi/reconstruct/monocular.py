@@ -18,9 +18,9 @@ import cv2
 import numpy as np
 
 from vrmi.errors import VrmiError
-from vrmi.reconstruct.frames import RGBDFrame, make_frame
+from vrmi.reconstruct.rgbd import RGBDFrame, make_frame
 from vrmi.reconstruct.sources import iter_images
-from vrmi.recording.frames import Intrinsics
+from vrmi.records import Intrinsics
 
 
 @dataclass(frozen=True)

@@ -19,11 +19,11 @@ import numpy as np
 
 from vrmi.errors import VrmiError
 from vrmi.reconstruct.codec import CodecParams, encode_mesh
-from vrmi.reconstruct.frames import EmptyFrameError, RGBDFrame
 from vrmi.reconstruct.geometry import Mesh
 from vrmi.reconstruct.pointcloud import CloudParams, foreground_mask, frame_cloud
 from vrmi.reconstruct.realtime import RealtimeParams, organised_mesh
 from vrmi.reconstruct.registration import RegistrationParams, merge_views
+from vrmi.reconstruct.rgbd import EmptyFrameError, RGBDFrame
 from vrmi.reconstruct.surface import BallPivotingParams, PoissonParams, ball_pivoting, poisson
 
 METHODS = ("realtime", "poisson", "ball-pivoting")

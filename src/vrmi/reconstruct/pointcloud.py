@@ -14,9 +14,9 @@ import cv2
 import numpy as np
 import open3d as o3d
 
-from vrmi.reconstruct.frames import EmptyFrameError, RGBDFrame
 from vrmi.reconstruct.geometry import Cloud, from_o3d_cloud, to_o3d_cloud
-from vrmi.recording.frames import Intrinsics
+from vrmi.reconstruct.rgbd import EmptyFrameError, RGBDFrame
+from vrmi.records import Intrinsics
 
 
 @dataclass(frozen=True)

@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vrmi.reconstruct.frames import RGBDFrame
 from vrmi.reconstruct.geometry import Mesh
 from vrmi.reconstruct.pointcloud import pixel_rays
+from vrmi.reconstruct.rgbd import RGBDFrame
 
 
 @dataclass(frozen=True)

@@ -30,10 +30,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vrmi.capture import load_intrinsics
 from vrmi.capture.source import open_source, sorted_images
 from vrmi.errors import VrmiError
-from vrmi.reconstruct.frames import RGBDFrame, depth_unit, load_intrinsics, make_frame
-from vrmi.recording.frames import Intrinsics
+from vrmi.reconstruct.rgbd import RGBDFrame, depth_unit, make_frame
+from vrmi.records import Intrinsics
 
 _CAMERA_FILES = ("intrinsics.json", "camera_intrinsic.json", "camera.json", "intrinsics_frame.xml")
 _COLOR_DIRS = ("color", "colour", "image", "rgb")

@@ -20,9 +20,9 @@ import cv2
 import numpy as np
 
 from vrmi.errors import VrmiError
-from vrmi.reconstruct.frames import RGBDFrame, make_frame
+from vrmi.reconstruct.rgbd import RGBDFrame, make_frame
 from vrmi.reconstruct.sources import iter_images
-from vrmi.recording.frames import Intrinsics
+from vrmi.records import Intrinsics
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,7 @@ class StereoCalibration:
     T: np.ndarray  # (3,) right_from_left translation, metres
 
     @staticmethod
-    def load(path: str | Path) -> "StereoCalibration":
+    def load(path: str | Path) -> StereoCalibration:
         path = Path(path)
         try:
             d = json.loads(path.read_text())

@@ -19,7 +19,7 @@ from vrmi.errors import VrmiError
 from vrmi.reconstruct.codec import decode_mesh
 from vrmi.reconstruct.geometry import Mesh
 from vrmi.reconstruct.pipeline import FrameResult
-from vrmi.recording.frames import Intrinsics
+from vrmi.records import Intrinsics
 
 MESH_CHANNEL = "/vrmi/mesh"
 

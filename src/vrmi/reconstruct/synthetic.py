@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from vrmi.reconstruct.frames import RGBDFrame, make_frame
 from vrmi.reconstruct.geometry import Mesh
-from vrmi.recording.frames import Intrinsics
+from vrmi.reconstruct.rgbd import RGBDFrame, make_frame
+from vrmi.records import Intrinsics
 
 DEFAULT_INTRINSICS = Intrinsics(600.0, 600.0, 319.5, 239.5, 640, 480, "synthetic")
 

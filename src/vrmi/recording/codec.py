@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from vrmi.recording.frames import Intrinsics, PoseFrame, SessionHeader
+from vrmi.records import Intrinsics, PoseFrame, SessionHeader
 
 FORMAT = "vrmi.session/1"
 FORMAT_PREFIX = "vrmi.session/"

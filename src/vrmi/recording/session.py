@@ -28,7 +28,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from vrmi import __version__
 from vrmi.errors import VrmiError
 from vrmi.recording import codec
-from vrmi.recording.frames import PoseFrame, SessionHeader
+from vrmi.records import PoseFrame, SessionHeader
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}

@@ -19,10 +19,10 @@ import numpy as np
 from vrmi.hand import HandModel, HandShape, load_hand_model
 from vrmi.hand.articulation import Articulation, build_articulation
 from vrmi.pose.detector import Detection, HandDetector
-from vrmi.pose.fit import PoseFitter, fit_shape
+from vrmi.pose.fit import PoseFitter, fit_shape, make_fitter
 from vrmi.pose.smoothing import OneEuroSettings
 from vrmi.pose.tracking import FrameTracker
-from vrmi.recording.frames import Intrinsics
+from vrmi.records import Intrinsics
 
 SIDE_VOTES = 5  # detections to decide the hand's side on
 KEY_FRAMES = 12
@@ -82,12 +82,9 @@ class LiveTracker:
     def _start(self, side: str) -> None:
         self.model = load_hand_model(side, self.mano_path)
         self.art = build_articulation(self.model)
-        mean = self.model.mean_shape()
-        length = (self.hand_length_mm / 1000 if self.hand_length_mm
-                  else self.model.hand_length(mean))
-        self._length = length
-        self.shape = self.model.with_length(mean, length)
-        self.fitter = PoseFitter(self.model, self.art, self.shape, self.intrinsics.K)
+        self._length, _ = self.model.scale_for(self.hand_length_mm)
+        self.fitter = make_fitter(self.model, self.intrinsics.K, self._length, self.art)
+        self.shape = self.fitter.shape
         self.tracker = FrameTracker(self.fitter, self._smoothing)
 
     def step(self, image: np.ndarray, t: float) -> tuple[LivePose, bool]:

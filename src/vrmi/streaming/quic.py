@@ -22,8 +22,8 @@ from aioquic.quic.configuration import QuicConfiguration
 from aioquic.quic.events import ConnectionTerminated, DatagramFrameReceived, StreamDataReceived
 
 from vrmi.streaming import wire
-from vrmi.streaming.rooms import PATIENT, AuthError
 from vrmi.streaming.log import event
+from vrmi.streaming.rooms import PATIENT, AuthError
 from vrmi.streaming.server import RelayServer
 
 ALPN = "vrmi/1"
@@ -38,7 +38,7 @@ def _configuration(is_client: bool) -> QuicConfiguration:
 class _Patient:
     """What a Room holds as its publisher: something it can close."""
 
-    def __init__(self, protocol: "_ServerProtocol") -> None:
+    def __init__(self, protocol: _ServerProtocol) -> None:
         self._protocol = protocol
 
     async def close(self, code: int = 0, message: bytes = b"") -> None:
@@ -160,7 +160,7 @@ class QuicLink:
         self._stream = protocol._quic.get_next_available_stream_id()
 
     @classmethod
-    async def open(cls, inv, tls) -> "QuicLink":
+    async def open(cls, inv, tls) -> QuicLink:
         from vrmi.streaming.uplink import Refused
 
         url = urlsplit(inv.base_url)

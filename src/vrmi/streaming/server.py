@@ -313,7 +313,7 @@ class RelayServer:
     async def _open_ws(self, request: web.Request) -> web.WebSocketResponse:
         # Oversized messages close the socket with 1009 before they are read whole.
         ws = web.WebSocketResponse(protocols=("vrmi.1",), max_msg_size=wire.MAX_MESSAGE + 1,  # aiohttp's limit is exclusive
-                                  
+
                                    heartbeat=15, compress=False)
         await ws.prepare(request)
         self.counters["connections"] += 1

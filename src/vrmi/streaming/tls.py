@@ -45,7 +45,7 @@ def ensure_self_signed(folder: Path | None = None, hosts: tuple[str, ...] = ()) 
             alt.append(x509.DNSName(n))
     alt += [x509.IPAddress(ipaddress.ip_address(a)) for a in ("127.0.0.1", "::1") if a not in names]
     subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "vrmi local server")])
-    now = datetime.datetime.now(datetime.timezone.utc)
+    now = datetime.datetime.now(datetime.UTC)
     certificate = (
         x509.CertificateBuilder().subject_name(subject).issuer_name(subject)
         .public_key(private.public_key()).serial_number(x509.random_serial_number())

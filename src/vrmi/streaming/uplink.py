@@ -89,7 +89,7 @@ class WSLink:
         self._http, self._ws = http, ws
 
     @classmethod
-    async def open(cls, inv: Invitation, tls) -> "WSLink":
+    async def open(cls, inv: Invitation, tls) -> WSLink:
         http = aiohttp.ClientSession()
         try:
             ws = await http.ws_connect(f"{inv.base_url}/ws/patient", protocols=("vrmi.1",),
@@ -197,7 +197,7 @@ class Publisher:
                 link = await self._open()
             except Refused:
                 raise
-            except (OSError, aiohttp.ClientError, asyncio.TimeoutError, ConnectionError) as e:
+            except (TimeoutError, OSError, aiohttp.ClientError, ConnectionError) as e:
                 self.on_event("connect_failed", error=e.__class__.__name__, retry_s=delay)
                 await self._sleep(delay)
                 delay = min(delay * 2, 5.0)
@@ -207,8 +207,7 @@ class Publisher:
             began = time.monotonic()
             try:
                 await self._session(link)
-            except (OSError, aiohttp.ClientError, asyncio.TimeoutError, ConnectionError,
-                    wire.WireError) as e:
+            except (TimeoutError, OSError, aiohttp.ClientError, ConnectionError, wire.WireError) as e:
                 self.on_event("disconnected", error=e.__class__.__name__)
             finally:
                 self.connected.clear()
@@ -221,7 +220,7 @@ class Publisher:
     async def _sleep(self, seconds: float) -> None:
         try:
             await asyncio.wait_for(self._stop.wait(), seconds)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             pass
 
     async def _session(self, link) -> None:

@@ -22,12 +22,13 @@ and the texture fused on them agree.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
-from typing import Callable, Iterable
 
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
+
 from vrmi.hand import lbs
 from vrmi.texture.view import silhouette
 
@@ -260,7 +261,7 @@ def refine_track(model, rest, K: np.ndarray, images: Iterable[np.ndarray], frame
     """Recording-long refinement: (frames with corrected poses, refinements kept).
 
     images: the recording's frames in order, (H, W, 3) uint8 BGR, one per PoseFrame of frames
-    (vrmi.recording.frames); joints: as for refine_pose. The tracked frames whose index is a
+    (vrmi.records); joints: as for refine_pose. The tracked frames whose index is a
     multiple of `every` are refined, and those for which also(frame, image) is true (called
     on every tracked frame in order: the texture's key frames, see
     fusion.KeyFrameChooser.pick); the corrections of those improved (per joint

@@ -97,7 +97,7 @@ def write_folder(folder: str | Path, texture: np.ndarray, confidence: np.ndarray
     """
     import json
 
-    from vrmi.export import write_atomic
+    from vrmi.files import write_atomic
 
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():

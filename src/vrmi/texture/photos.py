@@ -89,9 +89,8 @@ def texture_from_photos(palm: np.ndarray, back: np.ndarray, names: tuple[str, st
     """
     from vrmi.capture import default_intrinsics
     from vrmi.hand import load_hand_model
-    from vrmi.hand.articulation import build_articulation
     from vrmi.pose.detector import HandDetector
-    from vrmi.pose.fit import PoseFitter, fit_shape
+    from vrmi.pose.fit import fit_shape, make_fitter
     from vrmi.texture.atlas import build_atlas
     from vrmi.texture.fusion import KeyFrame, TextureState
     from vrmi.texture.view import extract_view
@@ -130,9 +129,9 @@ def texture_from_photos(palm: np.ndarray, back: np.ndarray, names: tuple[str, st
     # (a pure change of intrinsics is exact for a pinhole), so the shape is fitted over both.
     kp = [dets[0].keypoints2d,
           _reproject(dets[1].keypoints2d, Ks[1], Ks[0])]
-    length = hand_length_mm / 1000 if hand_length_mm else model.hand_length(model.mean_shape())
-    art = build_articulation(model)
-    fitter = PoseFitter(model, art, model.with_length(model.mean_shape(), length), Ks[0])
+    length, _ = model.scale_for(hand_length_mm)
+    fitter = make_fitter(model, Ks[0], length)
+    art = fitter.art
     shape, params = fit_shape(fitter, [(k, d.world) for k, d in zip(kp, dets)], length)
     params = [fitter.fit(k, d.world, init=p, iterations=10) for k, d, p in zip(kp, dets, params)]
     rest = model.rest(shape)

@@ -6,17 +6,13 @@ stores it in is resolved here, once, so that no later stage guesses.
 
 from __future__ import annotations
 
-import json
 import math
-import re
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from vrmi.errors import VrmiError
-from vrmi.recording.frames import Intrinsics
+from vrmi.records import Intrinsics
 
 # Metres per stored count for the names users know. "tum" is the TUM RGB-D
 # benchmark's 5000 counts per metre; "sr305" the RealSense SR300/SR305 0.125 mm.
@@ -132,46 +128,3 @@ def make_frame(
             raise VrmiError(f"{what}: depth in an unknown unit: median {med:.3g} m after scaling by "
                             f"{unit_m:g} m per count; check --depth-unit")
     return RGBDFrame(index, float(time_s), metres, intrinsics, color, name, mask)
-
-
-def load_intrinsics(path: str | Path) -> Intrinsics:
-    """Read a camera file: Open3D PinholeCameraIntrinsic JSON, a plain JSON
-    {fx, fy, cx, cy, width, height}, or PCL's grabber XML (needs width/height: 640x480)."""
-    path = Path(path)
-    if not path.is_file():
-        raise VrmiError(f"{path}: intrinsics file not found")
-    from vrmi.capture import check_intrinsics
-
-    text = path.read_text(errors="replace")
-    try:
-        if path.suffix.lower() == ".xml":
-            intr = _pcl_xml(text)
-        else:
-            data = json.loads(text)
-            if "intrinsic_matrix" in data:  # Open3D: column-major 3x3
-                k = np.asarray(data["intrinsic_matrix"], dtype=float).reshape(3, 3).T
-                intr = Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], int(data["width"]), int(data["height"]))
-            else:
-                intr = Intrinsics(float(data["fx"]), float(data["fy"]), float(data["cx"]),
-                                  float(data["cy"]), int(data["width"]), int(data["height"]))
-    except (KeyError, ValueError, TypeError, ET.ParseError) as e:
-        raise VrmiError(f"{path}: not a camera intrinsics file ({type(e).__name__}: {e})") from None
-    return check_intrinsics(intr, path)
-
-
-def _pcl_xml(text: str) -> Intrinsics:
-    body = re.sub(r"<\?xml[^>]*\?>", "", text)  # a declaration may not sit inside <root>
-    root = ET.fromstring("<root>" + body + "</root>")
-    node = root.find("depth") if root.find("depth") is not None else root.find("rgb")
-    if node is None:
-        raise ValueError("no <depth> or <rgb> element")
-
-    def get(tag: str) -> float:
-        el = node.find(tag)
-        if el is None or el.text is None:
-            raise KeyError(tag)
-        return float(el.text)
-
-    # PCL's grabber files do not store the image size; they are 640x480 (Kinect/OpenNI).
-    return Intrinsics(get("focal_length_x"), get("focal_length_y"), get("principal_point_x"),
-                      get("principal_point_y"), 640, 480)

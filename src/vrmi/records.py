@@ -1,4 +1,4 @@
-"""The plain data a session holds: one header, then one PoseFrame per video frame."""
+"""The shared records every stage imports: a camera, a session's header, one pose per frame."""
 
 from __future__ import annotations
 
