@@ -208,7 +208,8 @@ class Netem:
 async def concurrent_rooms(server: Server, rooms: int, seconds: float) -> dict:
     import aiohttp
 
-    from vrmi.streaming.uplink import Publisher, parse_invitation, tls_for
+    from vrmi.streaming.invitation import parse_invitation, tls_for
+    from vrmi.streaming.publisher import Publisher
 
     stream = {"hand_model": "anny", "side": "right", "joint_names": [f"j{i}" for i in range(21)],
               "moving": list(range(16)), "fps": 30.0}

@@ -111,7 +111,7 @@ def test_a_refused_update_is_due_again_after_a_pause(fake_fuser, monkeypatch):
     again without a new gain in coverage, but not before REFUSED_RETRY_S after the refusal;
     at the stream's end a refused update goes again at once."""
     import vrmi.streaming.texture as st
-    from vrmi.streaming.uplink import BlobRefused
+    from vrmi.streaming.errors import BlobRefused
 
     monkeypatch.setattr(st, "CHECK_S", 0.0)
     monkeypatch.setattr(st, "REFUSED_RETRY_S", 0.6)

@@ -5,18 +5,26 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import io
+import ssl
 import time
 
 import aiohttp
 import numpy as np
 import pytest
+from aioquic.asyncio import connect
 
 from vrmi.streaming import wire
+from vrmi.streaming.adapters import peer_certificate_der
+from vrmi.streaming.errors import AuthError, BlobRefused, Refused
+from vrmi.streaming.invitation import parse_invitation, redeem, tls_for
 from vrmi.streaming.log import setup_logging
-from vrmi.streaming.rooms import Registry, Room, Viewer
+from vrmi.streaming.publisher import Publisher
+from vrmi.streaming.quic_config import configuration
+from vrmi.streaming.quic_link import QuicLink
+from vrmi.streaming.quic_relay import QuicRelay
+from vrmi.streaming.rooms import PATIENT, Registry, Room, Viewer
 from vrmi.streaming.server import RelayServer
 from vrmi.streaming.tls import ensure_self_signed
-from vrmi.streaming.uplink import BlobRefused, Publisher, parse_invitation, redeem, tls_for
 
 STREAM = {"hand_model": "anny", "side": "right", "joint_names": [f"j{i}" for i in range(21)],
           "moving": list(range(16)), "fps": 30.0}
@@ -28,12 +36,12 @@ def tls(tmp_path_factory):
     return ensure_self_signed(tmp_path_factory.mktemp("tls"))
 
 
-def serve(tls, **kw):
+def serve(tls, registry_type=Registry, **kw):
     """Run an async test body against a fresh server: body(server, http, pin)."""
     def wrap(body):
         async def main():
             setup_logging(LOG)
-            server = RelayServer(*tls, port=0, registry=Registry(**kw))
+            server = RelayServer(*tls, port=0, registry=registry_type(**kw))
             await server.start()
             pin = aiohttp.Fingerprint(bytes.fromhex(server.fingerprint))
             try:
@@ -127,7 +135,8 @@ def test_tokens_scopes_expiry_and_revocation(tls):
                                    headers=auth(fresh["patient_token"]))
         await ws.close()
         # Closing the room revokes the doctor too.
-        assert (await http.delete(f"{base}/api/room", ssl=pin, headers=auth(room["doctor_token"]))).status == 200
+        assert (await http.delete(f"{base}/api/room",
+                                  ssl=pin, headers=auth(room["doctor_token"]))).status == 200
         assert (await http.get(f"{base}/api/room", ssl=pin, headers=auth(room["doctor_token"]))).status == 403
 
 
@@ -135,7 +144,8 @@ def test_tokens_expire(tls):
     @serve(tls, token_ttl_s=0.2)
     async def body(server, http, pin):
         room = await new_room(server, http, pin)
-        assert (await http.get(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["doctor_token"]))).status == 200
+        assert (await http.get(f"{server.base_url}/api/room",
+                               ssl=pin, headers=auth(room["doctor_token"]))).status == 200
         await asyncio.sleep(0.3)
         r = await http.get(f"{server.base_url}/api/room", ssl=pin, headers=auth(room["doctor_token"]))
         assert r.status == 401 and (await r.json())["error"] == "token expired"
@@ -148,7 +158,7 @@ def test_wrong_codes_are_throttled():
     for _ in range(25):
         try:
             reg.redeem("AAAA-AAAA")
-        except Exception as e:  # AuthError
+        except AuthError as e:
             statuses.append(e.status)
     assert statuses[:20] == [401] * 20 and set(statuses[20:]) == {429}
 
@@ -179,7 +189,8 @@ def test_live_relay_late_joiner_and_patient_disconnect(tls):
             lat.append(time.time_ns() // 1000 - p.capture_us)
             await asyncio.sleep(0.01)
         assert np.median(lat) < 50_000  # loopback, microseconds
-        r = await http.get(f"{server.base_url}/api/room/blob/texture", ssl=pin, headers=auth(room["doctor_token"]))
+        r = await http.get(f"{server.base_url}/api/room/blob/texture",
+                           ssl=pin, headers=auth(room["doctor_token"]))
         assert hashlib.sha256(await r.read()).hexdigest() == state["blobs"]["texture"]["sha256"]
         # The patient drops out: the doctor is told, then told again when it is back.
         pub.stop()
@@ -300,7 +311,8 @@ def test_upload_resumes_after_a_broken_connection(tls):
         assert pub.stats["connections"] >= 2
         # Resumed, not restarted: fewer chunks than two whole sends.
         assert pub.stats["chunks_sent"] < 2 * wire.chunk_count(len(blob))
-        r = await http.get(f"{server.base_url}/api/room/blob/recording", ssl=pin, headers=auth(room["doctor_token"]))
+        r = await http.get(f"{server.base_url}/api/room/blob/recording",
+                           ssl=pin, headers=auth(room["doctor_token"]))
         assert await r.read() == blob
 
 
@@ -351,8 +363,6 @@ def test_logs_hold_no_tokens_or_codes(tls):
 
 
 def test_quic_uplink_datagrams_reach_a_wss_doctor(tls):
-    from vrmi.streaming.quic import QuicRelay
-
     @serve(tls)
     async def body(server, http, pin):
         quic = QuicRelay(server)
@@ -377,12 +387,28 @@ def test_quic_uplink_datagrams_reach_a_wss_doctor(tls):
             assert (await until(ws, lambda k, v: k == "state"))["patient"] == "offline"
             # A bad token over QUIC is refused too.
             bad = parse_invitation(room["invite"].replace(room["patient_token"], "x" * 43))
-            from vrmi.streaming.quic import QuicLink
-            from vrmi.streaming.uplink import Refused
-
             with pytest.raises(Refused, match="401"):
                 await QuicLink.open(bad, tls_for(bad))
             await ws.close()
+        finally:
+            quic.stop()
+
+
+def test_what_the_adapter_reads_of_aiohttp_and_aioquic_is_still_there(tls):
+    """adapters.py reads the libraries' state beyond sending and receiving (the port a site got,
+    the certificate a QUIC peer showed): an upgrade that moves either fails here, by name."""
+    @serve(tls)
+    async def body(server, http, pin):
+        assert server.port != 0  # listening_port, for port=0
+        assert (await http.get(f"{server.base_url}/api/health", ssl=pin)).status == 200
+        quic = QuicRelay(server)
+        await quic.start()
+        try:
+            config = configuration(is_client=True)
+            config.verify_mode = ssl.CERT_NONE
+            async with connect("127.0.0.1", server.port, configuration=config) as protocol:
+                der = peer_certificate_der(protocol)
+            assert der is not None and hashlib.sha256(der).hexdigest() == server.fingerprint
         finally:
             quic.stop()
 
@@ -441,19 +467,23 @@ def test_vrmi_upload_delivers_a_session(tls, tmp_path):
         assert set((await r.json())["blobs"]) == {"model", "texture", "recording", "keyframes"}
         # This session has no key frames: an empty list of the recording's goes, replacing any
         # earlier upload's.
-        r = await http.get(f"{server.base_url}/api/room/blob/recording", ssl=pin, headers=auth(room["doctor_token"]))
+        r = await http.get(f"{server.base_url}/api/room/blob/recording",
+                           ssl=pin, headers=auth(room["doctor_token"]))
         poses = await r.read()
-        r = await http.get(f"{server.base_url}/api/room/blob/keyframes", ssl=pin, headers=auth(room["doctor_token"]))
+        r = await http.get(f"{server.base_url}/api/room/blob/keyframes",
+                           ssl=pin, headers=auth(room["doctor_token"]))
         assert r.status == 200 and await r.read() == hashlib.sha256(poses).digest()
         # The texture travels as WebP within the budget, confidence as its alpha.
-        r = await http.get(f"{server.base_url}/api/room/blob/texture", ssl=pin, headers=auth(room["doctor_token"]))
+        r = await http.get(f"{server.base_url}/api/room/blob/texture",
+                           ssl=pin, headers=auth(room["doctor_token"]))
         sent = await r.read()
         assert len(png) > 1_500_000 and len(sent) <= 300_000 and sent[8:12] == b"WEBP"
         got = formats.decode(sent)
         assert got.shape == (1024, 1024, 4)
         assert np.abs(got[..., :3].astype(int) - texture).mean() < 6
         assert np.abs(got[..., 3].astype(int) - confidence).max() <= 2
-        r = await http.get(f"{server.base_url}/api/room/blob/recording", ssl=pin, headers=auth(room["doctor_token"]))
+        r = await http.get(f"{server.base_url}/api/room/blob/recording",
+                           ssl=pin, headers=auth(room["doctor_token"]))
         data = await r.read()
         frames, offset = [], 0
         while offset < len(data):
@@ -467,7 +497,7 @@ def test_vrmi_upload_delivers_a_session(tls, tmp_path):
 
 
 def test_wrong_codes_are_throttled_per_client():
-    from vrmi.streaming.rooms import CODE_FAILURES_TOTAL_PER_MINUTE, AuthError
+    from vrmi.streaming.rooms import CODE_FAILURES_TOTAL_PER_MINUTE
 
     reg = Registry()
     _, _, _, code = reg.create_room()
@@ -571,49 +601,49 @@ def test_revoked_and_expired_tokens_end_open_connections(tls):
 
 
 def test_a_reinvite_during_the_handshake_keeps_the_old_patient_out(tls):
-    @serve(tls)
+    class Racing(Registry):
+        """Reinvites the room just after the patient's check before the handshake, so that
+        the reinvite lands between that check and the attach."""
+        race = True
+
+        def authorize(self, token, scope):
+            room = super().authorize(token, scope)
+            if scope == PATIENT and self.race:
+                self.race = False
+                self.reinvite(room)
+            return room
+
+    @serve(tls, registry_type=Racing)
     async def body(server, http, pin):
         room = await new_room(server, http, pin)
         r = server.registry.rooms[room["room"]]
-        opened = server._open_ws
-
-        async def racing(request):
-            ws = await opened(request)
-            server.registry.reinvite(r)  # lands between the first check and the attach
-            return ws
-
-        server._open_ws = racing
         pat = await patient_ws(server, http, pin, room["patient_token"])
         assert await closed_with(pat) == 4403
         assert r.patient is None and not r.connections
 
 
-def test_a_newer_blob_drops_the_chunks_still_queued_of_the_older():
+def test_a_newer_blob_drops_the_chunks_still_queued_of_the_older(tls):
     """A texture update published while the last is still being sent: the old one's
-    chunks are not sent after it (the server would reject them, the new one would wait)."""
-
-    class Link:  # the server asks for the whole of the first texture, then goes quiet
-        def __init__(self, data):
-            self.messages = [wire.encode_control({
-                "kind": "need", "blob": "texture", "sha256": hashlib.sha256(data).hexdigest(),
-                "missing": list(range(3))})]
-
-        async def recv(self):
-            return self.messages.pop(0) if self.messages else None
-
-    async def body():
-        inv = parse_invitation("https://127.0.0.1:1/join#token=t")
-        pub = Publisher(inv, None)
-        old = bytes(3 * wire.CHUNK_SIZE - 5)
+    chunks are not sent after it (the relay would reject them, the new one would wait),
+    while another blob's queued chunks still go."""
+    @serve(tls)
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        r = server.registry.rooms[room["room"]]
+        pub, task = start_publisher(room)
+        old, model = bytes(40 * wire.CHUNK_SIZE), b"\x02" * (20 * wire.CHUNK_SIZE)
         pub.publish_blob("texture", old)
-        pub.publish_blob("model", b"glb")
-        await pub._read(Link(old))
-        assert len(pub._chunks) == 3
-        pub._chunks.append(("model", b"model chunk"))
-        pub.publish_blob("texture", b"newer")
-        assert list(pub._chunks) == [("model", b"model chunk")]
-
-    asyncio.run(body())
+        stored_model = pub.publish_blob("model", model)
+        while pub.stats["chunks_sent"] < 2:
+            await asyncio.sleep(0)
+        newer = b"\x01" * (3 * wire.CHUNK_SIZE - 5)
+        await asyncio.wait_for(pub.publish_blob("texture", newer), 10)
+        await asyncio.wait_for(stored_model, 10)
+        assert r.blobs["texture"].data == newer and r.blobs["model"].data == model
+        assert r.stats["blobs_stored:texture"] == 1  # the old one was still being sent
+        assert r.stats["rejected"] == 0  # and none of its chunks came after the newer's offer
+        pub.stop()
+        await task
 
 
 def test_uploads_past_the_relays_memory_are_refused_until_a_room_closes(tls):
@@ -639,7 +669,8 @@ def test_uploads_past_the_relays_memory_are_refused_until_a_room_closes(tls):
         assert server.registry.blob_memory.used == 0
         await asyncio.wait_for(pub_b.publish_blob("texture", texture), 10)
         assert server.registry.blob_memory.used == len(texture)
-        r = await http.get(f"{server.base_url}/api/room/blob/texture", ssl=pin, headers=auth(second["doctor_token"]))
+        r = await http.get(f"{server.base_url}/api/room/blob/texture",
+                           ssl=pin, headers=auth(second["doctor_token"]))
         assert await r.read() == texture
         for pub, task in ((pub_a, task_a), (pub_b, task_b)):
             pub.stop()

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from vrmi.streaming import wire
+from vrmi.streaming.errors import WireError
 
 JS = Path(__file__).parent / "js" / "wire_check.mjs"
 
@@ -58,22 +59,22 @@ def test_other_versions_are_refused(kind):
                       "control": lambda: wire.encode_control({"kind": "ping"})}[kind]())
     data[0] = 2
     decode = {"pose": wire.decode_pose, "chunk": wire.decode_chunk, "control": wire.decode_control}[kind]
-    with pytest.raises(wire.WireError, match="version 2"):
+    with pytest.raises(WireError, match="version 2"):
         decode(bytes(data))
-    with pytest.raises(wire.WireError, match="version 2"):
+    with pytest.raises(WireError, match="version 2"):
         wire.message_type(bytes(data))
 
 
 def test_truncated_and_padded_poses_are_refused():
     data = wire.encode_pose(_pose())
     for n in range(len(data)):
-        with pytest.raises(wire.WireError):
+        with pytest.raises(WireError):
             wire.decode_pose(data[:n])
-    with pytest.raises(wire.WireError, match="expected"):
+    with pytest.raises(WireError, match="expected"):
         wire.decode_pose(data + b"\0")
     wrong = bytearray(data)
     wrong[1] = wire.CONTROL
-    with pytest.raises(wire.WireError, match="not a pose"):
+    with pytest.raises(WireError, match="not a pose"):
         wire.decode_pose(bytes(wrong))
 
 
@@ -86,28 +87,28 @@ def test_blob_chunks_round_trip_and_hash_checks():
     assert parts[0].digest == hashlib.sha256(blob).digest()
     tampered = bytearray(chunks[1])
     tampered[-1] ^= 1
-    with pytest.raises(wire.WireError, match="SHA-256"):
+    with pytest.raises(WireError, match="SHA-256"):
         wire.decode_chunk(bytes(tampered))
-    with pytest.raises(wire.WireError, match="data bytes"):
+    with pytest.raises(WireError, match="data bytes"):
         wire.decode_chunk(chunks[1][:-1])
     bad_index = bytearray(chunks[0])
     bad_index[4] = 9  # index 9 of 4
-    with pytest.raises(wire.WireError, match="not a valid piece"):
+    with pytest.raises(WireError, match="not a valid piece"):
         wire.decode_chunk(bytes(bad_index))
-    with pytest.raises(wire.WireError, match="unknown kind"):
+    with pytest.raises(WireError, match="unknown kind"):
         wire.split_blob("video", b"x")
 
 
 def test_control_messages():
     assert wire.decode_control(wire.encode_control({"kind": "ping", "t": 3})) == {"kind": "ping", "t": 3}
     for body in (b"\xff\xfe", b"[1, 2]", b'{"t": 1}', b"{not json"):
-        with pytest.raises(wire.WireError):
+        with pytest.raises(WireError):
             wire.decode_control(bytes([1, wire.CONTROL]) + body)
-    with pytest.raises(wire.WireError, match="at most"):
+    with pytest.raises(WireError, match="at most"):
         wire.encode_control({"kind": "x", "pad": "a" * wire.MAX_CONTROL})
-    with pytest.raises(wire.WireError, match="unknown type"):
+    with pytest.raises(WireError, match="unknown type"):
         wire.message_type(bytes([1, 9]))
-    with pytest.raises(wire.WireError, match="at most"):
+    with pytest.raises(WireError, match="at most"):
         wire.message_type(bytes([1, 1]) + bytes(wire.MAX_MESSAGE))
 
 
@@ -117,7 +118,7 @@ def test_stream_framing_splits_and_refuses_oversized_lengths():
     d = wire.StreamDecoder()
     got = d.feed(stream[:50]) + d.feed(stream[50:200]) + d.feed(stream[200:])
     assert got == msgs
-    with pytest.raises(wire.WireError, match="at most"):
+    with pytest.raises(WireError, match="at most"):
         wire.StreamDecoder().feed((wire.MAX_MESSAGE + 1).to_bytes(4, "little"))
 
 
@@ -174,7 +175,7 @@ def test_timed_blob_round_trips_through_the_javascript_decoder(blob):
     assert [(m["captureUs"], bytes.fromhex(m["hex"])) for m in whole] == items
     assert cut["wireError"] and cut["error"].startswith(blob) and "runs past the end" in cut["error"]
     assert stub["wireError"] and "truncated" in stub["error"]
-    with pytest.raises(wire.WireError, match=f"{blob}: .* at most"):
+    with pytest.raises(WireError, match=f"{blob}: .* at most"):
         wire.pack_timed(blob, [(0, bytes(wire.MAX_BLOB))])
 
 

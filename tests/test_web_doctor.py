@@ -269,7 +269,8 @@ def test_recording_shows_the_skin_as_each_key_frame_saw_it(server, tmp_path):
     # frames are of the other recording, so this one wears its fused texture throughout.
     from vrmi.cli.upload import recording_blob
     from vrmi.hand.articulation import build_articulation
-    from vrmi.streaming.uplink import Publisher, parse_invitation, tls_for
+    from vrmi.streaming.invitation import parse_invitation, tls_for
+    from vrmi.streaming.publisher import Publisher
 
     frames = [PoseFrame(i, i / 30, True, 1.0, quats, np.array([0.0, 0.05, 0.45])) for i in range(60)]
     newer = recording_blob(types.SimpleNamespace(frames=frames), build_articulation(model).moving_joints)

@@ -66,7 +66,8 @@ def invitation(args, stdin=None, environ=None) -> str:
 
 async def connect(args):
     """-> a Publisher for the invitation (a short code is redeemed first)."""
-    from vrmi.streaming.uplink import Publisher, parse_invitation, print_event, redeem, tls_for
+    from vrmi.streaming.invitation import parse_invitation, redeem, tls_for
+    from vrmi.streaming.publisher import Publisher, print_event
 
     inv = parse_invitation(invitation(args), args.server)
     tls = tls_for(inv, args.cafile)

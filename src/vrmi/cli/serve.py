@@ -53,7 +53,7 @@ async def _serve(args) -> None:
     await server.start()
     quic = None
     if not args.no_quic:
-        from vrmi.streaming.quic import QuicRelay
+        from vrmi.streaming.quic_relay import QuicRelay
 
         quic = QuicRelay(server)
         await quic.start()

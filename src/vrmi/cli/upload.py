@@ -40,7 +40,8 @@ def keyframes_blob(keyframes: list[tuple[float, dict, bytes]], recording: bytes)
     step-th where all of them would pass a blob's limit (a long recording keeps its poses and
     texture and a thinner skin history rather than none)."""
     from vrmi.errors import VrmiError
-    from vrmi.streaming.wire import MAX_BLOB, WireError, pack_keyframes
+    from vrmi.streaming.errors import WireError
+    from vrmi.streaming.wire import MAX_BLOB, pack_keyframes
 
     step = max(1, -(-sum(12 + len(data) for _, _, data in keyframes) // MAX_BLOB))
     while step <= max(len(keyframes), 1):
@@ -63,10 +64,10 @@ async def _main(args) -> int:
     from vrmi.hand.articulation import build_articulation
     from vrmi.reconstruct.storage import MESH_CHANNEL
     from vrmi.recording import open_session
+    from vrmi.streaming.errors import BlobRefused, WireError
     from vrmi.streaming.live import model_glb, stream_info
     from vrmi.streaming.texture import session_texture
-    from vrmi.streaming.uplink import BlobRefused
-    from vrmi.streaming.wire import MAX_BLOB, WireError, pack_timed
+    from vrmi.streaming.wire import MAX_BLOB, pack_timed
     from vrmi.texture.formats import KEYFRAME
 
     s = open_session(args.session)

@@ -1,6 +1,9 @@
-"""Live remote inspection: the wire format, TLS, rooms, the relay server and the uplinks.
+"""Live remote inspection: the wire format, TLS, rooms, the relay server and the patient's links.
 
-Layers, one module each: wire (bytes), tls (certificates), rooms (tokens and
-room state), server (HTTPS + WSS relay, and QUIC through quic), uplink (the
-patient's side of both transports), live (the per-frame pose pipeline).
+One module per protocol object: errors (every streaming error), wire (bytes), tls
+(certificates), rooms (tokens and room state), server (the HTTPS + WSS relay), quic_relay
+(its QUIC side), invitation (links, codes, trust), ws_link and quic_link (the patient's two
+transports), publisher (the patient's stream across reconnections), adapters (what is read of
+aiohttp's and aioquic's state), quic_config (QUIC settings both ends share), log (the relay's
+JSON log); live and texture (the per-frame pose and texture pipeline).
 """

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+from typing import Any, TextIO
 
 log = logging.getLogger("vrmi.serve")
 
@@ -15,12 +16,13 @@ class JsonFormatter(logging.Formatter):
     """One JSON object per line: time, level, event and the event's fields."""
 
     def format(self, record: logging.LogRecord) -> str:
-        entry = {"t": round(record.created, 3), "level": record.levelname.lower(), "event": record.getMessage()}
+        entry = {"t": round(record.created, 3), "level": record.levelname.lower(),
+                 "event": record.getMessage()}
         entry.update(getattr(record, "fields", {}))
         return json.dumps(entry, separators=(",", ":"))
 
 
-def setup_logging(stream=sys.stderr, level: int = logging.INFO) -> None:
+def setup_logging(stream: TextIO = sys.stderr, level: int = logging.INFO) -> None:
     handler = logging.StreamHandler(stream)
     handler.setFormatter(JsonFormatter())
     log.handlers[:] = [handler]
@@ -28,6 +30,6 @@ def setup_logging(stream=sys.stderr, level: int = logging.INFO) -> None:
     log.propagate = False
 
 
-def event(name: str, level: int = logging.INFO, **fields) -> None:
+def event(name: str, level: int = logging.INFO, **fields: Any) -> None:
     """A structured log line. Callers pass room ids and counts, never tokens or codes."""
     log.log(level, name, extra={"fields": fields})

@@ -1,6 +1,6 @@
 """Inspection rooms: who may enter (tokens), and what a room holds and relays.
 
-Transport-free: the WebSocket and QUIC handlers in server.py and quic.py
+Transport-free: the WebSocket and QUIC handlers in server.py and quic_relay.py
 feed raw messages in and send out what comes back, so both legs share one
 set of rules. Tokens are stored only as SHA-256 hashes; a leaked registry
 dump (or a log line) cannot be replayed.
@@ -15,8 +15,10 @@ import secrets
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 from vrmi.streaming import wire
+from vrmi.streaming.errors import AuthError, WireError
 from vrmi.streaming.log import event
 
 PATIENT, DOCTOR = "patient", "doctor"
@@ -35,12 +37,10 @@ def now_us() -> int:
     return time.time_ns() // 1000
 
 
-class AuthError(Exception):
-    """status: 401 (no valid token) or 403 (a token that may not do this)."""
+class Connection(Protocol):
+    """An open patient or doctor connection, as the relay ends it: a WebSocket, or QUIC's."""
 
-    def __init__(self, status: int, reason: str):
-        super().__init__(reason)
-        self.status, self.reason = status, reason
+    async def close(self, *, code: int = ..., message: bytes = ...) -> object: ...
 
 
 def _hash(token: str) -> str:
@@ -143,15 +143,15 @@ class Room:
         # A connected patient pings every 2 s: uploads go idle only once it has gone.
         self._patient_heard = time.monotonic()
         self.created = time.time()
-        self.stream: dict | None = None
+        self.stream: dict[str, Any] | None = None
         self.latest_pose: bytes | None = None
         self.blobs: dict[str, Blob] = {}
         self._partial: dict[tuple[str, bytes], _Partial] = {}
         self.viewers: set[Viewer] = set()
-        self.patient: object | None = None  # the live patient connection, one at a time
+        self.patient: Connection | None = None  # the live patient connection, one at a time
         # Every open connection (patient and doctors) -> (its token, its scope), so that
         # closing the room, or a token's revocation or expiry, can end it.
-        self.connections: dict[object, tuple[str, str]] = {}
+        self.connections: dict[Connection, tuple[str | None, str]] = {}
         self.stats: Counter = Counter()
         self._last_seq: int | None = None
 
@@ -190,21 +190,21 @@ class Room:
                 msg = wire.decode_control(data)
                 if msg["kind"] == "ping":
                     return [pong(msg)]
-            raise wire.WireError("doctor: only pings are accepted")
-        except wire.WireError as e:
+            raise WireError("doctor: only pings are accepted")
+        except WireError as e:
             self.reject(e)
             return []
 
     # --- the patient ---------------------------------------------------------------------
 
-    def attach_patient(self, conn: object) -> object | None:
+    def attach_patient(self, conn: Connection) -> Connection | None:
         """conn becomes the room's publisher; returns the one it replaces, if any."""
         old, self.patient = self.patient, conn
         self._last_seq = None  # a new connection may restart its sequence numbers
         self.broadcast(self.state_message())
         return old
 
-    def detach_patient(self, conn: object) -> None:
+    def detach_patient(self, conn: Connection) -> None:
         if self.patient is conn:
             self.patient = None
             self.broadcast(self.state_message())
@@ -227,16 +227,16 @@ class Room:
             if kind == wire.CHUNK:
                 return self._chunk(data)
             return self._control(wire.decode_control(data))
-        except wire.WireError as e:
+        except WireError as e:
             self.reject(e)
             return []
 
     def _pose(self, data: bytes) -> None:
         pose = wire.decode_pose(data)
         if self.stream is None:
-            raise wire.WireError("pose frame: before the stream's hello")
+            raise WireError("pose frame: before the stream's hello")
         if pose.tracked and len(pose.quats) != len(self.stream["moving"]):
-            raise wire.WireError(f"pose frame: {len(pose.quats)} joints, the stream sends "
+            raise WireError(f"pose frame: {len(pose.quats)} joints, the stream sends "
                                  f"{len(self.stream['moving'])}")
         # Datagrams may arrive out of order: an older frame than the newest is stale.
         if self._last_seq is not None and (self._last_seq - pose.seq) % 2**32 < 2**31:
@@ -252,9 +252,9 @@ class Room:
         c = wire.decode_chunk(data)  # a chunk that fails its hash is discarded here
         part = self._partial.get((c.blob, c.digest))
         if part is None:
-            raise wire.WireError(f"chunk: {c.blob} was not offered")
+            raise WireError(f"chunk: {c.blob} was not offered")
         if part.size != c.size:
-            raise wire.WireError(f"chunk: size {c.size} differs from the offer's {part.size}")
+            raise WireError(f"chunk: size {c.size} differs from the offer's {part.size}")
         part.chunks[c.index] = c.data
         if part.missing():
             return []
@@ -262,7 +262,7 @@ class Room:
         whole = b"".join(part.chunks[i] for i in range(part.count))
         if hashlib.sha256(whole).digest() != c.digest:
             # Discarded, and asked for again: every chunk, into a fresh partial.
-            self.reject(wire.WireError(f"chunk: {c.blob} does not match its SHA-256 when whole"))
+            self.reject(WireError(f"chunk: {c.blob} does not match its SHA-256 when whole"))
             fresh = self._partial[(c.blob, c.digest)] = _Partial(part.size, part.count)
             return [wire.encode_control({"kind": "need", "blob": c.blob, "sha256": c.digest.hex(),
                                          "missing": fresh.missing()})]
@@ -275,7 +275,7 @@ class Room:
                                             "sha256": c.digest.hex(), "size": len(whole)}))
         return [wire.encode_control({"kind": "stored", "blob": c.blob, "sha256": c.digest.hex()})]
 
-    def _control(self, msg: dict) -> list[bytes]:
+    def _control(self, msg: dict[str, Any]) -> list[bytes]:
         kind = msg["kind"]
         if kind == "ping":
             return [pong(msg)]
@@ -286,19 +286,21 @@ class Room:
             return []
         if kind == "offer":
             return [self._offer(msg)]
-        raise wire.WireError(f"control: unknown kind {kind!r}")
+        raise WireError(f"control: unknown kind {kind!r}")
 
-    def _offer(self, msg: dict) -> bytes:
+    def _offer(self, msg: dict[str, Any]) -> bytes:
         """A blob the patient would send: reply with the chunks still needed (resume)."""
         name, size, digest_hex = msg.get("blob"), msg.get("size"), msg.get("sha256")
         if name not in wire.BLOB_KINDS or not isinstance(size, int) or not 0 <= size <= wire.MAX_BLOB:
-            raise wire.WireError("control: offer needs a known blob and a size within limits")
+            raise WireError("control: offer needs a known blob and a size within limits")
+        if not isinstance(digest_hex, str):
+            digest_hex = ""
         try:
             digest = bytes.fromhex(digest_hex)
-        except (TypeError, ValueError):
+        except ValueError:
             digest = b""
         if len(digest) != 32:
-            raise wire.WireError("control: offer needs a hex SHA-256")
+            raise WireError("control: offer needs a hex SHA-256")
         have = self.blobs.get(name)
         key = (name, digest)
         # One pending version per blob: offering another (the stored one too) drops the older.
@@ -346,22 +348,22 @@ class Room:
         self._partial.clear()
 
 
-def pong(ping: dict) -> bytes:
+def pong(ping: dict[str, Any]) -> bytes:
     t = ping.get("t")
     return wire.encode_control({"kind": "pong", "t": t if isinstance(t, (int, float)) else None,
                                 "server_us": now_us()})
 
 
-def _check_stream(stream) -> dict:
+def _check_stream(stream: object) -> dict[str, Any]:
     if not isinstance(stream, dict) or any(k not in stream for k in STREAM_FIELDS):
-        raise wire.WireError(f"control: hello needs a stream with {', '.join(STREAM_FIELDS)}")
+        raise WireError(f"control: hello needs a stream with {', '.join(STREAM_FIELDS)}")
     names, moving = stream["joint_names"], stream["moving"]
     if (not isinstance(names, list) or not all(isinstance(n, str) for n in names)
             or not isinstance(moving, list) or len(moving) > 255
             or not all(isinstance(j, int) and 0 <= j < len(names) for j in moving)):
-        raise wire.WireError("control: hello's joint_names / moving are not consistent")
+        raise WireError("control: hello's joint_names / moving are not consistent")
     if stream["side"] not in ("right", "left"):
-        raise wire.WireError("control: hello's side is not right or left")
+        raise WireError("control: hello's side is not right or left")
     return {k: stream[k] for k in STREAM_FIELDS}
 
 

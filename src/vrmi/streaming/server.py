@@ -28,13 +28,17 @@ import os
 import re
 import secrets
 from pathlib import Path
+from typing import Any, NoReturn
 
-from aiohttp import WSMsgType, web
+from aiohttp import WSMessage, WSMsgType, web
+from aiohttp.typedefs import Handler
 
 from vrmi.errors import VrmiError
 from vrmi.streaming import wire
+from vrmi.streaming.adapters import listening_port
+from vrmi.streaming.errors import AuthError, WireError
 from vrmi.streaming.log import event
-from vrmi.streaming.rooms import DOCTOR, PATIENT, AuthError, Registry, Room
+from vrmi.streaming.rooms import DOCTOR, PATIENT, Registry, Room
 from vrmi.streaming.tls import fingerprint, server_context
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
@@ -73,7 +77,7 @@ _IMPORTMAP = re.compile(rb'<script type="importmap">(.*?)</script>', re.S)
 
 
 class RelayServer:
-    """One aiohttp application on one TLS port; QUIC (quic.py) may share the port number."""
+    """One aiohttp application on one TLS port; QUIC (quic_relay.py) may share the port number."""
 
     def __init__(self, cert: Path, key: Path, host: str = "127.0.0.1", port: int = 8443,
                  registry: Registry | None = None, doctor_key: str | None = None,
@@ -119,7 +123,7 @@ class RelayServer:
         site = web.TCPSite(self._runner, self.host, self.port,
                            ssl_context=server_context(self.cert, self.key))
         await site.start()
-        self.port = site._server.sockets[0].getsockname()[1]
+        self.port = listening_port(self._runner)
         self._tasks.add(asyncio.create_task(self._prune_loop()))
         event("server_started", host=self.host, port=self.port, cert_sha256=self.fingerprint)
         return self.port
@@ -192,7 +196,7 @@ class RelayServer:
         return html, csp
 
     @web.middleware
-    async def _headers(self, request: web.Request, handler):
+    async def _headers(self, request: web.Request, handler: Handler) -> web.StreamResponse:
         try:
             response = await handler(request)
         except web.HTTPException as e:
@@ -237,7 +241,7 @@ class RelayServer:
         except AuthError as e:
             self._denied(request, e)
 
-    def _denied(self, request: web.Request, e: AuthError):
+    def _denied(self, request: web.Request, e: AuthError) -> NoReturn:
         event("auth_denied", logging.WARNING, route=request.path, status=e.status, reason=e.reason)
         raise _http_error(e)
 
@@ -273,7 +277,7 @@ class RelayServer:
         event("code_redeemed", room=room.id)
         return web.json_response({"token": token, "room": room.id})
 
-    def _room_json(self, room: Room) -> dict:
+    def _room_json(self, room: Room) -> dict[str, Any]:
         return {
             "room": room.id, "patient": "live" if room.patient is not None else "offline",
             "stream": room.stream, "viewers": len(room.viewers), "stats": dict(room.stats),
@@ -311,18 +315,18 @@ class RelayServer:
     # --- WebSockets ------------------------------------------------------------------------
 
     async def _open_ws(self, request: web.Request) -> web.WebSocketResponse:
-        # Oversized messages close the socket with 1009 before they are read whole.
-        ws = web.WebSocketResponse(protocols=("vrmi.1",), max_msg_size=wire.MAX_MESSAGE + 1,  # aiohttp's limit is exclusive
-
+        # Oversized messages close the socket with 1009 before they are read whole (aiohttp's
+        # limit is exclusive, hence the + 1).
+        ws = web.WebSocketResponse(protocols=("vrmi.1",), max_msg_size=wire.MAX_MESSAGE + 1,
                                    heartbeat=15, compress=False)
         await ws.prepare(request)
         self.counters["connections"] += 1
         return ws
 
-    def _count_bad(self, room: Room, msg) -> None:
+    def _count_bad(self, room: Room, msg: WSMessage) -> None:
         """A text frame or a broken one: counted; aiohttp closes the socket on the latter."""
         self.counters["rejected"] += 1
-        room.reject(wire.WireError("message: " + ("text frame" if msg.type == WSMsgType.TEXT
+        room.reject(WireError("message: " + ("text frame" if msg.type == WSMsgType.TEXT
                                                   else "oversized or broken")))
 
     async def _still_allowed(self, request: web.Request, ws: web.WebSocketResponse,

@@ -30,16 +30,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vrmi.streaming.errors import WireError
+
 VERSION = 1
 POSE = 1
 _HEAD = struct.Struct("<BBBBIq3hB")
 _BITS = 10
 _LEVELS = (1 << _BITS) - 1
 _RANGE = 1 / np.sqrt(2)
-
-
-class WireError(ValueError):
-    """A malformed, truncated or unsupported frame."""
 
 
 @dataclass(frozen=True)

@@ -14,134 +14,55 @@ import asyncio
 import hashlib
 import itertools
 import json
-import ssl
 import time
 from collections import Counter, deque
-from dataclasses import dataclass
-from urllib.parse import parse_qs, urlsplit
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import aiohttp
 
 from vrmi.errors import VrmiError
 from vrmi.streaming import wire
+from vrmi.streaming.errors import BlobRefused, Refused, WireError
+from vrmi.streaming.invitation import Invitation, Tls
+from vrmi.streaming.quic_link import QuicLink
+from vrmi.streaming.ws_link import WSLink
+
+# on_event(name, **fields): what the Publisher tells its caller (connections, blobs stored).
+EventSink = Callable[..., None]
 
 
-@dataclass(frozen=True)
-class Invitation:
-    base_url: str  # https://host:port
-    token: str | None
-    code: str | None
-    fingerprint: str | None  # the server certificate's SHA-256, hex, to pin
+class Link(Protocol):
+    """A connection to the relay: ws_link.WSLink or quic_link.QuicLink."""
 
+    async def send(self, data: bytes) -> None: ...
 
-def parse_invitation(text: str, server: str | None = None) -> Invitation:
-    """An invitation link (https://HOST:PORT/join#token=...&fp=...), or a short code
-    ABCD-EFGH with server= the server's address (https://HOST:PORT[#fp=...])."""
-    text = text.strip()
-    if "://" not in text:
-        if not server:
-            raise VrmiError("a short code needs --server https://HOST:PORT")
-        url, code, token = urlsplit(server), text.upper(), None
-    else:
-        url, code = urlsplit(text), None
-        token = (parse_qs(url.fragment).get("token") or [None])[0]
-        if not token:
-            raise VrmiError("invitation link has no token (expected ...#token=...&fp=...)")
-    if url.scheme != "https" or not url.hostname:
-        raise VrmiError(f"invitation: {url.scheme}://{url.hostname} is not an https:// server")
-    fp = (parse_qs(url.fragment).get("fp") or [None])[0]
-    if fp is not None and (len(fp) != 64 or any(c not in "0123456789abcdef" for c in fp.lower())):
-        raise VrmiError("invitation: fp is not a hex SHA-256")
-    return Invitation(f"https://{url.netloc.split('@')[-1]}", token, code, fp and fp.lower())
+    async def send_pose(self, data: bytes) -> None: ...
 
+    async def recv(self) -> bytes | None: ...
 
-def tls_for(inv: Invitation, cafile: str | None = None):
-    """What aiohttp's ssl= takes: a pinned fingerprint, a CA file, or the system's CAs."""
-    if inv.fingerprint:
-        return aiohttp.Fingerprint(bytes.fromhex(inv.fingerprint))
-    return ssl.create_default_context(cafile=cafile)
-
-
-async def redeem(inv: Invitation, tls) -> Invitation:
-    """Trade a short code for a patient token."""
-    if inv.token:
-        return inv
-    async with aiohttp.ClientSession() as http:
-        async with http.post(f"{inv.base_url}/api/redeem", json={"code": inv.code}, ssl=tls) as r:
-            if r.status != 200:
-                raise VrmiError(f"code {inv.code}: refused by the server ({r.status})")
-            token = (await r.json())["token"]
-    return Invitation(inv.base_url, token, None, inv.fingerprint)
-
-
-class Refused(VrmiError):
-    """The server turned the token away (401/403): retrying cannot help."""
-
-
-class BlobRefused(VrmiError):
-    """The relay would not take a blob (it has no memory left for it); the stream goes on."""
-
-
-class WSLink:
-    """A WebSocket over TLS: everything reliable and in order, poses too."""
-
-    def __init__(self, http: aiohttp.ClientSession, ws: aiohttp.ClientWebSocketResponse):
-        self._http, self._ws = http, ws
-
-    @classmethod
-    async def open(cls, inv: Invitation, tls) -> WSLink:
-        http = aiohttp.ClientSession()
-        try:
-            ws = await http.ws_connect(f"{inv.base_url}/ws/patient", protocols=("vrmi.1",),
-                                       headers={"Authorization": f"Bearer {inv.token}"},
-                                       ssl=tls, heartbeat=15, max_msg_size=wire.MAX_MESSAGE + 1)
-        except aiohttp.WSServerHandshakeError as e:
-            await http.close()
-            if e.status in (401, 403):
-                raise Refused(f"server refused the invitation ({e.status})") from None
-            raise
-        except BaseException:
-            await http.close()
-            raise
-        return cls(http, ws)
-
-    async def send(self, data: bytes) -> None:
-        await self._ws.send_bytes(data)
-
-    send_pose = send
-
-    async def recv(self) -> bytes | None:
-        msg = await self._ws.receive()
-        if msg.type == aiohttp.WSMsgType.BINARY:
-            return msg.data
-        if msg.type == aiohttp.WSMsgType.CLOSE and msg.data in (4403, 4409):
-            raise Refused(f"server closed the uplink: {msg.extra or msg.data}")
-        return None
-
-    async def close(self) -> None:
-        await self._ws.close()
-        await self._http.close()
+    async def close(self) -> None: ...
 
 
 class Publisher:
     """One patient's stream; run() connects and reconnects until stop() is called."""
 
-    def __init__(self, inv: Invitation, tls, transport: str = "wss",
-                 on_event=lambda name, **fields: None) -> None:
+    def __init__(self, inv: Invitation, tls: Tls, transport: str = "wss",
+                 on_event: EventSink = lambda name, **fields: None) -> None:
         if transport not in ("wss", "quic"):
             raise VrmiError(f"transport {transport!r}: wss or quic")
         self.inv, self.tls, self.transport, self.on_event = inv, tls, transport, on_event
         self.hello: bytes | None = None
         self.offset_us = 0  # server clock minus ours
         self.rtt_us: float | None = None
-        self.stats: Counter = Counter()
+        self.stats: Counter[str] = Counter()
         self.connected = asyncio.Event()
         self._samples: deque[tuple[int, int]] = deque(maxlen=8)  # (rtt, offset)
         self._pose: bytes | None = None
         self._blobs: dict[str, bytes] = {}  # name -> data, until the server has stored it
         self._chunks: deque[tuple[str, bytes]] = deque()  # (blob name, chunk message)
         self._work = asyncio.Event()
-        self._stored: dict[str, asyncio.Future] = {}
+        self._stored: dict[str, asyncio.Future[None]] = {}
         self._to_offer: set[str] = set()
         self._stop = asyncio.Event()
 
@@ -151,7 +72,7 @@ class Publisher:
         """Now on the server's clock (our wall clock until the first pong)."""
         return time.time_ns() // 1000 + self.offset_us
 
-    def set_stream(self, stream: dict) -> None:
+    def set_stream(self, stream: dict[str, Any]) -> None:
         self.hello = wire.encode_control({"kind": "hello", "stream": stream})
         self._work.set()
 
@@ -161,7 +82,7 @@ class Publisher:
         self._pose = wire.encode_pose(pose)
         self._work.set()
 
-    def publish_blob(self, name: str, data: bytes) -> asyncio.Future:
+    def publish_blob(self, name: str, data: bytes) -> asyncio.Future[None]:
         """Send a blob whole (resuming after breaks) -> a future done once it is stored, or
         failed with BlobRefused. A newer blob of the same name replaces one still being sent:
         its queued chunks are dropped and its future cancelled. Call on the event loop."""
@@ -182,10 +103,8 @@ class Publisher:
 
     # --- connection loop ---------------------------------------------------------------
 
-    async def _open(self):
+    async def _open(self) -> Link:
         if self.transport == "quic":
-            from vrmi.streaming.quic import QuicLink
-
             return await QuicLink.open(self.inv, self.tls)
         return await WSLink.open(self.inv, self.tls)
 
@@ -207,7 +126,7 @@ class Publisher:
             began = time.monotonic()
             try:
                 await self._session(link)
-            except (TimeoutError, OSError, aiohttp.ClientError, ConnectionError, wire.WireError) as e:
+            except (TimeoutError, OSError, aiohttp.ClientError, ConnectionError, WireError) as e:
                 self.on_event("disconnected", error=e.__class__.__name__)
             finally:
                 self.connected.clear()
@@ -223,7 +142,7 @@ class Publisher:
         except TimeoutError:
             pass
 
-    async def _session(self, link) -> None:
+    async def _session(self, link: Link) -> None:
         self._chunks.clear()
         if self.hello:
             await link.send(self.hello)
@@ -239,7 +158,7 @@ class Publisher:
                 await asyncio.wait({waiter, reader}, return_when=asyncio.FIRST_COMPLETED)
                 waiter.cancel()
                 self._work.clear()
-                if self.hello is not sent_hello:
+                if self.hello is not None and self.hello is not sent_hello:
                     sent_hello = self.hello
                     await link.send(self.hello)
                 while self._to_offer:
@@ -262,12 +181,12 @@ class Publisher:
             reader.cancel()
             pinger.cancel()
 
-    async def _ping(self, link) -> None:
+    async def _ping(self, link: Link) -> None:
         for i in itertools.count():
             await link.send(wire.encode_control({"kind": "ping", "t": time.time_ns() // 1000}))
             await asyncio.sleep(0.1 if i < 8 else 2.0)
 
-    async def _read(self, link) -> None:
+    async def _read(self, link: Link) -> None:
         while True:
             data = await link.recv()
             if data is None:
@@ -319,8 +238,8 @@ def _offer(name: str, data: bytes) -> bytes:
                                 "sha256": hashlib.sha256(data).hexdigest()})
 
 
-def print_event(prefix: str):
+def print_event(prefix: str) -> EventSink:
     """An on_event that prints one JSON line per event (no tokens in any)."""
-    def emit(name: str, **fields) -> None:
+    def emit(name: str, **fields: Any) -> None:
         print(json.dumps({"event": f"{prefix}_{name}", **fields}), flush=True)
     return emit

@@ -1,0 +1,16 @@
+"""The QUIC settings the relay and the patient's link share."""
+
+from __future__ import annotations
+
+from aioquic.quic.configuration import QuicConfiguration
+
+from vrmi.streaming import wire
+
+ALPN = "vrmi/1"
+IDLE_TIMEOUT_S = 6.0  # a vanished patient is noticed this soon (pings come every 2 s)
+
+
+def configuration(is_client: bool) -> QuicConfiguration:
+    """vrmi's ALPN and idle timeout, and datagrams as large as any message."""
+    return QuicConfiguration(is_client=is_client, alpn_protocols=[ALPN], idle_timeout=IDLE_TIMEOUT_S,
+                             max_datagram_frame_size=wire.MAX_MESSAGE)
