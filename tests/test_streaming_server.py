@@ -394,6 +394,22 @@ def test_quic_uplink_datagrams_reach_a_wss_doctor(tls):
             quic.stop()
 
 
+def test_a_quic_link_can_trust_the_server_by_a_ca_file(tls):
+    """Without a pinned fingerprint the QUIC link verifies the relay against --cafile's CAs
+    (the self-signed certificate is its own CA here)."""
+    @serve(tls)
+    async def body(server, http, pin):
+        quic = QuicRelay(server)
+        await quic.start()
+        try:
+            room = await new_room(server, http, pin)
+            inv = parse_invitation(room["invite"].split("&fp=")[0])
+            link = await QuicLink.open(inv, tls_for(inv, str(tls[0])))
+            await link.close()
+        finally:
+            quic.stop()
+
+
 def test_what_the_adapter_reads_of_aiohttp_and_aioquic_is_still_there(tls):
     """adapters.py reads the libraries' state beyond sending and receiving (the port a site got,
     the certificate a QUIC peer showed): an upgrade that moves either fails here, by name."""
