@@ -36,18 +36,24 @@ def tls(tmp_path_factory):
     return ensure_self_signed(tmp_path_factory.mktemp("tls"))
 
 
-def serve(tls, registry_type=Registry, **kw):
-    """Run an async test body against a fresh server: body(server, http, pin)."""
+def serve(tls, registry_type=Registry, quic=False, **kw):
+    """Run an async test body against a fresh server (and its QUIC side when quic):
+    body(server, http, pin)."""
     def wrap(body):
         async def main():
             setup_logging(LOG)
             server = RelayServer(*tls, port=0, registry=registry_type(**kw))
             await server.start()
+            relay = QuicRelay(server) if quic else None
             pin = aiohttp.Fingerprint(bytes.fromhex(server.fingerprint))
             try:
+                if relay is not None:
+                    await relay.start()
                 async with aiohttp.ClientSession() as http:
                     await asyncio.wait_for(body(server, http, pin), 30)
             finally:
+                if relay is not None:
+                    relay.stop()
                 await server.stop()
         asyncio.run(main())
     return wrap
@@ -363,70 +369,55 @@ def test_logs_hold_no_tokens_or_codes(tls):
 
 
 def test_quic_uplink_datagrams_reach_a_wss_doctor(tls):
-    @serve(tls)
+    @serve(tls, quic=True)
     async def body(server, http, pin):
-        quic = QuicRelay(server)
-        await quic.start()
-        try:
-            room = await new_room(server, http, pin)
-            ws = await doctor(server, http, pin, room["doctor_token"])
-            pub, task = start_publisher(room, "quic")
-            await asyncio.wait_for(pub.connected.wait(), 5)
-            assert (await until(ws, lambda k, v: k == "state" and v["stream"]))["patient"] == "live"
-            done = pub.publish_blob("texture", bytes(150_000))  # reliable, over the stream
-            lat = []
-            for i in range(30):
-                pub.publish_pose(pose(i, pub))
-                p = await until(ws, lambda k, v: k == "pose")
-                lat.append(time.time_ns() // 1000 - p.capture_us)
-                await asyncio.sleep(0.01)
-            await asyncio.wait_for(done, 5)
-            assert np.median(lat) < 50_000
-            pub.stop()
-            await task
-            assert (await until(ws, lambda k, v: k == "state"))["patient"] == "offline"
-            # A bad token over QUIC is refused too.
-            bad = parse_invitation(room["invite"].replace(room["patient_token"], "x" * 43))
-            with pytest.raises(Refused, match="401"):
-                await QuicLink.open(bad, tls_for(bad))
-            await ws.close()
-        finally:
-            quic.stop()
+        room = await new_room(server, http, pin)
+        ws = await doctor(server, http, pin, room["doctor_token"])
+        pub, task = start_publisher(room, "quic")
+        await asyncio.wait_for(pub.connected.wait(), 5)
+        assert (await until(ws, lambda k, v: k == "state" and v["stream"]))["patient"] == "live"
+        done = pub.publish_blob("texture", bytes(150_000))  # reliable, over the stream
+        lat = []
+        for i in range(30):
+            pub.publish_pose(pose(i, pub))
+            p = await until(ws, lambda k, v: k == "pose")
+            lat.append(time.time_ns() // 1000 - p.capture_us)
+            await asyncio.sleep(0.01)
+        await asyncio.wait_for(done, 5)
+        assert np.median(lat) < 50_000
+        pub.stop()
+        await task
+        assert (await until(ws, lambda k, v: k == "state"))["patient"] == "offline"
+        # A bad token over QUIC is refused too.
+        bad = parse_invitation(room["invite"].replace(room["patient_token"], "x" * 43))
+        with pytest.raises(Refused, match="401"):
+            await QuicLink.open(bad, tls_for(bad))
+        await ws.close()
 
 
 def test_a_quic_link_can_trust_the_server_by_a_ca_file(tls):
     """Without a pinned fingerprint the QUIC link verifies the relay against --cafile's CAs
     (the self-signed certificate is its own CA here)."""
-    @serve(tls)
+    @serve(tls, quic=True)
     async def body(server, http, pin):
-        quic = QuicRelay(server)
-        await quic.start()
-        try:
-            room = await new_room(server, http, pin)
-            inv = parse_invitation(room["invite"].split("&fp=")[0])
-            link = await QuicLink.open(inv, tls_for(inv, str(tls[0])))
-            await link.close()
-        finally:
-            quic.stop()
+        room = await new_room(server, http, pin)
+        inv = parse_invitation(room["invite"].split("&fp=")[0])
+        link = await QuicLink.open(inv, tls_for(inv, str(tls[0])))
+        await link.close()
 
 
 def test_what_the_adapter_reads_of_aiohttp_and_aioquic_is_still_there(tls):
     """adapters.py reads the libraries' state beyond sending and receiving (the port a site got,
     the certificate a QUIC peer showed): an upgrade that moves either fails here, by name."""
-    @serve(tls)
+    @serve(tls, quic=True)
     async def body(server, http, pin):
         assert server.port != 0  # listening_port, for port=0
         assert (await http.get(f"{server.base_url}/api/health", ssl=pin)).status == 200
-        quic = QuicRelay(server)
-        await quic.start()
-        try:
-            config = configuration(is_client=True)
-            config.verify_mode = ssl.CERT_NONE
-            async with connect("127.0.0.1", server.port, configuration=config) as protocol:
-                der = peer_certificate_der(protocol)
-            assert der is not None and hashlib.sha256(der).hexdigest() == server.fingerprint
-        finally:
-            quic.stop()
+        config = configuration(is_client=True)
+        config.verify_mode = ssl.CERT_NONE
+        async with connect("127.0.0.1", server.port, configuration=config) as protocol:
+            der = peer_certificate_der(protocol)
+        assert der is not None and hashlib.sha256(der).hexdigest() == server.fingerprint
 
 
 def pose_session(path):
