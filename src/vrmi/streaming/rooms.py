@@ -237,7 +237,7 @@ class Room:
             raise WireError("pose frame: before the stream's hello")
         if pose.tracked and len(pose.quats) != len(self.stream["moving"]):
             raise WireError(f"pose frame: {len(pose.quats)} joints, the stream sends "
-                                 f"{len(self.stream['moving'])}")
+                            f"{len(self.stream['moving'])}")
         # Datagrams may arrive out of order: an older frame than the newest is stale.
         if self._last_seq is not None and (self._last_seq - pose.seq) % 2**32 < 2**31:
             self.stats["poses_stale"] += 1
