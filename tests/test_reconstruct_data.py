@@ -17,7 +17,11 @@ from vrmi.reconstruct import (
     reconstruct,
     reconstruct_frame,
 )
-from vrmi.records import Intrinsics
+from vrmi.reconstruct.codec import encode_mesh
+from vrmi.reconstruct.geometry import Mesh
+from vrmi.reconstruct.pipeline import FrameResult
+from vrmi.reconstruct.storage import MESH_CHANNEL, MeshSessionWriter
+from vrmi.records import Intrinsics, MeshSessionHeader, SessionHeader
 
 TESTDATA = Path(__file__).resolve().parents[1].parent / "shared" / "testdata"
 RGBD = TESTDATA / "rgbd"
@@ -69,7 +73,8 @@ def test_pcl_folder_finds_pairs_and_its_camera_file():
 def test_cli_writes_a_session_and_export_reads_it(tmp_path, capsys):
     out = tmp_path / "hand.vrmi"
     cam = tmp_path / "sr305.json"
-    cam.write_text('{"fx": 476.007, "fy": 476.007, "cx": 313.683, "cy": 242.755, "width": 640, "height": 480}')
+    cam.write_text('{"fx": 476.007, "fy": 476.007, "cx": 313.683, "cy": 242.755, '
+                   '"width": 640, "height": 480}')
     rc = _cli(["reconstruct", str(RGBD / "sr305_hand_depth_ondris" / "20210326-230536"), "-o", str(out),
                "--intrinsics", str(cam), "--depth-unit", "sr305", "--frames", "4"])
     assert rc == 0, capsys.readouterr().err
@@ -96,7 +101,8 @@ def test_cli_bad_input_leaves_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("vrmi reconstruct: error:") and "missing camera intrinsics" in err
     # Every frame all background (depth range in front of the hand): error, no file, no .partial.
-    rc = _cli(["reconstruct", str(RGBD / "pcl_grabber_sequences"), "-o", str(out), "--depth-range", "0.1", "0.2"])
+    rc = _cli(["reconstruct", str(RGBD / "pcl_grabber_sequences"), "-o", str(out),
+               "--depth-range", "0.1", "0.2"])
     assert rc == 2 and "no frame gave a surface" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
 
@@ -120,3 +126,69 @@ def test_session_round_trip_without_data(tmp_path):
         (tmp_path / "full").mkdir()
         (tmp_path / "full" / "x").write_text("x")
         export_meshes(tmp_path / "s.vrmi", tmp_path / "full")
+
+
+def _ball() -> tuple[Mesh, bytes]:
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=1, radius=0.04)
+    mesh = Mesh((sphere.vertices + [0, 0, 0.4]).astype(np.float32), sphere.faces.astype(np.int32), None)
+    return mesh, encode_mesh(mesh)
+
+
+def test_mesh_only_session_refuses_hand_exports(tmp_path, capsys):
+    """A reconstruction session has a mesh-only header: no hand model is loaded to write it, and
+    the commands that need a hand say so in one line (exit status 2)."""
+    from vrmi.recording import open_session
+
+    mesh, data = _ball()
+    scan = str(tmp_path / "scan.mcap")
+    writer = MeshSessionWriter(scan, SR305, 10.0, method="realtime")
+    writer.write(FrameResult(0, 0.0, mesh, data, 0.01, mesh.num_vertices))
+    writer.close()
+    assert open_session(scan).header == MeshSessionHeader(SR305, 10.0)
+    for fmt in ("glb", "json"):
+        rc = _cli(["export", scan, "--format", fmt, "-o", str(tmp_path / f"x.{fmt}")])
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1, err
+        assert err.startswith("vrmi export: error: ") and "a mesh-only session" in err
+    assert _cli(["export", scan, "--format", "meshes", "-o", str(tmp_path / "m.glb")]) == 0
+
+
+def test_mesh_session_of_format_1_0_still_reads(tmp_path):
+    """Before format 1.1, vrmi reconstruct wrote a hand header (zero shape, no poses) beside its
+    meshes: such a file reads as it did, as a hand header with no frames, and its meshes export."""
+    import json
+
+    from mcap.writer import Writer
+
+    from vrmi.recording import codec, open_session
+
+    mesh, data = _ball()
+    hand = SessionHeader("anny", "right", np.zeros(10), 1.0, "model-average", ("root", "wrist"),
+                         np.array([-1, 0]), SR305, 10.0)
+    header = codec.header_to_json(hand) | {"format": "vrmi.session/1"}
+    del header["kind"]
+    meta = {"format": "draco", "frame": 0, "vertices": mesh.num_vertices, "faces": mesh.num_faces,
+            "method": "realtime", "seconds": 0.01}
+    path = tmp_path / "old.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        channels = {}
+        for topic, schema in ((codec.HEADER_TOPIC, codec.HEADER_SCHEMA),
+                              (codec.POSE_TOPIC, codec.POSE_SCHEMA),
+                              (codec.SUMMARY_TOPIC, codec.SUMMARY_SCHEMA),
+                              (MESH_CHANNEL, codec.blob_schema("vrmi.Blob"))):
+            schema_id = w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+            channels[topic] = w.register_channel(topic, "json", schema_id)
+        for topic, message in ((codec.HEADER_TOPIC, header),
+                               (MESH_CHANNEL, codec.blob_to_json(0.0, data, meta)),
+                               (codec.SUMMARY_TOPIC, {"meshed": 1})):
+            w.add_message(channels[topic], log_time=0, publish_time=0, data=codec.dumps(message))
+        w.finish()
+    s = open_session(path)
+    assert len(s) == 0 and s.hand_header().side == "right" and s.summary == {"meshed": 1}
+    (t, got_meta, got), = read_meshes(path)
+    assert (t, got_meta) == (0.0, meta) and got.num_faces == mesh.num_faces
+    assert len(export_meshes(path, tmp_path / "ply")) == 1

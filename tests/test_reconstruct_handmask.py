@@ -8,7 +8,7 @@ import numpy as np
 from vrmi.reconstruct.handmask import HandMasker
 from vrmi.reconstruct.pointcloud import CloudParams, foreground_mask
 from vrmi.reconstruct.rgbd import RGBDFrame
-from vrmi.recording import Intrinsics
+from vrmi.records import Intrinsics
 from vrmi.render import RayCaster
 
 

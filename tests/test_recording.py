@@ -11,16 +11,8 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from vrmi.errors import VrmiError
-from vrmi.recording import (
-    Intrinsics,
-    PoseFrame,
-    Session,
-    SessionError,
-    SessionHeader,
-    SessionWriter,
-    codec,
-    open_session,
-)
+from vrmi.recording import Session, SessionError, SessionWriter, codec, open_session
+from vrmi.records import Intrinsics, MeshSessionHeader, PoseFrame, SessionHeader
 
 J = 5
 
@@ -216,8 +208,11 @@ def test_mcap_without_vrmi_header_is_rejected(tmp_path: Path) -> None:
         open_session(path)
 
 
-def write_with_format(path: Path, fmt: str) -> None:
-    message = codec.header_to_json(make_header()) | {"format": fmt}
+def write_with_format(path: Path, fmt: str, drop: tuple[str, ...] = (), **fields: str) -> None:
+    """A session holding only a header of format fmt, with fields set, those in drop left out."""
+    message = codec.header_to_json(make_header()) | {"format": fmt} | fields
+    for field in drop:
+        del message[field]
     with open(path, "wb") as f:
         w = Writer(f)
         w.start()
@@ -235,6 +230,38 @@ def test_unknown_major_version_is_rejected_minor_accepted(tmp_path: Path) -> Non
         open_session(tmp_path / "v2.mcap")
     write_with_format(tmp_path / "v1_3.mcap", "vrmi.session/1.3")
     assert open_session(tmp_path / "v1_3.mcap").header.side == "left"
+
+
+def test_version_1_0_header_without_kind_is_a_hand_header(tmp_path: Path) -> None:
+    write_with_format(tmp_path / "v1_0.mcap", "vrmi.session/1", drop=("kind",))
+    header = open_session(tmp_path / "v1_0.mcap").hand_header()
+    assert (header.side, header.joint_names) == ("left", make_header().joint_names)
+
+
+def test_mesh_only_session_round_trip(tmp_path: Path) -> None:
+    path = tmp_path / "scan.mcap"
+    header = MeshSessionHeader(intrinsics=make_header().intrinsics, source_fps=15.0)
+    with SessionWriter(path, header) as w:
+        with pytest.raises(SessionError, match=r"scan.mcap: a mesh-only session holds no poses"):
+            w.write_pose(FRAMES[0])
+        w.write_blob("/vrmi/mesh", 0.5, b"drc", {"format": "draco", "frame": 0})
+        w.write_summary({"meshed": 1})
+    s = open_session(path)
+    assert s.header == header and len(s) == 0 and s.quats.shape == (0, 0, 4)
+    assert s.blobs("/vrmi/mesh") == [(0.5, {"format": "draco", "frame": 0}, b"drc")]
+    assert s.summary == {"meshed": 1}
+    with pytest.raises(SessionError, match=r"scan.mcap: a mesh-only session .*no hand model"):
+        s.hand_header()
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    names = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert names["/vrmi/header"] == "vrmi.MeshSessionHeader"
+
+
+def test_unknown_header_kind_is_damage(tmp_path: Path) -> None:
+    write_with_format(tmp_path / "k.mcap", "vrmi.session/1.1", kind="imu!")
+    with pytest.raises(SessionError, match=r"damaged /vrmi/header message .*header kind 'imu!'"):
+        open_session(tmp_path / "k.mcap")
 
 
 def test_truncated_header_is_not_a_session(tmp_path: Path) -> None:

@@ -1,4 +1,5 @@
-"""The shared records every stage imports: a camera, a session's header, one pose per frame."""
+"""The shared records every stage imports: a camera, a session's header (a hand's, or a mesh
+recording's), one pose per frame."""
 
 from __future__ import annotations
 
@@ -37,6 +38,14 @@ class SessionHeader:
     parents: np.ndarray  # (J,) int
     intrinsics: Intrinsics
     source_fps: float  # frame rate of the input, 0 if unknown (image folder)
+
+
+@dataclass(frozen=True)
+class MeshSessionHeader:
+    """What holds for a recording of per-frame meshes (vrmi reconstruct): no hand model, no poses."""
+
+    intrinsics: Intrinsics
+    source_fps: float  # frame rate of the input, 0 if unknown
 
 
 @dataclass(frozen=True)

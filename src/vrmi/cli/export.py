@@ -29,7 +29,7 @@ def run(args) -> int:
         print(f"meshes written to {args.output}")
         return 0
     s = open_session(args.session)
-    h = s.header
+    h = s.hand_header()
     model = load_hand_model(h.side, args.mano)
     shape = HandShape(h.betas, h.scale)
     ok = s.tracked

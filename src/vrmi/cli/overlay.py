@@ -29,7 +29,7 @@ def run(args) -> int:
     if not (args.video or args.sheet):
         raise VrmiError("overlay: give --video and/or --sheet")
     s = open_session(args.session)
-    h = s.header
+    h = s.hand_header()
     model = load_hand_model(h.side, args.mano)
     rest = model.rest(HandShape(h.betas, h.scale))
     source = open_source(args.input)

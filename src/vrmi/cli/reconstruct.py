@@ -42,7 +42,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g.add_argument("--onnx", help="monocular depth model (ONNX): INPUT is colour images or a video")
     g.add_argument("--onnx-output", choices=("depth", "inverse"), default="depth")
     g.add_argument("--onnx-scale", type=float, default=1.0, help="model output -> metres (1)")
-    g.add_argument("--side", choices=("right", "left"), default="right")
     g = p.add_argument_group("pipeline")
     g.add_argument("--depth-range", type=float, nargs=2, metavar=("NEAR", "FAR"),
                    help="keep depth in [NEAR, FAR] m (default: nearest surface + --band)")
@@ -110,7 +109,7 @@ def run(args) -> int:
     source = _source(args)
     if not args.no_hand_mask:
         source = MaskedSource(source)
-    report = reconstruct(source, args.output, _params(args), side=args.side,
+    report = reconstruct(source, args.output, _params(args),
                          max_frames=args.frames, views=args.views)
     if not args.quiet:
         print("\n".join(report.lines()))

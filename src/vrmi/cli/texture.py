@@ -103,7 +103,7 @@ def run(args) -> int:
         if out.exists():  # refuse before the fit, not after it (checked again when writing)
             from vrmi.recording import open_session
 
-            _check_model(out, open_session(out).header.hand_model,
+            _check_model(out, open_session(out).hand_header().hand_model,
                          "mano" if args.mano else "anny")
     palm, back = load_photo(args.palm), load_photo(args.back)
     intr = None

@@ -70,9 +70,9 @@ async def _main(args) -> int:
     from vrmi.texture.formats import KEYFRAME
 
     s = open_session(args.session)
-    h = s.header
     blobs = {}
     if len(s):  # a pose session: the hand model and its poses
+        h = s.hand_header()
         if h.hand_model == "mano" and not args.mano:
             raise VrmiError(f"{args.session}: made with MANO; pass --mano with the same pkl")
         model = load_hand_model(h.side, args.mano if h.hand_model == "mano" else None)

@@ -36,7 +36,7 @@ def pa_mpjpe(pred: np.ndarray, truth: np.ndarray) -> float:
 
 def session_keypoints(session: Session, mano_path: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The fitted model's keypoints: (N, 21, 3) camera space and (N, 21, 2) pixels, NaN where lost."""
-    h = session.header
+    h = session.hand_header()
     model = load_hand_model(h.side, mano_path)
     rest = model.rest(HandShape(h.betas, h.scale))
     n = len(session)

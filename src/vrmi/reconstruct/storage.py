@@ -2,8 +2,8 @@
 
 A thin layer over vrmi.recording: each mesh is one Draco blob on MESH_CHANNEL
 with meta {"format": "draco", "frame", "vertices", "faces", "method", "seconds"}.
-The session header carries the camera; reconstruction has no pose, so the
-header names the default hand model's skeleton and no /vrmi/pose frames exist.
+The session's header is a mesh-only one (MeshSessionHeader: the camera and the frame
+rate); reconstruction has no hand model and no /vrmi/pose frames.
 """
 
 from __future__ import annotations
@@ -19,32 +19,20 @@ from vrmi.errors import VrmiError
 from vrmi.reconstruct.codec import decode_mesh
 from vrmi.reconstruct.geometry import Mesh
 from vrmi.reconstruct.pipeline import FrameResult
-from vrmi.records import Intrinsics
+from vrmi.records import Intrinsics, MeshSessionHeader
 
 MESH_CHANNEL = "/vrmi/mesh"
-
-
-def session_header(intrinsics: Intrinsics, fps: float, side: str = "right"):
-    """A SessionHeader for a reconstruction-only session."""
-    from vrmi.hand import load_hand_model
-    from vrmi.recording import SessionHeader
-
-    model = load_hand_model(side)
-    return SessionHeader(hand_model=model.name, side=side, betas=np.zeros(model.num_betas), scale=1.0,
-                         scale_source="model-average", joint_names=model.joint_names,
-                         parents=np.asarray(model.parents, dtype=np.int64), intrinsics=intrinsics,
-                         source_fps=float(fps))
 
 
 class MeshSessionWriter:
     """Writes FrameResults into a session; the file appears at `path` only on a clean close()."""
 
-    def __init__(self, path: str | Path, intrinsics: Intrinsics, fps: float, side: str = "right", method: str = ""):
+    def __init__(self, path: str | Path, intrinsics: Intrinsics, fps: float, method: str = ""):
         from vrmi.recording import SessionWriter
 
         self.path = Path(path)
         self.method = method
-        self._writer = SessionWriter(self.path, session_header(intrinsics, fps, side))
+        self._writer = SessionWriter(self.path, MeshSessionHeader(intrinsics, float(fps)))
 
     def write(self, result: FrameResult) -> None:
         self._writer.write_blob(MESH_CHANNEL, result.time_s, result.data, {
@@ -127,7 +115,7 @@ def _trimesh(m: Mesh):
     return trimesh.Trimesh(vertices=m.vertices, faces=m.faces, vertex_colors=colors, process=False)
 
 
-def reconstruct(source, out_path: str | Path, params=None, side: str = "right",
+def reconstruct(source, out_path: str | Path, params=None,
                 max_frames: int | None = None, views: bool = False):
     """Reconstruct every frame of `source` into the session `out_path`; returns a Report.
 
@@ -149,7 +137,7 @@ def reconstruct(source, out_path: str | Path, params=None, side: str = "right",
     def emit(frame, result: FrameResult) -> None:
         nonlocal writer
         if writer is None:  # opened late: a source that fails on its first frame leaves no file
-            writer = MeshSessionWriter(out_path, frame.intrinsics, getattr(source, "fps", 0.0), side, params.method)
+            writer = MeshSessionWriter(out_path, frame.intrinsics, getattr(source, "fps", 0.0), params.method)
         writer.write(result)
 
     try:

@@ -13,11 +13,15 @@ from typing import Any
 
 import numpy as np
 
-from vrmi.records import Intrinsics, PoseFrame, SessionHeader
+from vrmi.records import Intrinsics, MeshSessionHeader, PoseFrame, SessionHeader
 
-FORMAT = "vrmi.session/1"
+FORMAT = "vrmi.session/1.1"
 FORMAT_PREFIX = "vrmi.session/"
 FORMAT_MAJOR = 1
+# The header's "kind" (since 1.1): a hand's poses, or per-frame meshes with no hand model.
+# A 1.0 header has no kind and is a hand's.
+KIND_HAND = "hand"
+KIND_MESH = "mesh"
 
 HEADER_TOPIC = "/vrmi/header"
 POSE_TOPIC = "/vrmi/pose"
@@ -45,6 +49,22 @@ def _number_array(description: str, *dims: int | None, nullable: bool = False) -
     return schema | {"description": description}
 
 
+_INTRINSICS_SCHEMA: dict = {
+    "type": "object",
+    "required": ["fx", "fy", "cx", "cy", "width", "height", "source"],
+    "properties": {
+        "fx": {"type": "number", "description": "pixels"},
+        "fy": {"type": "number", "description": "pixels"},
+        "cx": {"type": "number", "description": "pixels"},
+        "cy": {"type": "number", "description": "pixels"},
+        "width": {"type": "integer", "minimum": 0, "description": "pixels"},
+        "height": {"type": "integer", "minimum": 0, "description": "pixels"},
+        "source": {"type": "string", "description": "file or default-fov"},
+    },
+}
+_FORMAT_SCHEMA: dict = {"type": "string", "description": "vrmi.session/<major>[.<minor>]"}
+_FPS_SCHEMA: dict = {"type": "number", "description": "input frame rate, 0 if unknown"}
+
 HEADER_SCHEMA: dict = {
     "$schema": _DRAFT,
     "title": "vrmi.SessionHeader",
@@ -52,7 +72,8 @@ HEADER_SCHEMA: dict = {
     "required": ["format", "hand_model", "side", "betas", "scale", "scale_source",
                  "joint_names", "parents", "intrinsics", "source_fps"],
     "properties": {
-        "format": {"type": "string", "description": "vrmi.session/<major>[.<minor>]"},
+        "format": _FORMAT_SCHEMA,
+        "kind": {"type": "string", "description": "hand; absent before 1.1"},
         "hand_model": {"type": "string", "description": "anny or mano"},
         "side": {"type": "string", "description": "right or left"},
         "betas": _number_array("(B,) shape coefficients", None),
@@ -61,20 +82,21 @@ HEADER_SCHEMA: dict = {
         "joint_names": {"type": "array", "items": {"type": "string"}, "description": "(J,)"},
         "parents": {"type": "array", "items": {"type": "integer"},
                     "description": "(J,) parent joint index, -1 for the root"},
-        "intrinsics": {
-            "type": "object",
-            "required": ["fx", "fy", "cx", "cy", "width", "height", "source"],
-            "properties": {
-                "fx": {"type": "number", "description": "pixels"},
-                "fy": {"type": "number", "description": "pixels"},
-                "cx": {"type": "number", "description": "pixels"},
-                "cy": {"type": "number", "description": "pixels"},
-                "width": {"type": "integer", "minimum": 0, "description": "pixels"},
-                "height": {"type": "integer", "minimum": 0, "description": "pixels"},
-                "source": {"type": "string", "description": "file or default-fov"},
-            },
-        },
-        "source_fps": {"type": "number", "description": "input frame rate, 0 if unknown"},
+        "intrinsics": _INTRINSICS_SCHEMA,
+        "source_fps": _FPS_SCHEMA,
+    },
+}
+
+MESH_HEADER_SCHEMA: dict = {
+    "$schema": _DRAFT,
+    "title": "vrmi.MeshSessionHeader",
+    "type": "object",
+    "required": ["format", "kind", "intrinsics", "source_fps"],
+    "properties": {
+        "format": _FORMAT_SCHEMA,
+        "kind": {"type": "string", "description": "mesh"},
+        "intrinsics": _INTRINSICS_SCHEMA,
+        "source_fps": _FPS_SCHEMA,
     },
 }
 
@@ -160,8 +182,27 @@ def _array(value: Any, shape: tuple[int | None, ...], name: str) -> np.ndarray:
     return array
 
 
-def header_to_json(header: SessionHeader) -> dict:
+def n_joints(header: SessionHeader | MeshSessionHeader) -> int:
+    """J, the joints of every pose's quats; 0 for a mesh-only header, which takes no poses."""
+    return len(header.joint_names) if isinstance(header, SessionHeader) else 0
+
+
+def header_schema(header: SessionHeader | MeshSessionHeader) -> dict:
+    """The JSON Schema of the /vrmi/header channel that carries header."""
+    return MESH_HEADER_SCHEMA if isinstance(header, MeshSessionHeader) else HEADER_SCHEMA
+
+
+def _intrinsics_to_json(k: Intrinsics) -> dict:
+    return {"fx": float(k.fx), "fy": float(k.fy), "cx": float(k.cx), "cy": float(k.cy),
+            "width": int(k.width), "height": int(k.height), "source": str(k.source)}
+
+
+def header_to_json(header: SessionHeader | MeshSessionHeader) -> dict:
     """The /vrmi/header message of a header."""
+    if isinstance(header, MeshSessionHeader):
+        return {"format": FORMAT, "kind": KIND_MESH,
+                "intrinsics": _intrinsics_to_json(header.intrinsics),
+                "source_fps": float(header.source_fps)}
     n_joints = len(header.joint_names)
     if n_joints == 0:
         raise ValueError("header.joint_names: empty")
@@ -169,9 +210,9 @@ def header_to_json(header: SessionHeader) -> dict:
     if parents.shape != (n_joints,) or not np.issubdtype(parents.dtype, np.integer):
         raise ValueError(f"header.parents: expected ({n_joints},) integers, "
                          f"got {parents.shape} {parents.dtype}")
-    k = header.intrinsics
     return {
         "format": FORMAT,
+        "kind": KIND_HAND,
         "hand_model": str(header.hand_model),
         "side": str(header.side),
         "betas": _array(header.betas, (None,), "header.betas").tolist(),
@@ -179,9 +220,7 @@ def header_to_json(header: SessionHeader) -> dict:
         "scale_source": str(header.scale_source),
         "joint_names": [str(name) for name in header.joint_names],
         "parents": parents.astype(int).tolist(),
-        "intrinsics": {"fx": float(k.fx), "fy": float(k.fy), "cx": float(k.cx),
-                       "cy": float(k.cy), "width": int(k.width), "height": int(k.height),
-                       "source": str(k.source)},
+        "intrinsics": _intrinsics_to_json(header.intrinsics),
         "source_fps": float(header.source_fps),
     }
 
@@ -197,9 +236,20 @@ def check_format(message: dict) -> str:
     return fmt
 
 
-def header_from_json(message: dict) -> SessionHeader:
-    """The SessionHeader of a /vrmi/header message whose format check_format accepted."""
-    k = message["intrinsics"]
+def _intrinsics_from_json(k: dict) -> Intrinsics:
+    return Intrinsics(fx=float(k["fx"]), fy=float(k["fy"]), cx=float(k["cx"]), cy=float(k["cy"]),
+                      width=int(k["width"]), height=int(k["height"]), source=str(k["source"]))
+
+
+def header_from_json(message: dict) -> SessionHeader | MeshSessionHeader:
+    """The header of a /vrmi/header message whose format check_format accepted:
+    a MeshSessionHeader for kind "mesh", else (kind "hand", or none before 1.1) a SessionHeader."""
+    kind = message.get("kind", KIND_HAND)
+    if kind == KIND_MESH:
+        return MeshSessionHeader(intrinsics=_intrinsics_from_json(message["intrinsics"]),
+                                 source_fps=float(message["source_fps"]))
+    if kind != KIND_HAND:
+        raise ValueError(f"header kind {kind!r}: expected {KIND_HAND!r} or {KIND_MESH!r}")
     joint_names = tuple(str(name) for name in message["joint_names"])
     parents = np.asarray(message["parents"], dtype=np.int64)
     if parents.shape != (len(joint_names),):
@@ -212,9 +262,7 @@ def header_from_json(message: dict) -> SessionHeader:
         scale_source=message["scale_source"],
         joint_names=joint_names,
         parents=parents,
-        intrinsics=Intrinsics(fx=float(k["fx"]), fy=float(k["fy"]), cx=float(k["cx"]),
-                              cy=float(k["cy"]), width=int(k["width"]),
-                              height=int(k["height"]), source=str(k["source"])),
+        intrinsics=_intrinsics_from_json(message["intrinsics"]),
         source_fps=float(message["source_fps"]),
     )
 
