@@ -24,10 +24,12 @@ import io
 import os
 
 import numpy as np
+import pygltflib as g
 
+from vrmi import __version__
 from vrmi.errors import VrmiError
 from vrmi.files import write_atomic
-from vrmi.hand.model import HandModel, HandShape
+from vrmi.hand.model import HandModel, HandShape, RestHand
 
 # glTF enums
 _FLOAT, _UBYTE, _USHORT, _UINT = 5126, 5121, 5123, 5125
@@ -71,80 +73,145 @@ def glb_bytes(
     translations: np.ndarray,
     texture_png: bytes | None = None,
 ) -> bytes:
-    """The .glb file write_glb writes, as bytes."""
-    import pygltflib as g
+    """The .glb file write_glb writes, as bytes (the arguments as write_glb's).
 
-    from vrmi import __version__
-
+    1. Check the keyframes and the texture (a neutral skin tone when none is given).
+    2. Shape the rest pose; find the one root joint.
+    3. Into the binary buffer, in this order: the mesh's vertex arrays and indices, the
+       inverse bind matrices, the animation's keyframes, the texture's PNG.
+    4. The node tree, then the document that ties nodes, mesh, skin, animation and
+       material to the buffer.
+    """
     t, q, tr = _check_animation(model, times, quats, translations)
+    png = _texture(texture_png)
+    rest = model.rest(shape)
+    root = _root_joint(model)
+    buffer = _Buffer()
+    mesh = _add_mesh(buffer, model, rest)
+    skin = _add_skin(buffer, rest, root)
+    animation = _add_animation(buffer, rest, root, t, q, tr)
+    image_view = buffer.view(png)
+    buffer.pad()
+    nodes = _nodes(model, rest, root)
+    gltf = _document(model, buffer, nodes, mesh, skin, animation, image_view)
+    gltf.set_binary_blob(bytes(buffer.blob))
+    return b"".join(gltf.save_to_bytes())
+
+
+def _texture(texture_png: bytes | None) -> bytes:
+    """The base colour PNG, checked; the neutral skin tone for None."""
     if texture_png is None:
         from vrmi.export.skin_texture import neutral_skin_png
 
         texture_png = neutral_skin_png(512)
     _check_png(texture_png)
+    return texture_png
 
-    rest = model.rest(shape)
-    J = model.num_joints
-    parents = np.asarray(model.parents)
-    roots = np.flatnonzero(parents < 0)
+
+def _root_joint(model: HandModel) -> int:
+    """The index of the model's one root joint (parent < 0)."""
+    roots = np.flatnonzero(np.asarray(model.parents) < 0)
     if len(roots) != 1:
         raise VrmiError(f"hand model {model.name!r} has {len(roots)} root joints, expected 1")
-    root = int(roots[0])
+    return int(roots[0])
 
-    positions = np.asarray(rest.vertices, dtype=np.float32)
-    normals = vertex_normals(rest.vertices, model.faces).astype(np.float32)
-    uvs = np.asarray(model.uvs, dtype=np.float32)
-    joints4, weights4 = top_influences(model.weights, MAX_INFLUENCES)
-    faces = np.asarray(model.faces)
-    index_type = _USHORT if len(positions) <= 65535 else _UINT
-    indices = faces.astype(np.uint16 if index_type == _USHORT else np.uint32).reshape(-1)
-    joint_type = _UBYTE if J <= 255 else _USHORT
-    joints4 = joints4.astype(np.uint8 if joint_type == _UBYTE else np.uint16)
-    # Inverse bind matrices: translation by -rest joint, column-major.
-    ibm = np.tile(np.eye(4, dtype=np.float32), (J, 1, 1))
-    ibm[:, :3, 3] = -rest.joints
-    ibm_cm = np.ascontiguousarray(ibm.transpose(0, 2, 1))
 
-    blob = bytearray()
-    views: list = []
-    accessors: list = []
+class _Buffer:
+    """The file's one binary buffer, with its buffer views and accessors, filled in order."""
 
-    def add_view(arr: bytes, target: int | None = None) -> int:
-        while len(blob) % 4:
-            blob.append(0)
-        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(arr),
-                                  target=target))
-        blob.extend(arr)
-        return len(views) - 1
+    def __init__(self) -> None:
+        self.blob = bytearray()
+        self.views: list[g.BufferView] = []
+        self.accessors: list[g.Accessor] = []
 
-    def add_accessor(arr: np.ndarray, ctype: int, atype: str, target: int | None = None,
-                     minmax: bool = False) -> int:
+    def pad(self) -> None:
+        """Zero bytes up to a multiple of 4, where glTF wants each view to start."""
+        while len(self.blob) % 4:
+            self.blob.append(0)
+
+    def view(self, data: bytes, target: int | None = None) -> int:
+        """Append data as a new buffer view; its index."""
+        self.pad()
+        self.views.append(g.BufferView(buffer=0, byteOffset=len(self.blob),
+                                       byteLength=len(data), target=target))
+        self.blob.extend(data)
+        return len(self.views) - 1
+
+    def accessor(self, arr: np.ndarray, ctype: int, atype: str, target: int | None = None,
+                 minmax: bool = False) -> int:
+        """Append arr (N, ...) as a view and an accessor of N elements; the accessor's index.
+        minmax: record the per-component bounds (glTF requires them for positions, times)."""
         arr = np.ascontiguousarray(arr)
-        view = add_view(arr.tobytes(), target)
-        flat = arr.reshape(len(arr), -1)
+        view = self.view(arr.tobytes(), target)
         acc = g.Accessor(bufferView=view, byteOffset=0, componentType=ctype, count=len(arr),
                          type=atype)
         if minmax:
+            flat = arr.reshape(len(arr), -1)
             acc.min = [float(v) for v in flat.min(axis=0)]
             acc.max = [float(v) for v in flat.max(axis=0)]
-        accessors.append(acc)
-        return len(accessors) - 1
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
 
-    a_pos = add_accessor(positions, _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True)
-    a_nrm = add_accessor(normals, _FLOAT, "VEC3", _ARRAY_BUFFER)
-    a_uv = add_accessor(uvs, _FLOAT, "VEC2", _ARRAY_BUFFER)
-    a_jnt = add_accessor(joints4, joint_type, "VEC4", _ARRAY_BUFFER)
-    a_wgt = add_accessor(weights4, _FLOAT, "VEC4", _ARRAY_BUFFER)
-    a_idx = add_accessor(indices, index_type, "SCALAR", _ELEMENT_ARRAY_BUFFER, minmax=True)
-    a_ibm = add_accessor(ibm_cm, _FLOAT, "MAT4")
-    a_time = add_accessor(t, _FLOAT, "SCALAR", minmax=True)
-    a_rot = [add_accessor(q[:, j], _FLOAT, "VEC4") for j in range(J)]
-    a_trn = add_accessor(tr + rest.joints[root].astype(np.float32), _FLOAT, "VEC3")
-    v_img = add_view(texture_png)
-    while len(blob) % 4:
-        blob.append(0)
 
-    # Nodes: 0 = camera_space, 1 + j = joint j, 1 + J = the mesh.
+def _add_mesh(buffer: _Buffer, model: HandModel, rest: RestHand) -> g.Mesh:
+    """The skinned, textured triangle mesh of the rest pose (vertex arrays into buffer).
+
+    Indices are 16-bit when the vertices allow, joint indices 8-bit when the joints do.
+    """
+    positions = np.asarray(rest.vertices, dtype=np.float32)
+    normals = vertex_normals(rest.vertices, model.faces).astype(np.float32)
+    joints4, weights4 = top_influences(model.weights, MAX_INFLUENCES)
+    index_type = _USHORT if len(positions) <= 65535 else _UINT
+    indices = np.asarray(model.faces).astype(
+        np.uint16 if index_type == _USHORT else np.uint32).reshape(-1)
+    joint_type = _UBYTE if model.num_joints <= 255 else _USHORT
+    joints4 = joints4.astype(np.uint8 if joint_type == _UBYTE else np.uint16)
+    attributes = g.Attributes(
+        POSITION=buffer.accessor(positions, _FLOAT, "VEC3", _ARRAY_BUFFER, minmax=True),
+        NORMAL=buffer.accessor(normals, _FLOAT, "VEC3", _ARRAY_BUFFER),
+        TEXCOORD_0=buffer.accessor(np.asarray(model.uvs, dtype=np.float32), _FLOAT, "VEC2",
+                                   _ARRAY_BUFFER),
+        JOINTS_0=buffer.accessor(joints4, joint_type, "VEC4", _ARRAY_BUFFER),
+        WEIGHTS_0=buffer.accessor(weights4, _FLOAT, "VEC4", _ARRAY_BUFFER))
+    a_idx = buffer.accessor(indices, index_type, "SCALAR", _ELEMENT_ARRAY_BUFFER, minmax=True)
+    return g.Mesh(name="hand", primitives=[g.Primitive(attributes=attributes, indices=a_idx,
+                                                       material=0, mode=_TRIANGLES)])
+
+
+def _add_skin(buffer: _Buffer, rest: RestHand, root: int) -> g.Skin:
+    """The skin over joint nodes 1..J; each inverse bind matrix is a translation by minus the
+    joint's rest position (the bind pose has identity rotations), stored column-major."""
+    n_joints = len(rest.joints)
+    ibm = np.tile(np.eye(4, dtype=np.float32), (n_joints, 1, 1))
+    ibm[:, :3, 3] = -rest.joints
+    a_ibm = buffer.accessor(np.ascontiguousarray(ibm.transpose(0, 2, 1)), _FLOAT, "MAT4")
+    return g.Skin(name="hand", inverseBindMatrices=a_ibm, skeleton=1 + root,
+                  joints=[1 + j for j in range(n_joints)])
+
+
+def _add_animation(buffer: _Buffer, rest: RestHand, root: int, t: np.ndarray, q: np.ndarray,
+                   tr: np.ndarray) -> g.Animation:
+    """One linear animation: a rotation channel per joint node and the root's translation.
+
+    t: (N,) float32 seconds from 0; q: (N, J, 4) unit quats (x, y, z, w); tr: (N, 3) wrist
+    translations, metres (the root node's translation is its rest position plus tr).
+    """
+    n_joints = q.shape[1]
+    a_time = buffer.accessor(t, _FLOAT, "SCALAR", minmax=True)
+    outputs = [buffer.accessor(q[:, j], _FLOAT, "VEC4") for j in range(n_joints)]
+    outputs.append(buffer.accessor(tr + rest.joints[root].astype(np.float32), _FLOAT, "VEC3"))
+    targets = [g.AnimationChannelTarget(node=1 + j, path="rotation") for j in range(n_joints)]
+    targets.append(g.AnimationChannelTarget(node=1 + root, path="translation"))
+    samplers = [g.AnimationSampler(input=a_time, output=out, interpolation="LINEAR")
+                for out in outputs]
+    channels = [g.AnimationChannel(sampler=k, target=target) for k, target in enumerate(targets)]
+    return g.Animation(name="recording", samplers=samplers, channels=channels)
+
+
+def _nodes(model: HandModel, rest: RestHand, root: int) -> list[g.Node]:
+    """Node 0 "camera_space" (camera space -> glTF), 1 + j joint j, 1 + J the skinned mesh."""
+    parents = np.asarray(model.parents)
+
     def joint_node(j: int) -> g.Node:
         offset = rest.joints[j] - (rest.joints[parents[j]] if parents[j] >= 0 else 0.0)
         node = g.Node(name=model.joint_names[j],
@@ -154,31 +221,23 @@ def glb_bytes(
         return node
 
     nodes = [g.Node(name="camera_space", rotation=list(CAMERA_TO_GLTF_QUAT), children=[1 + root])]
-    nodes += [joint_node(j) for j in range(J)]
-    mesh_node = len(nodes)
+    nodes += [joint_node(j) for j in range(model.num_joints)]
     nodes.append(g.Node(name="hand", mesh=0, skin=0))
+    return nodes
 
-    samplers = [g.AnimationSampler(input=a_time, output=a_rot[j], interpolation="LINEAR")
-                for j in range(J)]
-    channels = [g.AnimationChannel(sampler=j, target=g.AnimationChannelTarget(node=1 + j,
-                                                                               path="rotation"))
-                for j in range(J)]
-    samplers.append(g.AnimationSampler(input=a_time, output=a_trn, interpolation="LINEAR"))
-    channels.append(g.AnimationChannel(sampler=J, target=g.AnimationChannelTarget(
-        node=1 + root, path="translation")))
 
+def _document(model: HandModel, buffer: _Buffer, nodes: list[g.Node], mesh: g.Mesh,
+              skin: g.Skin, animation: g.Animation, image_view: int) -> g.GLTF2:
+    """The glTF document: one scene of the camera_space tree and the mesh node (the last
+    node), the skin material with the texture in buffer view image_view, and vrmi's notes."""
     gltf = g.GLTF2(
         asset=g.Asset(version="2.0", generator=f"vrmi {__version__}"),
         scene=0,
-        scenes=[g.Scene(name="recording", nodes=[0, mesh_node])],
+        scenes=[g.Scene(name="recording", nodes=[0, len(nodes) - 1])],
         nodes=nodes,
-        meshes=[g.Mesh(name="hand", primitives=[g.Primitive(
-            attributes=g.Attributes(POSITION=a_pos, NORMAL=a_nrm, TEXCOORD_0=a_uv,
-                                    JOINTS_0=a_jnt, WEIGHTS_0=a_wgt),
-            indices=a_idx, material=0, mode=_TRIANGLES)])],
-        skins=[g.Skin(name="hand", inverseBindMatrices=a_ibm, skeleton=1 + root,
-                      joints=[1 + j for j in range(J)])],
-        animations=[g.Animation(name="recording", samplers=samplers, channels=channels)],
+        meshes=[mesh],
+        skins=[skin],
+        animations=[animation],
         materials=[g.Material(
             name="skin",
             pbrMetallicRoughness=g.PbrMetallicRoughness(
@@ -188,10 +247,10 @@ def glb_bytes(
         textures=[g.Texture(sampler=0, source=0)],
         samplers=[g.Sampler(magFilter=_LINEAR, minFilter=_LINEAR_MIPMAP_LINEAR,
                             wrapS=_CLAMP_TO_EDGE, wrapT=_CLAMP_TO_EDGE)],
-        images=[g.Image(name="skin", bufferView=v_img, mimeType="image/png")],
-        accessors=accessors,
-        bufferViews=views,
-        buffers=[g.Buffer(byteLength=len(blob))],
+        images=[g.Image(name="skin", bufferView=image_view, mimeType="image/png")],
+        accessors=buffer.accessors,
+        bufferViews=buffer.views,
+        buffers=[g.Buffer(byteLength=len(buffer.blob))],
     )
     gltf.asset.extras = {
         "vrmi": {
@@ -203,8 +262,7 @@ def glb_bytes(
                              "the glTF origin looking down -Z"),
         }
     }
-    gltf.set_binary_blob(bytes(blob))
-    return b"".join(gltf.save_to_bytes())
+    return gltf
 
 
 def _check_animation(
