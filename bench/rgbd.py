@@ -45,8 +45,9 @@ PATHS = ("realtime", "poisson", "ball-pivoting")
 def real_sequences() -> dict[str, object]:
     sr305 = Intrinsics(476.007, 476.007, 313.683, 242.755, 640, 480)
     return {
-        "open3d_redwood": open_recording(RGBD / "open3d_testdata" / "RGBD",
-                                         intrinsics=load_intrinsics(RGBD / "open3d_testdata" / "camera_primesense.json")),
+        "open3d_redwood": open_recording(
+            RGBD / "open3d_testdata" / "RGBD",
+            intrinsics=load_intrinsics(RGBD / "open3d_testdata" / "camera_primesense.json")),
         "pcl_kinect": open_recording(RGBD / "pcl_grabber_sequences"),
         "sr305_hand_230536": open_recording(RGBD / "sr305_hand_depth_ondris" / "20210326-230536",
                                             intrinsics=sr305, unit="sr305"),
@@ -73,17 +74,8 @@ def noisy(frame, sigma_m: float, seed: int):
                       frame.name + " +noise")
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="fewer runs and poses (smoke test)")
-    ap.add_argument("--out", default=str(ROOT / "out" / "bench" / "rgbd.json"))
-    args = ap.parse_args()
-    rt_runs, slow_runs, poses = (2, 1, 2) if args.quick else (7, 3, 5)
-    t_start = time.perf_counter()
-    out: dict = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
-                 "original_s_per_frame": ORIGINAL_S, "original_bytes_per_frame": ORIGINAL_BYTES}
-
-    # --- real frames -------------------------------------------------------------------------
+def real_frames(out: dict, rt_runs: int, slow_runs: int) -> None:
+    """Speed and size of each path on the shared real RGB-D sets, into out."""
     per_path: dict[str, dict[str, list[float]]] = {p: {"s": [], "bytes": []} for p in PATHS}
     datasets = {}
     if RGBD.is_dir():
@@ -127,9 +119,13 @@ def main() -> int:
         out["realtime_fps"] = 1.0 / out["realtime_s_per_frame"]
         # The median frame is a hand; the scene sets (whole rooms in view) are the slowest and largest.
         out["realtime_fps_worst_dataset"] = min(1.0 / d["realtime"]["s_per_frame"] for d in datasets.values())
-        out["realtime_bytes_per_frame_worst_dataset"] = max(d["realtime"]["bytes_per_frame"] for d in datasets.values())
+        out["realtime_bytes_per_frame_worst_dataset"] = max(d["realtime"]["bytes_per_frame"]
+                                                            for d in datasets.values())
 
-    # --- synthetic hand: accuracy ----------------------------------------------------------------
+
+def synthetic_accuracy(poses: int, rt_runs: int) -> tuple[dict[str, dict[str, list[float]]], list[float]]:
+    """Each path's accuracy on rendered hands (exact and with 1 mm noise): the figures per
+    path and frame kind, and the realtime path's seconds per exact frame."""
     acc: dict[str, dict[str, list[float]]] = {}
     syn_rt_s = []
     for k in range(poses):
@@ -147,6 +143,11 @@ def main() -> int:
                 d["f2"].append(a.fscore[0.002])
                 d["f5"].append(a.fscore[0.005])
                 d["bytes"].append(nbytes)
+    return acc, syn_rt_s
+
+
+def merged_views() -> dict:
+    """Five views of one synthetic hand merged by ICP, then Poisson: accuracy, time, size."""
     # Palm to back: five views 45 degrees apart merged by ICP from 4 deg / 4 mm guesses, then Poisson.
     hand = posed_hand(curl=0.3)
     c = hand.vertices.mean(0).astype(float)
@@ -171,9 +172,12 @@ def main() -> int:
 
     merged = Mesh((r.mesh.vertices @ W[:3, :3].T + W[:3, 3]).astype(np.float32), r.mesh.faces)
     a = evaluate(merged, hand, visible_samples(hand, cams, n=60_000), n=60_000)
-    out["merged_5views_poisson"] = {"chamfer_mm": a.chamfer_m * 1000, "fscore_2mm": a.fscore[0.002],
-                                    "fscore_5mm": a.fscore[0.005], "seconds": r.seconds, "bytes": len(r.data)}
+    return {"chamfer_mm": a.chamfer_m * 1000, "fscore_2mm": a.fscore[0.002],
+            "fscore_5mm": a.fscore[0.005], "seconds": r.seconds, "bytes": len(r.data)}
 
+
+def synthetic_figures(out: dict, acc: dict[str, dict[str, list[float]]], syn_rt_s: list[float]) -> None:
+    """The synthetic figures' medians into out; the realtime ones stand in when no real set ran."""
     out["synthetic"] = {k: {m: float(np.median(v)) for m, v in d.items()} for k, d in acc.items()}
     rt = out["synthetic"]["realtime/exact"]
     out["chamfer_mm_synthetic"] = rt["chamfer_mm"]
@@ -183,19 +187,21 @@ def main() -> int:
     if "realtime_fps" not in out:  # no shared data: fall back to the synthetic frames
         out["realtime_fps"] = out["realtime_fps_synthetic"]
         out["realtime_bytes_per_frame"] = rt["bytes"]
-    out["targets"] = {"realtime_fps_min": 10, "realtime_bytes_per_frame_max": 150_000, "chamfer_mm_max": 3.0}
-    out["bench_seconds"] = time.perf_counter() - t_start
 
+
+def print_figures(out: dict) -> None:
+    """The figures a reader compares, one per line."""
     print()
     for k, d in out["synthetic"].items():
-        print(f"synthetic {k:24s} chamfer {d['chamfer_mm']:.3f} mm  F@2mm {d['f2']:.3f}  F@5mm {d['f5']:.3f}  "
-              f"{d['bytes'] / 1000:.1f} KB")
+        print(f"synthetic {k:24s} chamfer {d['chamfer_mm']:.3f} mm  F@2mm {d['f2']:.3f}  "
+              f"F@5mm {d['f5']:.3f}  {d['bytes'] / 1000:.1f} KB")
     m = out["merged_5views_poisson"]
-    print(f"synthetic 5 views merged, Poisson: chamfer {m['chamfer_mm']:.3f} mm  F@2mm {m['fscore_2mm']:.3f}  "
-          f"F@5mm {m['fscore_5mm']:.3f}  {m['seconds']:.2f} s")
+    print(f"synthetic 5 views merged, Poisson: chamfer {m['chamfer_mm']:.3f} mm  "
+          f"F@2mm {m['fscore_2mm']:.3f}  F@5mm {m['fscore_5mm']:.3f}  {m['seconds']:.2f} s")
     print()
     for key in ("realtime_fps", "realtime_bytes_per_frame", "realtime_fps_worst_dataset",
-                "realtime_bytes_per_frame_worst_dataset", "realtime_session_bytes_per_frame_sr305", "poisson_s_per_frame", "ball_pivoting_s_per_frame",
+                "realtime_bytes_per_frame_worst_dataset", "realtime_session_bytes_per_frame_sr305",
+                "poisson_s_per_frame", "ball_pivoting_s_per_frame",
                 "chamfer_mm_synthetic", "fscore_2mm_synthetic", "fscore_5mm_synthetic",
                 "realtime_speedup_vs_original", "realtime_size_ratio_vs_original",
                 "poisson_speedup_vs_original", "ball_pivoting_speedup_vs_original"):
@@ -203,6 +209,26 @@ def main() -> int:
             print(f"{key:36s} {out[key]:.4g}")
     print(f"(original system: {ORIGINAL_S} s and {ORIGINAL_BYTES / 1e6} MB per frame; bench took "
           f"{out['bench_seconds']:.0f} s)")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="fewer runs and poses (smoke test)")
+    ap.add_argument("--out", default=str(ROOT / "out" / "bench" / "rgbd.json"))
+    args = ap.parse_args()
+    rt_runs, slow_runs, poses = (2, 1, 2) if args.quick else (7, 3, 5)
+    t_start = time.perf_counter()
+    out: dict = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
+                 "original_s_per_frame": ORIGINAL_S, "original_bytes_per_frame": ORIGINAL_BYTES}
+
+    real_frames(out, rt_runs, slow_runs)
+    acc, syn_rt_s = synthetic_accuracy(poses, rt_runs)
+    out["merged_5views_poisson"] = merged_views()
+    synthetic_figures(out, acc, syn_rt_s)
+    out["targets"] = {"realtime_fps_min": 10, "realtime_bytes_per_frame_max": 150_000, "chamfer_mm_max": 3.0}
+    out["bench_seconds"] = time.perf_counter() - t_start
+
+    print_figures(out)
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")

@@ -62,7 +62,8 @@ def test_rotating_one_joint_moves_only_what_it_weights(right_hand):
     # A vertex weighted only to the joint's subtree moves rigidly about the joint's centre.
     full = np.flatnonzero(m.weights[:, sorted(descendants)].sum(1) > 0.9999)[0]
     r = lbs.quat_to_rotmat(q[j])
-    np.testing.assert_allclose(v[full], r @ (rest.vertices[full] - rest.joints[j]) + rest.joints[j], atol=1e-6)
+    np.testing.assert_allclose(v[full], r @ (rest.vertices[full] - rest.joints[j]) + rest.joints[j],
+                               atol=1e-6)
     assert np.linalg.norm(kp[12] - rest.keypoints[12]) > 0.005 and np.allclose(kp[8], rest.keypoints[8])
 
 

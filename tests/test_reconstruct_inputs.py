@@ -121,7 +121,8 @@ def test_stereo_sgbm_recovers_a_plane(tmp_path):
     Km = [[f, 0, 319.5], [0, f, 239.5], [0, 0, 1]]
     (tmp_path / "calib.json").write_text(json.dumps({"width": 640, "height": 480, "K1": Km, "K2": Km,
                                                      "R": np.eye(3).tolist(), "T": [-baseline, 0, 0]}))
-    src = StereoSource(tmp_path / "left.png", tmp_path / "right.png", StereoCalibration.load(tmp_path / "calib.json"))
+    src = StereoSource(tmp_path / "left.png", tmp_path / "right.png",
+                       StereoCalibration.load(tmp_path / "calib.json"))
     frame = next(iter(src))
     z = frame.depth[60:420, 180:600]  # away from the borders SGBM cannot match
     assert (z > 0).mean() > 0.9
@@ -142,7 +143,8 @@ def _tiny_depth_model(path, fixed: bool) -> None:
     graph = helper.make_graph(
         nodes, "tiny_depth", [helper.make_tensor_value_info("image", TensorProto.FLOAT, shape)],
         [helper.make_tensor_value_info("depth", TensorProto.FLOAT, [1, 1, shape[2], shape[3]])],
-        [helper.make_tensor("gain", TensorProto.FLOAT, [], [0.2]), helper.make_tensor("offset", TensorProto.FLOAT, [], [0.3])])
+        [helper.make_tensor("gain", TensorProto.FLOAT, [], [0.2]),
+         helper.make_tensor("offset", TensorProto.FLOAT, [], [0.3])])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
     model.ir_version = 8
     onnx.checker.check_model(model)

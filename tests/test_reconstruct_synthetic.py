@@ -119,8 +119,9 @@ def test_palm_and_back_merge_into_one_hand(hand):
     cams = [_orbit(hand, a) for a in (0, 45, 90, 135, 180)]
     world_from_cam0 = np.linalg.inv(cams[0])
     frames = [render_depth(hand, T, index=i).frame for i, T in enumerate(cams)]
-    inits = [None] + [_perturbed(cams[0] @ np.linalg.inv(T), cams[0][:3, :3] @ hand.vertices.mean(0) + cams[0][:3, 3],
-                                 4.0, 4.0, seed=i) for i, T in enumerate(cams[1:])]
+    centre = cams[0][:3, :3] @ hand.vertices.mean(0) + cams[0][:3, 3]
+    inits = [None] + [_perturbed(cams[0] @ np.linalg.inv(T), centre, 4.0, 4.0, seed=i)
+                      for i, T in enumerate(cams[1:])]
     r = reconstruct_views(frames, inits, ReconstructParams(method="poisson"))
     mesh = Mesh((r.mesh.vertices @ world_from_cam0[:3, :3].T + world_from_cam0[:3, 3]).astype(np.float32),
                 r.mesh.faces)

@@ -39,7 +39,7 @@ class FrameSource:
 def _video(path: Path) -> FrameSource:
     cap = cv2.VideoCapture(str(path))
     ok, first = cap.read() if cap.isOpened() else (False, None)
-    if not ok:
+    if not ok or first is None:
         raise VrmiError(f"{path}: not a video or image OpenCV can read")
     fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
     count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
@@ -78,7 +78,7 @@ def _images(paths: list[Path], name: str) -> FrameSource:
 def _webcam(index: int) -> FrameSource:
     cap = cv2.VideoCapture(index)
     ok, first = cap.read() if cap.isOpened() else (False, None)
-    if not ok:
+    if not ok or first is None:
         raise VrmiError(f"webcam {index}: not connected or cannot be opened")
     fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
 

@@ -42,7 +42,7 @@ def session_keypoints(session: Session, mano_path: str | None = None) -> tuple[n
     n = len(session)
     kp3d = np.full((n, 21, 3), np.nan)
     for i, f in enumerate(session.frames):
-        if f.tracked:
+        if f.tracked and f.quats is not None:
             kp3d[i] = model.pose(rest, f.quats, f.translation)[1]
     return kp3d, lbs.project(kp3d, h.intrinsics.K)
 

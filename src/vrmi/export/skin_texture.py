@@ -29,12 +29,12 @@ def neutral_skin_png(size: int = 512, seed: int = 0) -> bytes:
     noise = np.zeros((size, size), dtype=np.float64)
     for cells, amp in ((4, 1.0), (9, 0.5)):
         grid = rng.standard_normal((cells, cells)).astype(np.float32)
-        img = Image.fromarray(grid).resize((size, size), Image.BICUBIC)
+        img = Image.fromarray(grid).resize((size, size), Image.Resampling.BICUBIC)
         noise += amp * np.asarray(img, dtype=np.float64)
     noise /= max(float(np.abs(noise).max()), 1e-9)  # in [-1, 1]
     redness = np.asarray(
         Image.fromarray(rng.standard_normal((5, 5)).astype(np.float32)).resize(
-            (size, size), Image.BICUBIC
+            (size, size), Image.Resampling.BICUBIC
         ),
         dtype=np.float64,
     )

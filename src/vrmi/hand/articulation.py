@@ -47,7 +47,8 @@ class Articulation:
     _skew2: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        slots, seen = [], {}
+        slots: list[tuple[list[int], list[int]]] = []
+        seen: dict[int, int] = {}
         for d, j in enumerate(self.dof_joint):
             k = seen.get(j, 0)
             seen[j] = k + 1

@@ -91,10 +91,10 @@ def shaped_rest(
 def _tree_levels(parents_bytes: bytes) -> tuple[np.ndarray, ...]:
     """Joints grouped by depth in the tree, so each depth is one batched matmul."""
     parents = np.frombuffer(parents_bytes, dtype=np.int64)
-    depth: list[int] = []
+    depths: list[int] = []
     for p in parents:
-        depth.append(0 if p < 0 else depth[p] + 1)
-    depth = np.asarray(depth)
+        depths.append(0 if p < 0 else depths[p] + 1)
+    depth = np.asarray(depths)
     return tuple(np.flatnonzero(depth == d) for d in range(depth.max() + 1))
 
 

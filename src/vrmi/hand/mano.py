@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -177,7 +178,7 @@ class _SparseMatrix:
     fmt = "csc"
 
     def __init__(self, *args, **kwargs) -> None:
-        self._state = {}
+        self._state: dict[str, Any] = {}
 
     def __setstate__(self, state) -> None:
         if isinstance(state, tuple) and len(state) == 2:
@@ -186,7 +187,7 @@ class _SparseMatrix:
 
     def array(self) -> np.ndarray:
         s = self._state
-        shape = tuple(int(n) for n in s.get("_shape", s.get("shape")))
+        shape = tuple(int(n) for n in (s["_shape"] if "_shape" in s else s["shape"]))
         data = np.asarray(s["data"], dtype=np.float64)
         out = np.zeros(shape)
         if self.fmt == "coo":

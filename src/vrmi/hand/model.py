@@ -75,15 +75,15 @@ class HandModel:
     # (21, 3) rest-frame offset of each keypoint from its joint (or tip vertex), for
     # the mean-size hand: where a rig's rotation centres differ from the
     # anatomical landmarks the keypoint detectors and datasets mark.
-    keypoint_offsets: np.ndarray | None = None
+    keypoint_offsets: np.ndarray = field(default_factory=lambda: np.zeros((21, 3)))
     _keypoint_source: np.ndarray = field(init=False, repr=False)
     _keypoint_joint: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        src = [self.wrist_joint]
+        sources = [self.wrist_joint]
         for f in range(5):
-            src += list(self.finger_joints[f]) + [-1]
-        src = np.asarray(src, dtype=np.int64)
+            sources += list(self.finger_joints[f]) + [-1]
+        src = np.asarray(sources, dtype=np.int64)
         # A keypoint at a joint rides on the parent bone: the joint's own rotation
         # turns about it, so it must not move it. Tips ride on the distal bone.
         attach = np.where(src >= 0, self.parents[np.maximum(src, 0)], 0)
@@ -91,8 +91,6 @@ class HandModel:
         attach[4::4] = self.finger_joints[:, 2]
         object.__setattr__(self, "_keypoint_source", src)
         object.__setattr__(self, "_keypoint_joint", attach)
-        if self.keypoint_offsets is None:
-            object.__setattr__(self, "keypoint_offsets", np.zeros((21, 3)))
 
     @property
     def num_joints(self) -> int:

@@ -20,6 +20,7 @@ import numpy as np
 import open3d as o3d
 
 from vrmi.reconstruct.geometry import Mesh, to_o3d_mesh
+from vrmi.render.raycast import open3d_tensor
 
 
 @dataclass(frozen=True)
@@ -34,8 +35,8 @@ class Accuracy:
 
 def _scene(mesh: Mesh) -> o3d.t.geometry.RaycastingScene:
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    scene.add_triangles(open3d_tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                        open3d_tensor(np.asarray(mesh.faces, dtype=np.uint32)))
     return scene
 
 
@@ -61,7 +62,7 @@ def visible_samples(mesh: Mesh, cameras_from_world: list[np.ndarray], n: int = 1
         d = pts - eye
         dist = np.linalg.norm(d, axis=1)
         rays = np.concatenate([np.broadcast_to(eye, pts.shape), d / dist[:, None]], axis=1).astype(np.float32)
-        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        t = scene.cast_rays(open3d_tensor(rays))["t_hit"].numpy()
         seen |= t >= dist - tol_m
     return pts[seen]
 
@@ -70,9 +71,10 @@ def evaluate(recon: Mesh, truth: Mesh, truth_visible: np.ndarray,
              taus_m: tuple[float, ...] = (0.002, 0.005), n: int = 100_000, seed: int = 1) -> Accuracy:
     """Chamfer distance and F-scores of `recon` against `truth`; truth_visible from visible_samples()."""
     rec_pts = sample_surface(recon, n, seed).astype(np.float32)
-    acc = _scene(truth).compute_distance(o3d.core.Tensor(rec_pts)).numpy()
-    comp = _scene(recon).compute_distance(o3d.core.Tensor(truth_visible.astype(np.float32))).numpy()
+    acc = _scene(truth).compute_distance(open3d_tensor(rec_pts)).numpy()
+    comp = _scene(recon).compute_distance(open3d_tensor(truth_visible.astype(np.float32))).numpy()
     prec = {t: float(np.mean(acc <= t)) for t in taus_m}
     rec = {t: float(np.mean(comp <= t)) for t in taus_m}
     f = {t: (2 * prec[t] * rec[t] / (prec[t] + rec[t]) if prec[t] + rec[t] > 0 else 0.0) for t in taus_m}
-    return Accuracy(float((acc.mean() + comp.mean()) / 2), float(acc.mean()), float(comp.mean()), f, prec, rec)
+    return Accuracy(float((acc.mean() + comp.mean()) / 2), float(acc.mean()), float(comp.mean()),
+                    f, prec, rec)

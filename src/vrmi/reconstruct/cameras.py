@@ -110,7 +110,8 @@ class RealSenseCamera:
         try:
             import pyrealsense2 as rs
         except ImportError:
-            raise VrmiError("realsense: the pyrealsense2 package is not installed (pip install pyrealsense2)") from None
+            raise VrmiError("realsense: the pyrealsense2 package is not installed "
+                            "(pip install pyrealsense2)") from None
         if len(rs.context().query_devices()) == 0:
             raise VrmiError("realsense: no camera connected (librealsense found no device)")
         self._rs = rs

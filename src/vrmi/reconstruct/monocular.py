@@ -44,7 +44,8 @@ class MonocularDepth:
         try:
             import onnxruntime as ort
         except ImportError:
-            raise VrmiError(f"{self.path}: monocular depth needs onnxruntime (pip install onnxruntime)") from None
+            raise VrmiError(f"{self.path}: monocular depth needs onnxruntime "
+                            f"(pip install onnxruntime)") from None
         try:
             self.session = ort.InferenceSession(str(self.path), providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types for bad files
@@ -63,9 +64,11 @@ class MonocularDepth:
         h, w = rgb.shape[:2]
         size = self.fixed or self.params.size
         x = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA) if size and size != (w, h) else rgb
-        x = (x.astype(np.float32) / 255.0 - np.float32(self.params.mean)) / np.float32(self.params.std)
+        mean, std = (np.asarray(v, dtype=np.float32) for v in (self.params.mean, self.params.std))
+        x = (x.astype(np.float32) / 255.0 - mean) / std
         x = np.ascontiguousarray(x.transpose(2, 0, 1)[None])
-        out = np.squeeze(np.asarray(self.session.run(None, {self.input_name: x})[0], dtype=np.float32))
+        out: np.ndarray = np.squeeze(np.asarray(self.session.run(None, {self.input_name: x})[0],
+                                                dtype=np.float32))
         if out.ndim != 2:
             raise VrmiError(f"{self.path}: output must be (1, H, W) or (1, 1, H, W), got {out.shape}")
         if out.shape != (h, w):

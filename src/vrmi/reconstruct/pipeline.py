@@ -150,8 +150,9 @@ class Report:
         s = self.summary()
         out = [f"reconstruct: {self.frames} frames from {self.input} -> {self.output}"]
         if self.meshed:
-            out.append(f"  {self.method}: {self.meshed} meshes, {s['seconds_per_frame_median'] * 1000:.1f} ms/frame "
-                       f"median ({s['frames_per_second']:.1f} frames/s), "
+            out.append(f"  {self.method}: {self.meshed} meshes, "
+                       f"{s['seconds_per_frame_median'] * 1000:.1f} ms/frame median "
+                       f"({s['frames_per_second']:.1f} frames/s), "
                        f"{s['bytes_per_frame_mean'] / 1000:.1f} KB/frame (Draco), "
                        f"{s['vertices_mean']:.0f} vertices / {s['faces_mean']:.0f} faces mean")
         if self.skipped:

@@ -74,7 +74,8 @@ def pixel_rays(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel (x/z, y/z) of the viewing ray, each (H, W) float32."""
     u = (np.arange(intr.width, dtype=np.float32) - np.float32(intr.cx)) / np.float32(intr.fx)
     v = (np.arange(intr.height, dtype=np.float32) - np.float32(intr.cy)) / np.float32(intr.fy)
-    return np.broadcast_to(u[None, :], (intr.height, intr.width)), np.broadcast_to(v[:, None], (intr.height, intr.width))
+    size = (intr.height, intr.width)
+    return np.broadcast_to(u[None, :], size), np.broadcast_to(v[:, None], size)
 
 
 def backproject(frame: RGBDFrame, mask: np.ndarray) -> Cloud:

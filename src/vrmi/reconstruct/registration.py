@@ -53,12 +53,14 @@ def register(source: Cloud, target: Cloud, init: np.ndarray | None = None,
                 pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(params.normal_radius_m, 30))
         criteria = reg.ICPConvergenceCriteria(max_iteration=params.iterations)
         if params.method == "colored":
-            result = reg.registration_colored_icp(s, t, max_dist, T, reg.TransformationEstimationForColoredICP(),
-                                                  criteria)
+            result = reg.registration_colored_icp(
+                s, t, max_dist, T, reg.TransformationEstimationForColoredICP(), criteria)
         elif params.method == "point-to-plane":
-            result = reg.registration_icp(s, t, max_dist, T, reg.TransformationEstimationPointToPlane(), criteria)
+            result = reg.registration_icp(
+                s, t, max_dist, T, reg.TransformationEstimationPointToPlane(), criteria)
         else:
-            result = reg.registration_icp(s, t, max_dist, T, reg.TransformationEstimationPointToPoint(), criteria)
+            result = reg.registration_icp(
+                s, t, max_dist, T, reg.TransformationEstimationPointToPoint(), criteria)
         T = result.transformation
     assert result is not None
     if result.fitness == 0:
@@ -74,12 +76,15 @@ def global_init(source: Cloud, target: Cloud, voxel_m: float = 0.005, seed: int 
     for c in (source, target):
         pc = to_o3d_cloud(c).voxel_down_sample(voxel_m)
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(2.5 * voxel_m, 30))
-        feats.append(reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(5 * voxel_m, 100)))
+        # Open3D's stubs lose indices' default (every point); an empty list would mean none.
+        search = o3d.geometry.KDTreeSearchParamHybrid(5 * voxel_m, 100)
+        feats.append(reg.compute_fpfh_feature(pc, search))  # type: ignore[call-arg]
         clouds.append(pc)
     result = reg.registration_ransac_based_on_feature_matching(
         clouds[0], clouds[1], feats[0], feats[1], True, 1.5 * voxel_m,
         reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel_m)],
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+         reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel_m)],
         reg.RANSACConvergenceCriteria(100_000, 0.999))
     return np.asarray(result.transformation).copy()
 

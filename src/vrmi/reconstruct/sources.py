@@ -228,8 +228,10 @@ def _folder_items(path: Path, fps: float, color: str | Path | None) -> list[Fram
         return [FramePaths(0.0, path, Path(color) if color is not None else None)]
     images = _sorted_images(path)
     # One frame per stem: PCL ships the same depth as .png and .tiff (sorted: .png first).
-    seen: set[str] = set()
-    images = [p for p in images if not (p.stem in seen or seen.add(p.stem))]
+    first: dict[str, Path] = {}
+    for p in images:
+        first.setdefault(p.stem, p)
+    images = list(first.values())
     depths = [p for p in images if "depth" in p.stem.lower()]
     items = []
     if depths:
@@ -255,5 +257,5 @@ def _folder_items(path: Path, fps: float, color: str | Path | None) -> list[Fram
 
 def iter_images(path: str | Path) -> Iterator[np.ndarray]:
     """(H, W, 3) uint8 RGB images of an image file, a folder (natural sort) or a video."""
-    for frame in open_source(Path(path)):
+    for frame in open_source(str(path)):
         yield cv2.cvtColor(frame.image, cv2.COLOR_BGR2RGB)

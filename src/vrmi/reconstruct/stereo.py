@@ -76,13 +76,14 @@ class StereoMatcher:
         self.intrinsics = Intrinsics(P1[0, 0], P1[1, 1], P1[0, 2], P1[1, 2], w, h, "stereo-rectified")
         self.size = (w, h)
         c = 3 * params.block_size ** 2
-        self.sgbm = cv2.StereoSGBM_create(
+        self.sgbm = cv2.StereoSGBM.create(
             minDisparity=params.min_disparity, numDisparities=params.num_disparities,
             blockSize=params.block_size, P1=8 * c, P2=32 * c, uniquenessRatio=params.uniqueness,
             speckleWindowSize=params.speckle_window, speckleRange=params.speckle_range,
             mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
 
-    def depth(self, left: np.ndarray, right: np.ndarray, what: str = "stereo pair") -> tuple[np.ndarray, np.ndarray]:
+    def depth(self, left: np.ndarray, right: np.ndarray,
+              what: str = "stereo pair") -> tuple[np.ndarray, np.ndarray]:
         """(depth (H, W) float32 m, rectified left (H, W, 3) uint8 RGB) from RGB or grey images."""
         for img, side in ((left, "left"), (right, "right")):
             if img.shape[1::-1] != self.size:
@@ -91,7 +92,8 @@ class StereoMatcher:
         rect = [cv2.remap(img, mx, my, cv2.INTER_LINEAR) for img, (mx, my) in zip((left, right), self.maps)]
         grey = [cv2.cvtColor(r, cv2.COLOR_RGB2GRAY) if r.ndim == 3 else r for r in rect]
         disp = self.sgbm.compute(grey[0], grey[1]).astype(np.float32) / 16.0  # SGBM: fixed point, 4 bits
-        depth = np.where(disp > 0.5, self.focal * self.baseline / np.maximum(disp, 1e-6), 0.0).astype(np.float32)
+        depth = np.where(disp > 0.5, self.focal * self.baseline / np.maximum(disp, 1e-6), 0.0)
+        depth = depth.astype(np.float32)
         color = rect[0] if rect[0].ndim == 3 else np.repeat(rect[0][:, :, None], 3, axis=2)
         return depth, color
 
@@ -109,8 +111,8 @@ class StereoSource:
         self.fps = fps
 
     def __iter__(self) -> Iterator[RGBDFrame]:
-        for i, (l, r) in enumerate(zip(iter_images(self.left), iter_images(self.right))):
-            depth, color = self.matcher.depth(l, r, f"{self.name} frame {i}")
+        for i, (left, right) in enumerate(zip(iter_images(self.left), iter_images(self.right))):
+            depth, color = self.matcher.depth(left, right, f"{self.name} frame {i}")
             yield make_frame(i, i / self.fps, depth, 1.0, self.intrinsics, color, f"{self.name} frame {i}")
 
     def close(self) -> None:

@@ -19,6 +19,7 @@ from vrmi.errors import VrmiError
 from vrmi.reconstruct.codec import decode_mesh
 from vrmi.reconstruct.geometry import Mesh
 from vrmi.reconstruct.pipeline import FrameResult
+from vrmi.reconstruct.rgbd import RGBDFrame
 from vrmi.records import Intrinsics, MeshSessionHeader
 
 MESH_CHANNEL = "/vrmi/mesh"
@@ -73,7 +74,7 @@ def export_meshes(session_path: str | Path, out_path: str | Path) -> list[Path]:
         import trimesh
 
         scene = trimesh.Scene()
-        for t, meta, m in meshes:
+        for _, meta, m in meshes:
             name = f"frame_{int(meta.get('frame', 0)):05d}"
             scene.add_geometry(_trimesh(m), node_name=name, geom_name=name)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -93,7 +94,7 @@ def export_meshes(session_path: str | Path, out_path: str | Path) -> list[Path]:
     tmp_dir = Path(tempfile.mkdtemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent))
     try:
         names = []
-        for t, meta, m in meshes:
+        for _, meta, m in meshes:
             name = f"frame_{int(meta.get('frame', 0)):05d}.ply"
             _trimesh(m).export(tmp_dir / name, file_type="ply")
             names.append(name)
@@ -142,7 +143,7 @@ def reconstruct(source, out_path: str | Path, params=None,
 
     try:
         if views:
-            frames = []
+            frames: list[RGBDFrame] = []
             for f in source:
                 if max_frames is not None and len(frames) >= max_frames:
                     break

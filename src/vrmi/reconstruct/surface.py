@@ -39,9 +39,9 @@ def poisson(cloud: Cloud, params: PoissonParams = PoissonParams(), what: str = "
         raise VrmiError(f"{what}: Poisson needs normals")
     pc = to_o3d_cloud(cloud)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+        mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
             pc, depth=params.depth, scale=params.scale, linear_fit=params.linear_fit)
-    dens = np.asarray(dens)
+    dens = np.asarray(densities)
     drop = np.zeros(len(dens), dtype=bool)
     if params.density_quantile > 0 and len(dens):
         drop |= dens < np.quantile(dens, params.density_quantile)
@@ -49,23 +49,25 @@ def poisson(cloud: Cloud, params: PoissonParams = PoissonParams(), what: str = "
         dist, _ = cKDTree(cloud.points).query(np.asarray(mesh.vertices), k=1,
                                               distance_upper_bound=params.trim_distance_m)
         drop |= ~np.isfinite(dist)
-    mesh.remove_vertices_by_mask(drop)
+    mesh.remove_vertices_by_mask(drop.tolist())
     mesh.remove_unreferenced_vertices()
     if len(mesh.triangles) == 0:
         raise VrmiError(f"{what}: Poisson produced no surface")
     return from_o3d_mesh(mesh)
 
 
-def ball_pivoting(cloud: Cloud, params: BallPivotingParams = BallPivotingParams(), what: str = "cloud") -> Mesh:
+def ball_pivoting(cloud: Cloud, params: BallPivotingParams = BallPivotingParams(),
+                  what: str = "cloud") -> Mesh:
     """Ball-pivoting mesh through the cloud's points (normals required)."""
     if cloud.normals is None:
         raise VrmiError(f"{what}: ball pivoting needs normals")
     pc = to_o3d_cloud(cloud)
     radii = params.radii_m
     if radii is None:
-        spacing = float(np.mean(pc.compute_nearest_neighbor_distance()))
+        spacing = float(np.mean(np.asarray(pc.compute_nearest_neighbor_distance())))
         radii = tuple(spacing * f for f in params.radius_factors)
-    mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(pc, o3d.utility.DoubleVector(list(radii)))
+    mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(
+        pc, o3d.utility.DoubleVector(list(radii)))
     mesh.remove_unreferenced_vertices()
     if len(mesh.triangles) == 0:
         raise VrmiError(f"{what}: ball pivoting produced no surface (radii {radii} m too small?)")

@@ -15,6 +15,7 @@ import open3d as o3d
 from vrmi.reconstruct.geometry import Mesh
 from vrmi.reconstruct.rgbd import RGBDFrame, make_frame
 from vrmi.records import Intrinsics
+from vrmi.render.raycast import open3d_tensor
 
 DEFAULT_INTRINSICS = Intrinsics(600.0, 600.0, 319.5, 239.5, 640, 480, "synthetic")
 
@@ -25,7 +26,8 @@ class SyntheticView:
     camera_from_world: np.ndarray  # (4, 4) the camera's pose: x_cam = T @ x_world
 
 
-def posed_hand(side: str = "right", curl: float = 0.0, distance_m: float = 0.4, seed: int | None = None) -> Mesh:
+def posed_hand(side: str = "right", curl: float = 0.0, distance_m: float = 0.4,
+               seed: int | None = None) -> Mesh:
     """The mean-shape hand model, palm towards -z (the camera), wrist `distance_m` ahead.
 
     curl: 0 flat .. 1 fist-ish, bends every finger joint about the model x axis.
@@ -78,8 +80,8 @@ def render_depth(mesh: Mesh, camera_from_world: np.ndarray = np.eye(4),
                  intrinsics: Intrinsics = DEFAULT_INTRINSICS, index: int = 0) -> SyntheticView:
     """Ray-cast the mesh (world space, metres) into a depth frame; 0 where rays miss."""
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    scene.add_triangles(open3d_tensor(mesh.vertices.astype(np.float32)),
+                        open3d_tensor(mesh.faces.astype(np.uint32)))
     # Own rays rather than create_rays_pinhole: Open3D puts pixel centres at u + 0.5,
     # while the intrinsics (OpenCV convention, as everywhere in vrmi) put them at u.
     R, t = camera_from_world[:3, :3], camera_from_world[:3, 3]
@@ -88,7 +90,7 @@ def render_depth(mesh: Mesh, camera_from_world: np.ndarray = np.eye(4),
                       np.ones(u.shape)], axis=-1)  # camera-z component 1: t_hit is depth
     eye = -R.T @ t
     rays = np.concatenate([np.broadcast_to(eye, d_cam.shape), d_cam @ R], axis=-1).astype(np.float32)
-    z_cam = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    z_cam = scene.cast_rays(open3d_tensor(rays))["t_hit"].numpy()
     depth = np.where(np.isfinite(z_cam), z_cam, 0.0).astype(np.float32)
     color = np.zeros(depth.shape + (3,), dtype=np.uint8)
     color[depth > 0] = (224, 172, 150)  # flat skin tone: enough for coloured ICP to run, not to help it

@@ -64,7 +64,7 @@ def write_video(path: str | Path, frames: Iterable[np.ndarray], fps: float) -> N
     try:
         for f in frames:
             if writer is None:
-                writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter.fourcc(*"mp4v"), fps,
                                          (f.shape[1], f.shape[0]))
             writer.write(f)
         if writer is None:

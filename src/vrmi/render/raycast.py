@@ -8,9 +8,22 @@ hit and its barycentric coordinates: enough for textured, shaded images
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+
+if TYPE_CHECKING:
+    import open3d as o3d
+
+
+def open3d_tensor(array: np.ndarray) -> o3d.core.Tensor:
+    """A float32 (points, rays) or uint32 (triangles) array as a new Open3D tensor on the CPU."""
+    import open3d as o3d
+
+    # Spelled out because Open3D's type stubs drop Tensor's defaults (the array's dtype, the CPU).
+    dtype = o3d.core.float32 if array.dtype == np.float32 else o3d.core.uint32
+    return o3d.core.Tensor(array, dtype, o3d.core.Device("CPU:0"))
 
 
 @dataclass(frozen=True)
@@ -54,7 +67,7 @@ class RayCaster:
         u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
         dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
         rays = np.concatenate([np.zeros_like(dirs), dirs], axis=-1).astype(np.float32)
-        self._rays = o3d.core.Tensor(rays)
+        self._rays = open3d_tensor(rays)
         self.width, self.height = width, height
 
     def cast(self, vertices: np.ndarray, faces: np.ndarray) -> Raster:
@@ -62,7 +75,7 @@ class RayCaster:
         o3d = self._o3d
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(
-            o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
+            open3d_tensor(vertices.astype(np.float32)), open3d_tensor(faces.astype(np.uint32))
         )
         hit = scene.cast_rays(self._rays, nthreads=0)
         face = hit["primitive_ids"].numpy().astype(np.int64)

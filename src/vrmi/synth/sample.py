@@ -56,7 +56,8 @@ def motion(times: np.ndarray, duration: float, lower: np.ndarray, upper: np.ndar
     sway = 0.18 * np.sin(2 * np.pi * u * 1.3)
     tilt = 0.15 * np.sin(2 * np.pi * u * 0.9 + 1.0)
     palm_to_camera = Rotation.from_matrix(np.diag([-1.0, -1.0, 1.0]))
-    root = Rotation.from_euler("y", (turn + sway)[:, None]) * Rotation.from_euler("x", tilt[:, None]) * palm_to_camera
+    root = (Rotation.from_euler("y", (turn + sway)[:, None]) * Rotation.from_euler("x", tilt[:, None])
+            * palm_to_camera)
     p[:, 0:3] = root.as_rotvec()
     p[:, 3] = 0.02 * np.sin(2 * np.pi * u * 0.7)
     p[:, 4] = 0.075 + 0.015 * np.sin(2 * np.pi * u * 1.1)  # wrist below centre: fingers in view
@@ -119,7 +120,7 @@ def synthesize(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
-        writer = cv2.VideoWriter(str(tmp / "video.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+        writer = cv2.VideoWriter(str(tmp / "video.mp4"), cv2.VideoWriter.fourcc(*"mp4v"), fps,
                                  (WIDTH, HEIGHT))
         kp3d = np.empty((len(times), 21, 3))
         for i in range(len(times)):
