@@ -32,7 +32,7 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> object:
     # Lazy re-exports: the writers import numpy/pygltflib/PIL only when used.
     if name in _LAZY:
         import importlib

@@ -34,7 +34,8 @@ def fingertip_vertices(vertices: np.ndarray, weights: np.ndarray,
     return np.asarray(tips, dtype=np.int64)
 
 
-def split_uv_seams(faces: np.ndarray, uv_faces: np.ndarray, uv_coords: np.ndarray):
+def split_uv_seams(faces: np.ndarray, uv_faces: np.ndarray,
+                   uv_coords: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Duplicate vertices where a vertex carries several texture coordinates.
 
     faces, uv_faces: (F, 3) vertex and texture-coordinate indices per corner;

@@ -142,12 +142,12 @@ class _ChumpyNode:
 
     chumpy_class = "chumpy.ch.Ch"
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args: object, **kwargs: object) -> None:
         self._state = dict(kwargs)
         if args:
             self._state.setdefault("x", args[0])
 
-    def __setstate__(self, state) -> None:
+    def __setstate__(self, state: Any) -> None:
         if isinstance(state, tuple) and len(state) == 2:  # (dict state, slot state)
             state = {**(state[0] or {}), **(state[1] or {})}
         self._state = dict(state) if isinstance(state, dict) else {"x": state}
@@ -177,10 +177,10 @@ class _SparseMatrix:
 
     fmt = "csc"
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args: object, **kwargs: object) -> None:
         self._state: dict[str, Any] = {}
 
-    def __setstate__(self, state) -> None:
+    def __setstate__(self, state: Any) -> None:
         if isinstance(state, tuple) and len(state) == 2:
             state = {**(state[0] or {}), **(state[1] or {})}
         self._state = dict(state)
@@ -211,7 +211,7 @@ class _ManoUnpickler(pickle.Unpickler):
 
     _stand_ins: dict[tuple[str, str], type] = {}
 
-    def find_class(self, module: str, name: str):
+    def find_class(self, module: str, name: str) -> Any:
         top = module.split(".")[0]
         if top == "chumpy":
             return self._stand_in(module, name, _ChumpyNode, chumpy_class=f"{module}.{name}")
@@ -228,7 +228,7 @@ class _ManoUnpickler(pickle.Unpickler):
         return super().find_class(module, name)
 
     @classmethod
-    def _stand_in(cls, module: str, name: str, base: type, **attrs) -> type:
+    def _stand_in(cls, module: str, name: str, base: type, **attrs: str) -> type:
         key = (module, name)
         if key not in cls._stand_ins:
             cls._stand_ins[key] = type(name, (base,), attrs)
@@ -260,7 +260,7 @@ def _read_pickle(path: Path) -> dict:
     return raw
 
 
-def _to_array(value, depth: int = 0) -> np.ndarray:
+def _to_array(value: Any, depth: int = 0) -> np.ndarray:
     if isinstance(value, _ChumpyNode):
         return value.array(depth)
     if isinstance(value, _SparseMatrix):
@@ -345,7 +345,8 @@ def _signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
     return float(np.einsum("fi,fi->", a, np.cross(b, c)) / 6)
 
 
-def _two_chart_uvs(vertices: np.ndarray, faces: np.ndarray):
+def _two_chart_uvs(vertices: np.ndarray,
+                   faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Back/palm planar atlas (see the module docstring).
 
     Returns (source vertex of each output vertex (V',), faces (F, 3) into the

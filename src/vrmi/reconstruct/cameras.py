@@ -152,7 +152,7 @@ class RealSenseCamera:
         pass
 
 
-def open_camera(kind: str, max_frames: int | None = None):
+def open_camera(kind: str, max_frames: int | None = None) -> OakDCamera | RealSenseCamera:
     """"oakd" or "realsense" -> a live source; VrmiError if the package or camera is missing."""
     if kind == "oakd":
         return OakDCamera(max_frames=max_frames)

@@ -11,11 +11,16 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Iterable, Iterator
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from vrmi.reconstruct.rgbd import RGBDFrame
+
+if TYPE_CHECKING:
+    from vrmi.pose.tracking import FrameTracker
+    from vrmi.render import RayCaster
 
 
 class HandMasker:
@@ -28,7 +33,7 @@ class HandMasker:
         self._margin = margin_px
         self._trackers: dict = {}
 
-    def _tracker(self, side: str, frame: RGBDFrame):
+    def _tracker(self, side: str, frame: RGBDFrame) -> tuple[FrameTracker, RayCaster]:
         key = (side, frame.intrinsics)
         if key not in self._trackers:
             from vrmi.hand import load_hand_model

@@ -11,16 +11,27 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vrmi.errors import VrmiError
 from vrmi.reconstruct.codec import decode_mesh
 from vrmi.reconstruct.geometry import Mesh
-from vrmi.reconstruct.pipeline import FrameResult
+from vrmi.reconstruct.pipeline import (
+    FrameResult,
+    ReconstructParams,
+    Report,
+    reconstruct_views,
+    run_frames,
+)
 from vrmi.reconstruct.rgbd import RGBDFrame
 from vrmi.records import Intrinsics, MeshSessionHeader
+
+if TYPE_CHECKING:
+    import trimesh
 
 MESH_CHANNEL = "/vrmi/mesh"
 
@@ -107,7 +118,7 @@ def export_meshes(session_path: str | Path, out_path: str | Path) -> list[Path]:
     return [out / n for n in names]
 
 
-def _trimesh(m: Mesh):
+def _trimesh(m: Mesh) -> trimesh.Trimesh:
     import trimesh
 
     colors = None
@@ -116,8 +127,9 @@ def _trimesh(m: Mesh):
     return trimesh.Trimesh(vertices=m.vertices, faces=m.faces, vertex_colors=colors, process=False)
 
 
-def reconstruct(source, out_path: str | Path, params=None,
-                max_frames: int | None = None, views: bool = False):
+def reconstruct(source: Iterable[RGBDFrame], out_path: str | Path,
+                params: ReconstructParams | None = None, max_frames: int | None = None,
+                views: bool = False) -> Report:
     """Reconstruct every frame of `source` into the session `out_path`; returns a Report.
 
     source: any iterable of RGBDFrame with a `name` (sources.py, stereo.py,
@@ -128,14 +140,12 @@ def reconstruct(source, out_path: str | Path, params=None,
     """
     import time
 
-    from vrmi.reconstruct.pipeline import ReconstructParams, Report, reconstruct_views, run_frames
-
     params = params or ReconstructParams()
     t0 = time.perf_counter()
     report = Report(str(getattr(source, "name", source)), str(out_path), params.method)
     writer: MeshSessionWriter | None = None
 
-    def emit(frame, result: FrameResult) -> None:
+    def emit(frame: RGBDFrame, result: FrameResult) -> None:
         nonlocal writer
         if writer is None:  # opened late: a source that fails on its first frame leaves no file
             writer = MeshSessionWriter(out_path, frame.intrinsics, getattr(source, "fps", 0.0), params.method)
