@@ -36,13 +36,13 @@ def pa_mpjpe(pred: np.ndarray, truth: np.ndarray) -> float:
 
 def session_keypoints(session: Session, mano_path: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The fitted model's keypoints: (N, 21, 3) camera space and (N, 21, 2) pixels, NaN where lost."""
-    h = session.header
+    h = session.hand_header()
     model = load_hand_model(h.side, mano_path)
     rest = model.rest(HandShape(h.betas, h.scale))
     n = len(session)
     kp3d = np.full((n, 21, 3), np.nan)
     for i, f in enumerate(session.frames):
-        if f.tracked:
+        if f.tracked and f.quats is not None:
             kp3d[i] = model.pose(rest, f.quats, f.translation)[1]
     return kp3d, lbs.project(kp3d, h.intrinsics.K)
 

@@ -2,8 +2,8 @@
 
 A thin layer over vrmi.recording: each mesh is one Draco blob on MESH_CHANNEL
 with meta {"format": "draco", "frame", "vertices", "faces", "method", "seconds"}.
-The session header carries the camera; reconstruction has no pose, so the
-header names the default hand model's skeleton and no /vrmi/pose frames exist.
+The session's header is a mesh-only one (MeshSessionHeader: the camera and the frame
+rate); reconstruction has no hand model and no /vrmi/pose frames.
 """
 
 from __future__ import annotations
@@ -11,40 +11,40 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vrmi.errors import VrmiError
 from vrmi.reconstruct.codec import decode_mesh
 from vrmi.reconstruct.geometry import Mesh
-from vrmi.reconstruct.pipeline import FrameResult
-from vrmi.records import Intrinsics
+from vrmi.reconstruct.pipeline import (
+    FrameResult,
+    ReconstructParams,
+    Report,
+    reconstruct_views,
+    run_frames,
+)
+from vrmi.reconstruct.rgbd import RGBDFrame
+from vrmi.records import Intrinsics, MeshSessionHeader
+
+if TYPE_CHECKING:
+    import trimesh
 
 MESH_CHANNEL = "/vrmi/mesh"
-
-
-def session_header(intrinsics: Intrinsics, fps: float, side: str = "right"):
-    """A SessionHeader for a reconstruction-only session."""
-    from vrmi.hand import load_hand_model
-    from vrmi.recording import SessionHeader
-
-    model = load_hand_model(side)
-    return SessionHeader(hand_model=model.name, side=side, betas=np.zeros(model.num_betas), scale=1.0,
-                         scale_source="model-average", joint_names=model.joint_names,
-                         parents=np.asarray(model.parents, dtype=np.int64), intrinsics=intrinsics,
-                         source_fps=float(fps))
 
 
 class MeshSessionWriter:
     """Writes FrameResults into a session; the file appears at `path` only on a clean close()."""
 
-    def __init__(self, path: str | Path, intrinsics: Intrinsics, fps: float, side: str = "right", method: str = ""):
+    def __init__(self, path: str | Path, intrinsics: Intrinsics, fps: float, method: str = ""):
         from vrmi.recording import SessionWriter
 
         self.path = Path(path)
         self.method = method
-        self._writer = SessionWriter(self.path, session_header(intrinsics, fps, side))
+        self._writer = SessionWriter(self.path, MeshSessionHeader(intrinsics, float(fps)))
 
     def write(self, result: FrameResult) -> None:
         self._writer.write_blob(MESH_CHANNEL, result.time_s, result.data, {
@@ -85,7 +85,7 @@ def export_meshes(session_path: str | Path, out_path: str | Path) -> list[Path]:
         import trimesh
 
         scene = trimesh.Scene()
-        for t, meta, m in meshes:
+        for _, meta, m in meshes:
             name = f"frame_{int(meta.get('frame', 0)):05d}"
             scene.add_geometry(_trimesh(m), node_name=name, geom_name=name)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -105,7 +105,7 @@ def export_meshes(session_path: str | Path, out_path: str | Path) -> list[Path]:
     tmp_dir = Path(tempfile.mkdtemp(prefix=out.name + ".", suffix=".tmp", dir=out.parent))
     try:
         names = []
-        for t, meta, m in meshes:
+        for _, meta, m in meshes:
             name = f"frame_{int(meta.get('frame', 0)):05d}.ply"
             _trimesh(m).export(tmp_dir / name, file_type="ply")
             names.append(name)
@@ -118,7 +118,7 @@ def export_meshes(session_path: str | Path, out_path: str | Path) -> list[Path]:
     return [out / n for n in names]
 
 
-def _trimesh(m: Mesh):
+def _trimesh(m: Mesh) -> trimesh.Trimesh:
     import trimesh
 
     colors = None
@@ -127,8 +127,9 @@ def _trimesh(m: Mesh):
     return trimesh.Trimesh(vertices=m.vertices, faces=m.faces, vertex_colors=colors, process=False)
 
 
-def reconstruct(source, out_path: str | Path, params=None, side: str = "right",
-                max_frames: int | None = None, views: bool = False):
+def reconstruct(source: Iterable[RGBDFrame], out_path: str | Path,
+                params: ReconstructParams | None = None, max_frames: int | None = None,
+                views: bool = False) -> Report:
     """Reconstruct every frame of `source` into the session `out_path`; returns a Report.
 
     source: any iterable of RGBDFrame with a `name` (sources.py, stereo.py,
@@ -139,22 +140,20 @@ def reconstruct(source, out_path: str | Path, params=None, side: str = "right",
     """
     import time
 
-    from vrmi.reconstruct.pipeline import ReconstructParams, Report, reconstruct_views, run_frames
-
     params = params or ReconstructParams()
     t0 = time.perf_counter()
     report = Report(str(getattr(source, "name", source)), str(out_path), params.method)
     writer: MeshSessionWriter | None = None
 
-    def emit(frame, result: FrameResult) -> None:
+    def emit(frame: RGBDFrame, result: FrameResult) -> None:
         nonlocal writer
         if writer is None:  # opened late: a source that fails on its first frame leaves no file
-            writer = MeshSessionWriter(out_path, frame.intrinsics, getattr(source, "fps", 0.0), side, params.method)
+            writer = MeshSessionWriter(out_path, frame.intrinsics, getattr(source, "fps", 0.0), params.method)
         writer.write(result)
 
     try:
         if views:
-            frames = []
+            frames: list[RGBDFrame] = []
             for f in source:
                 if max_frames is not None and len(frames) >= max_frames:
                     break
