@@ -1,0 +1,72 @@
+// vrmi doctor client: joins a room over WSS, draws the patient's skinned hand (GLB) and drives
+// its bones from the streamed rotations, interpolating between frames. This module makes the
+// page's one state object (state.js) and wires the others to it and to each other.
+// three.js comes from the server's /three/ (node_modules, no CDN).
+import { connect, createRoom } from './connection.js';
+import { loadMeshes, loadModel, loadTexture } from './model.js';
+import { loadKeyframes, updateMoment } from './moment.js';
+import { choose, display, loadRecording, onPose, settleLatencies } from './playback.js';
+import { exposeForTests } from './probe.js';
+import { createScene, fitToWindow } from './scene.js';
+import { createState } from './state.js';
+import { fail } from './stats.js';
+import * as ui from './ui.js';
+import { setupXR, startEmulator, updateXR } from './xr.js';
+
+// What the page does with each blob the room holds (connection.js names them as they come).
+const LOADS = {
+  model: async (state) => { if (state.link.stream) await loadModel(state); },
+  texture: (state, sha) => loadTexture(state, sha),
+  recording: async (state) => { if (await loadRecording(state)) ui.showRecording(state); },
+  meshes: async (state) => { await loadMeshes(state); ui.showMeshes(state); },
+  keyframes: async (state, sha) => { if (await loadKeyframes(state, sha)) ui.showMomentOption(state); },
+};
+
+function loadBlob(state, name, sha) {
+  LOADS[name](state, sha).catch((e) => fail(state, e));
+}
+
+function frame(state) {
+  const { renderer, scene, camera, controls } = state.scene;
+  const nowMs = performance.now();
+  settleLatencies(state);
+  const dt = nowMs - state.loop.lastMs;
+  state.loop.lastMs = nowMs;
+  if (renderer.xr.isPresenting) updateXR(state);
+  else controls.update();
+  display(state, choose(state, nowMs, dt));
+  updateMoment(state);
+  ui.updateScrub(state);
+  renderer.render(scene, camera);
+  state.stats.rendered++;
+  if (renderer.xr.isPresenting) state.stats.xrFrames++;
+  if (state.stats.rendered % 10 === 0) ui.updateStatus(state);
+}
+
+function join(state, fragment) {
+  const on = { pose: (buffer) => onPose(state, buffer), blob: (name, sha) => loadBlob(state, name, sha) };
+  const key = fragment.get('key');
+  if (state.link.token) connect(state, on);
+  else if (key) {
+    ui.offerNewRoom(async () => {
+      const room = await createRoom(state, key);
+      if (room) { ui.showInvite(room); connect(state, on); }
+    });
+  } else if (fragment.get('token')) {
+    state.stats.server = `patient invitation: on the patient's computer run  vrmi patient --source 0 --join '${location.href}'`;
+  } else state.stats.server = 'no room: open the doctor link that vrmi serve printed';
+}
+
+async function start(fragment) {
+  const state = createState(fragment.get('doctor'), createScene(document.getElementById('view')));
+  ui.bindControls(state);
+  if (fragment.get('xr') === 'emulate') await startEmulator(state);
+  setupXR(state);
+  state.loop.lastMs = performance.now();
+  state.scene.renderer.setAnimationLoop(() => frame(state));
+  window.addEventListener('resize', () => fitToWindow(state.scene));
+  exposeForTests(state);
+  join(state, fragment);
+}
+
+await start(new URLSearchParams(location.hash.slice(1)));

@@ -1,0 +1,35 @@
+// The doctor page's state: one object, made here, that main.js passes to every module's
+// functions. The modules themselves hold constants only.
+import * as THREE from 'three';
+import { DRACOLoader } from 'three/addons/loaders/DRACOLoader.js';
+
+/** token: the doctor's room token (null until a room is made); scene: scene.js's createScene(). */
+export function createState(token, scene) {
+  return {
+    scene,
+    // stream: the patient's joints (names, the moving ones), from the room's state message.
+    link: { token, retryMs: 250, stream: null },
+    // The GLB drawn and the textures it can wear (the streamed one and its confidence map).
+    hand: { scene: null, mesh: null, bones: [], root: null, rootRest: new THREE.Vector3(), helper: null,
+      base: null, texture: null, confidence: null, textureSha: null, textureInfo: null, textureLoads: 0,
+      centred: false },
+    // A reconstruction's meshes: [{captureUs, geometry}], and the one shown.
+    scan: { list: [], shown: null, draco: new DRACOLoader().setDecoderPath('/three/examples/jsm/libs/draco/') },
+    // Pose frames: live as received (newest last, each with arrivalMs), and a recording's.
+    frames: { live: [], recording: [], recordingSha: null, recordingLoads: 0 },
+    // Skin at this moment (moment.js): keyframes [{captureUs, data}], the one shown (index)
+    // and the shader's uniforms (map, mix).
+    moment: { keyframes: [], sha: null, loads: 0, recording: null, index: -1, failed: -1, loading: false,
+      texture: null, map: { value: null }, mix: { value: 0 } },
+    view: { source: 'live', paused: false, speed: 1, playUs: 0, following: true },
+    // The panel's view choices, read from the page by ui.js.
+    display: { surface: null, wireframe: false, skeleton: false, lighting: null },
+    stats: { received: 0, rejected: 0, rendered: 0, latencies: [], arrivals: [], frameTimes: [], seqs: [],
+      patient: 'connecting', server: 'connecting', offsetUs: 0, rttUs: null, samples: [],
+      modelLoads: 0, lastDisplayed: null, lastBytes: 0, error: null, xrFrames: 0 },
+    // pendingLatency: live frames drawn in this callback, whose latency the next one takes.
+    loop: { lastMs: 0, pendingLatency: [] },
+    xr: { emulator: null, inputs: [],
+      grab: { placePending: false, saved: null, pending: [], holders: [], startDist: 0, startScale: 1 } },
+  };
+}
