@@ -39,6 +39,7 @@ check: setup
 	$(VENV)/bin/ruff check src tests bench
 	$(VENV)/bin/mypy
 	$(VENV)/bin/lint-imports
+	npx eslint src/vrmi/web tests/js
 
 test: setup
 	$(PY) -m pytest -q

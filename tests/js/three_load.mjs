@@ -193,7 +193,7 @@ async function main() {
         return res.end(body);
       }
       res.writeHead(404); res.end();
-    } catch (e) {
+    } catch {
       res.writeHead(404); res.end();
     }
   });
