@@ -259,7 +259,7 @@ async def concurrent_rooms(server: Server, rooms: int, seconds: float) -> dict:
 
 def texture_figures(png: Path) -> dict:
     """What `vrmi patient --texture` / `vrmi upload` send for the sample's texture PNG."""
-    from vrmi.streaming.texture import texture_from_file, transmission_texture
+    from vrmi.pipeline.transmission import texture_from_file, transmission_texture
 
     if not png.exists():
         return {"texture_bytes": None}

@@ -62,7 +62,7 @@ def speed_and_accuracy(sample: Path, runs: int) -> dict:
     ok = np.array([f.tracked for f in t.frames])
     rest = t.model.rest(t.shape)
     kp = np.array([t.model.pose(rest, f.quats, f.translation)[1] for f in t.frames if f.tracked])
-    from vrmi.cli.process import pose_bytes_per_frame
+    from vrmi.pipeline.offline import pose_bytes_per_frame
 
     return {
         "frames": len(images),

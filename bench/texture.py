@@ -83,7 +83,7 @@ def estimate(sample: Path, intr: dict):
     frame and the texture's key frames): (track, refined frames, frames refined, key frames
     {index: relative sharpness}, seconds refining)."""
     from vrmi.capture import open_source
-    from vrmi.cli.process import refine_frames
+    from vrmi.pipeline.offline import refine_frames
     from vrmi.pose import track
 
     tr = track(open_source(str(sample / "video.mp4")), track_options(intr))
@@ -326,13 +326,13 @@ def live_ratio(frames, tr, K, quats, translations, times, options, runs: int = 3
     import statistics
 
     from vrmi.capture.source import Frame, FrameSource
+    from vrmi.pipeline.live_texture import KEY_FRAME_GAP_S
     from vrmi.pose import track
     from vrmi.pose.detector import HandDetector
-    from vrmi.streaming.texture import KEY_FRAME_GAP_S
 
     h, w = frames[0].shape[:2]
     n = len(frames)
-    # As `vrmi patient` runs it (streaming/texture.py: LiveTexture); `vrmi process` fuses after
+    # As `vrmi patient` runs it (pipeline/live_texture.py: LiveTexture); `vrmi process` fuses after
     # the pose pass instead (fps_ratio_with_fusion).
     fu = TextureFuser(tr.model, tr.model.rest(tr.shape), K, w, h, options=FusionOptions(
         keep_keyframes=False, background=True, min_gap_s=KEY_FRAME_GAP_S))

@@ -10,7 +10,8 @@ import os
 import subprocess
 import sys
 import time
-from concurrent.futures import Future, wait
+import types
+from concurrent.futures import Future
 
 import aiohttp
 import numpy as np
@@ -20,8 +21,11 @@ import vrmi.texture
 from test_streaming_patient import args_for, connects, images  # noqa: F401  (fixtures)
 from test_streaming_server import auth, doctor, new_room, serve, tls  # noqa: F401  (tls: fixture)
 from vrmi.cli import patient
-from vrmi.streaming import live, wire
-from vrmi.streaming.texture import MAX_TEXTURE_BYTES, LiveTexture
+from vrmi.pipeline import live
+from vrmi.pipeline.live_texture import LiveTexture
+from vrmi.pipeline.transmission import MAX_TEXTURE_BYTES
+from vrmi.records import PoseFrame
+from vrmi.streaming import wire
 from vrmi.texture import FusionOptions, formats
 
 
@@ -75,7 +79,7 @@ def stored(data):
 
 
 def test_updates_wait_for_a_coverage_gain_and_an_interval(fake_fuser, monkeypatch):
-    import vrmi.streaming.texture as st
+    import vrmi.pipeline.live_texture as st
 
     monkeypatch.setattr(st, "CHECK_S", 0.0)
     sent = []
@@ -87,10 +91,10 @@ def test_updates_wait_for_a_coverage_gain_and_an_interval(fake_fuser, monkeypatc
         time.sleep(pause)
         fake_fuser[0].total = total
         lt.add(frame, quats, np.zeros(3), time.monotonic())
-        wait([lt._job], 5)  # the check it may have started
+        lt.settle(5)  # the check it may have started
         return len(sent)
 
-    wait([lt._job], 5)  # the fuser is built off the caller's thread
+    lt.settle(5)  # the fuser is built off the caller's thread
     assert offer(0.02) == 0  # under MIN_GAIN
     assert offer(0.10) == 1
     assert offer(0.30) == 1  # a gain, but within min_interval_s of the last update
@@ -110,7 +114,7 @@ def test_a_refused_update_is_due_again_after_a_pause(fake_fuser, monkeypatch):
     """The relay refused an update (its memory was full): it was not delivered, so it goes
     again without a new gain in coverage, but not before REFUSED_RETRY_S after the refusal;
     at the stream's end a refused update goes again at once."""
-    import vrmi.streaming.texture as st
+    import vrmi.pipeline.live_texture as st
     from vrmi.streaming.uplink import BlobRefused
 
     monkeypatch.setattr(st, "CHECK_S", 0.0)
@@ -125,7 +129,7 @@ def test_a_refused_update_is_due_again_after_a_pause(fake_fuser, monkeypatch):
         sent = []
         lt = LiveTexture(FakeModel(), None, np.eye(3), 64, 64,
                          lambda d: sent.append(d) or answers[len(sent) - 1](d), min_interval_s=0.3)
-        wait([lt._job], 5)
+        lt.settle(5)
         return lt, sent
 
     frame, quats = np.zeros((64, 64, 3), np.uint8), np.zeros((21, 4))
@@ -134,7 +138,7 @@ def test_a_refused_update_is_due_again_after_a_pause(fake_fuser, monkeypatch):
         time.sleep(pause)
         fake_fuser[-1].total = 0.10
         lt.add(frame, quats, np.zeros(3), time.monotonic())
-        wait([lt._job], 5)
+        lt.settle(5)
         return len(sent)
 
     lt, sent = live([refused, refused, stored])
@@ -148,16 +152,17 @@ def test_a_refused_update_is_due_again_after_a_pause(fake_fuser, monkeypatch):
     assert len(sent) == 2
 
 
-def test_a_fusion_failure_stops_the_texture_not_the_stream(fake_fuser, images, connects,
+def test_a_fusion_failure_stops_the_texture_not_the_stream(fake_fuser, images, connects,  # noqa: F811
                                                            monkeypatch, capsys):
     class Tracker:  # the shape fitted at once, the hand tracked in every frame
         def __init__(self, *args, **kw):
-            self.model, self.shape, self.art, self.shape_fitted = FakeModel(), None, None, True
-            self.steps = 0
+            self.art = types.SimpleNamespace(moving_joints=np.arange(16))
+            self.fitter = types.SimpleNamespace(model=FakeModel(), art=self.art, shape=None)
+            self.shape_fitted, self.steps = True, 0
 
         def step(self, image, t):
             self.steps += 1
-            pose = live.LivePose(True, 0.9, np.zeros((16, 4)), np.zeros(3), np.zeros((21, 4)))
+            pose = PoseFrame(self.steps - 1, t, True, 0.9, np.zeros((21, 4)), np.zeros(3))
             return pose, self.steps == 1
 
         def close(self):

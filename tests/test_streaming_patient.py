@@ -84,7 +84,7 @@ def test_bad_source_or_intrinsics_fail_before_connecting(tmp_path, images, conne
 
 
 def test_a_tracking_failure_is_an_error_not_exit_0(images, connects, monkeypatch):
-    import vrmi.streaming.live as live
+    import vrmi.pipeline.live as live
 
     class Failing:
         def __init__(self, *a, **kw):

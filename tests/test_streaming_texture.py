@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vrmi.errors import VrmiError
-from vrmi.streaming.texture import QUALITIES, texture_from_file, transmission_texture
+from vrmi.pipeline.transmission import QUALITIES, texture_from_file, transmission_texture
 from vrmi.texture import formats
 
 

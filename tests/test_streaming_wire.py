@@ -179,7 +179,7 @@ def test_timed_blob_round_trips_through_the_javascript_decoder(blob):
 
 
 def test_upload_thins_a_long_recordings_key_frames_to_fit_one_blob(monkeypatch):
-    from vrmi.cli.upload import keyframes_blob
+    from vrmi.pipeline.upload import keyframes_blob
 
     monkeypatch.setattr(wire, "MAX_BLOB", 1000)
     partials = [(k / 10, {"index": k}, bytes([k]) * 300) for k in range(10)]  # 3120 bytes packed

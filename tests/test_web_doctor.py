@@ -13,7 +13,6 @@ import ssl
 import subprocess
 import sys
 import threading
-import types
 import urllib.request
 from pathlib import Path
 
@@ -267,12 +266,12 @@ def test_recording_shows_the_skin_as_each_key_frame_saw_it(server, tmp_path):
 
     # An upload stopped halfway: a newer recording, but not its key frames. The room's key
     # frames are of the other recording, so this one wears its fused texture throughout.
-    from vrmi.cli.upload import recording_blob
     from vrmi.hand.articulation import build_articulation
+    from vrmi.pipeline.upload import recording_blob
     from vrmi.streaming.uplink import Publisher, parse_invitation, tls_for
 
     frames = [PoseFrame(i, i / 30, True, 1.0, quats, np.array([0.0, 0.05, 0.45])) for i in range(60)]
-    newer = recording_blob(types.SimpleNamespace(frames=frames), build_articulation(model).moving_joints)
+    newer = recording_blob(frames, build_articulation(model).moving_joints)
 
     async def send_recording():
         inv = parse_invitation(room["invite"])

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 
 def add_parser(sub) -> None:
     p = sub.add_parser("overlay", help="draw the fitted hand over the input frames",
@@ -17,43 +15,8 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    import cv2
+    from vrmi.pipeline.session_files import write_overlay
 
-    from vrmi.capture import open_source
-    from vrmi.errors import VrmiError
-    from vrmi.files import write_atomic
-    from vrmi.hand import HandShape, load_hand_model
-    from vrmi.recording import open_session
-    from vrmi.render.overlay import contact_sheet, draw_hand, label, write_video
-
-    if not (args.video or args.sheet):
-        raise VrmiError("overlay: give --video and/or --sheet")
-    s = open_session(args.session)
-    h = s.header
-    model = load_hand_model(h.side, args.mano)
-    rest = model.rest(HandShape(h.betas, h.scale))
-    source = open_source(args.input)
-    picks = set(np.linspace(0, len(s) - 1, 8).astype(int).tolist())
-    sheet = []
-
-    def frames():
-        for frame in source:
-            if frame.index >= len(s):
-                break
-            f = s.frame(frame.index)
-            img = (draw_hand(frame.image, model, rest, f.quats, f.translation, h.intrinsics.K)
-                   if f.tracked else frame.image.copy())
-            label(img, f"{f.time_s:5.2f} s  " + ("tracked" if f.tracked else "lost"))
-            if frame.index in picks:
-                sheet.append(img)
-            yield img
-
-    if args.video:
-        write_video(args.video, frames(), source.fps or 10.0)
-    else:
-        for _ in frames():
-            pass
-    if args.sheet:
-        write_atomic(args.sheet, cv2.imencode(".png", contact_sheet(sheet))[1].tobytes())
+    write_overlay(args.session, args.input, args.video, args.sheet, args.mano)
     print("overlay written: " + ", ".join(x for x in (args.video, args.sheet) if x))
     return 0

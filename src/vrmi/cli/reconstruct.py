@@ -28,10 +28,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("realtime", "poisson", "ball-pivoting"), default="realtime")
     g = p.add_argument_group("input")
     g.add_argument("--layout", choices=("auto", "tum", "redwood", "folder"), default="auto")
-    g.add_argument("--intrinsics", help="camera file: Open3D JSON, {fx,fy,cx,cy,width,height} JSON or PCL XML")
+    g.add_argument("--intrinsics",
+                   help="camera file: Open3D JSON, {fx,fy,cx,cy,width,height} JSON or PCL XML")
     g.add_argument("--depth-unit", help="metres per depth count or a name: m, cm, mm, 0.1mm, sr305, tum")
     g.add_argument("--color", help="colour image for a single depth image INPUT")
-    g.add_argument("--masks", help="folder of hand masks (one image per frame, sorted) from the pose pipeline")
+    g.add_argument("--masks",
+                   help="folder of hand masks (one image per frame, sorted) from the pose pipeline")
     g.add_argument("--no-hand-mask", action="store_true",
                    help="do not find the hand in colour frames (MediaPipe + the fitted model's "
                         "silhouette); remove the background by depth range only")
@@ -46,11 +48,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     g = p.add_argument_group("pipeline")
     g.add_argument("--depth-range", type=float, nargs=2, metavar=("NEAR", "FAR"),
                    help="keep depth in [NEAR, FAR] m (default: nearest surface + --band)")
-    g.add_argument("--band", type=float, default=0.15, help="automatic depth band behind the nearest surface, m")
+    g.add_argument("--band", type=float, default=0.15,
+                   help="automatic depth band behind the nearest surface, m")
     g.add_argument("--voxel", type=float, default=0.003, help="voxel size, m (poisson, ball-pivoting)")
     g.add_argument("--stride", type=int, default=2, help="pixel step of the realtime mesh grid (2)")
     g.add_argument("--poisson-depth", type=int, default=8)
-    g.add_argument("--bpa-radii", type=float, nargs="+", help="ball-pivoting radii, m (default: from spacing)")
+    g.add_argument("--bpa-radii", type=float, nargs="+",
+                   help="ball-pivoting radii, m (default: from spacing)")
     g.add_argument("--views", action="store_true",
                    help="merge all frames as views of one hand (ICP) into one mesh")
     g.add_argument("--quantization-bits", type=int, default=12, help="Draco position bits (12)")

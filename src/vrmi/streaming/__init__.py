@@ -2,5 +2,6 @@
 
 Layers, one module each: wire (bytes), tls (certificates), rooms (tokens and
 room state), server (HTTPS + WSS relay, and QUIC through quic), uplink (the
-patient's side of both transports), live (the per-frame pose pipeline).
+patient's side of both transports). What runs the pose pipeline for a stream is
+vrmi.pipeline's.
 """

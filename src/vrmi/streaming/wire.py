@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vrmi.records import PoseFrame
+
 VERSION = 1
 POSE = 1
 _HEAD = struct.Struct("<BBBBIq3hB")
@@ -273,3 +275,12 @@ def quaternion_error_deg(quats: np.ndarray) -> np.ndarray:
     back = unpack_quats(pack_quats(q))
     dot = np.clip(np.abs((q * back).sum(axis=1)), 0, 1)
     return np.degrees(2 * np.arccos(dot))
+
+
+def wire_pose(frame: PoseFrame, moving: np.ndarray, seq: int, capture_us: int) -> WirePose:
+    """A fitted frame as the stream sends it: the rotations of the moving joints (indices
+    into the frame's (J, 4) quats); a lost hand goes too, with no rotations and a zero
+    translation, so the doctor sees it is lost."""
+    if frame.quats is None or frame.translation is None:  # not tracked
+        return WirePose(seq, capture_us, False, frame.confidence, np.zeros(3), np.zeros((0, 4)))
+    return WirePose(seq, capture_us, True, frame.confidence, frame.translation, frame.quats[moving])

@@ -11,7 +11,7 @@ The GLB exporter embeds the last /vrmi/texture blob.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import cv2
@@ -72,7 +72,7 @@ def decode(data: bytes) -> np.ndarray:
 
 
 def write_session_blobs(writer, texture: np.ndarray, confidence: np.ndarray, meta: dict,
-                        keyframes: list[tuple[float, np.ndarray, dict]], time_s: float) -> None:
+                        keyframes: Iterable[tuple[float, np.ndarray, dict]], time_s: float) -> None:
     """Write the texture channels to an open SessionWriter.
 
     keyframes: [(time_s, (T, T, 4) BGRA partial texture, meta)].

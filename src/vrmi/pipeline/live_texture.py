@@ -1,63 +1,20 @@
-"""The texture as it travels: lossy WebP, confidence in its alpha, within a byte budget.
-
-Sessions keep the texture lossless (PNG, vrmi.texture.formats); a 1024² PNG is
-~1.6 MB, too much to push between pose frames. WebP rather than JPEG because it
-carries the per-texel confidence as an alpha channel in the same file (the
-page's "texture confidence" view reads it), and at equal size it looks better.
-"""
+"""The skin texture fused live beside the pose stream, sent as it improves."""
 
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor, wait
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor, wait
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from vrmi.errors import VrmiError
-from vrmi.texture import formats
+from vrmi.hand import HandModel, HandShape
+from vrmi.pipeline.transmission import transmission_texture
+from vrmi.texture import FusionOptions
 
-MAX_TEXTURE_BYTES = 300_000  # issue 3's budget for a 1024² texture
-QUALITIES = (92, 90, 85, 80, 75, 70, 60, 50, 40, 30)
-
-
-def transmission_texture(bgr: np.ndarray, confidence: np.ndarray | None = None,
-                         max_bytes: int = MAX_TEXTURE_BYTES) -> tuple[bytes, int]:
-    """(H, W, 3) uint8 BGR and optional (H, W) uint8 confidence -> (WebP bytes, quality):
-    the highest quality within max_bytes, or the lowest tried if none fits."""
-    if bgr.ndim != 3 or bgr.shape[2] != 3:
-        raise VrmiError(f"texture: {bgr.shape} is not a BGR image")
-    image = bgr
-    if confidence is not None:
-        if confidence.shape != bgr.shape[:2]:
-            raise VrmiError(f"texture confidence {confidence.shape} does not match the texture {bgr.shape[:2]}")
-        image = np.dstack([bgr, confidence])
-    return formats.best_within(image, "webp", max_bytes, QUALITIES)
-
-
-def texture_from_file(data: bytes) -> tuple[np.ndarray, np.ndarray | None]:
-    """An image file's bytes -> (BGR, confidence from its alpha or None)."""
-    img = formats.decode(data)
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    if img.dtype != np.uint8:
-        raise VrmiError(f"texture: {img.dtype} pixels, 8-bit expected")
-    return (img[..., :3], img[..., 3]) if img.shape[2] == 4 else (img, None)
-
-
-def session_texture(session) -> tuple[bytes, int] | None:
-    """A session's newest texture (and its confidence channel, when there) for the wire."""
-    textures = session.blobs(formats.TEXTURE)
-    if not textures:
-        return None
-    bgr, alpha = texture_from_file(textures[-1][2])
-    confidences = session.blobs(formats.CONFIDENCE)
-    if confidences:
-        conf = formats.decode(confidences[-1][2])
-        alpha = conf if conf.ndim == 2 else conf[..., 0]
-    return transmission_texture(bgr, alpha)
-
-
-# --- The texture fused live, beside the pose stream ---------------------------------------
+if TYPE_CHECKING:
+    from vrmi.texture import TextureFuser
 
 MIN_GAIN = 0.05  # share of the hand's surface an update must add to the last one sent
 MIN_INTERVAL_S = 2.0  # between two updates: each is up to 300 KB on the patient's uplink
@@ -70,7 +27,7 @@ KEY_FRAME_GAP_S = 0.5
 
 class FusionFailed(Exception):
     """Texture fusion (the fuser's worker, or building an update) failed; the cause is
-    __cause__. `vrmi patient` then stops the texture updates and says so; the poses go on."""
+    __cause__. The live job then stops the texture updates and says so; the poses go on."""
 
 
 class LiveTexture:
@@ -91,22 +48,25 @@ class LiveTexture:
     (TextureFuser.add never waits); the poses go on.
     """
 
-    def __init__(self, model, shape, K: np.ndarray, width: int, height: int, send,
-                 min_gain: float = MIN_GAIN, min_interval_s: float = MIN_INTERVAL_S,
-                 options=None) -> None:
-        from vrmi.texture import FusionOptions, TextureFuser
+    def __init__(self, model: HandModel, shape: HandShape, K: np.ndarray, width: int,
+                 height: int, send: Callable[[bytes], Future], min_gain: float = MIN_GAIN,
+                 min_interval_s: float = MIN_INTERVAL_S,
+                 options: FusionOptions | None = None) -> None:
+        # The fuser is looked up when built, so a test can put a fake one in vrmi.texture.
+        from vrmi.texture import TextureFuser
 
         options = options or FusionOptions(background=True, keep_keyframes=False,
                                            min_gap_s=KEY_FRAME_GAP_S)
         self.send, self.min_gain, self.min_interval_s = send, min_gain, min_interval_s
-        self.fuser = None  # once built (off the frame loop); frames before that are skipped
+        # Once built (off the frame loop); frames before that are skipped.
+        self.fuser: TextureFuser | None = None
         self.coverage_sent = 0.0  # coverage()['total'] of the last update sent
         self._coverage_stored = 0.0  # ... of the last one the server took
         self.updates = 0
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="vrmi-texture")
-        self._job = self._pool.submit(lambda: TextureFuser(model, model.rest(shape), K, width,
-                                                           height, options=options))
-        self._sent = None  # the last update's delivery (a Future)
+        self._job: Future[TextureFuser | None] = self._pool.submit(
+            lambda: TextureFuser(model, model.rest(shape), K, width, height, options=options))
+        self._sent: Future | None = None  # the last update's delivery
         self._sent_done_at = 0.0  # time.monotonic() when it was stored or refused
         self._due = 0.0  # time.monotonic() from which the next check may run
 
@@ -124,21 +84,26 @@ class LiveTexture:
         now = time.monotonic()
         if free and now >= self._due and (self._sent is None or self._sent.done()):
             self._due = now + CHECK_S
-            self._job = self._pool.submit(self._update, self.min_gain)
+            self._job = self._pool.submit(self._update, self.fuser, self.min_gain)
 
     def finish(self, timeout: float = 10.0) -> None:
         """At the end of the stream: one last update if the coverage grew at all since the
         one before, and its delivery (at most timeout s of waiting in all). Raises FusionFailed."""
         end = time.monotonic() + timeout
-        wait([self._job], timeout)
-        if not self._collect():
+        self.settle(timeout)
+        if not self._collect() or self.fuser is None:
             return
         if self._sent is not None:
             wait([self._sent], max(0.0, end - time.monotonic()))
-        self._job = self._pool.submit(self._update, 1e-6, True)
+        self._job = self._pool.submit(self._update, self.fuser, 1e-6, True)
         wait([self._job], max(0.0, end - time.monotonic()))
         if self._collect() and self._sent is not None:
             wait([self._sent], max(0.0, end - time.monotonic()))
+
+    def settle(self, timeout: float) -> None:
+        """Wait, at most timeout s, for the update thread's current job (building the fuser,
+        or a coverage check and the update it sends)."""
+        wait([self._job], timeout)
 
     def close(self) -> None:
         """Stop the update thread and the fuser's worker. Never raises: a failure met
@@ -146,7 +111,8 @@ class LiveTexture:
         self._pool.shutdown(wait=True, cancel_futures=True)
         try:
             fuser = self.fuser or self._job.result(0)
-            fuser.close()
+            if fuser is not None:
+                fuser.close()
         except Exception:  # noqa: BLE001 - see the docstring
             pass
 
@@ -163,7 +129,7 @@ class LiveTexture:
             self.fuser = result
         return True
 
-    def _update(self, min_gain: float, last: bool = False) -> None:
+    def _update(self, fuser: TextureFuser, min_gain: float, last: bool = False) -> None:
         """On the update thread: send an update if the coverage grew by min_gain (last: the
         stream's end, when a refused one goes again at once)."""
         if self._sent is not None and self._sent.done():
@@ -174,11 +140,11 @@ class LiveTexture:
                 self._due = max(self._due, self._sent_done_at + REFUSED_RETRY_S)
                 if not last:
                     return
-        coverage = self.fuser.coverage()["total"]
+        coverage = fuser.coverage()["total"]
         if coverage < self.coverage_sent + min_gain:
             return
         # One request, so the texture and its confidence are of the same key frames.
-        bgr, confidence = self.fuser.results("texture", "confidence")
+        bgr, confidence = fuser.results("texture", "confidence")
         data, _ = transmission_texture(bgr, confidence)
         self.coverage_sent, self.updates = coverage, self.updates + 1
         self._sent = self.send(data)

@@ -1,4 +1,4 @@
-"""The pose pipeline, one frame at a time, for a live stream.
+"""The pose stage, one frame at a time, for a live stream.
 
 vrmi.pose.pipeline.track is offline (two passes: shape from key frames of the
 whole recording first). Live there is no whole recording: the hand is fitted
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from collections import Counter
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -22,7 +21,7 @@ from vrmi.pose.detector import Detection, HandDetector
 from vrmi.pose.fit import PoseFitter, fit_shape, make_fitter
 from vrmi.pose.smoothing import OneEuroSettings
 from vrmi.pose.tracking import FrameTracker
-from vrmi.records import Intrinsics
+from vrmi.records import Intrinsics, PoseFrame
 
 SIDE_VOTES = 5  # detections to decide the hand's side on
 KEY_FRAMES = 12
@@ -30,33 +29,9 @@ KEY_SCORE = 0.8
 KEY_SPACING = 5  # frames between key frames, so they show different poses
 
 
-@dataclass(frozen=True)
-class LivePose:
-    tracked: bool
-    confidence: float
-    quats: np.ndarray | None  # (len(moving), 4) for the stream's moving joints
-    translation: np.ndarray | None  # (3,) metres, camera space
-    joint_quats: np.ndarray | None = None  # (J, 4) every joint (x, y, z, w), for texture fusion
-
-
-def stream_info(model: HandModel, art: Articulation, fps: float) -> dict:
-    """The hello every pose stream starts with (see docs/protocol.md)."""
-    return {"hand_model": model.name, "side": model.side, "joint_names": list(model.joint_names),
-            "moving": [int(j) for j in art.moving_joints], "fps": float(fps)}
-
-
-def model_glb(model: HandModel, shape: HandShape) -> bytes:
-    """The shaped hand at rest as a skinned GLB, with a tiny neutral texture: the real
-    texture travels on its own, as it is large and changes on its own schedule."""
-    from vrmi.export.gltf import glb_bytes
-    from vrmi.export.skin_texture import neutral_skin_png
-
-    quats = np.tile([0.0, 0.0, 0.0, 1.0], (1, model.num_joints, 1))
-    return glb_bytes(model, shape, np.zeros(1), quats, np.zeros((1, 3)), neutral_skin_png(64))
-
-
 class LiveTracker:
-    """step(image, t) per frame. .model/.art/.shape exist once the side is known."""
+    """step(image, t) per frame -> a PoseFrame. .model/.art/.shape exist once the side is known.
+    Make it and call it on one thread: its detector is MediaPipe's."""
 
     def __init__(self, intrinsics: Intrinsics, hand_length_mm: float | None = None,
                  side: str | None = None, mano_path: str | None = None, mirrored: bool = False,
@@ -74,6 +49,7 @@ class LiveTracker:
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="vrmi-shape")
         self._shape_job: Future | None = None
         self.shape_fitted = False
+        self._steps = 0
 
     def close(self) -> None:
         self.detector.close()
@@ -87,8 +63,10 @@ class LiveTracker:
         self.shape = self.fitter.shape
         self.tracker = FrameTracker(self.fitter, self._smoothing)
 
-    def step(self, image: np.ndarray, t: float) -> tuple[LivePose, bool]:
-        """One frame -> (pose, whether the shape changed since the last step)."""
+    def step(self, image: np.ndarray, t: float) -> tuple[PoseFrame, bool]:
+        """One frame, t its time in seconds -> (its pose, numbered from 0 in the order of the
+        steps; whether the shape changed since the last step)."""
+        index, self._steps = self._steps, self._steps + 1
         d = self.detector.detect(image)
         new_shape = self._collect_shape()
         if d is not None and self.model is None:
@@ -99,11 +77,11 @@ class LiveTracker:
         if d is None or self.model is None:
             if self.model is not None:
                 self.tracker.lost()
-            return LivePose(False, 0.0, None, None), new_shape
+            return PoseFrame(index, t, False, 0.0), new_shape
         p = self.tracker.step(d, t)
         self._key_frame(d)
-        quats = self.art.quats(p)
-        return LivePose(True, d.score, quats[self.art.moving_joints], p[3:6].copy(), quats), new_shape
+        quats = self.fitter.art.quats(p)
+        return PoseFrame(index, t, True, d.score, quats, p[3:6].copy(), d.keypoints2d), new_shape
 
     def _key_frame(self, d: Detection) -> None:
         self._since_key += 1
@@ -113,7 +91,7 @@ class LiveTracker:
         self._keys.append((d.keypoints2d, d.world))
         if len(self._keys) == KEY_FRAMES:
             # Its own fitter: fit_shape reshapes the fitter it is given as it goes.
-            fitter = PoseFitter(self.model, self.art, self.shape, self.intrinsics.K)
+            fitter = PoseFitter(self.fitter.model, self.fitter.art, self.fitter.shape, self.intrinsics.K)
             self._shape_job = self._pool.submit(fit_shape, fitter, self._keys, self._length)
 
     def _collect_shape(self) -> bool:
