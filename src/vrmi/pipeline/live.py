@@ -13,8 +13,9 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncGenerator, Callable
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import aclosing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,7 +57,7 @@ class LiveJob:
         go on. Raises VrmiError for a bad source, intrinsics, texture file or hand length."""
         check_hand_length_mm(options.hand_length_mm)
         self.options, self.on_texture_stopped = options, on_texture_stopped
-        self.texture = _texture_file(options.texture_file) if options.texture_file else None
+        self.texture_blob = _texture_file(options.texture_file) if options.texture_file else None
         self.source = open_source(options.source)
         w, h = self.source.width, self.source.height
         self.intrinsics = (load_intrinsics(options.intrinsics, w, h) if options.intrinsics
@@ -70,13 +71,13 @@ class LiveJob:
         tracking."""
         loop = asyncio.get_running_loop()
         end = loop.time() + self.options.duration_s if self.options.duration_s else math.inf
-        if self.texture is not None:
-            sink.publish_blob("texture", self.texture)
+        if self.texture_blob is not None:
+            sink.publish_blob("texture", self.texture_blob)
         try:
             await self._stream(sink, link, lambda: loop.time() >= end)
         except Exception as e:
             if link is not None and link.done():
-                link.result()
+                link.result()  # a failed connection is the error to tell, as the stream ended with it
             if isinstance(e, VrmiError):
                 raise
             raise tracking_error(e) from e
@@ -90,25 +91,26 @@ class LiveJob:
         tracker: LiveTracker | None = None
         texture: LiveTexture | None = None
         try:
-            async for frame in self._frames(tracking):
-                captured = sink.clock_us()
-                if tracker is None:
-                    tracker = await loop.run_in_executor(tracking, self._tracker)
-                pose, new_shape = await loop.run_in_executor(tracking, tracker.step, frame.image,
-                                                             time.monotonic())
-                if new_shape:
-                    texture = await self._new_shape(sink, link, tracker, texture, tracking)
-                if tracker.art is not None:  # the side is known
-                    # A lost hand is sent too, so the doctor sees it is lost.
-                    sink.publish_pose(wire_pose(pose, tracker.art.moving_joints,
-                                                self.poses_published, captured))
-                    self.poses_published += 1
-                if texture is not None and pose.tracked:  # after the pose: a key frame is posed here
-                    texture = self._texture_went_on(
-                        texture, await loop.run_in_executor(tracking, _offer, texture, frame, pose))
-                if timed_out() or (link is not None and link.done()):
-                    break
-            if texture is not None:
+            async with aclosing(self._frames(tracking)) as frames:
+                async for frame in frames:
+                    captured = sink.clock_us()
+                    if tracker is None:
+                        tracker = await loop.run_in_executor(tracking, self._tracker)
+                    pose, new_shape = await loop.run_in_executor(tracking, tracker.step, frame.image,
+                                                                 time.monotonic())
+                    if new_shape:
+                        texture = await self._new_shape(sink, link, tracker, texture, tracking)
+                    if tracker.art is not None:  # the side is known
+                        # A lost hand is sent too, so the doctor sees it is lost.
+                        sink.publish_pose(wire_pose(pose, tracker.art.moving_joints,
+                                                    self.poses_published, captured))
+                        self.poses_published += 1
+                    if texture is not None and pose.tracked:  # after the pose: a key frame is posed here
+                        texture = self._texture_went_on(
+                            texture, await loop.run_in_executor(tracking, _offer, texture, frame, pose))
+                    if timed_out() or _ended(link):
+                        break
+            if texture is not None and not _ended(link):  # else its delivery could not come
                 texture = self._texture_went_on(
                     texture, await loop.run_in_executor(tracking, _finish, texture))
         finally:
@@ -144,7 +146,7 @@ class LiveJob:
             self.on_texture_stopped(tracking_error(failed))
         return None
 
-    async def _frames(self, reading: ThreadPoolExecutor) -> AsyncIterator[Frame]:
+    async def _frames(self, reading: ThreadPoolExecutor) -> AsyncGenerator[Frame, None]:
         """The source's frames in real time, read on reading: a video is paced to its
         frame rate and frames that are late are skipped, as a camera would drop them."""
         loop = asyncio.get_running_loop()
@@ -162,6 +164,11 @@ class LiveJob:
             if live or not self.options.loop:
                 return
             source = await loop.run_in_executor(reading, open_source, self.options.source)
+
+
+def _ended(link: asyncio.Future | None) -> bool:
+    """Whether the sink's connection has ended (a sink without one never does)."""
+    return link is not None and link.done()
 
 
 def _texture_file(path: str) -> bytes:
