@@ -103,7 +103,7 @@ def test_tum_layout_pairs_by_timestamp(tmp_path):
 
 def test_bad_intrinsics_file(tmp_path):
     (tmp_path / "cam.json").write_text('{"fx": 1}')
-    with pytest.raises(VrmiError, match="cam.json: not a camera intrinsics file"):
+    with pytest.raises(VrmiError, match="cam.json: bad intrinsics"):
         load_intrinsics(tmp_path / "cam.json")
 
 

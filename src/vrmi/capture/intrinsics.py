@@ -56,8 +56,8 @@ def load_intrinsics(path: str | Path, width: int | None = None, height: int | No
     except json.JSONDecodeError as e:
         raise VrmiError(f"{p}: not JSON ({e.msg} at line {e.lineno})") from None
     except (KeyError, TypeError, ValueError, IndexError, ET.ParseError) as e:
-        raise VrmiError(f"{p}: not a camera intrinsics file, need fx, fy, cx, cy or K or "
-                        f"intrinsic_matrix, and the image size ({type(e).__name__}: {e})") from None
+        raise VrmiError(f"{p}: bad intrinsics, need fx, fy, cx, cy or K or intrinsic_matrix, "
+                        f"and the image size ({type(e).__name__}: {e})") from None
     intr = check_intrinsics(Intrinsics(fx, fy, cx, cy, w0, h0), p)
     if width is None or height is None or (width, height) == (w0, h0):
         return intr

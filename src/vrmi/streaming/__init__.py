@@ -5,5 +5,5 @@ One module per protocol object: errors (every streaming error), wire (bytes), tl
 (its QUIC side), invitation (links, codes, trust), ws_link and quic_link (the patient's two
 transports), publisher (the patient's stream across reconnections), adapters (what is read of
 aiohttp's and aioquic's state), quic_config (QUIC settings both ends share), log (the relay's
-JSON log); live and texture (the per-frame pose and texture pipeline).
+JSON log). What runs the pose pipeline for a stream is vrmi.pipeline's.
 """
