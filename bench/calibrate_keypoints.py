@@ -26,6 +26,14 @@ from vrmi.pose.detector import HandDetector
 from vrmi.synth import synthesize
 
 
+def _offset_residual(o: np.ndarray, base: np.ndarray, r_att: np.ndarray, target: np.ndarray,
+                     scale: float, K: np.ndarray) -> np.ndarray:
+    """Pixel error of one keypoint over N frames moved by offset o (3,) in its joint's frame:
+    base (N, 3) its rest-attached position, r_att (N, 3, 3) the joint's rotation, target (N, 2)."""
+    moved = base + np.einsum("nab,b->na", r_att, o * scale)
+    return (lbs.project(moved, K) - target).ravel()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--side", default="right")
@@ -59,11 +67,8 @@ def main() -> None:
         base = truth["keypoints3d"][found, k]
         target = np.array([detections[i].keypoints2d[k] for i in found])
 
-        def residual(o: np.ndarray) -> np.ndarray:
-            moved = base + np.einsum("nab,b->na", r_att, o * shape.scale)
-            return (lbs.project(moved, K) - target).ravel()
-
-        o = least_squares(residual, np.zeros(3), loss="soft_l1", f_scale=3.0).x
+        o = least_squares(_offset_residual, np.zeros(3), loss="soft_l1", f_scale=3.0,
+                          args=(base, r_att, target, shape.scale, K)).x
         print(f"    [{o[0]*1000:6.1f}, {o[1]*1000:6.1f}, {o[2]*1000:6.1f}],  # {KEYPOINT_NAMES[k]}")
     print("])")
 

@@ -79,7 +79,8 @@ def delay_daemon(queue: int, delay_s: float):
                     data = sock.recv(1 << 20)
                 except BlockingIOError:
                     break
-                except OSError as e:  # ENOBUFS: notifications lost; the batch verdict still releases those packets
+                # ENOBUFS: notifications lost; the batch verdict still releases those packets
+                except OSError as e:
                     if e.errno != errno.ENOBUFS:
                         raise
                     continue
@@ -115,7 +116,8 @@ def _in(ns: str | None) -> tuple[str, ...]:
 
 
 def _ipt(ns: str | None, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([*_in(ns), "iptables", "-w", "5", "-t", "raw", *args], capture_output=True, text=True)
+    return subprocess.run([*_in(ns), "iptables", "-w", "5", "-t", "raw", *args],
+                          capture_output=True, text=True)
 
 
 def loss_between(before: dict, after: dict) -> dict:
@@ -144,12 +146,14 @@ class Impairment:
         self.close()
         for ns, dev in ends.values():
             daemon = [sys.executable, __file__, "--queue", str(queue), "--delay-ms", str(delay_ms)]
-            p = subprocess.Popen([*_in(ns), *daemon], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            p = subprocess.Popen([*_in(ns), *daemon], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True)
             self.procs.append(p)
             line = p.stdout.readline().strip()
             if line != "ready":
                 self.close()
-                raise RuntimeError(f"nfqueue delay daemon did not start: {line or p.stderr.read().strip()[-300:]}")
+                why = line or p.stderr.read().strip()[-300:]
+                raise RuntimeError(f"nfqueue delay daemon did not start: {why}")
             for cmd in (("-N", CHAIN),
                         ("-A", CHAIN, "-m", "statistic", "--mode", "random",
                          "--probability", str(loss_percent / 100), "-j", "DROP"),
@@ -158,7 +162,8 @@ class Impairment:
                 r = _ipt(ns, *cmd)
                 if r.returncode != 0:
                     self.close()
-                    raise RuntimeError(f"`iptables -t raw {' '.join(cmd)}`{' in ' + ns if ns else ''} failed: "
+                    where = f" in {ns}" if ns else ""
+                    raise RuntimeError(f"`iptables -t raw {' '.join(cmd)}`{where} failed: "
                                        f"{r.stderr.strip() or r.returncode}")
 
     def counters(self) -> dict:
@@ -194,7 +199,8 @@ def ping_check(ns: str, target: str, count: int = 500, interval: float = 0.01) -
                         "-W", "2", target], capture_output=True, text=True, timeout=count * interval + 30)
     rtt = [float(x) for x in re.findall(r"time=([\d.]+) ms", r.stdout)]
     if not rtt:
-        return {"pings": count, "replies": 0, "rtt_median_ms": None, "error": (r.stderr or r.stdout).strip()[-300:]}
+        return {"pings": count, "replies": 0, "rtt_median_ms": None,
+                "error": (r.stderr or r.stdout).strip()[-300:]}
     return {"pings": count, "replies": len(rtt), "rtt_median_ms": statistics.median(rtt),
             "rtt_p90_ms": statistics.quantiles(rtt, n=10)[-1] if len(rtt) > 1 else rtt[0],
             "rtt_min_ms": min(rtt), "rtt_max_ms": max(rtt),

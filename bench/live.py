@@ -157,8 +157,9 @@ class Netem:
         # best effort: one wire packet per skb (no TSO/GSO bursts), so loss is per packet as on a link
         sh("ip", "link", "set", VETH_HOST, "gso_max_segs", "1")
         sh(*in_ns, "ip", "link", "set", VETH_NS, "gso_max_segs", "1")
-        netem = [("tc", "qdisc", "add", "dev", VETH_HOST, "root", "netem", "delay", "50ms", "loss", "5%"),
-                 (*in_ns, "tc", "qdisc", "add", "dev", VETH_NS, "root", "netem", "delay", "50ms", "loss", "5%")]
+        impair = ("root", "netem", "delay", "50ms", "loss", "5%")
+        netem = [("tc", "qdisc", "add", "dev", VETH_HOST, *impair),
+                 (*in_ns, "tc", "qdisc", "add", "dev", VETH_NS, *impair)]
         for step in netem:
             r = sh(*step)
             if r.returncode != 0:
@@ -311,7 +312,8 @@ def main() -> int:
     work.mkdir(exist_ok=True)
     video = REPO / "out/demo/sample/video.mp4"
     if not video.exists():
-        subprocess.run([sys.executable, "-c", CLI.format("synth"), "synth", "-o", str(work / "sample")], check=True)
+        subprocess.run([sys.executable, "-c", CLI.format("synth"), "synth", "-o", str(work / "sample")],
+                       check=True)
         video = work / "sample" / "video.mp4"
     texture = video.parent / "texture.png"
 

@@ -150,7 +150,8 @@ def test_vr_session_under_the_iwer_emulator_renders_the_live_hand(server, tmp_pa
     assert not np.allclose(before["boneQuats"], after["boneQuats"], atol=1e-4), "the bones did not move"
     # Placed 0.4 m ahead of the head and 0.1 m below (placeInFront).
     offset = np.subtract(after["handRoot"]["position"], after["head"])
-    assert np.hypot(offset[0], offset[2]) == pytest.approx(0.4, abs=0.01) and offset[1] == pytest.approx(-0.1, abs=0.01)
+    assert np.hypot(offset[0], offset[2]) == pytest.approx(0.4, abs=0.01)
+    assert offset[1] == pytest.approx(-0.1, abs=0.01)
 
     a, b = (np.asarray(Image.open(tmp_path / f).convert("RGB")).astype(int) for f in ("a.png", "b.png"))
     drawn = np.abs(a - BACKGROUND).sum(axis=2) > 40
@@ -179,16 +180,18 @@ def test_reconstruction_meshes_uploaded_play_on_the_page(server, tmp_path):
     path = tmp_path / "scan.mcap"
     writer = MeshSessionWriter(path, Intrinsics(500, 500, 320, 240, 640, 480), 10.0, method="realtime")
     for k in range(20):  # a red ball moving 10 cm right over 3 s
-        mesh = Mesh((sphere.vertices + [0.005 * k, 0, 0.4]).astype(np.float32), sphere.faces.astype(np.int32), red)
+        mesh = Mesh((sphere.vertices + [0.005 * k, 0, 0.4]).astype(np.float32),
+                    sphere.faces.astype(np.int32), red)
         writer.write(FrameResult(k, 0.15 * k, mesh, encode_mesh(mesh), 0.01, len(sphere.vertices)))
     writer.close()
 
     room = create_room(server)
-    up = vrmi("upload", str(path), "--join", room["invite"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    up = vrmi("upload", str(path), "--join", room["invite"], stdout=subprocess.PIPE,
+              stderr=subprocess.STDOUT, text=True)
     log = up.communicate(timeout=60)[0]
     assert up.returncode == 0 and "20 meshes" in log, log
-    r = subprocess.run(["node", str(PAGE_JS), room["doctor_link"], str(tmp_path), "--meshes", "--gap-ms", "700"],
-                       capture_output=True, text=True, timeout=90)
+    r = subprocess.run(["node", str(PAGE_JS), room["doctor_link"], str(tmp_path), "--meshes",
+                        "--gap-ms", "700"], capture_output=True, text=True, timeout=90)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     before, after = out["before"], out["after"]
@@ -231,19 +234,21 @@ def test_recording_shows_the_skin_as_each_key_frame_saw_it(server, tmp_path):
     with SessionWriter(path, header) as w:
         for i in range(90):  # 3 s, still: only the skin changes
             w.write_pose(PoseFrame(i, i / 30, True, 1.0, quats, np.array([0.0, 0.05, 0.45])))
-        w.write_blob(formats.TEXTURE, 3.0, formats.encode(plain((200, 60, 20)), "png"), {"format": "png", "size": 1024})
+        w.write_blob(formats.TEXTURE, 3.0, formats.encode(plain((200, 60, 20)), "png"),
+                     {"format": "png", "size": 1024})
         for t, bgr, source in ((1.0, (30, 30, 220), "video"), (2.0, (40, 200, 40), "video"),
                                (2.9, (20, 220, 220), "palm.jpg")):  # a photo's: no moment of the video
             w.write_blob(formats.KEYFRAME, t, formats.encode(plain(bgr, 255), "webp"),
                          {"format": "webp", "size": 1024, "source": source})
 
     room = create_room(server)
-    up = vrmi("upload", str(path), "--join", room["invite"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    up = vrmi("upload", str(path), "--join", room["invite"], stdout=subprocess.PIPE,
+              stderr=subprocess.STDOUT, text=True)
     log = up.communicate(timeout=60)[0]
     assert up.returncode == 0 and "2 texture key frames" in log, log
     times = [[0.5, None], [1.5, 1_000_000], [2.5, 2_000_000]]
-    r = subprocess.run(["node", str(PAGE_JS), room["doctor_link"], str(tmp_path), "--moment", json.dumps(times)],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(["node", str(PAGE_JS), room["doctor_link"], str(tmp_path),
+                        "--moment", json.dumps(times)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["pageErrors"] == []
@@ -283,8 +288,8 @@ def test_recording_shows_the_skin_as_each_key_frame_saw_it(server, tmp_path):
         await task
 
     asyncio.run(send_recording())
-    r = subprocess.run(["node", str(PAGE_JS), room["doctor_link"], str(tmp_path), "--moment", "[[1.5, null]]"],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(["node", str(PAGE_JS), room["doctor_link"], str(tmp_path),
+                        "--moment", "[[1.5, null]]"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     got = json.loads(r.stdout)
     shown = got["moments"][0]

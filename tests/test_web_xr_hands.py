@@ -34,7 +34,8 @@ def test_tracked_hands_pinch_to_grab_move_turn_and_scale_the_hand_in_vr(server):
     assert np.linalg.norm(pos["tap"] - pos["start"]) < 0.002
     assert scale["tap"] == pytest.approx(scale["start"], rel=1e-3)
     # Carried with the pinching hand, 0.2 m right and 5 cm up, as its pinch point moved.
-    assert pinch("carry", "moved", "right") - pinch("carry", "held", "right") == pytest.approx([0.2, 0.05, 0], abs=1e-3)
+    carried = pinch("carry", "moved", "right") - pinch("carry", "held", "right")
+    assert carried == pytest.approx([0.2, 0.05, 0], abs=1e-3)
     assert pos["carry"] - pos["tap"] == pytest.approx([0.2, 0.05, 0], abs=0.005)
     # Turned 90° about +Y with the hand: the model keeps its offset from the pinch point,
     # turned with it (so it turns about the pinch point, not about some other point).

@@ -107,7 +107,8 @@ class RelayServer:
             web.get("/favicon.ico", _no_content),
             web.get("/web/{path:.+}", self._static(WEB_DIR)),
             web.get("/three/{path:(build|examples/jsm)/.+}", self._static(self.three)),
-            *([web.get(r"/iwer/{path:build/iwer\.module\.js}", self._static(self.iwer))] if self.iwer else []),
+            *([web.get(r"/iwer/{path:build/iwer\.module\.js}", self._static(self.iwer))]
+              if self.iwer else []),
             web.get("/api/health", self._health),
             web.post("/api/rooms", self._create_room),
             web.post("/api/redeem", self._redeem),
