@@ -39,7 +39,7 @@ sys.path.insert(0, str(REPO / "src"))
 
 from vrmi.hand import HandShape, load_hand_model  # noqa: E402
 from vrmi.render.raycast import SPECULAR_EXPONENT, SPECULAR_PEAK  # noqa: E402
-from vrmi.texture import FusionOptions, TextureFuser  # noqa: E402
+from vrmi.texture import BackgroundFuser, FusionOptions, TextureFuser  # noqa: E402
 from vrmi.texture import quality as Q  # noqa: E402
 from vrmi.texture.formats import compact_jpeg  # noqa: E402
 
@@ -334,8 +334,8 @@ def live_ratio(frames, tr, K, quats, translations, times, options, runs: int = 3
     n = len(frames)
     # As `vrmi patient` runs it (streaming/texture.py: LiveTexture); `vrmi process` fuses after
     # the pose pass instead (fps_ratio_with_fusion).
-    fu = TextureFuser(tr.model, tr.model.rest(tr.shape), K, w, h, options=FusionOptions(
-        keep_keyframes=False, background=True, min_gap_s=KEY_FRAME_GAP_S))
+    fu = BackgroundFuser(tr.model, tr.model.rest(tr.shape), K, w, h, options=FusionOptions(
+        keep_keyframes=False, min_gap_s=KEY_FRAME_GAP_S))
     fu.flush()  # the worker process started (as a live session's is before the hand shows)
     def mediapipe_alone():
         with HandDetector(video=True) as det:
@@ -384,8 +384,8 @@ def rerender_real(video: Path, quick: bool) -> dict:
     """Build the texture from even frames' key frames, re-render odd frames, compare in the mask."""
     from vrmi.capture import open_source
     from vrmi.pose import TrackOptions, track
-    from vrmi.texture.alignment import refine_track
-    from vrmi.texture.fusion import KeyFrameChooser
+    from vrmi.pose.refine import refine_track
+    from vrmi.texture import KeyFrameChooser
     from vrmi.texture.shading import Lighting
     from vrmi.texture.view import extract_view
 

@@ -41,7 +41,8 @@ from vrmi.hand import lbs  # noqa: E402
 from vrmi.render.raycast import vertex_normals  # noqa: E402
 from vrmi.synth.skin import background as sample_background  # noqa: E402
 from vrmi.texture.atlas import build_atlas  # noqa: E402
-from vrmi.texture.fusion import TextureState, sharpness_factor  # noqa: E402
+from vrmi.texture.keyframes import sharpness_factor  # noqa: E402
+from vrmi.texture.state import TextureState  # noqa: E402
 from vrmi.texture.view import _remap, extract_view  # noqa: E402
 
 

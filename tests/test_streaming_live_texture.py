@@ -26,7 +26,7 @@ from vrmi.texture import FusionOptions, formats
 
 
 class FakeFuser:
-    """A TextureFuser whose coverage the test sets (or makes fail); 64² results."""
+    """A BackgroundFuser whose coverage the test sets (or makes fail); 64² results."""
 
     made: list[FakeFuser] = []
     fail: Exception | None = None
@@ -64,7 +64,7 @@ class FakeModel:
 @pytest.fixture
 def fake_fuser(monkeypatch):
     FakeFuser.made.clear()
-    monkeypatch.setattr(vrmi.texture, "TextureFuser", FakeFuser)
+    monkeypatch.setattr(vrmi.texture, "BackgroundFuser", FakeFuser)
     return FakeFuser.made
 
 

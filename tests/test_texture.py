@@ -7,6 +7,7 @@ rendered along known poses. Real photos come from ../shared/testdata.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import threading
 import time
@@ -19,8 +20,9 @@ import pytest
 from vrmi.capture import open_source
 from vrmi.errors import VrmiError
 from vrmi.hand import HandShape, load_hand_model
-from vrmi.texture import FusionOptions, TextureFuser, build_atlas, formats
+from vrmi.texture import BackgroundFuser, FusionOptions, TextureFuser, TextureState, build_atlas, formats
 from vrmi.texture import quality as Q
+from vrmi.texture import texels as T
 from vrmi.texture.fill import push_pull
 from vrmi.texture.formats import CONFIDENCE, KEYFRAME, TEXTURE, best_within, compact_jpeg, decode, encode
 from vrmi.texture.shading import Lighting, fit_light, sh_basis
@@ -98,8 +100,6 @@ def test_view_hides_texels_behind_a_nearer_surface():
 
 
 def test_state_keeps_each_texels_best_views():
-    from vrmi.texture.fusion import TextureState
-
     atlas = build_atlas(load_hand_model("right"), 64)
     n, rng = len(atlas.index), np.random.default_rng(1)
     state = TextureState(atlas, slots=3)
@@ -121,11 +121,9 @@ def test_state_keeps_each_texels_best_views():
 
 
 def test_albedo_follows_the_consensus_not_an_outlying_best_view(monkeypatch):
-    from vrmi.texture.fusion import TextureState
-
     # The agreement rule alone: matching each view's level first (tested below) would take
     # out the best view's uniform 3 grey levels this test measures the weighting by.
-    monkeypatch.setattr(TextureState, "_match_levels", lambda self, *args: None)
+    monkeypatch.setattr(T, "match_levels", lambda *args: None)
 
     atlas = build_atlas(load_hand_model("right"), 64)
     n, rng = len(atlas.index), np.random.default_rng(2)
@@ -231,8 +229,6 @@ def test_lighting_refits_when_asked_and_only_then():
 def test_fusion_matches_each_views_level_before_averaging(monkeypatch):
     """A view exposed 30 % brighter than the others is brought to their level, also on a spot
     only it saw: the spot keeps its true contrast instead of the view's exposure."""
-    from vrmi.texture.fusion import TextureState
-
     atlas = build_atlas(load_hand_model("right"), 128)
     rng = np.random.default_rng(7)
     n = len(atlas.index)
@@ -254,19 +250,17 @@ def test_fusion_matches_each_views_level_before_averaging(monkeypatch):
     out = state.albedo()
     ratio = out[spot, 1].mean() / np.median(out[~spot, 1])
     assert abs(ratio - 100 / 150) < 0.03, ratio  # unmatched: 130 / 150
-    monkeypatch.setattr(TextureState._match_levels, "__defaults__", (1,))  # a view at a time
+    monkeypatch.setattr(T, "match_levels", functools.partial(T.match_levels, chunk=1))  # a view at a time
     assert np.allclose(state.albedo(), out, atol=1e-3)
 
 
 def test_weighted_median_matches_its_definition():
-    from vrmi.texture.fusion import _weighted_median
-
     rng = np.random.default_rng(5)
     values = rng.integers(0, 6, (16, 400)).astype(np.float32)  # ties
     # Weights in general position: a cumulated weight exactly at half is a rounding coin-toss.
     weights = (rng.uniform(0.1, 2.0, (16, 400)) * (rng.random((16, 400)) > 0.3)).astype(np.float32)
     weights[:, :5] = 0  # columns no view saw
-    got = _weighted_median(values, weights)
+    got = T.weighted_median(values, weights)
     for j in range(values.shape[1]):
         w, v = weights[:, j], values[:, j]
         if w.sum() == 0:
@@ -277,15 +271,15 @@ def test_weighted_median_matches_its_definition():
 
 
 def test_state_memory_is_bounded_and_empty_views_do_not_count(monkeypatch):
-    from vrmi.texture import fusion
+    from vrmi.texture import state as S
 
     atlas = build_atlas(load_hand_model("right"), 64)
     n = len(atlas.index)
-    monkeypatch.setattr(fusion, "STATE_BYTES_MAX", 18 * n * 6)
-    assert fusion.TextureState(atlas).slots == 6
-    monkeypatch.setattr(fusion, "STATE_BYTES_MAX", 18 * n)
-    assert fusion.TextureState(atlas).slots == fusion.MIN_SLOTS
-    state = fusion.TextureState(atlas, slots=3)
+    monkeypatch.setattr(S, "STATE_BYTES_MAX", 18 * n * 6)
+    assert TextureState(atlas).slots == 6
+    monkeypatch.setattr(S, "STATE_BYTES_MAX", 18 * n)
+    assert TextureState(atlas).slots == S.MIN_SLOTS
+    state = TextureState(atlas, slots=3)
     state.add(np.zeros(0, np.int64), np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32),
               np.zeros(0, np.float32))
     assert state.views == 0 and not state.seen().any()
@@ -361,9 +355,9 @@ def test_fusion_ground_truth_poses(sample):
 def test_kept_key_frames_are_thinned_evenly_past_their_limit(sample, monkeypatch):
     """A long recording keeps at most KEYFRAMES_KEPT partials, every k-th key frame (k a power
     of two), while the fused texture still takes every key frame."""
-    import vrmi.texture.fusion as fusion
+    import vrmi.texture.keyframes as keyframes
 
-    monkeypatch.setattr(fusion, "KEYFRAMES_KEPT", 4)
+    monkeypatch.setattr(keyframes, "KEYFRAMES_KEPT", 4)
     s, tr = sample, sample["truth"]
     fu = TextureFuser(s["model"], s["rest"], K, 640, 480, size=256)
     for f, q, t, ts in zip(s["frames"], tr["quats"], tr["translations"], tr["times"]):
@@ -391,7 +385,7 @@ def test_key_frames_skip_still_and_blurred_frames(sample):
 def test_background_fusion_matches_foreground(sample):
     s, tr = sample, sample["truth"]
     opts = dict(size=256, keep_keyframes=False)
-    bg = TextureFuser(s["model"], s["rest"], K, 640, 480, options=FusionOptions(background=True, **opts))
+    bg = BackgroundFuser(s["model"], s["rest"], K, 640, 480, options=FusionOptions(**opts))
     fg = TextureFuser(s["model"], s["rest"], K, 640, 480, options=FusionOptions(**opts))
     accepted = 0
     try:
@@ -404,7 +398,7 @@ def test_background_fusion_matches_foreground(sample):
         # The worker gets the hand's crop, not the frame: the same texels, the same colours.
         assert bg.coverage() == pytest.approx(fg.coverage())
         assert np.abs(bg.texture().astype(int) - fg.texture().astype(int)).mean() < 0.5
-        worker = bg._worker._proc
+        worker = bg.process
         assert worker.pid != os.getpid() and worker.is_alive(), "fusion runs in its own process"
     finally:
         bg.close()
@@ -434,29 +428,29 @@ def _within(fn, seconds=60.0):
     return out.get("value")
 
 
-# The worker process builds a fuser of the caller's class: these run their _extract there.
+# The worker process builds a fuser of the class it is given: these run their add_view there.
 class FailsOnFirstKeyFrame(TextureFuser):
-    def _extract(self, image, vertices, time_s, *rest):
+    def add_view(self, image, vertices, time_s=0.0, *rest, **kw):
         if time_s == 0.0:
             raise RuntimeError("boom in key frame")
-        return super()._extract(image, vertices, time_s, *rest)
+        return super().add_view(image, vertices, time_s, *rest, **kw)
 
 
 class AlwaysFails(TextureFuser):
-    def _extract(self, *job):
+    def add_view(self, *view, **kw):
         raise ValueError("bad frame")
 
 
 class Slow(TextureFuser):
-    def _extract(self, *job):
+    def add_view(self, *view, **kw):
         time.sleep(0.5)
-        return super()._extract(*job)
+        return super().add_view(*view, **kw)
 
 
 def test_background_worker_failure_is_raised_and_does_not_hang(sample):
     s, tr = sample, sample["truth"]
-    fu = FailsOnFirstKeyFrame(s["model"], s["rest"], K, 640, 480,
-                              options=FusionOptions(size=256, background=True))
+    fu = BackgroundFuser(s["model"], s["rest"], K, 640, 480, options=FusionOptions(size=256),
+                         fuser=FailsOnFirstKeyFrame)
     try:
         assert fu.add(s["frames"][0], tr["quats"][0], tr["translations"][0], 0.0)
         with pytest.raises(RuntimeError, match="boom in key frame"):
@@ -473,9 +467,9 @@ def test_background_worker_failure_is_raised_and_does_not_hang(sample):
 
 def test_background_error_still_closes_the_worker(sample):
     s, tr = sample, sample["truth"]
-    fu = AlwaysFails(s["model"], s["rest"], K, 640, 480,
-                     options=FusionOptions(size=256, background=True))
-    worker = fu._worker._proc
+    fu = BackgroundFuser(s["model"], s["rest"], K, 640, 480, options=FusionOptions(size=256),
+                         fuser=AlwaysFails)
+    worker = fu.process
     assert fu.add(s["frames"][0], tr["quats"][0], tr["translations"][0], 0.0)
     with pytest.raises(ValueError, match="bad frame"):
         _within(fu.close)
@@ -483,11 +477,10 @@ def test_background_error_still_closes_the_worker(sample):
 
 
 def test_background_worker_that_dies_is_a_clear_error(sample):
-    s, tr = sample, sample["truth"]
-    fu = TextureFuser(s["model"], s["rest"], K, 640, 480,
-                      options=FusionOptions(size=256, background=True))
-    fu._worker._proc.kill()
-    fu._worker._proc.join(10)
+    s = sample
+    fu = BackgroundFuser(s["model"], s["rest"], K, 640, 480, options=FusionOptions(size=256))
+    fu.process.kill()
+    fu.process.join(10)
     with pytest.raises(RuntimeError, match="texture worker process ended"):
         _within(fu.coverage)
     with pytest.raises(RuntimeError, match="texture worker process ended"):
@@ -496,7 +489,8 @@ def test_background_worker_that_dies_is_a_clear_error(sample):
 
 def test_background_coverage_waits_for_the_worker(sample):
     s, tr = sample, sample["truth"]
-    fu = Slow(s["model"], s["rest"], K, 640, 480, options=FusionOptions(size=256, background=True))
+    fu = BackgroundFuser(s["model"], s["rest"], K, 640, 480, options=FusionOptions(size=256),
+                         fuser=Slow)
     try:
         assert fu.add(s["frames"][0], tr["quats"][0], tr["translations"][0], 0.0)
         assert fu.coverage()["total"] > 0.1, "coverage() must include the key frame handed in"
@@ -645,8 +639,8 @@ def test_pose_refinement_pulls_the_fitted_hand_onto_the_photo(sample):
     the silhouette, the mesh comes nearer where the true pose puts it (a truth it never sees)."""
     from vrmi.hand import lbs
     from vrmi.pose import TrackOptions, track
+    from vrmi.pose.refine import refine_pose
     from vrmi.records import Intrinsics
-    from vrmi.texture.alignment import refine_pose
 
     s, tr = sample, sample["truth"]
     fitted = track(open_source(s["dir"] / "video.mp4"), TrackOptions(
@@ -673,8 +667,8 @@ def test_pose_refinement_pulls_the_fitted_hand_onto_the_photo(sample):
 def test_track_refinement_carries_corrections_to_the_frames_between(sample):
     """A whole recording fitted 5 mm off: refining every 3rd frame corrects the others too."""
     from vrmi.hand import lbs
+    from vrmi.pose.refine import refine_track
     from vrmi.records import PoseFrame
-    from vrmi.texture.alignment import refine_track
 
     s, tr = sample, sample["truth"]
     model, rest = s["model"], s["rest"]
@@ -705,8 +699,8 @@ def test_track_refinement_also_refines_the_frames_it_is_asked_to(sample):
     `also` is asked of every tracked frame in order, and the frames it picks are refined."""
     from vrmi.hand import lbs
     from vrmi.hand.articulation import build_articulation
+    from vrmi.pose.refine import refine_track
     from vrmi.records import PoseFrame
-    from vrmi.texture.alignment import refine_track
 
     s, tr = sample, sample["truth"]
     model, rest = s["model"], s["rest"]

@@ -56,9 +56,8 @@ def refine_frames(track, spec: str, progress):
     Besides every 6th frame, the key frames are refined: the skin is registered on those
     (measured on the sample: +0.6 dB of texture PSNR)."""
     from vrmi.capture import open_source
-    from vrmi.texture import FusionOptions
-    from vrmi.texture.alignment import refine_track
-    from vrmi.texture.fusion import KeyFrameChooser
+    from vrmi.pose.refine import refine_track
+    from vrmi.texture import FusionOptions, KeyFrameChooser
 
     if str(spec).isdigit():
         return track.frames, 0, None

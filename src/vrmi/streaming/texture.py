@@ -88,24 +88,23 @@ class LiveTexture:
     is in flight at a time and the next is built from the then newest state, so a slow
     uplink gets fewer updates rather than half-sent ones abandoned for newer ones. While a result is
     being read from the fuser's worker, the key frames offered to it are dropped
-    (TextureFuser.add never waits); the poses go on.
+    (BackgroundFuser.add never waits); the poses go on.
     """
 
     def __init__(self, model, shape, K: np.ndarray, width: int, height: int, send,
                  min_gain: float = MIN_GAIN, min_interval_s: float = MIN_INTERVAL_S,
                  options=None) -> None:
-        from vrmi.texture import FusionOptions, TextureFuser
+        from vrmi.texture import BackgroundFuser, FusionOptions
 
-        options = options or FusionOptions(background=True, keep_keyframes=False,
-                                           min_gap_s=KEY_FRAME_GAP_S)
+        options = options or FusionOptions(keep_keyframes=False, min_gap_s=KEY_FRAME_GAP_S)
         self.send, self.min_gain, self.min_interval_s = send, min_gain, min_interval_s
         self.fuser = None  # once built (off the frame loop); frames before that are skipped
         self.coverage_sent = 0.0  # coverage()['total'] of the last update sent
         self._coverage_stored = 0.0  # ... of the last one the server took
         self.updates = 0
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="vrmi-texture")
-        self._job = self._pool.submit(lambda: TextureFuser(model, model.rest(shape), K, width,
-                                                           height, options=options))
+        self._job = self._pool.submit(lambda: BackgroundFuser(model, model.rest(shape), K, width,
+                                                              height, options=options))
         self._sent = None  # the last update's delivery (a Future)
         self._sent_done_at = 0.0  # time.monotonic() when it was stored or refused
         self._due = 0.0  # time.monotonic() from which the next check may run

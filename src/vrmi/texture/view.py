@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vrmi.render.depth import depth_map
 from vrmi.render.raycast import vertex_normals
 from vrmi.texture.atlas import Atlas
 
@@ -41,54 +42,6 @@ class ViewSample:
     normal: np.ndarray  # (M, 3) float32 unit surface normals, camera space
     weight: np.ndarray  # (M,) float32 > 0, see the module docstring
     pixels: np.ndarray  # (M, 2) float32 where each texel lands in the image, pixels
-
-
-def pixel_box(vertices: np.ndarray, K: np.ndarray, width: int, height: int,
-              pad: int = 2) -> tuple[int, int, int, int]:
-    """Pixel box (x0, y0, x1, y1) around the projected mesh, pad pixels wider, inside the image."""
-    front = vertices[vertices[:, 2] > 1e-3]
-    if len(front) == 0:
-        return 0, 0, 0, 0
-    px = front[:, :2] / front[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
-    x0, y0 = np.clip(np.floor(px.min(0)).astype(int) - pad, 0, [width, height])
-    x1, y1 = np.clip(np.ceil(px.max(0)).astype(int) + pad, 0, [width, height])
-    return int(x0), int(y0), int(x1), int(y1)
-
-
-def depth_map(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int,
-              height: int) -> tuple[np.ndarray, tuple[int, int, int, int]]:
-    """Depth of the posed mesh at each pixel centre of its box: ((h, w) float32 z, inf off the
-    mesh; the box x0, y0, x1, y1).
-
-    One ray per pixel of the hand's box (Open3D RaycastingScene), not per texel: at 1024^2 the
-    seen texels outnumber the hand's pixels about 8 to 1.
-    """
-    import open3d as o3d
-
-    x0, y0, x1, y1 = box = pixel_box(vertices, K, width, height)
-    if x1 <= x0 or y1 <= y0:  # the mesh is not in the image
-        return np.full((max(y1 - y0, 1), max(x1 - x0, 1)), np.inf, np.float32), (
-            x0, y0, max(x1, x0 + 1), max(y1, y0 + 1))
-    u, v = np.meshgrid(np.arange(x0, x1, dtype=np.float32) + 0.5,
-                       np.arange(y0, y1, dtype=np.float32) + 0.5)
-    rays = np.zeros(u.shape + (6,), np.float32)
-    rays[..., 3] = (u - K[0, 2]) / K[0, 0]
-    rays[..., 4] = (v - K[1, 2]) / K[1, 1]
-    rays[..., 5] = 1
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
-                        o3d.core.Tensor(faces.astype(np.uint32)))
-    # Ray directions have z = 1, so the hit distance along them is the depth.
-    return scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)["t_hit"].numpy(), box
-
-
-def silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int,
-               height: int) -> np.ndarray:
-    """(H, W) uint8 mask (255 on the hand) of the posed mesh: the pixels whose centre ray hits it."""
-    depth, (x0, y0, x1, y1) = depth_map(vertices, faces, K, width, height)
-    mask = np.zeros((height, width), np.uint8)
-    mask[y0:y1, x0:x1] = np.isfinite(depth) * np.uint8(255)
-    return mask
 
 
 def _remap(image: np.ndarray, px: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:

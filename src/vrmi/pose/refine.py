@@ -1,0 +1,385 @@
+"""Pose refinement on the hand's silhouette: the fit tightened against the image.
+
+The keypoint fit puts the mesh within a few pixels of the hand. The hand's
+silhouette in the image is found by GrabCut (colour models of hand and
+background, seeded by the fitted mesh's own silhouette), and the pose is
+refined so that the mesh's outline lands on the segmentation's: every moving
+joint's rotation gets a small correction (3 DoF, in its own frame, held near
+zero by a prior) and the hand a translation, solved by Levenberg-Marquardt on
+the segmentation's signed distance at the outline vertices (the keypoints
+anchored where the fit put them) with the analytic Jacobian of linear blend
+skinning. The refinement is kept only when it raises the overlap (IoU) with
+the segmentation; otherwise the fit stands as it was.
+
+refine_track refines every few tracked frames of a recording and carries the
+corrections (per joint, and the translation) to the frames between, linearly
+in time, so the session's poses and a texture fused on them agree
+(docs/texture.md, step 7).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, replace
+from functools import partial
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from vrmi.errors import VrmiError
+from vrmi.hand import HandModel, RestHand, lbs
+from vrmi.records import PoseFrame
+from vrmi.render.depth import silhouette
+
+MAX_CROP_PX = 320  # GrabCut runs on a crop at most this long (longer: sharper, slower)
+PRIOR_PX_PER_RAD = 30.0  # a joint correction of 0.1 rad costs as much as 3 px of outline misfit
+MAX_RESIDUAL_PX = 15.0  # a wrong patch of segmentation must not pull far
+KEYPOINT_WEIGHT = 2.0  # a keypoint moved 1 px off the fit costs as much as 2 px of outline misfit
+MIN_OUTLINE = 20  # fewer outline vertices in the image than this: the refinement stops
+MIN_STEP = 1e-5  # 10 micro-rad / micrometres: far below a pixel
+
+
+def segment(image: np.ndarray, prior: np.ndarray, iterations: int = 3,
+            crop_px: int = MAX_CROP_PX) -> np.ndarray | None:
+    """The hand's mask (H, W) uint8 by GrabCut, seeded by prior (the fitted mesh's silhouette)."""
+    ys, xs = np.nonzero(prior)
+    if len(xs) < 50:
+        return None
+    h, w = prior.shape
+    pad = int(0.25 * max(np.ptp(xs), np.ptp(ys))) + 8
+    x0, y0 = max(xs.min() - pad, 0), max(ys.min() - pad, 0)
+    x1, y1 = min(xs.max() + pad + 1, w), min(ys.max() + pad + 1, h)
+    crop, pri = image[y0:y1, x0:x1], prior[y0:y1, x0:x1]
+    s = min(1.0, crop_px / max(crop.shape[:2]))
+    if s < 1:
+        crop = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        pri = cv2.resize(pri, (crop.shape[1], crop.shape[0]), interpolation=cv2.INTER_NEAREST)
+    k = max(3, int(round(0.06 * max(pri.shape))) | 1)
+    near = cv2.dilate(pri, np.ones((k, k), np.uint8)) > 0
+    core = cv2.erode(pri, np.ones((3, 3), np.uint8)) > 0
+    gc = np.full(pri.shape, cv2.GC_BGD, np.uint8)
+    gc[near] = cv2.GC_PR_BGD
+    gc[pri > 0] = cv2.GC_PR_FGD
+    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    try:
+        # No rectangle with GC_INIT_WITH_MASK; the stubs require one.
+        cv2.grabCut(crop, gc, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)  # type: ignore[call-overload]
+    except cv2.error:
+        return None
+    fg: np.ndarray = np.isin(gc, (cv2.GC_FGD, cv2.GC_PR_FGD)).astype(np.uint8) * 255
+    # Keep the component that overlaps the prior most: stray skin-coloured background goes.
+    n, lab = cv2.connectedComponents(fg)
+    if n > 2:
+        overlap = np.bincount(lab[core], minlength=n)
+        overlap[0] = 0
+        fg = (lab == overlap.argmax()).astype(np.uint8) * 255
+    if s < 1:
+        fg = cv2.resize(fg, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
+        fg = np.where(fg > 127, 255, 0).astype(np.uint8)
+    out = np.zeros_like(prior)
+    out[y0:y1, x0:x1] = fg
+    return out
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    a, b = a > 0, b > 0
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def _signed_distance(mask: np.ndarray) -> np.ndarray:
+    """Pixels from the mask's outline, negative inside, float32."""
+    m = (mask > 0).astype(np.uint8)
+    return (cv2.distanceTransform(1 - m, cv2.DIST_L2, 3)
+            - cv2.distanceTransform(m, cv2.DIST_L2, 3)).astype(np.float32)
+
+
+def _sample(field: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """field (H, W) bilinearly at pixels q (M, 2), edges replicated -> (M,) float32."""
+    q = q.astype(np.float32)
+    return cv2.remap(field.astype(np.float32), q[:, 0:1], q[:, 1:2], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)[:, 0]
+
+
+def _subtree(parents: np.ndarray) -> np.ndarray:
+    """(J, J) bool: [j, k] when joint k is j or below it (parents[j] < j)."""
+    n = len(parents)
+    below = np.eye(n, dtype=bool)
+    for k in range(n - 1, 0, -1):
+        below[parents[k]] |= below[k]
+    return below
+
+
+def skinned_jacobian(local: np.ndarray, translation: np.ndarray, rest_joints: np.ndarray,
+                     parents: np.ndarray, points: np.ndarray, weights: np.ndarray,
+                     subtree: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rest points posed by blend weights, and their derivatives w.r.t. (translation,
+    per-joint corrections).
+
+    local: (J, 3, 3) local rotations; translation: (3,); rest_joints: (J, 3); parents: (J,);
+    points: (M, 3) rest positions; weights: (M, J); subtree: (J, J) as _subtree gives.
+    Returns (v (M, 3) camera space, dv (M, 3, 3 + 3J)). A correction d at joint j (local
+    frame, R_j <- R_j exp([d]x)) turns everything that joint j's subtree carries about
+    joint j's position, about the axis G_j d (G_j: j's world rotation).
+    """
+    # 1. Each point as each joint alone would carry it: (M, J, 3), and its blend.
+    rots, pos = lbs.forward_kinematics(local, rest_joints, parents)
+    per_joint = np.einsum("jab,mjb->mja", rots, points[:, None] - rest_joints) + pos
+    v = np.einsum("mj,mja->ma", weights, per_joint)
+    # 2. The moment of each subtree's weighted points about its joint, as one matmul.
+    wsub = weights @ subtree.T  # (M, J): weight of each point on j's subtree
+    summed = (np.transpose(weights[:, :, None] * per_joint, (0, 2, 1)) @ subtree.T.astype(weights.dtype))
+    moment = np.transpose(summed, (0, 2, 1)) - wsub[..., None] * pos  # (M, J, 3)
+    # 3. d v / d d_{j,i} = G_j[:, i] x moment_j; the translation's derivative is the identity.
+    axes = np.transpose(rots, (0, 2, 1))  # (J, 3 axes, 3)
+    dv_joint = np.cross(axes[None], moment[:, :, None, :])  # (M, J, 3 axes, 3)
+    dv = np.empty((len(points), 3, 3 + 3 * len(rots)))
+    dv[:, :, :3] = np.eye(3)
+    dv[:, :, 3:] = dv_joint.reshape(len(points), -1, 3).transpose(0, 2, 1)
+    return v + translation, dv
+
+
+def projection_jacobian(v: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """d pixel / d point of the pinhole projection at camera-space points v (M, 3) -> (M, 2, 3)."""
+    z = np.maximum(v[:, 2], 1e-6)
+    dq = np.zeros((len(v), 2, 3))
+    dq[:, 0, 0], dq[:, 0, 2] = K[0, 0] / z, -K[0, 0] * v[:, 0] / z ** 2
+    dq[:, 1, 1], dq[:, 1, 2] = K[1, 1] / z, -K[1, 1] * v[:, 1] / z ** 2
+    return dq
+
+
+class _OutlineFit:
+    """The least-squares problem of one image, over x = (translation (3,), a rotation vector
+    (3,) per corrected joint): the segmentation's signed distance at the outline vertices,
+    the keypoints' pixel offsets from the fit, and the prior on the corrections."""
+
+    def __init__(self, model: HandModel, rest: RestHand, quats: np.ndarray,
+                 translation: np.ndarray, keypoints: np.ndarray, K: np.ndarray, seg: np.ndarray,
+                 joints: np.ndarray):
+        self.model, self.rest, self.K, self.joints = model, rest, K, joints
+        self.local0 = lbs.quat_to_rotmat(np.asarray(quats, np.float64))
+        self.translation = np.asarray(translation, np.float64)
+        self.sdf = _signed_distance(seg)
+        self.gy, self.gx = np.gradient(self.sdf)
+        self.subtree = _subtree(np.asarray(model.parents))
+        self.n = 3 + 3 * len(joints)
+        # Columns of skinned_jacobian's derivative for the translation and the corrected joints.
+        self.columns = np.concatenate([np.arange(3), (3 + 3 * joints[:, None] + np.arange(3)).ravel()])
+        # The keypoints are anchored where the fit put them (within ~2 px of the detections): a
+        # segmentation that bleeds into a sleeve must not drag the hand off its landmarks.
+        self.kp_weights = np.eye(model.num_joints)[model.keypoint_joints]
+        self.kp0 = lbs.project(keypoints, K)
+        self.prior_rows = np.zeros((self.n - 3, self.n))
+        self.prior_rows[:, 3:] = PRIOR_PX_PER_RAD * np.eye(self.n - 3)
+
+    def posed(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x (n,) -> (local rotations (J, 3, 3), translation (3,))."""
+        rotvecs = np.zeros((self.model.num_joints, 3))
+        rotvecs[self.joints] = x[3:].reshape(-1, 3)
+        return self.local0 @ lbs.rotvec_to_rotmat(rotvecs), self.translation + x[:3]
+
+    def vertices(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x (n,) -> (the posed mesh's vertices (V, 3), its quats (J, 4), translation (3,))."""
+        local, t = self.posed(x)
+        quats = lbs.rotmat_to_quat(local)
+        return self.model.pose(self.rest, quats, t)[0], quats, t
+
+    def outline(self, x: np.ndarray) -> np.ndarray:
+        """The vertices on the outline of the mesh posed by x, within the image: (O,) indices."""
+        h, w = self.sdf.shape
+        cur, _, _ = self.vertices(x)
+        sil = silhouette(cur, self.model.faces, self.K, w, h)
+        edge = cv2.distanceTransform((sil > 0).astype(np.uint8), cv2.DIST_L2, 3)
+        px = lbs.project(cur, self.K)
+        inside = (px[:, 0] >= 0) & (px[:, 0] < w - 1) & (px[:, 1] >= 0) & (px[:, 1] < h - 1)
+        ix = np.clip(px.astype(int), 0, [w - 1, h - 1])
+        return np.flatnonzero(inside & (edge[ix[:, 1], ix[:, 0]] <= 1.5))
+
+    def _points(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (np.concatenate([self.rest.vertices[idx], self.rest.keypoints]),
+                np.concatenate([self.model.weights[idx], self.kp_weights]))
+
+    def _stack(self, x: np.ndarray, d: np.ndarray, q_kp: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.clip(d, -MAX_RESIDUAL_PX, MAX_RESIDUAL_PX),
+                               KEYPOINT_WEIGHT * (q_kp - self.kp0).ravel(), PRIOR_PX_PER_RAD * x[3:]])
+
+    def residual(self, x: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """x (n,), outline vertices idx (O,) -> residuals (O + 42 + n - 3,) in pixels."""
+        local, t = self.posed(x)
+        points, weights = self._points(idx)
+        rots, pos = lbs.forward_kinematics(local, self.rest.joints, self.model.parents)
+        q = lbs.project(lbs.skin(points, weights, rots, pos, self.rest.joints) + t, self.K)
+        return self._stack(x, _sample(self.sdf, q[:len(idx)]), q[len(idx):])
+
+    def linearised(self, x: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x (n,), idx (O,) -> (residuals as residual() gives, their Jacobian (O + 42 + n - 3, n))."""
+        local, t = self.posed(x)
+        points, weights = self._points(idx)
+        v, dv = skinned_jacobian(local, t, self.rest.joints, self.model.parents, points, weights,
+                                 self.subtree)
+        q = lbs.project(v, self.K)
+        m = len(idx)
+        d = _sample(self.sdf, q[:m])
+        dpix = np.einsum("mcv,mvp->mcp", projection_jacobian(v, self.K), dv[:, :, self.columns])
+        # The outline's rows: the pixel's derivative along the distance field's gradient.
+        grad = np.column_stack([_sample(self.gx, q[:m]), _sample(self.gy, q[:m])])
+        grad *= (np.abs(d) < MAX_RESIDUAL_PX)[:, None]
+        jac = np.vstack([np.einsum("mc,mcp->mp", grad, dpix[:m]),
+                         KEYPOINT_WEIGHT * dpix[m:].reshape(-1, self.n), self.prior_rows])
+        return self._stack(x, d, q[m:]), jac
+
+
+def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
+                        linearised: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+                        x: np.ndarray, iterations: int) -> np.ndarray:
+    """Levenberg-Marquardt with Marquardt's diagonal damping from x (n,).
+
+    residual(x) -> (m,); linearised(x) -> (residual (m,), Jacobian (m, n)), asked again only
+    where a step was taken. At most `iterations` steps are tried; it stops at a step below
+    MIN_STEP. Returns the last x taken.
+    """
+    lam = 1e-2
+    r, jac = linearised(x)
+    for _ in range(iterations):
+        a = jac.T @ jac
+        step = -np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-9), jac.T @ r)
+        if np.abs(step).max() < MIN_STEP:
+            break
+        r_new = residual(x + step)
+        if r_new @ r_new < r @ r:
+            x, lam = x + step, lam / 3
+            r, jac = linearised(x)
+        else:
+            lam *= 8
+    return x
+
+
+@dataclass(frozen=True)
+class Refinement:
+    vertices: np.ndarray  # (V, 3) camera space, metres
+    quats: np.ndarray  # (J, 4) local joint rotations (x, y, z, w)
+    translation: np.ndarray  # (3,)
+    mask: np.ndarray | None  # (H, W) uint8: the segmentation where trusted, else None
+    improved: bool  # False: the pose given, unchanged
+
+
+def refine_pose(model: HandModel, rest: RestHand, quats: np.ndarray, translation: np.ndarray,
+                K: np.ndarray, image: np.ndarray, joints: np.ndarray, rounds: int = 3,
+                iterations: int = 8, crop_px: int = MAX_CROP_PX) -> Refinement:
+    """A posed hand, tightened on the hand's silhouette in image.
+
+    quats: (J, 4) local joint rotations (x, y, z, w); translation: (3,) metres; K: (3, 3);
+    image: (H, W, 3) uint8 BGR; joints: the joints that may be corrected (the articulation's
+    moving joints: the others are never streamed or animated, so a correction there would be
+    lost on the way to the viewer); rounds: times the outline vertices are picked anew,
+    iterations: Levenberg-Marquardt steps per round, crop_px: the segmentation's resolution
+    (segment). The mask is the segmentation where it agrees with the (refined) silhouette, for
+    the texture's distance-from-the-outline weight.
+    """
+    # 1. The fitted mesh's silhouette seeds the segmentation; a poor one leaves the pose alone.
+    h, w = image.shape[:2]
+    translation = np.asarray(translation, np.float64)
+    vertices, keypoints = model.pose(rest, quats, translation)
+    prior = silhouette(vertices, model.faces, K, w, h)
+    seg = segment(image, prior, crop_px=crop_px)
+    if seg is None or _iou(seg, prior) < 0.5:
+        return Refinement(vertices, np.asarray(quats), translation, None, False)
+    # 2. Per round, the outline vertices as the mesh now lies, then the solver's steps.
+    fit = _OutlineFit(model, rest, quats, translation, keypoints, K, seg, np.asarray(joints, np.intp))
+    x = np.zeros(fit.n)
+    for _ in range(rounds):
+        outline = fit.outline(x)
+        if len(outline) < MIN_OUTLINE:
+            break
+        x = levenberg_marquardt(partial(fit.residual, idx=outline),
+                                partial(fit.linearised, idx=outline), x, iterations)
+    # 3. Kept only if the overlap with the segmentation grew.
+    refined, refined_quats, t = fit.vertices(x)
+    after = silhouette(refined, model.faces, K, w, h)
+    grow = np.ones((5, 5), np.uint8)
+    if _iou(after, seg) <= _iou(prior, seg):
+        return Refinement(vertices, np.asarray(quats), translation, seg & cv2.dilate(prior, grow),
+                          False)
+    return Refinement(refined, refined_quats, t, seg & cv2.dilate(after, grow), True)
+
+
+def tracked_pose(frame: PoseFrame) -> tuple[np.ndarray, np.ndarray]:
+    """A tracked frame's (quats (J, 4), translation (3,)); ValueError for a lost frame."""
+    if frame.quats is None or frame.translation is None:
+        raise ValueError(f"frame {frame.index} holds no pose (not tracked)")
+    return frame.quats, frame.translation
+
+
+def _correction(frame: PoseFrame, refined: Refinement) -> np.ndarray:
+    """(3J + 3,): each joint's rotation from the frame's to the refined one (a rotation vector,
+    R <- R exp([d]x)), then the translation's shift."""
+    quats, translation = tracked_pose(frame)
+    rel = np.transpose(lbs.quat_to_rotmat(quats), (0, 2, 1)) @ lbs.quat_to_rotmat(refined.quats)
+    return np.concatenate([Rotation.from_matrix(rel).as_rotvec().ravel(),
+                           refined.translation - translation])
+
+
+def _carried(frames: list[PoseFrame], samples: dict[int, np.ndarray], every: int) -> list[PoseFrame]:
+    """frames with the corrections samples {position: correction} carried to them: interpolated
+    between two at most 2 * every apart, else held from the nearest within every; never across
+    a lost frame."""
+    keys = np.array(sorted(samples))
+    # Corrections are carried within a tracked stretch only: a hand found again may sit anew.
+    stretch = np.cumsum([not f.tracked for f in frames])
+    out = []
+    for i, f in enumerate(frames):
+        j = int(np.searchsorted(keys, i))  # keys[j - 1] < i <= keys[j]
+        a = int(keys[j - 1]) if j > 0 and stretch[keys[j - 1]] == stretch[i] else None
+        b = int(keys[j]) if j < len(keys) and stretch[keys[j]] == stretch[i] else None
+        if b is not None and b == i:
+            c = samples[i]
+        elif a is not None and b is not None and b - a <= 2 * every:
+            c = samples[a] + (i - a) / (b - a) * (samples[b] - samples[a])
+        else:
+            near = min((k for k in (a, b) if k is not None), key=lambda k: abs(k - i), default=None)
+            if not f.tracked or near is None or abs(near - i) > every:
+                out.append(f)
+                continue
+            c = samples[near]
+        quats, translation = tracked_pose(f)
+        quats = lbs.rotmat_to_quat(lbs.quat_to_rotmat(quats) @ lbs.rotvec_to_rotmat(c[:-3].reshape(-1, 3)))
+        out.append(replace(f, quats=quats, translation=translation + c[-3:]))
+    return out
+
+
+def refine_track(model: HandModel, rest: RestHand, K: np.ndarray, images: Iterable[np.ndarray],
+                 frames: list[PoseFrame], joints: np.ndarray, every: int = 6,
+                 progress: Callable[[int, int], None] | None = None,
+                 also: Callable[[PoseFrame, np.ndarray], bool] | None = None,
+                 ) -> tuple[list[PoseFrame], int]:
+    """Recording-long refinement: (frames with corrected poses, refinements kept).
+
+    images: the recording's frames in order, (H, W, 3) uint8 BGR, one per PoseFrame of frames;
+    joints: as for refine_pose. The tracked frames whose index is a multiple of `every` are
+    refined, and those for which also(frame, image) is true (called on every tracked frame in
+    order: the texture's key frames, see vrmi.texture.keyframes.KeyFrameChooser.pick); the
+    corrections of those improved (per joint R <- R exp([d]x), and the translation) are
+    interpolated in time over the frames between two of them, and held for up to `every`
+    frames before the first and after the last of a tracked stretch. Frames farther from a kept
+    refinement, and lost frames, stay as they are. progress(done, total) is called after each
+    frame read.
+    """
+    samples: dict[int, np.ndarray] = {}  # position in frames -> correction (3J + 3,)
+    count = 0
+    for i, (f, image) in enumerate(zip(frames, images)):
+        count += 1
+        if progress:
+            progress(count, len(frames))
+        if not f.tracked:
+            continue
+        picked = also is not None and also(f, image)  # asked of every tracked frame
+        if f.index % every and not picked:
+            continue
+        r = refine_pose(model, rest, *tracked_pose(f), K, image, joints)
+        if r.improved:
+            samples[i] = _correction(f, r)
+    if count != len(frames):
+        raise VrmiError(f"the recording gave {count} frames on a second read, {len(frames)} on the first")
+    if not samples:
+        return list(frames), 0
+    return _carried(frames, samples, every), len(samples)
