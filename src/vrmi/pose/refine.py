@@ -229,6 +229,8 @@ class _OutlineFit:
         return self._stack(x, d, q[m:]), jac
 
 
+# Not scipy's least_squares: MINPACK's step schedule moves the refinement's figures (docs/texture.md,
+# step 7); pose/solver.py's loop is compiled with the keypoint residual inlined.
 def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
                         linearised: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
                         x: np.ndarray, iterations: int) -> np.ndarray:

@@ -88,7 +88,7 @@ def _rasterise(uvs: np.ndarray, faces: np.ndarray, size: int):
     ids = np.zeros((size, size), np.int32)
     pts = np.round(px * 16).astype(np.int32)
     for f, tri in enumerate(faces):
-        cv2.fillConvexPoly(ids, pts[tri], f + 1, lineType=cv2.LINE_8, shift=4)
+        cv2.fillConvexPoly(ids, pts[tri], (f + 1,), lineType=cv2.LINE_8, shift=4)
     index = np.flatnonzero(ids.ravel())
     face = ids.ravel()[index].astype(np.int64) - 1
     p = np.column_stack([index % size, index // size]).astype(np.float64)

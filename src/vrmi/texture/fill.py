@@ -16,7 +16,8 @@ import numpy as np
 
 def push_pull(colour: np.ndarray, weight: np.ndarray) -> np.ndarray:
     """colour (T, T, C) float32, weight (T, T) in [0, 1] (0: unknown) -> (T, T, C) filled."""
-    levels = [(colour.astype(np.float32) * weight[..., None], weight.astype(np.float32))]
+    levels: list[tuple[np.ndarray, np.ndarray]] = [
+        (colour.astype(np.float32) * weight[..., None], weight.astype(np.float32))]
     while min(levels[-1][1].shape) > 2:
         cw, w = levels[-1]
         size = (max(w.shape[1] // 2, 1), max(w.shape[0] // 2, 1))

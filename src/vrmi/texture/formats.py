@@ -102,11 +102,11 @@ def write_folder(folder: str | Path, texture: np.ndarray, confidence: np.ndarray
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise VrmiError(f"{folder}: not a folder")
-    jpeg, q = compact_jpeg(texture) if jpeg is None else jpeg
-    report = {**report, "jpeg_bytes": len(jpeg), "jpeg_quality": q}
+    jpeg_bytes, q = compact_jpeg(texture) if jpeg is None else jpeg
+    report = {**report, "jpeg_bytes": len(jpeg_bytes), "jpeg_quality": q}
     files = {"texture.png": encode(texture, "png"),
              "texture_confidence.png": encode(confidence, "png"),
-             "texture.jpg": jpeg,
+             "texture.jpg": jpeg_bytes,
              "texture.json": (json.dumps(report, indent=2) + "\n").encode()}
     folder.mkdir(parents=True, exist_ok=True)
     out = {}
