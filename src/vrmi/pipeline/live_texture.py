@@ -14,7 +14,7 @@ from vrmi.pipeline.transmission import transmission_texture
 from vrmi.texture import FusionOptions
 
 if TYPE_CHECKING:
-    from vrmi.texture import TextureFuser
+    from vrmi.texture import BackgroundFuser
 
 MIN_GAIN = 0.05  # share of the hand's surface an update must add to the last one sent
 MIN_INTERVAL_S = 2.0  # between two updates: each is up to 300 KB on the patient's uplink
@@ -45,7 +45,7 @@ class LiveTexture:
     is in flight at a time and the next is built from the then newest state, so a slow
     uplink gets fewer updates rather than half-sent ones abandoned for newer ones. While a result is
     being read from the fuser's worker, the key frames offered to it are dropped
-    (TextureFuser.add never waits); the poses go on.
+    (BackgroundFuser.add never waits); the poses go on.
     """
 
     def __init__(self, model: HandModel, shape: HandShape, K: np.ndarray, width: int,
@@ -53,19 +53,18 @@ class LiveTexture:
                  min_interval_s: float = MIN_INTERVAL_S,
                  options: FusionOptions | None = None) -> None:
         # The fuser is looked up when built, so a test can put a fake one in vrmi.texture.
-        from vrmi.texture import TextureFuser
+        from vrmi.texture import BackgroundFuser
 
-        options = options or FusionOptions(background=True, keep_keyframes=False,
-                                           min_gap_s=KEY_FRAME_GAP_S)
+        options = options or FusionOptions(keep_keyframes=False, min_gap_s=KEY_FRAME_GAP_S)
         self.send, self.min_gain, self.min_interval_s = send, min_gain, min_interval_s
         # Once built (off the frame loop); frames before that are skipped.
-        self.fuser: TextureFuser | None = None
+        self.fuser: BackgroundFuser | None = None
         self.coverage_sent = 0.0  # coverage()['total'] of the last update sent
         self._coverage_stored = 0.0  # ... of the last one the server took
         self.updates = 0
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="vrmi-texture")
-        self._job: Future[TextureFuser | None] = self._pool.submit(
-            lambda: TextureFuser(model, model.rest(shape), K, width, height, options=options))
+        self._job: Future[BackgroundFuser | None] = self._pool.submit(
+            lambda: BackgroundFuser(model, model.rest(shape), K, width, height, options=options))
         self._sent: Future | None = None  # the last update's delivery
         self._sent_done_at = 0.0  # time.monotonic() when it was stored or refused
         self._due = 0.0  # time.monotonic() from which the next check may run
@@ -129,7 +128,7 @@ class LiveTexture:
             self.fuser = result
         return True
 
-    def _update(self, fuser: TextureFuser, min_gain: float, last: bool = False) -> None:
+    def _update(self, fuser: BackgroundFuser, min_gain: float, last: bool = False) -> None:
         """On the update thread: send an update if the coverage grew by min_gain (last: the
         stream's end, when a refused one goes again at once)."""
         if self._sent is not None and self._sent.done():

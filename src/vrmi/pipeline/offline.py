@@ -19,13 +19,12 @@ from vrmi.files import write_atomic
 from vrmi.hand import check_hand_length_mm
 from vrmi.hand.mano import load_mano
 from vrmi.pose import Track, TrackOptions, track
+from vrmi.pose.refine import refine_track
 from vrmi.pose.smoothing import OneEuroSettings
 from vrmi.recording import PoseFrame, SessionWriter, check_writable
 from vrmi.streaming.wire import encode_pose, wire_pose
-from vrmi.texture import FusionOptions, TextureFuser
-from vrmi.texture.alignment import refine_track
+from vrmi.texture import FusionOptions, KeyFrameChooser, TextureFuser
 from vrmi.texture.formats import compact_jpeg, write_session_blobs
-from vrmi.texture.fusion import KeyFrameChooser
 
 ProgressCallback = Callable[[str, int, int | None], None]  # (stage, done, total or None)
 
