@@ -41,7 +41,7 @@ check: setup
 	$(VENV)/bin/lint-imports
 	npx eslint src/vrmi/web tests/js
 
-test: setup
+test: setup check
 	$(PY) -m pytest -q
 
 # bench/live.py's loss/delay fallback (no sch_netem): iptables (statistic, NFQUEUE) and ping.

@@ -364,10 +364,10 @@ def live_ratio(frames, tr, K, quats, translations, times, options, runs: int = 3
     alone, fit, live = [], [], []
     for run in range(runs):
         # The order alternates, so a machine that speeds up or slows down favours neither.
-        steps = [lambda: alone.append(mediapipe_alone()), lambda: fit.append(pose_pipeline_extra()),
-                 lambda: live.append(mediapipe_with_fusion(run))]
-        for step in (steps if run % 2 == 0 else steps[::-1]):
-            step()
+        steps = [(alone, mediapipe_alone, ()), (fit, pose_pipeline_extra, ()),
+                 (live, mediapipe_with_fusion, (run,))]
+        for out, measure, args in (steps if run % 2 == 0 else steps[::-1]):
+            out.append(measure(*args))
     views = fu.views
     fu.close()
     a, f_, l_ = (statistics.median(x) for x in (alone, fit, live))

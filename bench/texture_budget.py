@@ -90,8 +90,8 @@ def geometry_oracles(model, est_rest, frames, est_frames, chosen, rest, truth_np
 
 def estimated_on_true_shape(sample, intr, K, frames, truth, truth_npz) -> float:
     """Texture PSNR with poses estimated (and refined) as usual, but on the true shape: the
-    pipeline's shape fit (pose.pipeline.fit_shape) replaced by one that returns it."""
-    import vrmi.pose.pipeline as pipeline
+    pose stage's shape fit (pose.sequence.fit_shape) replaced by one that returns it."""
+    import vrmi.pose.sequence as sequence
     from vrmi.hand import HandShape
 
     true_shape = HandShape(truth_npz["betas"], float(truth_npz["scale"]))
@@ -100,11 +100,11 @@ def estimated_on_true_shape(sample, intr, K, frames, truth, truth_npz) -> float:
         fitter.set_shape(true_shape)
         return true_shape, [fitter.fit(kp, world) for kp, world in detections]
 
-    fit_shape, pipeline.fit_shape = pipeline.fit_shape, true_shape_fit
+    fit_shape, sequence.fit_shape = sequence.fit_shape, true_shape_fit
     try:
         tr, refined, _, chosen, _ = estimate(sample, intr)
     finally:
-        pipeline.fit_shape = fit_shape
+        sequence.fit_shape = fit_shape
     fu, tex, _, _ = fuse(tr.model, tr.model.rest(tr.shape), K, frames,
                          [f.quats if f.tracked else None for f in refined],
                          [f.translation for f in refined], [f.time_s for f in refined], chosen)

@@ -341,15 +341,15 @@ def test_fusion_ground_truth_poses(sample):
     from vrmi.texture.view import extract_view
 
     first = int(np.argmin(np.abs(tr["times"] - kf[0].time_s)))
-    view = extract_view(fu.atlas, s["model"].pose(s["rest"], tr["quats"][first], tr["translations"][first])[0],
-                        K, s["frames"][first])
+    posed = s["model"].pose(s["rest"], tr["quats"][first], tr["translations"][first])[0]
+    view = extract_view(fu.atlas, posed, K, s["frames"][first])
     assert np.array_equal(view.texels, kf[0].texels)
     whole = np.clip(fu.state.lighting.refit().albedo(view.colour, view.normal), 0, 255)
     alone = Lighting()
     alone.add(view.colour, view.normal, view.weight)
     own = np.clip(alone.refit().albedo(view.colour, view.normal), 0, 255)
-    err = np.abs(kf[0].albedo - whole).mean()
-    assert err < 1.0 and err < 0.2 * np.abs(kf[0].albedo - own).mean(), (err, np.abs(kf[0].albedo - own).mean())
+    err, err_own = np.abs(kf[0].albedo - whole).mean(), np.abs(kf[0].albedo - own).mean()
+    assert err < 1.0 and err < 0.2 * err_own, (err, err_own)
 
 
 def test_kept_key_frames_are_thinned_evenly_past_their_limit(sample, monkeypatch):
@@ -611,8 +611,8 @@ def test_cli_folder_encodes_the_jpeg_once(sample, tmp_path, monkeypatch):
 
 
 def test_cli_refuses_a_session_of_another_hand_model(sample, tmp_path):
-    from vrmi.recording import PoseFrame, SessionWriter, open_session
-    from vrmi.records import Intrinsics, SessionHeader
+    from vrmi.recording import SessionWriter, open_session
+    from vrmi.records import Intrinsics, PoseFrame, SessionHeader
 
     m = sample["model"]
     out = tmp_path / "mano.mcap"

@@ -216,7 +216,8 @@ def test_recording_shows_the_skin_as_each_key_frame_saw_it(server, tmp_path):
     import cv2
 
     from vrmi.hand import load_hand_model
-    from vrmi.recording import Intrinsics, PoseFrame, SessionHeader, SessionWriter
+    from vrmi.recording import SessionWriter
+    from vrmi.records import Intrinsics, PoseFrame, SessionHeader
     from vrmi.texture import formats
 
     model = load_hand_model("right")

@@ -21,7 +21,8 @@ from vrmi.hand.mano import load_mano
 from vrmi.pose import Track, TrackOptions, track
 from vrmi.pose.refine import refine_track
 from vrmi.pose.smoothing import OneEuroSettings
-from vrmi.recording import PoseFrame, SessionWriter, check_writable
+from vrmi.recording import SessionWriter, check_writable
+from vrmi.records import PoseFrame
 from vrmi.streaming.wire import encode_pose, wire_pose
 from vrmi.texture import FusionOptions, KeyFrameChooser, TextureFuser
 from vrmi.texture.formats import compact_jpeg, write_session_blobs

@@ -12,7 +12,8 @@ from vrmi.capture import load_intrinsics
 from vrmi.errors import VrmiError
 from vrmi.hand import check_hand_length_mm
 from vrmi.hand.articulation import build_articulation
-from vrmi.recording import PoseFrame, SessionHeader, SessionWriter, check_writable, open_session
+from vrmi.recording import SessionWriter, check_writable, open_session
+from vrmi.records import PoseFrame, SessionHeader
 from vrmi.texture import formats
 from vrmi.texture.photos import PhotoTexture, load_photo, texture_from_photos
 

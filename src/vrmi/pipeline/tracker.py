@@ -1,6 +1,6 @@
 """The pose stage, one frame at a time, for a live stream.
 
-vrmi.pose.pipeline.track is offline (two passes: shape from key frames of the
+vrmi.pose.sequence.track is offline (two passes: shape from key frames of the
 whole recording first). Live there is no whole recording: the hand is fitted
 with the model's mean shape scaled to the patient's hand length from the first
 frame, key frames are collected as they come, and once enough are in, the

@@ -17,7 +17,8 @@ from vrmi.pipeline.handmodel import model_glb, stream_info
 from vrmi.pipeline.sink import PoseSink
 from vrmi.pipeline.transmission import session_texture
 from vrmi.reconstruct.storage import MESH_CHANNEL
-from vrmi.recording import PoseFrame, open_session
+from vrmi.recording import open_session
+from vrmi.records import PoseFrame
 from vrmi.streaming import wire
 from vrmi.texture.formats import KEYFRAME
 

@@ -5,6 +5,6 @@ Entry point: ``track(source, TrackOptions(...)) -> Track``; refine.py tightens
 the fitted poses on the hand's silhouette (``refine_pose``, ``refine_track``).
 """
 
-from vrmi.pose.pipeline import Track, TrackOptions, track
+from vrmi.pose.sequence import Track, TrackOptions, track
 
 __all__ = ["track", "Track", "TrackOptions"]

@@ -75,19 +75,19 @@ class PoseFitter:
         res.append(self.w.prior * params[:, 6:])
         return np.concatenate(res, axis=1)
 
-    def _world_rel(self, world: np.ndarray | None) -> np.ndarray | None:
-        if world is None:
-            return None
+    def _world_rel(self, world: np.ndarray) -> np.ndarray:
+        """(21, 3) world landmarks -> relative to the wrist, at the model's palm size."""
         rel = world - world[0]
         return rel * (self._palm_size / _palm_size(world))
 
-    def initial_params(self, kp2d: np.ndarray, world: np.ndarray) -> np.ndarray:
-        """A starting pose from one detection: rigid palm alignment, open fingers."""
+    def initial_params(self, kp2d: np.ndarray, world: np.ndarray | None) -> np.ndarray:
+        """A starting pose from one detection: rigid palm alignment (none without world
+        landmarks: the palm faces the camera), open fingers."""
         p = np.zeros(NUM_PARAMS)
         src = self.rest.keypoints[PALM] - self.rest.keypoints[0]
-        dst = self._world_rel(world)[PALM]
-        rot, _ = Rotation.align_vectors(dst, src)
-        p[:3] = rot.as_rotvec()
+        if world is not None:
+            rot, _ = Rotation.align_vectors(self._world_rel(world)[PALM], src)
+            p[:3] = rot.as_rotvec()
         # Depth from the palm's metric size against its size in pixels.
         palm3d = np.linalg.norm(src[1:], axis=1).mean()
         palm2d = np.linalg.norm(kp2d[PALM[1:]] - kp2d[0], axis=1).mean()
@@ -106,9 +106,8 @@ class PoseFitter:
         (a thumb folded the other way): it is also solved fresh, and the lower
         cost wins, so tracking cannot drift away for good.
         """
-        world_rel = self._world_rel(world)
-        use_world = world_rel is not None
-        world_rel = world_rel if use_world else np.zeros((21, 3))
+        use_world = world is not None
+        world_rel = self._world_rel(world) if world is not None else np.zeros((21, 3))
 
         def solve(start: np.ndarray, n: int, tol: float) -> tuple[np.ndarray, float]:
             return solver.levenberg_marquardt(
@@ -173,18 +172,18 @@ def fit_shape(fitter: PoseFitter, detections: list[tuple[np.ndarray, np.ndarray]
     betas = np.zeros(model.num_betas)
     poses = [fitter.fit(kp, w) for kp, w in detections]
     kp2d = np.stack([kp for kp, _ in detections])
+
+    def residual(b: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        fitter.set_shape(model.with_length(HandShape(b), hand_length_m))
+        world_rel = np.stack([fitter._world_rel(w) for _, w in detections])
+        r = fitter._residuals(frames, kp2d, world_rel)[:, :-(NUM_PARAMS - 6)]
+        return np.concatenate([r.ravel(), fitter.w.shape_prior * b])
+
     for _ in range(rounds):
-        frames = np.stack(poses)
-
-        def residual(b: np.ndarray) -> np.ndarray:
-            fitter.set_shape(model.with_length(HandShape(b), hand_length_m))
-            world_rel = np.stack([fitter._world_rel(w) for _, w in detections])
-            r = fitter._residuals(frames, kp2d, world_rel)[:, :-(NUM_PARAMS - 6)]
-            return np.concatenate([r.ravel(), fitter.w.shape_prior * b])
-
         # Ten coefficients once per recording: scipy's trust-region solver, within
         # +-3 standard deviations of the population the shape space was built from.
-        betas = least_squares(residual, betas, bounds=(-3.0, 3.0), diff_step=1e-3, max_nfev=20).x
+        betas = least_squares(residual, betas, bounds=(-3.0, 3.0), diff_step=1e-3, max_nfev=20,
+                              args=(np.stack(poses),)).x
         fitter.set_shape(model.with_length(HandShape(betas), hand_length_m))
         poses = [fitter.fit(kp, w, init=p) for p, (kp, w) in zip(poses, detections)]
     return fitter.shape, poses
