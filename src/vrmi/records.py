@@ -3,9 +3,12 @@ recording's), one pose per frame."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from vrmi.limits import MAX_FOCAL_PX, MAX_IMAGE_SIDE
 
 
 @dataclass(frozen=True)
@@ -23,6 +26,20 @@ class Intrinsics:
     @property
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+    def check(self) -> Intrinsics:
+        """self, if it can be a camera; else ValueError with the cause (callers name the file)."""
+        values = (self.fx, self.fy, self.cx, self.cy)
+        if not all(math.isfinite(v) for v in values) or \
+                not (0 < self.fx <= MAX_FOCAL_PX and 0 < self.fy <= MAX_FOCAL_PX) or \
+                not (0 < self.width <= MAX_IMAGE_SIDE and 0 < self.height <= MAX_IMAGE_SIDE):
+            raise ValueError(f"focal lengths must be positive (at most {MAX_FOCAL_PX:g} px) and "
+                             f"sizes 1 to {MAX_IMAGE_SIDE} px (fx {self.fx:.6g}, fy "
+                             f"{self.fy:.6g}, {self.width}x{self.height})")
+        if not (0 <= self.cx <= self.width and 0 <= self.cy <= self.height):
+            raise ValueError(f"principal point ({self.cx:.6g}, {self.cy:.6g}) outside the "
+                             f"{self.width}x{self.height} image")
+        return self
 
 
 @dataclass(frozen=True)

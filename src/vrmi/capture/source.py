@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import io
 import re
 import time
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from vrmi.errors import VrmiError
+from vrmi.limits import MAX_IMAGE_FILE_BYTES, MAX_IMAGE_PIXELS
 
 # .pgm/.ppm/.exr: the depth and colour formats RGB-D datasets use (vrmi.reconstruct).
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm", ".exr"}
@@ -57,16 +61,65 @@ def _video(path: Path) -> FrameSource:
     return FrameSource(str(path), frames(), first.shape[1], first.shape[0], fps, count)
 
 
+def read_image(path: str | Path, *, whole: bool = False) -> np.ndarray:
+    """An image file as (H, W, 3) uint8 BGR; VrmiError naming it and the cause otherwise.
+
+    The size its header declares is checked before it is decoded (a small file can declare
+    gigapixels). whole: also refuse a file cut off, which OpenCV decodes with grey rows.
+    """
+    p = Path(path)
+    try:
+        if p.stat().st_size > MAX_IMAGE_FILE_BYTES:
+            raise VrmiError(f"{p}: image file larger than {MAX_IMAGE_FILE_BYTES} bytes")
+        data = p.read_bytes()
+    except FileNotFoundError:
+        raise VrmiError(f"{p}: no such file") from None
+    except OSError as e:
+        raise VrmiError(f"{p}: cannot read the image ({e.strerror or e})") from None
+    _check_header(p, data, whole)
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+    except cv2.error as e:  # OpenCV's own size limit, for formats only it reads (EXR)
+        raise VrmiError(f"{p}: not an image OpenCV can read ({str(e).strip()[-80:]})") from None
+    if image is None:
+        raise VrmiError(f"{p}: not an image OpenCV can read")
+    return image
+
+
+def _check_header(path: Path, data: bytes, whole: bool) -> None:
+    """Pillow reads the header alone: the size, before anything is decoded; whole decodes it too
+    (a JPEG at 1/8 scale), as Pillow, unlike OpenCV, refuses a file cut off."""
+    try:
+        # Pillow warns past its own 89-megapixel limit, which the check below, stricter, turns
+        # into the one error (no second line on stderr); catch_warnings restores the filters.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data)) as image:
+                width, height = image.size
+                if width * height > MAX_IMAGE_PIXELS:
+                    raise VrmiError(f"{path}: image too large ({width}x{height}; at most "
+                                    f"{MAX_IMAGE_PIXELS} pixels)")
+                if whole:
+                    image.draft(image.mode, (1, 1))
+                    image.load()
+    except UnidentifiedImageError:
+        return  # a format only OpenCV reads; its own limit (2**30 pixels) applies
+    except VrmiError:
+        raise
+    except Image.DecompressionBombError:  # Pillow's, past twice its limit, before the size
+        raise VrmiError(f"{path}: image too large (at most {MAX_IMAGE_PIXELS} pixels)") from None
+    # Pillow's parsers raise many types on a damaged file: OSError when it is cut off,
+    # SyntaxError, struct.error, ValueError...
+    except Exception as e:
+        raise VrmiError(f"{path}: damaged image ({type(e).__name__}: {str(e)[:80]})") from None
+
+
 def _images(paths: list[Path], name: str) -> FrameSource:
-    first = cv2.imread(str(paths[0]))
-    if first is None:
-        raise VrmiError(f"{paths[0]}: not an image OpenCV can read")
+    first = read_image(paths[0])
 
     def frames() -> Iterator[Frame]:
         for i, p in enumerate(paths):
-            image = first if i == 0 else cv2.imread(str(p))
-            if image is None:
-                raise VrmiError(f"{p}: not an image OpenCV can read")
+            image = first if i == 0 else read_image(p)
             if image.shape != first.shape:
                 raise VrmiError(f"{p}: size {image.shape[1]}x{image.shape[0]} differs from "
                                 f"the first image's {first.shape[1]}x{first.shape[0]}")

@@ -1,7 +1,9 @@
 """The JSON form of each session message, and the JSON Schemas that describe it.
 
-Encoders raise ValueError naming the offending field; session.py adds the path.
-Arrays travel as nested lists of floats, None as JSON null.
+Encoders and decoders raise ValueError (or KeyError for a missing field) naming the
+offending field; session.py adds the path. Decoders check every field's type, size and
+range (vrmi.limits), and each encoder decodes what it made, so the writer refuses what
+a reader would. Arrays travel as nested lists of floats, None as JSON null.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from vrmi import json_fields as fields
+from vrmi import limits
 from vrmi.records import Intrinsics, MeshSessionHeader, PoseFrame, SessionHeader
 
 FORMAT = "vrmi.session/1.1"
@@ -31,6 +35,8 @@ N_KEYPOINTS = 21
 # Blob channels whose first blob has one of these formats are named foxglove.CompressedImage,
 # so Foxglove's Image panel shows them as they are.
 IMAGE_FORMATS = frozenset({"jpeg", "png", "webp", "avif"})
+HAND_MODELS = ("anny", "mano")
+SIDES = ("right", "left")
 
 _DRAFT = "https://json-schema.org/draft/2020-12/schema"
 # Every object schema lists "properties", even empty: Foxglove's schema reader iterates it
@@ -165,8 +171,8 @@ def to_ns(time_s: float, name: str) -> int:
         t = float(time_s)
     except (TypeError, ValueError):
         t = math.nan
-    if not math.isfinite(t) or t < 0:
-        raise ValueError(f"{name}: expected a finite time >= 0 s, got {time_s!r}")
+    if not 0 <= t <= limits.MAX_TIME_S:  # NaN fails too
+        raise ValueError(f"{name}: expected a time of 0 to {limits.MAX_TIME_S:g} s, got {time_s!r}")
     return round(t * 1e9)
 
 
@@ -180,6 +186,12 @@ def _array(value: Any, shape: tuple[int | None, ...], name: str) -> np.ndarray:
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{name}: holds NaN or infinity")
     return array
+
+
+def max_message_bytes(topic: str) -> int:
+    """The largest message a reader takes on topic (and the writer writes)."""
+    return {HEADER_TOPIC: limits.MAX_HEADER_MESSAGE_BYTES, POSE_TOPIC: limits.MAX_POSE_MESSAGE_BYTES,
+            SUMMARY_TOPIC: limits.MAX_SUMMARY_BYTES}.get(topic, limits.MAX_BLOB_MESSAGE_BYTES)
 
 
 def n_joints(header: SessionHeader | MeshSessionHeader) -> int:
@@ -200,17 +212,17 @@ def _intrinsics_to_json(k: Intrinsics) -> dict:
 def header_to_json(header: SessionHeader | MeshSessionHeader) -> dict:
     """The /vrmi/header message of a header."""
     if isinstance(header, MeshSessionHeader):
-        return {"format": FORMAT, "kind": KIND_MESH,
-                "intrinsics": _intrinsics_to_json(header.intrinsics),
-                "source_fps": float(header.source_fps)}
+        message = {"format": FORMAT, "kind": KIND_MESH,
+                   "intrinsics": _intrinsics_to_json(header.intrinsics),
+                   "source_fps": float(header.source_fps)}
+        header_from_json(message)
+        return message
     n_joints = len(header.joint_names)
-    if n_joints == 0:
-        raise ValueError("header.joint_names: empty")
     parents = np.asarray(header.parents)
     if parents.shape != (n_joints,) or not np.issubdtype(parents.dtype, np.integer):
         raise ValueError(f"header.parents: expected ({n_joints},) integers, "
                          f"got {parents.shape} {parents.dtype}")
-    return {
+    message = {
         "format": FORMAT,
         "kind": KIND_HAND,
         "hand_model": str(header.hand_model),
@@ -223,22 +235,39 @@ def header_to_json(header: SessionHeader | MeshSessionHeader) -> dict:
         "intrinsics": _intrinsics_to_json(header.intrinsics),
         "source_fps": float(header.source_fps),
     }
+    header_from_json(message)
+    return message
 
 
 def check_format(message: dict) -> str:
     """The header's format string, if this reader understands its major version."""
     fmt = message.get("format")
     if not isinstance(fmt, str) or not fmt.startswith(FORMAT_PREFIX):
-        raise ValueError(f"header format is {fmt!r}, expected {FORMAT}")
+        raise ValueError(f"header format is {fields.show(fmt)}, expected {FORMAT}")
     major = fmt[len(FORMAT_PREFIX):].split(".")[0]
     if major != str(FORMAT_MAJOR):
-        raise ValueError(f"unsupported format {fmt}; this reader reads {FORMAT}")
+        raise ValueError(f"unsupported format {fmt[:40]}; this reader reads {FORMAT}")
     return fmt
 
 
-def _intrinsics_from_json(k: dict) -> Intrinsics:
-    return Intrinsics(fx=float(k["fx"]), fy=float(k["fy"]), cx=float(k["cx"]), cy=float(k["cy"]),
-                      width=int(k["width"]), height=int(k["height"]), source=str(k["source"]))
+def _intrinsics_from_json(message: dict) -> Intrinsics:
+    k = fields.obj(message["intrinsics"], "intrinsics")
+    intrinsics = Intrinsics(
+        fx=fields.number(k["fx"], "intrinsics.fx", 0, limits.MAX_FOCAL_PX),
+        fy=fields.number(k["fy"], "intrinsics.fy", 0, limits.MAX_FOCAL_PX),
+        cx=fields.number(k["cx"], "intrinsics.cx", 0, limits.MAX_IMAGE_SIDE),
+        cy=fields.number(k["cy"], "intrinsics.cy", 0, limits.MAX_IMAGE_SIDE),
+        width=fields.integer(k["width"], "intrinsics.width", 1, limits.MAX_IMAGE_SIDE),
+        height=fields.integer(k["height"], "intrinsics.height", 1, limits.MAX_IMAGE_SIDE),
+        source=fields.text(k["source"], "intrinsics.source", limits.MAX_NAME_CHARS))
+    try:
+        return intrinsics.check()
+    except ValueError as exc:
+        raise ValueError(f"intrinsics: {exc}") from None
+
+
+def _fps(message: dict) -> float:
+    return fields.number(message["source_fps"], "source_fps", 0, limits.MAX_FPS)
 
 
 def header_from_json(message: dict) -> SessionHeader | MeshSessionHeader:
@@ -246,24 +275,29 @@ def header_from_json(message: dict) -> SessionHeader | MeshSessionHeader:
     a MeshSessionHeader for kind "mesh", else (kind "hand", or none before 1.1) a SessionHeader."""
     kind = message.get("kind", KIND_HAND)
     if kind == KIND_MESH:
-        return MeshSessionHeader(intrinsics=_intrinsics_from_json(message["intrinsics"]),
-                                 source_fps=float(message["source_fps"]))
+        return MeshSessionHeader(intrinsics=_intrinsics_from_json(message), source_fps=_fps(message))
     if kind != KIND_HAND:
-        raise ValueError(f"header kind {kind!r}: expected {KIND_HAND!r} or {KIND_MESH!r}")
-    joint_names = tuple(str(name) for name in message["joint_names"])
-    parents = np.asarray(message["parents"], dtype=np.int64)
-    if parents.shape != (len(joint_names),):
-        raise ValueError(f"parents has shape {parents.shape}, expected ({len(joint_names)},)")
+        raise ValueError(f"header kind {fields.show(kind)}: expected {KIND_HAND!r} or {KIND_MESH!r}")
+    names = fields.sized_list(message["joint_names"], "joint_names", 1, limits.MAX_JOINTS)
+    joint_names = tuple(fields.text(n, "joint name", limits.MAX_NAME_CHARS) for n in names)
+    if len(set(joint_names)) != len(joint_names):
+        raise ValueError("joint_names: the same name twice")
+    # Each joint after its parent: forward kinematics walks them in order.
+    parents = [fields.integer(p, f"parents[{i}]", -1, i - 1) for i, p in
+               enumerate(fields.sized_list(message["parents"], "parents", len(names),
+                                           len(names)))]
+    betas = fields.sized_list(message["betas"], "betas", 0, limits.MAX_BETAS)
     return SessionHeader(
-        hand_model=message["hand_model"],
-        side=message["side"],
-        betas=np.asarray(message["betas"], dtype=np.float64).reshape(-1),
-        scale=float(message["scale"]),
-        scale_source=message["scale_source"],
+        hand_model=fields.text(message["hand_model"], "hand_model", limits.MAX_NAME_CHARS,
+                               HAND_MODELS),
+        side=fields.text(message["side"], "side", limits.MAX_NAME_CHARS, SIDES),
+        betas=fields.array(betas, (len(betas),), "betas"),
+        scale=fields.number(message["scale"], "scale", 1e-6, 1e6),
+        scale_source=fields.text(message["scale_source"], "scale_source", limits.MAX_NAME_CHARS),
         joint_names=joint_names,
-        parents=parents,
-        intrinsics=_intrinsics_from_json(message["intrinsics"]),
-        source_fps=float(message["source_fps"]),
+        parents=np.array(parents, dtype=np.int64),
+        intrinsics=_intrinsics_from_json(message),
+        source_fps=_fps(message),
     )
 
 
@@ -274,43 +308,42 @@ def _optional(value: Any, shape: tuple[int | None, ...], name: str) -> list | No
 def frame_to_json(frame: PoseFrame, n_joints: int) -> dict:
     """The /vrmi/pose message of a frame; an untracked frame must carry no pose."""
     name = f"frame {frame.index}"
-    if not frame.tracked and any(v is not None for v in
-                                 (frame.quats, frame.translation, frame.keypoints2d)):
-        raise ValueError(f"{name}: tracked is False but pose fields are set")
-    confidence = float(frame.confidence)
-    if not 0.0 <= confidence <= 1.0:
-        raise ValueError(f"{name}: confidence {confidence} is outside [0, 1]")
-    return {
+    message = {
         "index": int(frame.index),
         "time_s": float(frame.time_s),
         "tracked": bool(frame.tracked),
-        "confidence": confidence,
+        "confidence": float(frame.confidence),
         "quats": _optional(frame.quats, (n_joints, 4), f"{name}.quats"),
         "translation": _optional(frame.translation, (3,), f"{name}.translation"),
         "keypoints2d": _optional(frame.keypoints2d, (N_KEYPOINTS, 2), f"{name}.keypoints2d"),
     }
+    try:
+        frame_from_json(message, n_joints)
+    except ValueError as exc:
+        raise ValueError(f"{name}: {exc}") from None
+    return message
 
 
-def _restore(value: list | None, shape: tuple[int, ...], name: str) -> np.ndarray | None:
-    if value is None:
-        return None
-    array = np.asarray(value, dtype=np.float64)
-    if array.shape != shape:
-        raise ValueError(f"{name} has shape {array.shape}, expected {shape}")
-    return array
+def _restore(message: dict, key: str, shape: tuple[int, ...]) -> np.ndarray | None:
+    value = message.get(key)
+    return None if value is None else fields.array(value, shape, key)
 
 
 def frame_from_json(message: dict, n_joints: int) -> PoseFrame:
     """The PoseFrame of a /vrmi/pose message."""
-    return PoseFrame(
-        index=int(message["index"]),
-        time_s=float(message["time_s"]),
-        tracked=bool(message["tracked"]),
-        confidence=float(message["confidence"]),
-        quats=_restore(message.get("quats"), (n_joints, 4), "quats"),
-        translation=_restore(message.get("translation"), (3,), "translation"),
-        keypoints2d=_restore(message.get("keypoints2d"), (N_KEYPOINTS, 2), "keypoints2d"),
+    frame = PoseFrame(
+        index=fields.integer(message["index"], "index", 0, limits.MAX_FRAME_INDEX),
+        time_s=fields.number(message["time_s"], "time_s", 0, limits.MAX_TIME_S),
+        tracked=fields.boolean(message["tracked"], "tracked"),
+        confidence=fields.number(message["confidence"], "confidence", 0, 1),
+        quats=_restore(message, "quats", (n_joints, 4)),
+        translation=_restore(message, "translation", (3,)),
+        keypoints2d=_restore(message, "keypoints2d", (N_KEYPOINTS, 2)),
     )
+    if not frame.tracked and any(v is not None for v in
+                                 (frame.quats, frame.translation, frame.keypoints2d)):
+        raise ValueError("tracked is False but pose fields are set")
+    return frame
 
 
 def blob_to_json(time_s: float, data: bytes, meta: dict) -> dict:
@@ -320,6 +353,8 @@ def blob_to_json(time_s: float, data: bytes, meta: dict) -> dict:
         raise ValueError(f"blob meta: expected a dict, got {type(meta).__name__}")
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ValueError(f"blob data: expected bytes, got {type(data).__name__}")
+    # The reader's JSON limits (depth, numbers), on the meta a caller chose.
+    limits.load_json(dumps(meta), limits.MAX_BLOB_MESSAGE_BYTES)
     return {
         "time_s": float(time_s),
         "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
@@ -331,5 +366,8 @@ def blob_to_json(time_s: float, data: bytes, meta: dict) -> dict:
 
 def blob_from_json(message: dict) -> tuple[float, dict, bytes]:
     """(time_s, meta, data) of a blob message."""
-    return (float(message["time_s"]), dict(message["meta"]),
-            base64.b64decode(message["data"], validate=True))
+    data = message["data"]
+    if not isinstance(data, str):
+        raise ValueError(f"data: expected a base64 string, got {fields.show(data)}")
+    return (fields.number(message["time_s"], "time_s", 0, limits.MAX_TIME_S),
+            dict(fields.obj(message["meta"], "meta")), base64.b64decode(data, validate=True))

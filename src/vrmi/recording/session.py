@@ -8,95 +8,21 @@ still yields every chunk that reached the disk.
 
 from __future__ import annotations
 
-import json
 import math
-from collections.abc import Iterator
-from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import BinaryIO, cast
 
 import numpy as np
-from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
 from mcap.records import Channel, Message
-from mcap.stream_reader import StreamReader
 from mcap.well_known import MessageEncoding
 
-from vrmi.errors import VrmiError
+from vrmi import limits
 from vrmi.recording import codec
+from vrmi.recording.container import MCAP_MAGIC, Scan, messages
+from vrmi.recording.errors import SessionError
 from vrmi.records import MeshSessionHeader, PoseFrame, SessionHeader
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-
-
-class SessionError(VrmiError):
-    """A session file that cannot be written or read; the message starts with its path."""
-
-
-class _ExactReader:
-    """A file whose read(n) returns exactly n bytes or raises EndOfFile.
-
-    mcap's stream reader accepts a short read, so a record cut off by a crash
-    would parse as garbage; refusing reads past the end also stops a corrupt
-    length field from allocating gigabytes.
-    """
-
-    def __init__(self, file: BinaryIO, size: int) -> None:
-        self._file = file
-        self._size = size
-
-    def read(self, n: int) -> bytes:
-        if n > self._size - self._file.tell():
-            raise EndOfFile()
-        data = self._file.read(n)
-        if len(data) != n:
-            raise EndOfFile()
-        return data
-
-
-@dataclass
-class _Scan:
-    """How a pass over the file ended: complete (footer read) or at the first damage."""
-
-    complete: bool = False
-    damage: str | None = None
-
-
-def _messages(path: Path, scan: _Scan) -> Iterator[tuple[Channel, Message]]:
-    """Every message in file order; stops quietly at the first unreadable byte, noting why."""
-    size = path.stat().st_size
-    with open(path, "rb") as file:
-        # StreamReader only calls read(n), which _ExactReader has; its stub asks for IO[bytes].
-        exact = cast(BinaryIO, _ExactReader(file, size))
-        records = StreamReader(exact, validate_crcs=True, record_size_limit=size).records
-        channels: dict[int, Channel] = {}
-        while True:
-            offset = file.tell()
-            try:
-                record = next(records)
-            except StopIteration:
-                scan.complete = True
-                return
-            # Any failure to parse is where the good bytes end: truncation, bad CRC, garbage.
-            except Exception as exc:
-                scan.damage = _damage(exc, offset, size)
-                return
-            if isinstance(record, Channel):
-                channels[record.id] = record
-            elif isinstance(record, Message):
-                if record.channel_id not in channels:
-                    scan.damage = f"a message after byte {offset} has no channel"
-                    return
-                yield channels[record.channel_id], record
-
-
-def _damage(exc: Exception, offset: int, size: int) -> str:
-    """Why a pass stopped at offset; a record longer than the file counts as cut off."""
-    if isinstance(exc, EndOfFile) and offset == size:
-        return "it ends without the MCAP footer"
-    if isinstance(exc, (EndOfFile, RecordLengthLimitExceeded)):
-        return "it ends in the middle of a record"
-    return f"unreadable after byte {offset}: {type(exc).__name__}: {exc}"
+__all__ = ["Session", "SessionError", "open_session"]
 
 
 def _not_session(path: Path, why: str) -> SessionError:
@@ -125,16 +51,16 @@ def _why(exc: Exception) -> str:
 
 
 def _json(path: Path, channel: Channel, message: Message) -> dict:
-    """The JSON object a message carries."""
+    """The JSON object a message carries, within its channel's limits (vrmi.limits)."""
     if channel.message_encoding != MessageEncoding.JSON:
         raise SessionError(f"{path}: {channel.topic} has message encoding "
-                           f"{channel.message_encoding!r}, expected json")
+                           f"{channel.message_encoding[:32]!r}, expected json")
     try:
-        value = json.loads(message.data)
+        value = limits.load_json(message.data, codec.max_message_bytes(channel.topic))
     except ValueError as exc:
-        raise SessionError(f"{path}: damaged {channel.topic} message ({exc})") from exc
+        raise _damaged(path, channel, message, exc) from exc
     if not isinstance(value, dict):
-        raise SessionError(f"{path}: damaged {channel.topic} message (not a JSON object)")
+        raise _damaged(path, channel, message, ValueError("not a JSON object"))
     return value
 
 
@@ -223,9 +149,9 @@ class Session:
         """
         if channel in codec.RESERVED_TOPICS:
             raise SessionError(f"{self.path}: {channel} is not a blob channel")
-        scan = _Scan()
+        scan = Scan()
         blobs = []
-        for ch, message in _messages(self.path, scan):
+        for ch, message in messages(self.path, scan):
             if ch.topic == channel:
                 try:
                     blobs.append(codec.blob_from_json(_json(self.path, ch, message)))
@@ -259,12 +185,12 @@ def open_session(path: str | Path, *, allow_incomplete: bool = False) -> Session
     """
     path = Path(path)
     _check_magic(path)
-    scan = _Scan()
+    scan = Scan()
     header: SessionHeader | MeshSessionHeader | None = None
     frames: list[PoseFrame] = []
     summary: dict | None = None
     blob_channels: dict[str, None] = {}
-    for channel, message in _messages(path, scan):
+    for channel, message in messages(path, scan):
         topic = channel.topic
         if header is None:
             if topic != codec.HEADER_TOPIC:
@@ -284,6 +210,8 @@ def open_session(path: str | Path, *, allow_incomplete: bool = False) -> Session
         n_joints = codec.n_joints(header)
         if not n_joints:
             raise SessionError(f"{path}: damaged session (a {topic} message in a mesh-only session)")
+        if len(frames) == limits.MAX_FRAMES:
+            raise SessionError(f"{path}: damaged session (more than {limits.MAX_FRAMES} frames)")
         try:
             frames.append(codec.frame_from_json(value, n_joints))
         except (KeyError, TypeError, ValueError) as exc:

@@ -15,9 +15,9 @@ from typing import BinaryIO, Literal
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from vrmi import __version__
+from vrmi import __version__, limits
 from vrmi.recording import codec
-from vrmi.recording.session import SessionError
+from vrmi.recording.errors import SessionError
 from vrmi.records import MeshSessionHeader, PoseFrame, SessionHeader
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
@@ -61,7 +61,8 @@ class SessionWriter:
             raise SessionError(f"{self.path}: unknown compression {compression!r} (zstd or lz4)")
         if flush_every < 1:
             raise SessionError(f"{self.path}: flush_every must be >= 1, got {flush_every}")
-        header_message = self._encode("the header", lambda: codec.header_to_json(header))
+        header_message = self._encode("the header", codec.HEADER_TOPIC,
+                                      lambda: codec.header_to_json(header))
         check_writable(self.path)
         try:
             self._file: BinaryIO = open(self.partial_path, "wb")
@@ -110,11 +111,16 @@ class SessionWriter:
         else:
             self.abort()
 
-    def _encode(self, what: str, build: Callable[[], dict]) -> bytes:
+    def _encode(self, what: str, topic: str, build: Callable[[], dict]) -> bytes:
+        """The message build() makes, within what a reader takes on topic."""
         try:
-            return codec.dumps(build())
+            data = codec.dumps(build())
         except (TypeError, ValueError) as exc:
             raise SessionError(f"{self.path}: cannot store {what} ({exc})") from exc
+        if len(data) > codec.max_message_bytes(topic):
+            raise SessionError(f"{self.path}: cannot store {what} ({len(data)} bytes of JSON, "
+                               f"more than the {codec.max_message_bytes(topic)} a reader takes)")
+        return data
 
     def _guard(self, write: Callable[[], object]) -> None:
         try:
@@ -144,8 +150,10 @@ class SessionWriter:
         if frame.time_s < self._last_time:
             raise SessionError(f"{self.path}: frame {frame.index} at {frame.time_s} s comes "
                                f"after {self._last_time} s; times must not decrease")
+        if self._frames == limits.MAX_FRAMES:
+            raise SessionError(f"{self.path}: a session holds at most {limits.MAX_FRAMES} frames")
         ns = self._ns(frame.time_s, f"frame {frame.index}")
-        data = self._encode(f"frame {frame.index}",
+        data = self._encode(f"frame {frame.index}", codec.POSE_TOPIC,
                             lambda: codec.frame_to_json(frame, self._n_joints))
         self._add(self._pose_channel, ns, data)
         self._last_index, self._last_time = frame.index, frame.time_s
@@ -163,10 +171,16 @@ class SessionWriter:
             raise SessionError(f"{self.path}: blob channel {channel!r} must start with '/'")
         if channel in codec.RESERVED_TOPICS:
             raise SessionError(f"{self.path}: {channel} is reserved; pick another blob channel")
+        if len(channel) > limits.MAX_TOPIC_CHARS:
+            raise SessionError(f"{self.path}: blob channel {channel[:40]}... is longer than "
+                               f"{limits.MAX_TOPIC_CHARS} characters")
         ns = self._ns(time_s, f"blob on {channel}")
-        message = self._encode(f"a blob on {channel}",
+        message = self._encode(f"a blob on {channel}", channel,
                                lambda: codec.blob_to_json(time_s, data, meta))
         if channel not in self._blob_channels:
+            if len(self._blob_channels) + len(codec.RESERVED_TOPICS) == limits.MAX_CHANNELS:
+                raise SessionError(f"{self.path}: a session holds at most {limits.MAX_CHANNELS} "
+                                   f"channels")
             image = str(meta.get("format", "")) in codec.IMAGE_FORMATS
             schema = codec.blob_schema("foxglove.CompressedImage" if image else "vrmi.Blob")
             self._guard(lambda: self._blob_channels.setdefault(
@@ -180,7 +194,9 @@ class SessionWriter:
             raise SessionError(f"{self.path}: the summary was already written")
         if not isinstance(summary, dict):
             raise SessionError(f"{self.path}: summary must be a dict, got {type(summary).__name__}")
-        data = self._encode("the summary", lambda: summary)
+        # The reader's JSON limits (depth, numbers) on a summary the caller built.
+        data = self._encode("the summary", codec.SUMMARY_TOPIC,
+                            lambda: limits.load_json(codec.dumps(summary), limits.MAX_SUMMARY_BYTES))
         self._add(self._summary_channel, self._end_ns, data)
         self._summary_written = True
 

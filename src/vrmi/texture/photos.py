@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 
+from vrmi.capture import read_image
 from vrmi.errors import VrmiError
 from vrmi.hand import HandModel, HandShape, RestHand
 from vrmi.texture.atlas import Atlas
@@ -52,13 +52,9 @@ class PhotoTexture:
 
 
 def load_photo(path: str | Path) -> np.ndarray:
-    p = Path(path)
-    if not p.exists():
-        raise VrmiError(f"{p}: no such file")
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-    if img is None:
-        raise VrmiError(f"{p}: not an image OpenCV can read")
-    return img
+    """A photo as (H, W, 3) uint8 BGR; VrmiError for a file that is not one, too large or
+    cut off (a photo is checked whole: a cut-off one would texture the hand grey)."""
+    return read_image(path, whole=True)
 
 
 def palm_facing(model: HandModel, quats: np.ndarray) -> float:
