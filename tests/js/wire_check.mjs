@@ -1,15 +1,18 @@
 // Usage: node tests/js/wire_check.mjs < messages.json
 //
 // Decodes messages with the browser's decoder (src/vrmi/web/wire.js), so the
-// tests can hold it to the Python encoder. stdin: a JSON list of
-// {"hex": "...", "as": "pose" | "recording" | "control" | "meshes" | "keyframes" | "encode-control"}; stdout: a JSON list of
-// results, each the decoded value or {"error": message}.
+// tests can hold it to the Python encoder, and reads image headers as the page does
+// (src/vrmi/web/images.js), held to PIL. stdin: a JSON list of
+// {"hex": "...", "as": "pose" | "recording" | "control" | "meshes" | "keyframes" | "encode-control" | "image"};
+// stdout: a JSON list of results, each the decoded value or {"error": message}.
 import { readFileSync } from 'node:fs';
 import path from 'node:path';
 import { fileURLToPath, pathToFileURL } from 'node:url';
 
 const here = path.dirname(fileURLToPath(import.meta.url));
-const wire = await import(pathToFileURL(path.join(here, '..', '..', 'src', 'vrmi', 'web', 'wire.js')));
+const web = (name) => import(pathToFileURL(path.join(here, '..', '..', 'src', 'vrmi', 'web', name)));
+const wire = await web('wire.js');
+const images = await web('images.js');
 const items = JSON.parse(readFileSync(0, 'utf8'));
 const out = items.map(({ hex, as }) => {
   const bytes = Buffer.from(hex, 'hex');
@@ -21,10 +24,11 @@ const out = items.map(({ hex, as }) => {
     const timed = (list) => list.map((m) => ({ captureUs: m.captureUs, hex: Buffer.from(m.data).toString('hex') }));
     if (as === 'meshes') return timed(wire.decodeTimed(buffer, as));
     if (as === 'keyframes') { const k = wire.decodeKeyframes(buffer); return { recording: k.recording, items: timed(k.items) }; }
+    if (as === 'image') return images.imageHeader(buffer);
     if (as === 'encode-control') return Buffer.from(wire.encodeControl(JSON.parse(bytes.toString()))).toString('hex');
     return { error: `unknown kind ${as}` };
   } catch (e) {
-    return { error: e.message, wireError: e instanceof wire.WireError };
+    return { error: e.message, wireError: e instanceof wire.WireError, imageError: e instanceof images.ImageError };
   }
 });
 process.stdout.write(JSON.stringify(out) + '\n');

@@ -1,10 +1,7 @@
 // The link to the relay: the room's blobs over HTTPS, the doctor's WebSocket (pose frames and
 // control messages in, clock pings out), reconnecting with backoff, and a new room.
 import * as wire from './wire.js';
-import { clockSample, nowUs } from './stats.js';
-
-// The blobs a room may hold, in the order a joining page loads them.
-const BLOBS = ['model', 'texture', 'recording', 'meshes', 'keyframes'];
+import { clockSample, fail, nowUs } from './stats.js';
 
 const authorization = (token) => ({ Authorization: `Bearer ${token}` });
 
@@ -40,7 +37,9 @@ function ping(ws, pinger, n) {
   pinger.timer = setTimeout(() => ping(ws, pinger, n + 1), n + 1 < 8 ? 100 : 2000);
 }
 
-function receive(state, data, on) {
+/** One message from the relay (ArrayBuffer) handed to on; one the page cannot read is counted
+ * and named in the status line, and the page goes on. Exported for tests/js/fuzz_wire.mjs. */
+export function receive(state, data, on) {
   try {
     const type = wire.messageType(data);
     if (type === wire.POSE) on.pose(data);
@@ -48,20 +47,24 @@ function receive(state, data, on) {
     else throw new wire.WireError(`unexpected message type ${type}`);
   } catch (e) {
     state.stats.rejected++;
-    console.warn('vrmi: rejected a message:', e.message);
+    fail(state, `rejected a message from the relay: ${e.message}`);
   }
 }
 
 function onControl(state, msg, on) {
-  if (msg.kind === 'pong' && typeof msg.t === 'number') {
+  if (msg.kind === 'pong' && Number.isFinite(msg.t) && Number.isFinite(msg.server_us)) {
     clockSample(state.stats, msg);
   } else if (msg.kind === 'state') {
-    state.stats.patient = msg.patient;
-    if (msg.stream) state.link.stream = msg.stream;
-    const blobs = msg.blobs || {};
-    for (const name of BLOBS) if (blobs[name]) on.blob(name, blobs[name].sha256);
+    const { patient, stream, blobs } = wire.readState(msg); // throws before anything changes
+    state.stats.patient = patient;
+    // The model's bones are bound to the stream's joints: a new stream binds them again.
+    if (stream && JSON.stringify(stream) !== JSON.stringify(state.link.stream)) {
+      state.link.stream = stream;
+      state.link.wanted.delete('model');
+    }
+    for (const [name, sha] of blobs) on.blob(name, sha);
   } else if (msg.kind === 'blob') {
-    if (BLOBS.includes(msg.blob)) on.blob(msg.blob, msg.sha256);
+    if (wire.BLOBS.includes(msg.blob)) on.blob(msg.blob, wire.digest(msg.sha256, `blob ${msg.blob}`));
   } else if (msg.kind === 'closed') {
     state.stats.patient = 'room closed';
   }

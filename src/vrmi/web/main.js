@@ -22,8 +22,18 @@ const LOADS = {
   keyframes: async (state, sha) => { if (await loadKeyframes(state, sha)) ui.showMomentOption(state); },
 };
 
+// A blob is loaded once per version: the state message of every reconnect names all the room
+// holds, and the relay closes a doctor too slow to read its messages, which then reconnects; it
+// gets whatever changed meanwhile (a notice it missed), not all again (up to 64 MiB each).
+// A failed load is forgotten, so that the next reconnect tries it again.
 function loadBlob(state, name, sha) {
-  LOADS[name](state, sha).catch((e) => fail(state, e));
+  const { wanted } = state.link;
+  if (wanted.get(name) === sha) return;
+  wanted.set(name, sha);
+  LOADS[name](state, sha).catch((e) => {
+    if (wanted.get(name) === sha) wanted.delete(name);
+    fail(state, e);
+  });
 }
 
 function frame(state) {

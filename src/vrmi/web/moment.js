@@ -30,10 +30,9 @@ export function withMoment(state, material) {
   };
 }
 
-/** The room's key frames (blob sha) in place of the last -> false when nothing changed. */
+/** The room's key frames (blob sha) in place of the last -> false when a newer load overtook this one. */
 export async function loadKeyframes(state, sha) {
   const { moment } = state;
-  if (sha === moment.sha) return false; // a reconnect's state names the blob the page has
   const load = ++moment.loads;
   const got = wire.decodeKeyframes(await fetchBlob(state, 'keyframes'));
   if (load !== moment.loads) return false; // a newer blob's load began meanwhile
@@ -62,7 +61,7 @@ async function showMoment(state, k) {
   moment.loading = true;
   const list = moment.keyframes;
   try {
-    const bitmap = await decodeImage(list[k].data, 'premultiply');
+    const bitmap = await decodeImage(list[k].data, 'premultiply', `key frame at ${(list[k].captureUs / 1e6).toFixed(2)} s`);
     if (list !== moment.keyframes) { bitmap.close(); return; } // the key frames were replaced meanwhile
     const tex = bitmapTexture(bitmap);
     if (moment.texture) { moment.texture.dispose(); moment.texture.image.close(); }
@@ -71,7 +70,7 @@ async function showMoment(state, k) {
     moment.index = k;
   } catch (e) {
     if (list === moment.keyframes) moment.failed = k; // not retried every frame
-    fail(state, `key frame at ${(list[k].captureUs / 1e6).toFixed(2)} s: ${e.message}`);
+    fail(state, e);
   } finally {
     moment.loading = false;
   }

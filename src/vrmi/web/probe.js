@@ -17,7 +17,7 @@ function snapshot(state) {
     latencies: [...stats.latencies], latencyMedianMs: median(stats.latencies), lossPercent: lossPercent(stats),
     arrivalMedianMs: median(stats.arrivals),
     fps: fps(stats), lastSeq: live.length ? live[live.length - 1].seq : null, lastDisplayed: stats.lastDisplayed,
-    ...playbackSnapshot(state), error: stats.error, status: statusShown(), bones: hand.bones.length,
+    ...playbackSnapshot(state), error: stats.error, status: statusShown(), bones: hand.driven.length,
     ...xrSnapshot(state),
   };
 }
@@ -39,7 +39,7 @@ function xrSnapshot(state) {
   return {
     xrPresenting: presenting, xrFrames: state.stats.xrFrames,
     handRoot: { position: handRoot.position.toArray(), scale: handRoot.scale.x, grabbed: handRoot.parent !== scene },
-    boneQuats: state.hand.bones.map((b) => b.quaternion.toArray()),
+    boneQuats: state.hand.driven.map(({ bone }) => bone.quaternion.toArray()),
     head: presenting ? renderer.xr.getCamera().getWorldPosition(new THREE.Vector3()).toArray() : null,
   };
 }

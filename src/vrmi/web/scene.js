@@ -79,15 +79,17 @@ export function applyViews(state) {
 /** The hand between pose frames a and b (alpha 0..1); false when there is nothing to pose. */
 export function applyPose(state, a, b, alpha) {
   const { hand } = state;
-  if (!hand.mesh || !b.tracked) return false;
-  if (!a.tracked) a = b;
+  // A frame of another stream than the model's (its rotation count) would read past its rotations.
+  const fits = (f) => f.tracked && f.quats.length === 4 * hand.rotations;
+  if (!hand.mesh || !fits(b)) return false;
+  if (!fits(a)) a = b;
   const qa = new THREE.Quaternion();
   const qb = new THREE.Quaternion();
-  for (let k = 0; k < hand.bones.length; k++) {
-    qa.fromArray(a.quats, 4 * k);
-    qb.fromArray(b.quats, 4 * k);
+  for (const { rotation, bone } of hand.driven) {
+    qa.fromArray(a.quats, 4 * rotation);
+    qb.fromArray(b.quats, 4 * rotation);
     if (qa.dot(qb) < 0) qb.set(-qb.x, -qb.y, -qb.z, -qb.w); // the short way round
-    hand.bones[k].quaternion.slerpQuaternions(qa, qb, alpha);
+    bone.quaternion.slerpQuaternions(qa, qb, alpha);
   }
   for (let i = 0; i < 3; i++) {
     hand.root.position.setComponent(i, hand.rootRest.getComponent(i) + a.translation[i] + (b.translation[i] - a.translation[i]) * alpha);

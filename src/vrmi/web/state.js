@@ -7,10 +7,12 @@ import { DRACOLoader } from 'three/addons/loaders/DRACOLoader.js';
 export function createState(token, scene) {
   return {
     scene,
-    // stream: the patient's joints (names, the moving ones), from the room's state message.
-    link: { token, retryMs: 250, stream: null },
-    // The GLB drawn and the textures it can wear (the streamed one and its confidence map).
-    hand: { scene: null, mesh: null, bones: [], root: null, rootRest: new THREE.Vector3(), helper: null,
+    // stream: the patient's joints (names, the moving ones), from the room's state message;
+    // wanted: the version (SHA-256) of each blob last asked for (main.js's loadBlob).
+    link: { token, retryMs: 250, stream: null, wanted: new Map() },
+    // The GLB drawn (driven: the bones the stream's rotations pose, rotations: how many a frame
+    // carries), the textures it can wear (the streamed one and its confidence map).
+    hand: { scene: null, mesh: null, driven: [], rotations: 0, root: null, rootRest: new THREE.Vector3(), helper: null,
       base: null, texture: null, confidence: null, textureSha: null, textureInfo: null, textureLoads: 0,
       centred: false },
     // A reconstruction's meshes: [{captureUs, geometry}], and the one shown.

@@ -62,7 +62,12 @@ export function decodePose(buffer, byteOffset = 0, exact = true) {
 export function decodeRecording(buffer) {
   const frames = [];
   for (let o = 0; o < buffer.byteLength;) {
-    const f = decodePose(buffer, o, false);
+    let f;
+    try {
+      f = decodePose(buffer, o, false);
+    } catch (e) {
+      throw new WireError(`recording: frame ${frames.length} at byte ${o}: ${e.message}`);
+    }
     frames.push(f);
     o += f.size;
   }
@@ -117,4 +122,36 @@ export function decodeKeyframes(buffer) {
 /** Bytes (Uint8Array) -> lower-case hex, as the relay names digests. */
 export function toHex(bytes) {
   return Array.from(bytes, (b) => b.toString(16).padStart(2, '0')).join('');
+}
+
+// The blobs a room may hold (ids 1-5 of a chunk's blob byte), in the order a joining page loads them.
+export const BLOBS = ['model', 'texture', 'recording', 'meshes', 'keyframes'];
+
+/** A blob's SHA-256 as the relay names it (64 lower-case hex digits) -> itself. Throws WireError. */
+export function digest(value, what) {
+  if (typeof value !== 'string' || !/^[0-9a-f]{64}$/.test(value)) throw new WireError(`${what}: no hex SHA-256`);
+  return value;
+}
+
+/** A state message's stream (the patient's hello) -> itself, checked as far as the page reads it:
+ * joint_names strings, moving at most 255 indices into them (a pose frame's count byte). */
+export function checkStream(stream) {
+  const names = stream?.joint_names;
+  const moving = stream?.moving;
+  if (!Array.isArray(names) || !names.every((n) => typeof n === 'string') || !Array.isArray(moving)
+      || moving.length > 255 || !moving.every((j) => Number.isInteger(j) && j >= 0 && j < names.length)) {
+    throw new WireError("state: the stream's joint_names / moving are not consistent");
+  }
+  return stream;
+}
+
+/** A state control message -> {patient, stream: checked or null, blobs: [[name, sha256], ...] in
+ * BLOBS order; names it does not know are skipped}. Throws WireError. */
+export function readState(msg) {
+  if (typeof msg.patient !== 'string') throw new WireError('state: patient is not a string');
+  const stream = msg.stream === undefined || msg.stream === null ? null : checkStream(msg.stream);
+  const blobs = msg.blobs ?? {};
+  if (typeof blobs !== 'object' || Array.isArray(blobs)) throw new WireError('state: blobs is not an object');
+  const held = BLOBS.filter((name) => Object.hasOwn(blobs, name));
+  return { patient: msg.patient, stream, blobs: held.map((name) => [name, digest(blobs[name]?.sha256, `state: blob ${name}`)]) };
 }
