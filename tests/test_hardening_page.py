@@ -310,3 +310,13 @@ def test_image_sizes_are_read_from_the_header_as_pil_wrote_them():
         "image: image/jpeg with no size in its header",
     ]
 
+
+def test_the_page_decoders_take_a_seeded_fuzz_run():
+    """tests/js/fuzz_wire.mjs for 3 s from seed 18 (make bench runs it longer): every decoder
+    of the page returns a valid value or throws its own error, on every input."""
+    fuzz = DRIVER.parent / "fuzz_wire.mjs"
+    r = subprocess.run(["node", str(fuzz), "--seconds", "3", "--seed", "18", "--json"],
+                       capture_output=True, text=True, timeout=120)
+    got = json.loads(r.stdout)
+    assert got["failures"] == 0 and r.returncode == 0, r.stderr
+    assert got["per_target_min"] >= 100 and got["inputs"] >= 11 * 100

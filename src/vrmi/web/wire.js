@@ -25,8 +25,12 @@ export function unpackQuat(code, out, o) {
   const a = ((code >>> 20) & LEVELS) / LEVELS * 2 * RANGE - RANGE;
   const b = ((code >>> 10) & LEVELS) / LEVELS * 2 * RANGE - RANGE;
   const c = (code & LEVELS) / LEVELS * 2 * RANGE - RANGE;
-  const big = Math.sqrt(Math.max(0, 1 - a * a - b * b - c * c));
-  const rest = [a, b, c];
+  const s = a * a + b * b + c * c;
+  // No encoder makes three past the unit sphere (the largest is at least 1/2): such a code
+  // is scaled back onto it, since a rotation that is not unit would shear the bone it drives.
+  const scale = s > 1 ? 1 / Math.sqrt(s) : 1;
+  const big = Math.sqrt(Math.max(0, 1 - s));
+  const rest = [a * scale, b * scale, c * scale];
   for (let i = 0, k = 0; i < 4; i++) out[o + i] = i === largest ? big : rest[k++];
 }
 
