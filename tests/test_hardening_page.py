@@ -319,4 +319,4 @@ def test_the_page_decoders_take_a_seeded_fuzz_run():
                        capture_output=True, text=True, timeout=120)
     got = json.loads(r.stdout)
     assert got["failures"] == 0 and r.returncode == 0, r.stderr
-    assert got["per_target_min"] >= 100 and got["inputs"] >= 11 * 100
+    assert got["per_target_min"] >= 100 and got["inputs"] >= 12 * 100

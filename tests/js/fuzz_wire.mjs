@@ -2,8 +2,8 @@
 //
 // Fuzzes the doctor page's decoders with fast-check: wire.js's pose frames, recordings,
 // control messages (and the state messages read from them), timed blobs (meshes), key frames,
-// images.js's image headers, model.js's joint-to-bone map, and connection.js's handling of a
-// whole message from the relay. Every decoder must return a valid value or throw its own error
+// images.js's image headers, model.js's joint-to-bone map, connection.js's handling of a
+// whole message from the relay, and scene.js's posing of the hand from two decoded frames. Every decoder must return a valid value or throw its own error
 // type (WireError, ImageError; the page's handlers nothing at all), never anything else, and
 // never take more than SLOW_MS on one input. Inputs are built valid and then broken (bytes
 // overwritten, cut short, extended) as well as drawn at random.
@@ -14,6 +14,7 @@
 import path from 'node:path';
 import { fileURLToPath, pathToFileURL } from 'node:url';
 import * as fc from 'fast-check';
+import * as THREE from 'three';
 
 const web = (name) => import(pathToFileURL(path.join(path.dirname(fileURLToPath(import.meta.url)),
   '..', '..', 'src', 'vrmi', 'web', name)));
@@ -22,6 +23,7 @@ const { ImageError, MAX_IMAGE_SIDE, imageHeader } = await web('images.js');
 const { streamBones } = await web('model.js');
 const { receive } = await web('connection.js');
 const { createState } = await web('state.js');
+const { applyPose } = await web('scene.js');
 
 const BATCH = 100;
 const SLOW_MS = 1000; // a hang, not a machine busy with other work
@@ -172,6 +174,25 @@ function receiveOnce(buffer) {
   return state;
 }
 
+// A hand of 3 driven bones posed between two decoded frames (the live stream's or a
+// recording's, of any rotation count): every bone keeps a unit rotation.
+const posedTwice = fc.tuple(poseFrame, poseFrame, fc.double({ min: 0, max: 1 }));
+function poseHand([a, b, alpha]) {
+  const hand = createState('token', null).hand;
+  const bones = [0, 1, 2].map(() => new THREE.Object3D());
+  Object.assign(hand, { mesh: {}, centred: true, rotations: 3, root: bones[0],
+    driven: bones.map((bone, k) => ({ rotation: k, bone })) });
+  let frames;
+  try {
+    frames = [wire.decodePose(asBuffer(a)), wire.decodePose(asBuffer(b))];
+  } catch (e) {
+    if (e instanceof wire.WireError) return bones; // not frames: nothing to pose
+    throw e;
+  }
+  applyPose({ hand }, ...frames, alpha);
+  return bones;
+}
+
 // name -> [input, decode(input) -> value, the error type it may throw (null: none), valid(value, input)].
 const asBuffer = (u8) => u8.slice().buffer;
 const TARGETS = {
@@ -209,6 +230,10 @@ const TARGETS = {
       }
     }],
   receive: [fc.oneof(input(control), input(poseFrame)), (b) => receiveOnce(asBuffer(b)), null, () => {}],
+  applyPose: [posedTwice, poseHand, null, (bones) => bones.forEach((bone, k) => {
+    const q = bone.quaternion;
+    check(Math.abs(q.length() - 1) < 1e-5 && [bone.position.x, bone.position.y, bone.position.z].every(Number.isFinite), `bone ${k}`);
+  })],
 };
 
 // --- running ---------------------------------------------------------------------------------
@@ -231,8 +256,8 @@ function property(name, [arb, decode, ownError, valid], counts) {
   });
 }
 
-const show = (x) => (x instanceof Uint8Array ? `bytes ${Buffer.from(x.subarray(0, 96)).toString('hex')}${x.length > 96 ? '…' : ''} (${x.length})`
-  : JSON.stringify(x, (k, v) => (typeof v === 'bigint' ? String(v) : v)).slice(0, 400));
+const hex = (b) => `${Buffer.from(b.subarray(0, 96)).toString('hex')}${b.length > 96 ? '…' : ''} (${b.length} bytes)`;
+const show = (x) => JSON.stringify(x, (k, v) => (typeof v === 'bigint' ? String(v) : v instanceof Uint8Array ? hex(v) : v)).slice(0, 600);
 
 function fuzz({ seconds, seed }) {
   const counts = Object.fromEntries(Object.keys(TARGETS).map((n) => [n, 0]));
