@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 
 from fuzz import harness
 from fuzz.targets import TARGETS, Target
+from vrmi import limits
 from vrmi.recording import SessionWriter, codec, open_session
 from vrmi.records import Intrinsics, PoseFrame, SessionHeader
 from vrmi.streaming import wire
@@ -36,12 +37,6 @@ KNOWN: dict[str, str] = {
                     "which must never raise",
     "room": "a hello just under 16 KiB is stored, then the state message exceeds the control limit: "
             "streaming/rooms.py Room._control / _check_stream / state_message",
-    "session_file": "a 38 KB file whose zstd chunk expands to 1.2 GiB: recording/session.py _messages "
-                    "(mcap's stream reader decompresses to the chunk's stated size)",
-    "session_records": f"{_NESTING}: recording/session.py _json",
-    "upload": f"{_NESTING}: recording/session.py _json, under pipeline/upload.py prepare_upload",
-    "intrinsics": f"{_NESTING}: capture/intrinsics.py _json; a width of 1e400 raises OverflowError "
-                  "(load_intrinsics)",
     "stereo_calibration": f"{_NESTING}: reconstruct/stereo.py StereoCalibration.load",
     "rgbd_camera": f"{_NESTING} (capture/intrinsics.py _json); a z_multiplication_factor of '1000-1' "
                    "raises ValueError: reconstruct/sources.py _folder_camera",
@@ -194,18 +189,27 @@ finite = st.floats(-1e6, 1e6, allow_nan=False)
 
 
 @st.composite
+def cameras(draw) -> Intrinsics:
+    """Any camera the reader takes: positive focal lengths, the principal point in the image."""
+    w, h = draw(st.integers(1, 10**4)), draw(st.integers(1, 10**4))
+    focal = st.floats(1e-3, 1e6, allow_nan=False)
+    return Intrinsics(draw(focal), draw(focal), draw(st.floats(0, w)), draw(st.floats(0, h)), w, h,
+                      draw(st.sampled_from(["file", "default-fov"])))
+
+
+@st.composite
 def headers(draw) -> SessionHeader:
+    """Any header the reader takes (the writer refuses what the reader would): unique joint
+    names, each joint's parent before it, a positive scale."""
     j = draw(st.integers(1, 6))
     return SessionHeader(
         hand_model=draw(st.sampled_from(["anny", "mano"])), side=draw(st.sampled_from(["right", "left"])),
-        betas=np.array(draw(st.lists(finite, max_size=10))), scale=draw(finite),
-        scale_source=draw(st.text(max_size=20)),
-        joint_names=tuple(draw(st.lists(st.text(min_size=1, max_size=10), min_size=j, max_size=j))),
-        parents=np.array(draw(st.lists(st.integers(-1, j - 1), min_size=j, max_size=j))),
-        intrinsics=Intrinsics(*draw(st.tuples(finite, finite, finite, finite)),
-                              *draw(st.tuples(st.integers(0, 10**5), st.integers(0, 10**5))),
-                              draw(st.sampled_from(["file", "default-fov"]))),
-        source_fps=draw(st.floats(0, 1000)))
+        betas=np.array(draw(st.lists(finite, max_size=10))), scale=draw(st.floats(1e-6, 1e6)),
+        scale_source=draw(st.text(min_size=1, max_size=20)),
+        joint_names=tuple(draw(st.lists(st.text(min_size=1, max_size=10), min_size=j, max_size=j,
+                                        unique=True))),
+        parents=np.array([-1] + [draw(st.integers(-1, i - 1)) for i in range(1, j)]),
+        intrinsics=draw(cameras()), source_fps=draw(st.floats(0, 1000)))
 
 
 def _arrays(draw, shape: tuple[int, ...]) -> np.ndarray:
@@ -240,7 +244,7 @@ def test_session_records_round_trip(header, data) -> None:
     back = codec.header_from_json(json.loads(codec.dumps(codec.header_to_json(header))))
     assert _same(back, header)
     frame = data.draw(frames(len(header.joint_names), data.draw(st.integers(0, 10**6)),
-                             data.draw(st.floats(0, 1e6))))
+                             data.draw(st.floats(0, limits.MAX_TIME_S))))
     message = json.loads(codec.dumps(codec.frame_to_json(frame, len(header.joint_names))))
     assert _same(codec.frame_from_json(message, len(header.joint_names)), frame)
 
