@@ -37,13 +37,6 @@ KNOWN: dict[str, str] = {
                     "which must never raise",
     "room": "a hello just under 16 KiB is stored, then the state message exceeds the control limit: "
             "streaming/rooms.py Room._control / _check_stream / state_message",
-    "stereo_calibration": f"{_NESTING}: reconstruct/stereo.py StereoCalibration.load",
-    "rgbd_camera": f"{_NESTING} (capture/intrinsics.py _json); a z_multiplication_factor of '1000-1' "
-                   "raises ValueError: reconstruct/sources.py _folder_camera",
-    "texture_photo": "a 12-byte PNG whose first chunk claims 1.4 GB makes OpenCV allocate it: "
-                     "texture/photos.py load_photo (cv2.imread, no size check)",
-    "texture_bytes": "the same PNG makes cv2.imdecode allocate ~1.9 GB; empty bytes raise cv2.error: "
-                     "texture/formats.py decode",
 }
 
 

@@ -6,7 +6,7 @@ Entry points: ``open_source(spec) -> FrameSource``, ``read_image(path) -> image`
 """
 
 from vrmi.capture.intrinsics import DEFAULT_HFOV_DEG, check_intrinsics, default_intrinsics, load_intrinsics
-from vrmi.capture.source import Frame, FrameSource, open_source, read_image, sorted_images
+from vrmi.capture.source import Frame, FrameSource, check_image_header, open_source, read_image, sorted_images
 
 __all__ = ["open_source", "Frame", "FrameSource", "load_intrinsics", "default_intrinsics",
-           "DEFAULT_HFOV_DEG", "sorted_images", "check_intrinsics", "read_image"]
+           "DEFAULT_HFOV_DEG", "sorted_images", "check_intrinsics", "read_image", "check_image_header"]

@@ -76,7 +76,7 @@ def read_image(path: str | Path, *, whole: bool = False) -> np.ndarray:
         raise VrmiError(f"{p}: no such file") from None
     except OSError as e:
         raise VrmiError(f"{p}: cannot read the image ({e.strerror or e})") from None
-    _check_header(p, data, whole)
+    check_image_header(p, data, whole)
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     except cv2.error as e:  # OpenCV's own size limit, for formats only it reads (EXR)
@@ -86,9 +86,15 @@ def read_image(path: str | Path, *, whole: bool = False) -> np.ndarray:
     return image
 
 
-def _check_header(path: Path, data: bytes, whole: bool) -> None:
-    """Pillow reads the header alone: the size, before anything is decoded; whole decodes it too
-    (a JPEG at 1/8 scale), as Pillow, unlike OpenCV, refuses a file cut off."""
+EXR_MAGIC = b"v/1\x01"  # the one format of IMAGE_SUFFIXES that only OpenCV reads
+
+
+def check_image_header(path: str | Path, data: bytes, whole: bool = False) -> None:
+    """VrmiError naming path unless data is an image of at most MAX_IMAGE_PIXELS. Pillow reads
+    the header alone: the size, before anything is decoded; whole decodes it too (a JPEG at
+    1/8 scale), as Pillow, unlike OpenCV, refuses a file cut off."""
+    if not data:
+        raise VrmiError(f"{path}: not an image (empty)")
     try:
         # Pillow warns past its own 89-megapixel limit, which the check below, stricter, turns
         # into the one error (no second line on stderr); catch_warnings restores the filters.
@@ -103,7 +109,11 @@ def _check_header(path: Path, data: bytes, whole: bool) -> None:
                     image.draft(image.mode, (1, 1))
                     image.load()
     except UnidentifiedImageError:
-        return  # a format only OpenCV reads; its own limit (2**30 pixels) applies
+        if data.startswith(EXR_MAGIC):
+            return  # OpenCV's own limit (2**30 pixels) applies
+        # A PNG cut after its first chunk's length is unidentified here, and OpenCV would
+        # allocate whatever that length claims.
+        raise VrmiError(f"{path}: not an image vrmi reads (or its header is damaged)") from None
     except VrmiError:
         raise
     except Image.DecompressionBombError:  # Pillow's, past twice its limit, before the size
@@ -111,7 +121,8 @@ def _check_header(path: Path, data: bytes, whole: bool) -> None:
     # Pillow's parsers raise many types on a damaged file: OSError when it is cut off,
     # SyntaxError, struct.error, ValueError...
     except Exception as e:
-        raise VrmiError(f"{path}: damaged image ({type(e).__name__}: {str(e)[:80]})") from None
+        raise VrmiError(f"{path}: damaged image, cannot decode it "
+                        f"({type(e).__name__}: {str(e)[:80]})") from None
 
 
 def _images(paths: list[Path], name: str) -> FrameSource:

@@ -53,11 +53,13 @@ class RGBDFrame:
     mask: np.ndarray | None = None  # (H, W) bool hand mask from the pose pipeline, or None
 
 
-def depth_unit(unit: str | float | None, what: str) -> float:
+def depth_unit(unit: object, what: str) -> float:
     """Metres per stored depth count for a unit name or number; VrmiError if unknown."""
     if unit is None:
         raise VrmiError(f"{what}: depth unit unknown; give one of {', '.join(DEPTH_UNITS)} "
                         "or a number of metres per count")
+    if isinstance(unit, bool) or not isinstance(unit, (int, float, str)):
+        raise VrmiError(f"{what}: depth unit {unit!r} must be a name or a number of metres per count")
     if isinstance(unit, (int, float)):
         value = float(unit)
     else:

@@ -21,7 +21,6 @@ Intrinsics come from the caller, else a camera file in the folder
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ import numpy as np
 from vrmi.capture import load_intrinsics
 from vrmi.capture.source import open_source, sorted_images
 from vrmi.errors import VrmiError
+from vrmi.limits import MAX_INTRINSICS_FILE_BYTES, load_json
 from vrmi.reconstruct.rgbd import RGBDFrame, depth_unit, make_frame
 from vrmi.records import Intrinsics
 
@@ -165,11 +165,11 @@ def _folder_camera(folder: Path) -> tuple[float | None, Intrinsics | None]:
         intr = load_intrinsics(f)
         unit = None
         if f.suffix == ".xml":
-            m = re.search(r"<z_multiplication_factor>\s*([0-9.eE+-]+)", f.read_text())
-            unit = float(m.group(1)) if m else None
-        else:
-            raw = json.loads(f.read_text()).get("depth_unit")
-            unit = depth_unit(raw, str(f)) if raw is not None else None
+            m = re.search(r"<z_multiplication_factor>\s*([^<\s]+)", f.read_text())
+            raw = m.group(1) if m else None
+        else:  # load_intrinsics has read it as JSON within the limits
+            raw = load_json(f.read_bytes(), MAX_INTRINSICS_FILE_BYTES).get("depth_unit")
+        unit = depth_unit(raw, str(f)) if raw is not None else None
         return unit, intr
     return None, None
 

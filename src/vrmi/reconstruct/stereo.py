@@ -11,7 +11,6 @@ Calibration file (JSON, OpenCV conventions, lengths in metres):
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ import cv2
 import numpy as np
 
 from vrmi.errors import VrmiError
+from vrmi.limits import MAX_INTRINSICS_FILE_BYTES, load_json
 from vrmi.reconstruct.rgbd import RGBDFrame, make_frame
 from vrmi.reconstruct.sources import iter_images
 from vrmi.records import Intrinsics
@@ -39,7 +39,7 @@ class StereoCalibration:
     def load(path: str | Path) -> StereoCalibration:
         path = Path(path)
         try:
-            d = json.loads(path.read_text())
+            d = load_json(path.read_bytes(), MAX_INTRINSICS_FILE_BYTES)
             return StereoCalibration(
                 (int(d["width"]), int(d["height"])),
                 np.asarray(d["K1"], float).reshape(3, 3), np.asarray(d.get("D1", [0] * 5), float).ravel(),
@@ -47,7 +47,7 @@ class StereoCalibration:
                 np.asarray(d["R"], float).reshape(3, 3), np.asarray(d["T"], float).ravel())
         except FileNotFoundError:
             raise VrmiError(f"{path}: stereo calibration file not found") from None
-        except (KeyError, ValueError, TypeError) as e:
+        except (KeyError, ValueError, TypeError, AttributeError) as e:
             raise VrmiError(f"{path}: not a stereo calibration ({type(e).__name__}: {e}); "
                             "needs width, height, K1, K2, R, T") from None
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vrmi.capture import check_image_header
 from vrmi.errors import VrmiError
 
 TEXTURE = "/vrmi/texture"
@@ -63,11 +64,14 @@ def compact_jpeg(texture: np.ndarray, max_bytes: int = 300_000) -> tuple[bytes, 
     return best_within(texture, "jpeg", max_bytes, JPEG_QUALITIES)
 
 
-def decode(data: bytes) -> np.ndarray:
-    """PNG / JPEG / WebP bytes -> uint8 image with its channels (BGR, BGRA or grey)."""
+def decode(data: bytes, what: str = "texture") -> np.ndarray:
+    """PNG / JPEG / WebP bytes -> uint8 image with its channels (BGR, BGRA or grey).
+    VrmiError naming what, before decoding, for bytes that are no image or declare too many
+    pixels (capture.check_image_header)."""
+    check_image_header(what, data)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise VrmiError("not an image OpenCV can decode")
+        raise VrmiError(f"{what}: not an image OpenCV can decode")
     return img
 
 
