@@ -141,8 +141,8 @@ class Impairment:
     """
 
     def __init__(self, ends: dict[str, tuple[str | None, str]], delay_ms: float = 50,
-                 loss_percent: float = 5, queue: int = 7):
-        self.ends, self.procs = ends, []
+                 loss_percent: float = 5, queue: int = 7, chain: str = CHAIN):
+        self.ends, self.procs, self.chain = ends, [], chain
         self.close()
         for ns, dev in ends.values():
             daemon = [sys.executable, __file__, "--queue", str(queue), "--delay-ms", str(delay_ms)]
@@ -154,11 +154,11 @@ class Impairment:
                 self.close()
                 why = line or p.stderr.read().strip()[-300:]
                 raise RuntimeError(f"nfqueue delay daemon did not start: {why}")
-            for cmd in (("-N", CHAIN),
-                        ("-A", CHAIN, "-m", "statistic", "--mode", "random",
+            for cmd in (("-N", chain),
+                        ("-A", chain, "-m", "statistic", "--mode", "random",
                          "--probability", str(loss_percent / 100), "-j", "DROP"),
-                        ("-A", CHAIN, "-j", "NFQUEUE", "--queue-num", str(queue)),
-                        ("-I", "PREROUTING", "-i", dev, "-j", CHAIN)):
+                        ("-A", chain, "-j", "NFQUEUE", "--queue-num", str(queue)),
+                        ("-I", "PREROUTING", "-i", dev, "-j", chain)):
                 r = _ipt(ns, *cmd)
                 if r.returncode != 0:
                     self.close()
@@ -172,17 +172,17 @@ class Impairment:
         for name, (ns, dev) in self.ends.items():
             out = subprocess.run([*_in(ns), "iptables-save", "-c", "-t", "raw"],
                                  capture_output=True, text=True, check=True).stdout
-            seen = re.search(rf"^\[(\d+):\d+\] -A PREROUTING -i {dev} -j {CHAIN}$", out, re.M)
-            drop = re.search(rf"^\[(\d+):\d+\] -A {CHAIN} .*-j DROP$", out, re.M)
+            seen = re.search(rf"^\[(\d+):\d+\] -A PREROUTING -i {dev} -j {self.chain}$", out, re.M)
+            drop = re.search(rf"^\[(\d+):\d+\] -A {self.chain} .*-j DROP$", out, re.M)
             r[name] = {"packets": int(seen[1]) if seen else 0, "dropped": int(drop[1]) if drop else 0}
         return r
 
     def close(self):
         for ns, dev in self.ends.values():
-            while _ipt(ns, "-D", "PREROUTING", "-i", dev, "-j", CHAIN).returncode == 0:
+            while _ipt(ns, "-D", "PREROUTING", "-i", dev, "-j", self.chain).returncode == 0:
                 pass
-            _ipt(ns, "-F", CHAIN)
-            _ipt(ns, "-X", CHAIN)
+            _ipt(ns, "-F", self.chain)
+            _ipt(ns, "-X", self.chain)
         for p in self.procs:
             p.terminate()
             p.wait(5)

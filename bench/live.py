@@ -59,10 +59,14 @@ def vrmi(command, *args, prefix=(), **kw):
 class Server:
     """`vrmi serve` as a subprocess; rooms made through its API."""
 
-    def __init__(self, host: str, config: Path):
+    def __init__(self, host: str, config: Path, port: int | None = None, stderr=subprocess.DEVNULL):
+        """port: default any free one on loopback, else 8443 (a fixed one survives a restart);
+        stderr: where the relay's JSON log goes."""
+        if port is None:
+            port = 0 if host == "127.0.0.1" else 8443
         env = {"VRMI_CONFIG_DIR": str(config), "PATH": "/usr/bin:/bin"}
-        self.proc = vrmi("serve", "--host", host, "--port", "0" if host == "127.0.0.1" else "8443",
-                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+        self.proc = vrmi("serve", "--host", host, "--port", str(port),
+                         stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
         line = self.proc.stdout.readline()
         m = re.match(r"doctor key: (https://[^/]+)/#key=(\S+)", line)
         if not m:
@@ -115,10 +119,15 @@ class Netem:
 
     tc netem on both veth ends where the kernel has sch_netem; else iptables
     random loss + NFQUEUE delay (bench/impair.py). Checked with ping across the
-    veth; `why` says why there is none. Always torn down on exit.
+    veth; `why` says why there is none. Always torn down on exit. Another benchmark that
+    may run beside this one (on a machine others share) passes its own names, addresses,
+    NFQUEUE number and iptables chain: setting up tears down whatever holds these names.
     """
 
-    def __init__(self):
+    def __init__(self, ns: str = NS, veths: tuple[str, str] = (VETH_HOST, VETH_NS),
+                 ips: tuple[str, str] = (HOST_IP, NS_IP), queue: int = 7, chain: str | None = None):
+        self.ns, (self.veth_host, self.veth_ns), (self.host_ip, self.ns_ip) = ns, veths, ips
+        self.queue, self.chain = queue, chain
         self.method = self.why = self.impair = None
         self.check: dict = {}
 
@@ -141,25 +150,25 @@ class Netem:
     def _setup(self) -> str | None:
         def sh(*cmd):
             return subprocess.run(cmd, capture_output=True, text=True)
-        in_ns = ("ip", "netns", "exec", NS)
-        steps = [("ip", "netns", "add", NS),
-                 ("ip", "link", "add", VETH_HOST, "type", "veth", "peer", "name", VETH_NS),
-                 ("ip", "link", "set", VETH_NS, "netns", NS),
-                 ("ip", "addr", "add", f"{HOST_IP}/24", "dev", VETH_HOST),
-                 ("ip", "link", "set", VETH_HOST, "up"),
-                 (*in_ns, "ip", "addr", "add", f"{NS_IP}/24", "dev", VETH_NS),
-                 (*in_ns, "ip", "link", "set", VETH_NS, "up"),
+        in_ns = ("ip", "netns", "exec", self.ns)
+        steps = [("ip", "netns", "add", self.ns),
+                 ("ip", "link", "add", self.veth_host, "type", "veth", "peer", "name", self.veth_ns),
+                 ("ip", "link", "set", self.veth_ns, "netns", self.ns),
+                 ("ip", "addr", "add", f"{self.host_ip}/24", "dev", self.veth_host),
+                 ("ip", "link", "set", self.veth_host, "up"),
+                 (*in_ns, "ip", "addr", "add", f"{self.ns_ip}/24", "dev", self.veth_ns),
+                 (*in_ns, "ip", "link", "set", self.veth_ns, "up"),
                  (*in_ns, "ip", "link", "set", "lo", "up")]
         for step in steps:
             r = sh(*step)
             if r.returncode != 0:
                 return f"`{' '.join(step)}` failed: {r.stderr.strip() or r.returncode}"
         # best effort: one wire packet per skb (no TSO/GSO bursts), so loss is per packet as on a link
-        sh("ip", "link", "set", VETH_HOST, "gso_max_segs", "1")
-        sh(*in_ns, "ip", "link", "set", VETH_NS, "gso_max_segs", "1")
+        sh("ip", "link", "set", self.veth_host, "gso_max_segs", "1")
+        sh(*in_ns, "ip", "link", "set", self.veth_ns, "gso_max_segs", "1")
         impair = ("root", "netem", "delay", "50ms", "loss", "5%")
-        netem = [("tc", "qdisc", "add", "dev", VETH_HOST, *impair),
-                 (*in_ns, "tc", "qdisc", "add", "dev", VETH_NS, *impair)]
+        netem = [("tc", "qdisc", "add", "dev", self.veth_host, *impair),
+                 (*in_ns, "tc", "qdisc", "add", "dev", self.veth_ns, *impair)]
         for step in netem:
             r = sh(*step)
             if r.returncode != 0:
@@ -168,11 +177,12 @@ class Netem:
         else:
             self.method = "tc netem (delay 50ms loss 5%) on both veth ends"
             return None
-        sh("tc", "qdisc", "del", "dev", VETH_HOST, "root")
+        sh("tc", "qdisc", "del", "dev", self.veth_host, "root")
         from impair import Impairment
         try:
-            self.impair = Impairment({"to_ns": (NS, VETH_NS), "from_ns": (None, VETH_HOST)},
-                                     delay_ms=50, loss_percent=5)
+            self.impair = Impairment({"to_ns": (self.ns, self.veth_ns), "from_ns": (None, self.veth_host)},
+                                     delay_ms=50, loss_percent=5, queue=self.queue,
+                                     **({"chain": self.chain} if self.chain else {}))
         except (RuntimeError, OSError) as e:
             return f"{no_netem}; fallback (iptables + NFQUEUE) failed: {e}"
         self.method = ("iptables statistic random 5 % loss + NFQUEUE 50 ms delay, "
@@ -183,7 +193,7 @@ class Netem:
     def _verify(self) -> str | None:
         from impair import ping_check
         before = self.counters()
-        self.check.update(ping_check(NS, HOST_IP))
+        self.check.update(ping_check(self.ns, self.host_ip))
         if self.impair:
             self.check["per_direction"] = self.loss_since(before)
         rtt = self.check["rtt_median_ms"]
@@ -202,54 +212,89 @@ class Netem:
         if self.impair is not None:
             self.impair.close()
             self.impair = None
-        subprocess.run(["ip", "link", "del", VETH_HOST], capture_output=True)
-        subprocess.run(["ip", "netns", "del", NS], capture_output=True)
+        subprocess.run(["ip", "link", "del", self.veth_host], capture_output=True)
+        subprocess.run(["ip", "netns", "del", self.ns], capture_output=True)
+
+
+# A synthetic hand stream: 21 joints, 16 of them moving, 30 Hz.
+STREAM = {"hand_model": "anny", "side": "right", "joint_names": [f"j{i}" for i in range(21)],
+          "moving": list(range(16)), "fps": 30.0}
+
+
+async def doctor_socket(http, base: str, room: dict):
+    """A doctor's WSS connection to room (a POST /api/rooms answer), the certificate pinned."""
+    import aiohttp
+
+    pin = aiohttp.Fingerprint(bytes.fromhex(room["cert_sha256"]))
+    return await http.ws_connect(f"{base.replace('https', 'wss')}/ws/doctor", ssl=pin,
+                                 protocols=("vrmi.1", f"bearer.{room['doctor_token']}"))
+
+
+def start_publisher(invite: str, stream: dict = STREAM):
+    """A real Publisher for the invitation, its hello set, running -> (publisher, its task)."""
+    from vrmi.streaming.invitation import parse_invitation, tls_for
+    from vrmi.streaming.publisher import Publisher
+
+    inv = parse_invitation(invite)
+    p = Publisher(inv, tls_for(inv))
+    p.set_stream(stream)
+    return p, asyncio.create_task(p.run())
+
+
+async def publish_synthetic(p, k: int, seconds: float, fps: float = 30.0) -> int:
+    """Identity poses at fps for seconds, wrist x = k cm (which room's they are) -> frames published.
+
+    Paced on an absolute schedule, so a late wake-up does not slow the stream down."""
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (16, 1))
+    start, n = time.monotonic(), int(seconds * fps)
+    for i in range(n):
+        p.publish_pose(wire.WirePose(i, p.clock_us(), True, 1.0, np.array([k / 100, 0, 0.4]), q))
+        await asyncio.sleep(max(0.0, start + (i + 1) / fps - time.monotonic()))
+    return n
+
+
+async def watch(ws, seconds: float, on_pose, on_control=None) -> None:
+    """Read a doctor's socket for seconds: on_pose(frame, arrival µs) for each pose frame,
+    on_control(message) for each control message; returns early when the socket closes."""
+    import aiohttp
+
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            m = await asyncio.wait_for(ws.receive(), max(0.01, end - time.monotonic()))
+        except TimeoutError:
+            break
+        if m.type != aiohttp.WSMsgType.BINARY:
+            if m.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.ERROR):
+                break
+            continue
+        kind = wire.message_type(m.data)
+        if kind == wire.POSE:
+            on_pose(wire.decode_pose(m.data), time.time_ns() // 1000)
+        elif kind == wire.CONTROL and on_control is not None:
+            on_control(wire.decode_control(m.data))
 
 
 async def concurrent_rooms(server: Server, rooms: int, seconds: float) -> dict:
     import aiohttp
 
-    from vrmi.streaming.invitation import parse_invitation, tls_for
-    from vrmi.streaming.publisher import Publisher
-
-    stream = {"hand_model": "anny", "side": "right", "joint_names": [f"j{i}" for i in range(21)],
-              "moving": list(range(16)), "fps": 30.0}
     infos = [server.room() for _ in range(rooms)]
     lat: list[int] = []
     wrong = 0
-    async with aiohttp.ClientSession() as http:
-        pin = aiohttp.Fingerprint(bytes.fromhex(infos[0]["cert_sha256"]))
-        docs = [await http.ws_connect(f"{server.base.replace('https', 'wss')}/ws/doctor", ssl=pin,
-                                      protocols=("vrmi.1", f"bearer.{r['doctor_token']}")) for r in infos]
-        pubs = []
-        for r in infos:
-            inv = parse_invitation(r["invite"])
-            p = Publisher(inv, tls_for(inv))
-            p.set_stream(stream)
-            pubs.append((p, asyncio.create_task(p.run())))
-        await asyncio.gather(*(p.connected.wait() for p, _ in pubs))
 
-        async def publish(k, p):
-            q = np.tile([0.0, 0.0, 0.0, 1.0], (16, 1))
-            for i in range(int(seconds * 30)):
-                p.publish_pose(wire.WirePose(i, p.clock_us(), True, 1.0, np.array([k / 100, 0, 0.4]), q))
-                await asyncio.sleep(1 / 30)
-
-        async def watch(k, ws):
+    def seen(k):
+        def on_pose(f, arrival_us):
             nonlocal wrong
-            end = time.monotonic() + seconds
-            while time.monotonic() < end:
-                try:
-                    m = await asyncio.wait_for(ws.receive(), max(0.01, end - time.monotonic()))
-                except TimeoutError:
-                    break
-                if m.type == aiohttp.WSMsgType.BINARY and wire.message_type(m.data) == wire.POSE:
-                    f = wire.decode_pose(m.data)
-                    lat.append(time.time_ns() // 1000 - f.capture_us)
-                    wrong += abs(f.translation[0] - k / 100) > 1e-3
+            lat.append(arrival_us - f.capture_us)
+            wrong += abs(f.translation[0] - k / 100) > 1e-3
+        return on_pose
 
-        await asyncio.gather(*(publish(k, p) for k, (p, _) in enumerate(pubs)),
-                             *(watch(k, ws) for k, ws in enumerate(docs)))
+    async with aiohttp.ClientSession() as http:
+        docs = [await doctor_socket(http, server.base, r) for r in infos]
+        pubs = [start_publisher(r["invite"]) for r in infos]
+        await asyncio.gather(*(p.connected.wait() for p, _ in pubs))
+        await asyncio.gather(*(publish_synthetic(p, k, seconds) for k, (p, _) in enumerate(pubs)),
+                             *(watch(ws, seconds, seen(k)) for k, ws in enumerate(docs)))
         for p, t in pubs:
             p.stop()
             await t
