@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = ["pose", "texture", "texture_budget", "live", "rgbd"]
+BENCHMARKS = ["pose", "texture", "texture_budget", "live", "rgbd", "hardening"]
 
 
 def main(names: list[str]) -> int:
