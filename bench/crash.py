@@ -89,6 +89,16 @@ def reap_orphans(pids: list[int]) -> int:
     return left
 
 
+def start_server(config: Path, log: Path, port: int | None = None) -> Server:
+    """`vrmi serve` on loopback, its JSON log appended to log; a failed start says what it logged."""
+    with log.open("a") as f:
+        try:
+            return Server("127.0.0.1", config, port=port, stderr=f)
+        except RuntimeError as e:
+            tail = log.read_text().strip().splitlines()[-5:]
+            raise RuntimeError(f"{e}; its log ends: {tail}") from None
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -123,8 +133,11 @@ def said(stderr: str) -> dict:
     """What a command said on stderr: its last line, and whether it was one line (bad input and
     refusals should be: "vrmi CMD: error: ..." and exit status 2) or a traceback."""
     lines = [line for line in stderr.strip().splitlines() if line.strip()]
-    return {"lines": len(lines), "traceback": "Traceback (most recent call last)" in stderr,
-            "last": lines[-1][-300:] if lines else ""}
+    r = {"lines": len(lines), "traceback": "Traceback (most recent call last)" in stderr,
+         "last": lines[-1][-300:] if lines else ""}
+    if r["traceback"]:  # the record of a failure to report
+        r["text"] = stderr.strip()[-3000:]
+    return r
 
 
 def process_run(video: Path, out: Path, kill_after=None, options=()) -> dict:
@@ -391,11 +404,10 @@ async def crash_serve(session: Path, work: Path, runs: int, rng: random.Random, 
     """runs kills of `vrmi serve` during an upload to it (within 1.5 upload_s of its start) or, half
     of them (all with after_delivery), within 1 s after the upload said it was delivered."""
     expected = await asyncio.to_thread(upload_digests, session)
-    config, port, results = work / "serve-config", free_port(), []
-    log = (work / "serve.log").open("a")
+    config, port, results, log = work / "serve-config", free_port(), [], work / "serve.log"
     server: Server | None = None
     try:
-        server = Server("127.0.0.1", config, port=port, stderr=log)
+        server = start_server(config, log, port)
         for _ in range(runs):
             room = await asyncio.to_thread(server.room)
             proc = vrmi("upload", str(session), "--join", room["invite"], "--timeout", "60",
@@ -409,7 +421,7 @@ async def crash_serve(session: Path, work: Path, runs: int, rng: random.Random, 
             results.append(r)
             began = time.monotonic()
             try:
-                server = Server("127.0.0.1", config, port=port, stderr=log)
+                server = start_server(config, log, port)
             except RuntimeError as e:
                 server, r["restart_s"], r["restart_error"] = None, None, str(e)
                 proc.kill()
@@ -428,7 +440,6 @@ async def crash_serve(session: Path, work: Path, runs: int, rng: random.Random, 
     finally:
         if server is not None:
             server.close()
-        log.close()
     done = [r for r in results if r["restart_s"] is not None]
     return {"runs": results, "kills": sum(r["killed"] for r in results),
             "restarted": len(done), "restart_s": percentiles([r["restart_s"] for r in done], (50, 90)),
@@ -446,7 +457,7 @@ async def crash_serve(session: Path, work: Path, runs: int, rng: random.Random, 
 
 async def network_parts(args, video: Path, session: Path, work: Path) -> dict:
     result = {}
-    server = Server("127.0.0.1", work / "config", stderr=subprocess.DEVNULL)
+    server = start_server(work / "config", work / "relay.log")
     try:
         if args.upload:
             result["upload"] = await crash_upload(server, session, args.upload, random.Random(args.seed + 1))

@@ -64,7 +64,8 @@ class Server:
         stderr: where the relay's JSON log goes."""
         if port is None:
             port = 0 if host == "127.0.0.1" else 8443
-        env = {"VRMI_CONFIG_DIR": str(config), "PATH": "/usr/bin:/bin"}
+        # This checkout's code, whichever environment's vrmi is installed
+        env = {"VRMI_CONFIG_DIR": str(config), "PATH": "/usr/bin:/bin", "PYTHONPATH": str(REPO / "src")}
         self.proc = vrmi("serve", "--host", host, "--port", str(port),
                          stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
         line = self.proc.stdout.readline()
