@@ -10,7 +10,8 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BENCHMARKS = ["pose", "texture", "texture_budget", "live", "rgbd", "fuzz"]
+# hardening runs bench/fuzz.py, bench/soak.py and bench/crash.py itself.
+BENCHMARKS = ["pose", "texture", "texture_budget", "live", "rgbd", "hardening"]
 
 
 def main(names: list[str]) -> int:
