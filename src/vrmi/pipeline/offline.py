@@ -118,7 +118,8 @@ def track_report(t: Track) -> dict:
 
 def write_session(path: str | Path, t: Track, texture: Texture | None, report: dict) -> None:
     """The track's poses, video frames (when kept), texture channels and report as a
-    session at path; on any failure nothing is left there, not even the .partial."""
+    session at path; on any failure it raises, nothing is left there, not even the .partial
+    (killed, the process leaves the .partial, readable as far as it got: docs/session.md)."""
     writer = SessionWriter(path, t.header)
     try:
         with writer as w:

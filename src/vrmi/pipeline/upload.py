@@ -121,3 +121,5 @@ async def deliver(upload: Upload, sink: PoseSink, link: asyncio.Future, timeout:
             raise VrmiError(f"{upload.session}: not delivered: {e}") from None
     finally:
         waiting.cancel()
+        # Retrieved, so that blobs failed by a lost link are not logged as never retrieved.
+        waiting.add_done_callback(lambda f: f.cancelled() or f.exception())
