@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from vrmi.errors import VrmiError
-
 HELP = "reconstruct a mesh of the hand per RGB-D frame into a session (Draco meshes)"
 DESCRIPTION = """\
 Reconstruct the hand's surface for every frame of an RGB-D input and store the
@@ -61,30 +59,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _source(args):
-    from vrmi.capture import load_intrinsics
-
-    intr = load_intrinsics(args.intrinsics) if args.intrinsics else None
-    if args.input in ("oakd", "realsense"):
-        from vrmi.reconstruct.cameras import open_camera
-
-        return open_camera(args.input, args.frames)
-    if args.right or args.stereo_calib:
-        if not (args.right and args.stereo_calib):
-            raise VrmiError(f"{args.input}: stereo needs both --right and --stereo-calib")
-        from vrmi.reconstruct.stereo import StereoSource
-
-        return StereoSource(args.input, args.right, args.stereo_calib, fps=args.fps)
-    if args.onnx:
-        from vrmi.reconstruct.monocular import MonocularDepth, MonocularParams, MonocularSource
-
-        model = MonocularDepth(args.onnx, MonocularParams(output=args.onnx_output, scale=args.onnx_scale))
-        return MonocularSource(args.input, model, intr, fps=args.fps)
-    from vrmi.reconstruct.sources import open_recording
-
-    return open_recording(args.input, args.layout, intr, args.depth_unit, args.fps, args.color, args.masks)
-
-
 def _params(args):
     from vrmi.reconstruct import (
         BallPivotingParams,
@@ -107,14 +81,13 @@ def _params(args):
 
 def run(args) -> int:
     """Run `vrmi reconstruct`; bad input raises VrmiError (one line and exit 2 from vrmi.cli)."""
-    from vrmi.reconstruct import reconstruct
-    from vrmi.reconstruct.handmask import MaskedSource
+    from vrmi.pipeline.rgbd import RGBDInput, reconstruct_rgbd
 
-    source = _source(args)
-    if not args.no_hand_mask:
-        source = MaskedSource(source)
-    report = reconstruct(source, args.output, _params(args),
-                         max_frames=args.frames, views=args.views)
+    inp = RGBDInput(args.input, args.intrinsics, args.layout, args.depth_unit, args.fps, args.color,
+                    args.masks, args.frames, args.right, args.stereo_calib, args.onnx,
+                    args.onnx_output, args.onnx_scale)
+    report = reconstruct_rgbd(inp, args.output, _params(args), hand_mask=not args.no_hand_mask,
+                              views=args.views)
     if not args.quiet:
         print("\n".join(report.lines()))
     return 0
