@@ -18,11 +18,12 @@ from vrmi.streaming.adapters import peer_certificate_der
 from vrmi.streaming.errors import AuthError, BlobRefused, Refused
 from vrmi.streaming.invitation import parse_invitation, redeem, tls_for
 from vrmi.streaming.log import setup_logging
+from vrmi.streaming.outbox import Viewer
 from vrmi.streaming.publisher import Publisher
 from vrmi.streaming.quic_config import configuration
 from vrmi.streaming.quic_link import QuicLink
 from vrmi.streaming.quic_relay import QuicRelay
-from vrmi.streaming.rooms import PATIENT, Registry, Room, Viewer
+from vrmi.streaming.rooms import PATIENT, Registry, Room
 from vrmi.streaming.server import RelayServer
 from vrmi.streaming.tls import ensure_self_signed
 
@@ -36,13 +37,13 @@ def tls(tmp_path_factory):
     return ensure_self_signed(tmp_path_factory.mktemp("tls"))
 
 
-def serve(tls, registry_type=Registry, quic=False, **kw):
+def serve(tls, registry_type=Registry, quic=False, server_kw=None, **kw):
     """Run an async test body against a fresh server (and its QUIC side when quic):
-    body(server, http, pin)."""
+    body(server, http, pin). server_kw: RelayServer's own arguments (limits, trusted proxies)."""
     def wrap(body):
         async def main():
             setup_logging(LOG)
-            server = RelayServer(*tls, port=0, registry=registry_type(**kw))
+            server = RelayServer(*tls, port=0, registry=registry_type(**kw), **(server_kw or {}))
             await server.start()
             relay = QuicRelay(server) if quic else None
             pin = aiohttp.Fingerprint(bytes.fromhex(server.fingerprint))
@@ -407,11 +408,11 @@ def test_a_quic_link_can_trust_the_server_by_a_ca_file(tls):
 
 
 def test_what_the_adapter_reads_of_aiohttp_and_aioquic_is_still_there(tls):
-    """adapters.py reads the libraries' state beyond sending and receiving (the port a site got,
-    the certificate a QUIC peer showed): an upgrade that moves either fails here, by name."""
+    """adapters.py reads aioquic's state beyond sending and receiving (the certificate a QUIC
+    peer showed): an upgrade that moves it fails here, by name."""
     @serve(tls, quic=True)
     async def body(server, http, pin):
-        assert server.port != 0  # listening_port, for port=0
+        assert server.port != 0  # the port the system chose for port=0
         assert (await http.get(f"{server.base_url}/api/health", ssl=pin)).status == 200
         config = configuration(is_client=True)
         config.verify_mode = ssl.CERT_NONE

@@ -5,6 +5,8 @@ from __future__ import annotations
 import asyncio
 import sys
 
+from vrmi.streaming.limits import Limits
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("serve", help="host inspection rooms for doctors and patients",
@@ -20,12 +22,22 @@ def add_parser(sub) -> None:
     p.add_argument("--upload-memory-mib", type=int, default=2048,
                    help="memory for what patients upload (hand model, texture, recording, key "
                         "frames), all rooms together; an upload past it is refused (default 2048)")
+    p.add_argument("--max-connections", type=int, default=Limits.max_connections,
+                   help="HTTPS/WSS connections held at once; past it a new one is answered 503 "
+                        f"(default {Limits.max_connections}; keep it under the open-files limit)")
+    p.add_argument("--max-connections-per-address", type=int, default=Limits.max_connections_per_address,
+                   help="connections from one client address; past it 429 (default "
+                        f"{Limits.max_connections_per_address}; a --trusted-proxy is exempt)")
+    p.add_argument("--trusted-proxy", action="append", default=[], metavar="ADDR",
+                   help="a reverse proxy (address or network) whose X-Forwarded-For / Forwarded "
+                        "client address is believed, for the wrong-code throttle; repeatable")
     p.add_argument("--create-room", action="store_true",
                    help="create one room at start and print its doctor link and invitation")
 
 
 def run(args) -> int:
     from vrmi.errors import VrmiError
+    from vrmi.streaming.guard import TrustedProxies
 
     if bool(args.cert) != bool(args.key):
         raise VrmiError("--cert and --key go together")
@@ -33,6 +45,13 @@ def run(args) -> int:
         raise VrmiError(f"--port {args.port}: not a port")
     if args.upload_memory_mib < 1:
         raise VrmiError(f"--upload-memory-mib {args.upload_memory_mib}: at least 1")
+    for flag in ("max_connections", "max_connections_per_address"):
+        if getattr(args, flag) < 1:
+            raise VrmiError(f"--{flag.replace('_', '-')} {getattr(args, flag)}: at least 1")
+    try:
+        TrustedProxies(args.trusted_proxy)
+    except ValueError as e:
+        raise VrmiError(f"--trusted-proxy: {e}") from None
     asyncio.run(_serve(args))
     return 0
 
@@ -49,7 +68,10 @@ async def _serve(args) -> None:
     hosts = tuple(h for h in (args.host, args.public_host) if h and h not in ("0.0.0.0", "::"))
     cert, key = (Path(args.cert), Path(args.key)) if args.cert else ensure_self_signed(hosts=hosts)
     registry = Registry(args.token_ttl_h * 3600, blob_memory=args.upload_memory_mib << 20)
-    server = RelayServer(cert, key, args.host, args.port, registry, public_host=args.public_host)
+    limits = Limits(max_connections=args.max_connections,
+                    max_connections_per_address=args.max_connections_per_address)
+    server = RelayServer(cert, key, args.host, args.port, registry, public_host=args.public_host,
+                         limits=limits, trusted_proxies=args.trusted_proxy)
     await server.start()
     quic = None
     if not args.no_quic:

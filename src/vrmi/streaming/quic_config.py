@@ -5,12 +5,12 @@ from __future__ import annotations
 from aioquic.quic.configuration import QuicConfiguration
 
 from vrmi.streaming import wire
+from vrmi.streaming.limits import QUIC_IDLE_TIMEOUT_S
 
 ALPN = "vrmi/1"
-IDLE_TIMEOUT_S = 6.0  # a vanished patient is noticed this soon (pings come every 2 s)
 
 
 def configuration(is_client: bool) -> QuicConfiguration:
     """vrmi's ALPN and idle timeout, and datagrams as large as any message."""
-    return QuicConfiguration(is_client=is_client, alpn_protocols=[ALPN], idle_timeout=IDLE_TIMEOUT_S,
+    return QuicConfiguration(is_client=is_client, alpn_protocols=[ALPN], idle_timeout=QUIC_IDLE_TIMEOUT_S,
                              max_datagram_frame_size=wire.MAX_MESSAGE)

@@ -7,6 +7,12 @@ hello, blob chunks, pings) goes on one bidirectional stream, reliable and in
 order, each message length-prefixed (wire.frame_stream). The first stream
 message must be {"kind": "auth", "token": ...}; the server answers
 {"kind": "welcome"}, or {"kind": "error", "status": 401|403} and closes.
+
+Before any of it, a client's address is validated (a Retry packet, so a spoofed source
+cannot make the relay hold connections or reflect its handshake), the connection passes the
+relay's QUIC gate (limits.Limits.quic_max_connections, and per address), and its auth must
+come within limits.Limits.auth_timeout_s. Closing codes are 0x1000 + an HTTP status, except
+the gate's refusal during the handshake: QUIC's CONNECTION_REFUSED with the reason.
 """
 
 from __future__ import annotations
@@ -18,9 +24,11 @@ from typing import Any
 from aioquic.asyncio import QuicConnectionProtocol, serve
 from aioquic.asyncio.server import QuicServer
 from aioquic.quic.events import ConnectionTerminated, DatagramFrameReceived, QuicEvent, StreamDataReceived
+from aioquic.quic.packet import QuicErrorCode
 
 from vrmi.streaming import wire
 from vrmi.streaming.errors import AuthError, WireError
+from vrmi.streaming.guard import Gate, Rate
 from vrmi.streaming.log import event
 from vrmi.streaming.quic_config import configuration
 from vrmi.streaming.rooms import PATIENT, Room
@@ -38,14 +46,50 @@ class _Patient:
 
 
 class _ServerProtocol(QuicConnectionProtocol):
-    def __init__(self, *args: Any, relay: RelayServer, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, relay: RelayServer, gate: Gate, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self.relay, self.patient = relay, _Patient(self)
+        self.relay, self.patient, self._gate = relay, _Patient(self), gate
         self.room: Room | None = None
         self._stream: int | None = None
         self._decoder = wire.StreamDecoder()
+        self._address: str | None = None  # once it is through the gate
+        self._rate = Rate(relay.limits.patient_messages_per_s, relay.limits.patient_burst)
+        self._auth_deadline: asyncio.TimerHandle | None = None
+        self._gated = False
+
+    def datagram_received(self, data: bytes | str, addr: Any) -> None:
+        super().datagram_received(data, addr)
+        if not self._gated:
+            self._gated = True
+            self._admit(str(addr[0]))
+
+    def _admit(self, address: str) -> None:
+        """At the first datagram: by now its address is validated (Retry) and its Initial
+        processed, so a refusal reaches the client."""
+        refusal = self._gate.admit(address)
+        if refusal is not None:
+            # Mid-handshake an application's code would reach the client as APPLICATION_ERROR:
+            # QUIC's own refusal says it plainly, with the reason.
+            self._quic.close(error_code=QuicErrorCode.CONNECTION_REFUSED, frame_type=0,
+                             reason_phrase=refusal[1])
+            self.transmit()
+            return
+        self._address = address
+        self._auth_deadline = asyncio.get_running_loop().call_later(
+            self.relay.limits.auth_timeout_s, self._no_auth)
+
+    def _no_auth(self) -> None:
+        if self.room is None:
+            event("auth_denied", route="quic", status=408, reason="no auth in time")
+            self.close(error_code=0x1000 + 408, reason_phrase="authenticate first")
 
     def quic_event_received(self, ev: QuicEvent) -> None:
+        if isinstance(ev, ConnectionTerminated):
+            if self._auth_deadline is not None:
+                self._auth_deadline.cancel()
+            if self._address is not None:
+                self._gate.release(self._address)
+                self._address = None
         if isinstance(ev, StreamDataReceived):
             if self._stream is None:
                 self._stream = ev.stream_id
@@ -58,11 +102,17 @@ class _ServerProtocol(QuicConnectionProtocol):
                 self.close(error_code=0x1009 if self.room else 0x1401, reason_phrase="oversized message")
                 return
             for m in messages:
+                if not self._rate.allow():  # a reliable stream cannot drop one: refused whole
+                    self._reject(WireError("message: past the connection's message rate"))
+                    self.close(error_code=0x1000 + 429, reason_phrase="too many messages")
+                    return
                 self._message(m)
         elif isinstance(ev, DatagramFrameReceived):
             if self.room is None:
                 return
-            if ev.data[1:2] != bytes([wire.POSE]):
+            if not self._rate.allow():  # poses are latest-wins: an excess one is dropped
+                self._reject(WireError("message: past the connection's message rate"))
+            elif ev.data[1:2] != bytes([wire.POSE]):
                 self._reject(WireError("message: only pose frames go as datagrams"))
                 return
             self.room.on_patient_message(ev.data)
@@ -115,13 +165,16 @@ class QuicRelay:
 
     def __init__(self, relay: RelayServer) -> None:
         self.relay = relay
+        limits = relay.limits
+        self.gate = Gate(limits.quic_max_connections, limits.max_connections_per_address, relay.trusted)
         self._server: QuicServer | None = None
 
     async def start(self) -> None:
         config = configuration(is_client=False)
         config.load_cert_chain(str(self.relay.cert), str(self.relay.key))
-        self._server = await serve(self.relay.host, self.relay.port, configuration=config,
-                                   create_protocol=functools.partial(_ServerProtocol, relay=self.relay))
+        self._server = await serve(self.relay.host, self.relay.port, configuration=config, retry=True,
+                                   create_protocol=functools.partial(_ServerProtocol, relay=self.relay,
+                                                                     gate=self.gate))
         event("quic_started", host=self.relay.host, port=self.relay.port)
 
     def stop(self) -> None:

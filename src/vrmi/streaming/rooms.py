@@ -8,8 +8,8 @@ dump (or a log line) cannot be replayed.
 
 from __future__ import annotations
 
-import asyncio
 import hashlib
+import json
 import logging
 import secrets
 import time
@@ -19,17 +19,27 @@ from typing import Any, Protocol
 
 from vrmi.streaming import wire
 from vrmi.streaming.errors import AuthError, WireError
+from vrmi.streaming.limits import (
+    BLOB_MEMORY,
+    CODE_FAILURES_PER_MINUTE,
+    CODE_FAILURES_TOTAL_PER_MINUTE,
+    CODE_TTL_S,
+    MAX_FPS,
+    MAX_JOINTS,
+    MAX_NAME,
+    MAX_POSE_JOINTS,
+    MAX_STREAM_JSON,
+    PARTIAL_IDLE_S,
+    TOKEN_TTL_S,
+)
 from vrmi.streaming.log import event
+from vrmi.streaming.outbox import Viewer
 
 PATIENT, DOCTOR = "patient", "doctor"
 # Short codes: no 0/O, 1/I/L, U (it reads as V); 8 of them is ~39 bits, and a
 # code is single-use, short-lived and throttled.
 CODE_ALPHABET = "ABCDEFGHJKMNPQRSTVWXYZ23456789"
-CODE_FAILURES_PER_MINUTE = 20  # from one client address
-CODE_FAILURES_TOTAL_PER_MINUTE = 200  # from all of them together
 STREAM_FIELDS = ("hand_model", "side", "joint_names", "moving", "fps")
-BLOB_MEMORY = 2 << 30  # bytes all rooms' blobs may hold together, by default
-PARTIAL_IDLE_S = 300.0  # uploads whose patient sent nothing for this long are abandoned (prune)
 
 
 def now_us() -> int:
@@ -53,45 +63,6 @@ class Grant:
     scope: str
     expires: float  # time.time()
     revoked: bool = False
-
-
-class Viewer:
-    """One doctor's outbox: control messages in order, poses latest-wins.
-
-    A slow doctor never builds a queue of stale poses: a pose that has not
-    gone out yet is replaced by the next one (and counted in .replaced).
-    """
-
-    def __init__(self, control_limit: int = 256) -> None:
-        self._pose: bytes | None = None
-        self._controls: deque[bytes] = deque(maxlen=control_limit)
-        self._ready = asyncio.Event()
-        self.replaced = 0
-
-    @property
-    def pending(self) -> bool:
-        """Whether a message is still waiting to go out."""
-        return bool(self._controls) or self._pose is not None
-
-    def push_pose(self, data: bytes) -> None:
-        if self._pose is not None:
-            self.replaced += 1
-        self._pose = data
-        self._ready.set()
-
-    def push_control(self, data: bytes) -> None:
-        self._controls.append(data)
-        self._ready.set()
-
-    async def next(self) -> bytes:
-        while True:
-            if self._controls:
-                return self._controls.popleft()
-            if self._pose is not None:
-                data, self._pose = self._pose, None
-                return data
-            self._ready.clear()
-            await self._ready.wait()
 
 
 @dataclass
@@ -161,7 +132,7 @@ class Room:
         """A new doctor: gets the room's state and latest pose at once."""
         v = Viewer()
         self.viewers.add(v)
-        v.push_control(self.state_message())
+        v.push_state(self.state_message())
         if self.latest_pose is not None:
             v.push_pose(self.latest_pose)
         return v
@@ -179,9 +150,14 @@ class Room:
             "blobs": {k: {"sha256": b.digest, "size": len(b.data)} for k, b in self.blobs.items()},
         })
 
-    def broadcast(self, message: bytes) -> None:
+    def broadcast(self, message: bytes, in_state: bool = False) -> None:
         for v in self.viewers:
-            v.push_control(message)
+            v.push_control(message, in_state)
+
+    def broadcast_state(self) -> None:
+        message = self.state_message()
+        for v in self.viewers:
+            v.push_state(message)
 
     def on_doctor_message(self, data: bytes) -> list[bytes]:
         """A doctor may only ping (for clock sync); anything else is counted and ignored."""
@@ -201,13 +177,13 @@ class Room:
         """conn becomes the room's publisher; returns the one it replaces, if any."""
         old, self.patient = self.patient, conn
         self._last_seq = None  # a new connection may restart its sequence numbers
-        self.broadcast(self.state_message())
+        self.broadcast_state()
         return old
 
     def detach_patient(self, conn: Connection) -> None:
         if self.patient is conn:
             self.patient = None
-            self.broadcast(self.state_message())
+            self.broadcast_state()
 
     def reject(self, error: Exception) -> None:
         # "pose frame: truncated ..." -> counted under "pose frame"
@@ -271,8 +247,8 @@ class Room:
         if old is not None:  # the new version's bytes were reserved with its offer
             self.memory.release(len(old.data))
         self.stats[f"blobs_stored:{c.blob}"] += 1
-        self.broadcast(wire.encode_control({"kind": "blob", "blob": c.blob,
-                                            "sha256": c.digest.hex(), "size": len(whole)}))
+        self.broadcast(wire.encode_control({"kind": "blob", "blob": c.blob, "sha256": c.digest.hex(),
+                                            "size": len(whole)}), in_state=True)
         return [wire.encode_control({"kind": "stored", "blob": c.blob, "sha256": c.digest.hex()})]
 
     def _control(self, msg: dict[str, Any]) -> list[bytes]:
@@ -282,7 +258,7 @@ class Room:
         if kind == "hello":
             self.stream = _check_stream(msg.get("stream"))
             self._last_seq = None
-            self.broadcast(self.state_message())
+            self.broadcast_state()
             return []
         if kind == "offer":
             return [self._offer(msg)]
@@ -354,23 +330,41 @@ def pong(ping: dict[str, Any]) -> bytes:
                                 "server_us": now_us()})
 
 
+def _is_name(value: object) -> bool:
+    return isinstance(value, str) and 0 < len(value) <= MAX_NAME
+
+
 def _check_stream(stream: object) -> dict[str, Any]:
+    """The hello's stream, checked whole: every state message carries it, so one that could
+    not fit a control message would keep every doctor out of the room."""
     if not isinstance(stream, dict) or any(k not in stream for k in STREAM_FIELDS):
         raise WireError(f"control: hello needs a stream with {', '.join(STREAM_FIELDS)}")
-    names, moving = stream["joint_names"], stream["moving"]
-    if (not isinstance(names, list) or not all(isinstance(n, str) for n in names)
-            or not isinstance(moving, list) or len(moving) > 255
-            or not all(isinstance(j, int) and 0 <= j < len(names) for j in moving)):
-        raise WireError("control: hello's joint_names / moving are not consistent")
+    names, moving, fps = stream["joint_names"], stream["moving"], stream["fps"]
+    if not isinstance(names, list) or not 0 < len(names) <= MAX_JOINTS or not all(map(_is_name, names)):
+        raise WireError(f"control: hello's joint_names are not 1 to {MAX_JOINTS} names of 1 to "
+                        f"{MAX_NAME} characters")
+    # type() is int: a JSON true is not a joint index.
+    if (not isinstance(moving, list) or len(moving) > MAX_POSE_JOINTS
+            or not all(type(j) is int and 0 <= j < len(names) for j in moving)
+            or len(set(moving)) != len(moving)):
+        raise WireError("control: hello's moving are not distinct indices into joint_names")
+    if type(fps) not in (int, float) or not 0 < fps <= MAX_FPS:
+        raise WireError(f"control: hello's fps is not a number in (0, {MAX_FPS:g}]")
+    if not _is_name(stream["hand_model"]):
+        raise WireError(f"control: hello's hand_model is not a name of 1 to {MAX_NAME} characters")
     if stream["side"] not in ("right", "left"):
         raise WireError("control: hello's side is not right or left")
-    return {k: stream[k] for k in STREAM_FIELDS}
+    checked = {k: stream[k] for k in STREAM_FIELDS}
+    # Escaped non-ASCII names can still pass the limit the counts above set.
+    if len(json.dumps(checked, separators=(",", ":"))) > MAX_STREAM_JSON:
+        raise WireError(f"control: hello's stream is over {MAX_STREAM_JSON} bytes")
+    return checked
 
 
 class Registry:
     """All rooms and their tokens. Tokens: 256-bit random, expiring, revocable."""
 
-    def __init__(self, token_ttl_s: float = 12 * 3600, code_ttl_s: float = 15 * 60,
+    def __init__(self, token_ttl_s: float = TOKEN_TTL_S, code_ttl_s: float = CODE_TTL_S,
                  blob_memory: int = BLOB_MEMORY) -> None:
         self.token_ttl_s, self.code_ttl_s = token_ttl_s, code_ttl_s
         self.blob_memory = BlobMemory(blob_memory)  # shared by all rooms

@@ -27,6 +27,7 @@ import logging
 import os
 import re
 import secrets
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -35,9 +36,18 @@ from aiohttp.typedefs import Handler
 
 from vrmi.errors import VrmiError
 from vrmi.streaming import wire
-from vrmi.streaming.adapters import listening_port
 from vrmi.streaming.errors import AuthError, WireError
+from vrmi.streaming.guard import Gate, HttpGate, Rate, TrustedProxies
+from vrmi.streaming.limits import (
+    CLOSE_DRAIN_S,
+    CLOSE_TOO_SLOW,
+    MAX_REQUEST_BODY,
+    PRUNE_INTERVAL_S,
+    WS_HEARTBEAT_S,
+    Limits,
+)
 from vrmi.streaming.log import event
+from vrmi.streaming.outbox import Viewer
 from vrmi.streaming.rooms import DOCTOR, PATIENT, Registry, Room
 from vrmi.streaming.tls import fingerprint, server_context
 
@@ -77,11 +87,16 @@ _IMPORTMAP = re.compile(rb'<script type="importmap">(.*?)</script>', re.S)
 
 
 class RelayServer:
-    """One aiohttp application on one TLS port; QUIC (quic_relay.py) may share the port number."""
+    """One aiohttp application on one TLS port; QUIC (quic_relay.py) may share the port number.
+
+    limits: what each connection may do and how many there may be (limits.Limits);
+    trusted_proxies: reverse proxies (addresses or networks) whose forwarded client
+    address is believed, for the wrong-code throttle; nobody's by default."""
 
     def __init__(self, cert: Path, key: Path, host: str = "127.0.0.1", port: int = 8443,
                  registry: Registry | None = None, doctor_key: str | None = None,
-                 public_host: str | None = None, prune_interval_s: float = 60.0) -> None:
+                 public_host: str | None = None, prune_interval_s: float = PRUNE_INTERVAL_S,
+                 limits: Limits | None = None, trusted_proxies: Iterable[str] = ()) -> None:
         self.cert, self.key, self.host, self.port = Path(cert), Path(key), host, port
         self.public_host = public_host or host
         self.registry = registry or Registry()
@@ -92,7 +107,13 @@ class RelayServer:
         self.iwer = find_node_package("iwer", IWER_MODULE)
         self.counters: dict[str, int] = {"rejected": 0, "connections": 0}
         self.prune_interval_s = prune_interval_s
+        self.limits = limits or Limits()
+        self.trusted = TrustedProxies(trusted_proxies)
+        self.gate = Gate(self.limits.max_connections, self.limits.max_connections_per_address,
+                         self.trusted)
         self._runner: web.AppRunner | None = None
+        self._listener: asyncio.Server | None = None
+        self._http: HttpGate | None = None
         self._tasks: set[asyncio.Task] = set()
         self._index, self._csp = self._page()
 
@@ -100,7 +121,7 @@ class RelayServer:
 
     async def start(self) -> int:
         """Listen; returns the port (useful with port=0)."""
-        app = web.Application(client_max_size=64 * 1024, middlewares=[self._headers])
+        app = web.Application(client_max_size=MAX_REQUEST_BODY, middlewares=[self._headers])
         app.add_routes([
             web.get("/", self._page_handler),
             web.get("/join", self._page_handler),
@@ -119,12 +140,18 @@ class RelayServer:
             web.get("/ws/patient", self._ws_patient),
             web.get("/ws/doctor", self._ws_doctor),
         ])
-        self._runner = web.AppRunner(app, access_log=None, handle_signals=False)
+        # aiohttp closes a connection idle this long without a whole request head: the header
+        # deadline (slowloris), from the connection's start or its last response.
+        self._runner = web.AppRunner(app, access_log=None, handle_signals=False,
+                                     keepalive_timeout=self.limits.header_timeout_s)
         await self._runner.setup()
-        site = web.TCPSite(self._runner, self.host, self.port,
-                           ssl_context=server_context(self.cert, self.key))
-        await site.start()
-        self.port = listening_port(self._runner)
+        assert self._runner.server is not None
+        # Our own listener, not a TCPSite: every connection passes the gate (caps, request rate).
+        self._http = HttpGate(self._runner.server, self.gate, self.limits)
+        self._listener = await asyncio.get_running_loop().create_server(
+            self._http, self.host, self.port, ssl=server_context(self.cert, self.key),
+            ssl_handshake_timeout=self.limits.handshake_timeout_s)
+        self.port = int(self._listener.sockets[0].getsockname()[1])
         self._tasks.add(asyncio.create_task(self._prune_loop()))
         event("server_started", host=self.host, port=self.port, cert_sha256=self.fingerprint)
         return self.port
@@ -132,6 +159,8 @@ class RelayServer:
     async def stop(self) -> None:
         for t in self._tasks:
             t.cancel()
+        if self._listener:
+            self._listener.close()
         if self._runner:
             await self._runner.cleanup()
         event("server_stopped")
@@ -160,8 +189,8 @@ class RelayServer:
                     await conn.close(code=4000 + e.status, message=e.reason.encode())
 
     async def _end_connections(self, room: Room, reason: bytes) -> None:
-        """Close every connection of a room (doctors get what is queued first, up to 1 s)."""
-        for _ in range(100):
+        """Close every connection of a room (doctors get what is queued first, a while)."""
+        for _ in range(round(CLOSE_DRAIN_S / 0.01)):
             if not any(v.pending for v in room.viewers):
                 break
             await asyncio.sleep(0.01)
@@ -199,6 +228,11 @@ class RelayServer:
     @web.middleware
     async def _headers(self, request: web.Request, handler: Handler) -> web.StreamResponse:
         try:
+            rate = self._http.rate(request.transport) if self._http else None
+            if rate is not None and not rate.allow():
+                raise web.HTTPTooManyRequests(text='{"error": "too many requests on this connection"}',
+                                              content_type="application/json",
+                                              headers={"Connection": "close"})
             response = await handler(request)
         except web.HTTPException as e:
             self._secure(request, e)
@@ -247,7 +281,9 @@ class RelayServer:
         raise _http_error(e)
 
     async def _health(self, request: web.Request) -> web.Response:
-        return web.json_response({"ok": True, "rooms": len(self.registry.rooms), **self.counters})
+        return web.json_response({"ok": True, "rooms": len(self.registry.rooms), **self.counters,
+                                  "connections_open": self.gate.held,
+                                  "connections_refused": self.gate.refused})
 
     async def _create_room(self, request: web.Request) -> web.Response:
         if not secrets.compare_digest((bearer(request) or "").encode(), self.doctor_key.encode()):
@@ -263,15 +299,23 @@ class RelayServer:
 
     async def _redeem(self, request: web.Request) -> web.Response:
         try:
-            body = await request.json()
-            code = body["code"] if isinstance(body, dict) else None
-        except (ValueError, KeyError):
-            code = None
+            async with asyncio.timeout(self.limits.body_timeout_s):
+                data = await request.read()
+        except TimeoutError:
+            raise web.HTTPRequestTimeout(text='{"error": "the request body came too slowly"}',
+                                         content_type="application/json",
+                                         headers={"Connection": "close"}) from None
+        try:
+            body = wire.parse_json(data, "redeem")
+        except WireError:
+            body = None
+        code = body.get("code") if isinstance(body, dict) else None
         if not isinstance(code, str):
             raise web.HTTPBadRequest(text='{"error": "send {\\"code\\": \\"ABCD-EFGH\\"}"}',
                                      content_type="application/json")
         try:
-            token = self.registry.redeem(code, client=request.remote)
+            client = self.trusted.client(request.remote, request.headers)
+            token = self.registry.redeem(code, client=client)
         except AuthError as e:
             self._denied(request, e)
         room = self.registry.authorize(token, PATIENT)
@@ -319,7 +363,7 @@ class RelayServer:
         # Oversized messages close the socket with 1009 before they are read whole (aiohttp's
         # limit is exclusive, hence the + 1).
         ws = web.WebSocketResponse(protocols=("vrmi.1",), max_msg_size=wire.MAX_MESSAGE + 1,
-                                   heartbeat=15, compress=False)
+                                   heartbeat=WS_HEARTBEAT_S, compress=False)
         await ws.prepare(request)
         self.counters["connections"] += 1
         return ws
@@ -356,8 +400,10 @@ class RelayServer:
             await old.close(code=4409, message=b"replaced by a newer connection")
         event("patient_connected", room=room.id, transport="wss")
         before = room.stats["rejected"]
+        rate = Rate(self.limits.patient_messages_per_s, self.limits.patient_burst)
         try:
             async for msg in ws:
+                await rate.wait()
                 if msg.type != WSMsgType.BINARY:
                     self._count_bad(room, msg)
                     continue
@@ -387,8 +433,11 @@ class RelayServer:
                 await ws.send_bytes(await viewer.next())  # awaits the socket's drain
 
         sender = asyncio.create_task(send())
+        closer = asyncio.create_task(self._close_when_behind(ws, room, viewer, sender))
+        rate = Rate(self.limits.doctor_messages_per_s, self.limits.doctor_burst)
         try:
             async for msg in ws:
+                await rate.wait()
                 if msg.type != WSMsgType.BINARY:
                     self._count_bad(room, msg)
                     continue
@@ -396,10 +445,24 @@ class RelayServer:
                     viewer.push_control(reply)
         finally:
             sender.cancel()
+            if viewer.behind.is_set():  # its close ended the loop: let the close frame out
+                await closer
+            closer.cancel()
             room.connections.pop(ws, None)
             room.leave(viewer)
             event("doctor_disconnected", room=room.id, poses_replaced=viewer.replaced)
         return ws
+
+
+    @staticmethod
+    async def _close_when_behind(ws: web.WebSocketResponse, room: Room, viewer: Viewer,
+                                 sender: asyncio.Task) -> None:
+        """A doctor that lets its control messages pile up is closed, not skipped past: it
+        reconnects and gets the whole state (what it has received so far is unbroken)."""
+        await viewer.behind.wait()
+        sender.cancel()  # it waits for the socket; a frame it wrote is out whole already
+        event("doctor_too_slow", logging.WARNING, room=room.id)
+        await ws.close(code=CLOSE_TOO_SLOW, message=b"too slow for the control messages; reconnect")
 
 
 def _http_error(e: AuthError) -> web.HTTPException:

@@ -27,11 +27,17 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import Any, NoReturn
 
 import numpy as np
 
 from vrmi.records import PoseFrame
 from vrmi.streaming.errors import WireError
+from vrmi.streaming.limits import CHUNK_SIZE as CHUNK_SIZE
+from vrmi.streaming.limits import MAX_BLOB as MAX_BLOB
+from vrmi.streaming.limits import MAX_CONTROL as MAX_CONTROL
+from vrmi.streaming.limits import MAX_MESSAGE as MAX_MESSAGE
+from vrmi.streaming.limits import MAX_POSE_JOINTS
 
 VERSION = 1
 POSE = 1
@@ -78,8 +84,8 @@ def unpack_quats(codes: np.ndarray) -> np.ndarray:
 def encode_pose(p: WirePose) -> bytes:
     t = np.clip(np.round(np.asarray(p.translation) * 1e4), -32768, 32767).astype(int)
     n = len(p.quats)
-    if n > 255:
-        raise WireError(f"pose frame: {n} joints, at most 255")
+    if n > MAX_POSE_JOINTS:
+        raise WireError(f"pose frame: {n} joints, at most {MAX_POSE_JOINTS}")
     head = _HEAD.pack(VERSION, POSE, int(bool(p.tracked)), int(round(np.clip(p.confidence, 0, 1) * 255)),
                       p.seq & 0xFFFFFFFF, int(p.capture_us), *t.tolist(), n)
     return head + pack_quats(p.quats).astype("<u4").tobytes() if n else head
@@ -104,11 +110,6 @@ def decode_pose(data: bytes) -> WirePose:
 
 CHUNK = 2
 CONTROL = 3
-CHUNK_SIZE = 64 * 1024
-MAX_CONTROL = 16 * 1024
-MAX_BLOB = 64 * 1024 * 1024  # a 4k texture PNG is ~20 MB; a session's poses far less
-# Largest message either transport accepts; anything longer is refused unread.
-MAX_MESSAGE = CHUNK_SIZE + 80
 BLOB_KINDS = {"model": 1, "texture": 2, "recording": 3, "meshes": 4, "keyframes": 5}
 _BLOB_NAMES = {v: k for k, v in BLOB_KINDS.items()}
 _CHUNK_HEAD = struct.Struct("<BBBBIII32s32s")
@@ -178,16 +179,26 @@ def encode_control(message: dict) -> bytes:
     return bytes([VERSION, CONTROL]) + body
 
 
-def decode_control(data: bytes) -> dict:
+def _not_a_number(name: str) -> NoReturn:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def parse_json(data: bytes, what: str) -> Any:
+    """UTF-8 JSON from outside -> its value; WireError for anything else, deep nesting (the
+    decoder's RecursionError) and NaN or Infinity (which nothing could send back) included."""
     import json
 
+    try:
+        return json.loads(bytes(data).decode("utf-8"), parse_constant=_not_a_number)
+    except (UnicodeDecodeError, ValueError, RecursionError) as e:
+        raise WireError(f"{what}: not UTF-8 JSON ({e.__class__.__name__})") from None
+
+
+def decode_control(data: bytes) -> dict:
     _check_head(data, CONTROL, 2, "control")
     if len(data) > MAX_CONTROL:
         raise WireError(f"control: {len(data)} bytes, at most {MAX_CONTROL}")
-    try:
-        message = json.loads(bytes(data[2:]).decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as e:
-        raise WireError(f"control: not UTF-8 JSON ({e.__class__.__name__})") from None
+    message = parse_json(data[2:], "control")
     if not isinstance(message, dict) or not isinstance(message.get("kind"), str):
         raise WireError("control: not an object with a string 'kind'")
     return message
