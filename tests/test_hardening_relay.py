@@ -84,9 +84,10 @@ def test_deep_json_on_the_sockets_and_the_redeem_route(tls):  # noqa: F811
         assert info["stats"]["rejected:control"] == 2 * len(HOSTILE)
 
 
-async def quic_first_message(server, data: bytes, timeout: float = 5.0) -> tuple[list[dict], int | None]:
-    """A raw QUIC client that sends data as its first stream message -> (the relay's replies,
-    the error code it closed the connection with)."""
+async def quic_first_message(server, data: bytes, timeout: float = 5.0,
+                             then: bytes = b"") -> tuple[list[dict], int | None]:
+    """A raw QUIC client that sends data as its first stream message (and the stream bytes then
+    after it) -> (the relay's replies, the error code it closed the connection with)."""
     config = configuration(is_client=True)
     config.verify_mode = ssl.CERT_NONE
     replies: list[dict] = []
@@ -104,7 +105,7 @@ async def quic_first_message(server, data: bytes, timeout: float = 5.0) -> tuple
 
         protocol.quic_event_received = on_event
         stream = protocol._quic.get_next_available_stream_id()
-        protocol._quic.send_stream_data(stream, wire.frame_stream(data))
+        protocol._quic.send_stream_data(stream, wire.frame_stream(data) + then)
         protocol.transmit()
         try:
             code: int | None = await asyncio.wait_for(asyncio.shield(closed), timeout)
@@ -524,3 +525,29 @@ def test_quic_connections_are_capped_and_must_authenticate_in_time(tls):  # noqa
         assert asyncio.get_running_loop().time() - start < 3
         replies, code = await quic_first_message(server, wire.encode_control({"kind": "auth", "token": "x"}))
         assert replies == [{"kind": "error", "status": 401}]  # the slot was given back
+
+
+def test_a_quic_patient_past_its_message_rate_is_closed(tls):  # noqa: F811
+    """Over QUIC a stream message cannot be held back or dropped: past the rate the patient is
+    closed with 0x1000 + 429; the relay goes on serving."""
+    @serve(tls, quic=True, server_kw={"limits": limits.Limits(patient_messages_per_s=5, patient_burst=10)})
+    async def body(server, http, pin):
+        room = await new_room(server, http, pin)
+        pings = b"".join(wire.frame_stream(wire.encode_control({"kind": "ping", "t": i})) for i in range(30))
+        replies, code = await quic_first_message(
+            server, wire.encode_control({"kind": "auth", "token": room["patient_token"]}), then=pings)
+        assert replies[0] == {"kind": "welcome"} and code == 0x1000 + 429
+        assert 1 <= sum(r["kind"] == "pong" for r in replies) <= 10
+        assert (await http.get(f"{server.base_url}/api/health", ssl=pin)).status == 200
+
+
+def test_a_request_body_past_its_limit_and_an_expired_code_are_refused(tls):  # noqa: F811
+    @serve(tls, code_ttl_s=0.2)
+    async def body(server, http, pin):
+        r = await http.post(f"{server.base_url}/api/redeem", ssl=pin,
+                            data=b'{"code": "' + b"A" * limits.MAX_REQUEST_BODY + b'"}')
+        assert r.status == 413
+        room = await new_room(server, http, pin)
+        await asyncio.sleep(0.3)
+        r = await http.post(f"{server.base_url}/api/redeem", ssl=pin, json={"code": room["code"]})
+        assert r.status == 401 and await r.json() == {"error": "no valid code"}
