@@ -30,14 +30,7 @@ from vrmi.streaming.errors import WireError
 # Targets whose reproducers (tests/fuzz/crashes/<target>/) still break the contract: the bug,
 # and where it is. Their short run is expected to fail; once fixed it passes, strict xfail turns
 # that into a failure, and the entry goes (the reproducer stays, replayed as a regression input).
-_NESTING = "deeply nested JSON raises RecursionError, which is not caught"
-KNOWN: dict[str, str] = {
-    "wire_control": f"{_NESTING}: streaming/wire.py decode_control",
-    "room_control": f"{_NESTING}: streaming/wire.py decode_control, under Room.on_patient_message, "
-                    "which must never raise",
-    "room": "a hello just under 16 KiB is stored, then the state message exceeds the control limit: "
-            "streaming/rooms.py Room._control / _check_stream / state_message",
-}
+KNOWN: dict[str, str] = {}
 
 
 @pytest.mark.parametrize("name", [

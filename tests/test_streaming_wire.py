@@ -188,3 +188,12 @@ def test_upload_thins_a_long_recordings_key_frames_to_fit_one_blob(monkeypatch):
     assert keyframes_blob(partials[:3], b"poses") == (timed(partials[:3]), 1)
     blob, step = keyframes_blob(partials, b"poses")
     assert step == 4 and blob == timed(partials[::4]) and len(blob) <= 1000
+
+
+def test_a_code_past_the_unit_sphere_still_decodes_to_a_rotation():
+    """Three components at their largest (no encoder makes them): scaled back to unit length,
+    as the page's decoder does, so the bone it drives is rotated, not sheared."""
+    code = np.array([(2 << 30) | (1023 << 20) | (1023 << 10) | 1023], np.uint32)
+    q = wire.unpack_quats(code)
+    assert np.linalg.norm(q[0]) == pytest.approx(1.0)
+    assert q[0, 2] == 0.0 and np.allclose(q[0, [0, 1, 3]], 1 / np.sqrt(3))

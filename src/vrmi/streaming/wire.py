@@ -74,7 +74,11 @@ def unpack_quats(codes: np.ndarray) -> np.ndarray:
     largest = (codes >> 30).astype(int)
     rest = np.stack([(codes >> s) & _LEVELS for s in (20, 10, 0)], axis=1)
     rest = rest.astype(float) / _LEVELS * (2 * _RANGE) - _RANGE
-    big = np.sqrt(np.clip(1 - (rest**2).sum(axis=1), 0, 1))
+    # No encoder makes three past the unit sphere (the largest is at least 1/2): such a code
+    # is scaled back onto it, as the page does (wire.js unpackQuat), to stay a rotation.
+    s = (rest**2).sum(axis=1)
+    rest = rest / np.sqrt(np.maximum(s, 1))[:, None]
+    big = np.sqrt(np.clip(1 - s, 0, 1))
     out = np.empty((len(codes), 4))
     for k, (i, r, b) in enumerate(zip(largest, rest, big)):
         out[k] = np.insert(r, i, b)
