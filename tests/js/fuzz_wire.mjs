@@ -176,7 +176,8 @@ function receiveOnce(buffer) {
 
 // A hand of 3 driven bones posed between two decoded frames (the live stream's or a
 // recording's, of any rotation count): every bone keeps a unit rotation.
-const posedTwice = fc.tuple(poseFrame, poseFrame, fc.double({ min: 0, max: 1 }));
+// alpha as playback.js makes it: clamped to [0, 1], never NaN (fc.double draws NaN unless told not to).
+const posedTwice = fc.tuple(poseFrame, poseFrame, fc.double({ min: 0, max: 1, noNaN: true }));
 function poseHand([a, b, alpha]) {
   const hand = createState('token', null).hand;
   const bones = [0, 1, 2].map(() => new THREE.Object3D());

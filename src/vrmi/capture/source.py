@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import re
+import struct
 import time
 import warnings
 from collections.abc import Iterator
@@ -87,6 +88,20 @@ def read_image(path: str | Path, *, whole: bool = False) -> np.ndarray:
 
 
 EXR_MAGIC = b"v/1\x01"  # the one format of IMAGE_SUFFIXES that only OpenCV reads
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _check_png_chunks(path: str | Path, data: bytes) -> None:
+    """VrmiError unless each PNG chunk's declared length fits in data: OpenCV allocates what
+    an IDAT chunk declares (an 8x8 image of 163 bytes could ask for 4 GB)."""
+    pos = len(PNG_MAGIC)
+    while pos + 8 <= len(data):
+        length, kind = struct.unpack_from(">I4s", data, pos)
+        if length > len(data) - pos - 12:  # the chunk, its 8-byte head and 4-byte CRC
+            raise VrmiError(f"{path}: damaged image, a PNG {kind!r} chunk longer than the file")
+        if kind == b"IEND":
+            return
+        pos += 12 + length
 
 
 def check_image_header(path: str | Path, data: bytes, whole: bool = False) -> None:
@@ -95,6 +110,8 @@ def check_image_header(path: str | Path, data: bytes, whole: bool = False) -> No
     1/8 scale), as Pillow, unlike OpenCV, refuses a file cut off."""
     if not data:
         raise VrmiError(f"{path}: not an image (empty)")
+    if data.startswith(PNG_MAGIC):
+        _check_png_chunks(path, data)
     try:
         # Pillow warns past its own 89-megapixel limit, which the check below, stricter, turns
         # into the one error (no second line on stderr); catch_warnings restores the filters.
