@@ -46,8 +46,9 @@ sys.path.insert(0, str(REPO / "src"))
 
 from vrmi.streaming import wire  # noqa: E402
 
-CLI = ("import argparse, sys; from vrmi.cli import {0} as c; p = argparse.ArgumentParser(prog='vrmi'); "
-       "s = p.add_subparsers(dest='command'); c.add_parser(s); sys.exit(c.run(p.parse_args(sys.argv[1:])))")
+# The `vrmi` command of this checkout (not whatever vrmi is installed), through its own main: its
+# errors end in one line and status 2 as a user sees them. CLI.format(command) is the same text.
+CLI = "import sys; from vrmi.cli import main; sys.exit(main(sys.argv[1:]))"
 NS, VETH_HOST, VETH_NS = "vrmi-bench", "vrmib0", "vrmib1"
 HOST_IP, NS_IP = "10.77.0.1", "10.77.0.2"
 

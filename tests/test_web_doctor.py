@@ -27,9 +27,9 @@ from vrmi.streaming.tls import ensure_self_signed
 REPO = Path(__file__).resolve().parent.parent
 PAGE_JS = REPO / "tests" / "js" / "doctor_page.mjs"
 CHROMIUM = os.environ.get("VRMI_CHROMIUM", "/usr/bin/chromium")
-# A `vrmi <command>` that works whether or not the command list names it yet.
-CLI = ("import argparse, sys; from vrmi.cli import {0} as c; p = argparse.ArgumentParser(prog='vrmi'); "
-       "s = p.add_subparsers(dest='command'); c.add_parser(s); sys.exit(c.run(p.parse_args(sys.argv[1:])))")
+# The `vrmi` command of this checkout (not whatever vrmi is installed), through its own main: its
+# errors end in one line and status 2 as a user sees them. CLI.format(command) is the same text.
+CLI = "import sys; from vrmi.cli import main; sys.exit(main(sys.argv[1:]))"
 BACKGROUND = np.array([0x20, 0x24, 0x2A])
 
 pytestmark = pytest.mark.skipif(shutil.which("node") is None or not Path(CHROMIUM).exists(),
