@@ -98,7 +98,8 @@ def _check_png_chunks(path: str | Path, data: bytes) -> None:
     while pos + 8 <= len(data):
         length, kind = struct.unpack_from(">I4s", data, pos)
         if length > len(data) - pos - 12:  # the chunk, its 8-byte head and 4-byte CRC
-            raise VrmiError(f"{path}: damaged image, a PNG {kind!r} chunk longer than the file")
+            raise VrmiError(f"{path}: damaged image, cannot decode it (a PNG {kind!r} chunk "
+                            "longer than the file)")
         if kind == b"IEND":
             return
         pos += 12 + length
