@@ -18,7 +18,10 @@ export async function startEmulator(state) {
 /** The Enter VR button, the two controllers or tracked hands, and the session's start and end. */
 export function setupXR(state) {
   const { renderer } = state.scene;
-  document.body.appendChild(VRButton.createButton(renderer, { optionalFeatures: ['hand-tracking', 'local-floor'] }));
+  const button = VRButton.createButton(renderer, { optionalFeatures: ['hand-tracking', 'local-floor'] });
+  // three places it 20 px above the window's bottom, over the status line; the footer stacks them.
+  Object.assign(button.style, { position: 'static', margin: '0 0 12px' });
+  document.getElementById('footer').prepend(button);
   state.xr.inputs = [0, 1].map((i) => createInput(state, i));
   renderer.xr.addEventListener('sessionstart', () => sessionStarted(state));
   renderer.xr.addEventListener('sessionend', () => sessionEnded(state));
