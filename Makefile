@@ -4,7 +4,10 @@ PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 # blender and python3-numpy: the GLB import test (Debian's Blender runs on the system Python).
-APT_PACKAGES := python3.11-venv libusb-1.0-0 chromium chromium-driver blender python3-numpy
+# postgresql: the clinic's database tests start a throwaway cluster; nats-server: the broker
+# between server instances; ffmpeg: the patient page's recordings; poppler-utils: PDF pages as images.
+APT_PACKAGES := python3.11-venv libusb-1.0-0 chromium chromium-driver blender python3-numpy \
+  postgresql nats-server ffmpeg poppler-utils
 export GLOG_minloglevel := 2
 export TF_CPP_MIN_LOG_LEVEL := 2
 

@@ -1,4 +1,5 @@
-"""Shared fixtures: the hand models and one short synthetic recording per test run."""
+"""Shared fixtures: the hand models, one short synthetic recording per test run, and the
+clinic's database on SQLite and on a real PostgreSQL server."""
 
 from __future__ import annotations
 
@@ -40,3 +41,31 @@ def shared_testdata(*parts: str) -> Path:
     if not path.exists():
         pytest.skip(f"third-party test data absent: {path}")
     return path
+
+
+@pytest.fixture(scope="session")
+def postgres_cluster():
+    from services.postgres import Cluster
+
+    cluster = Cluster()
+    yield cluster
+    cluster.stop()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database_url(request, tmp_path) -> str:
+    """A fresh, empty clinic database: every clinic test runs on both backends."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'clinic.db'}"
+    return request.getfixturevalue("postgres_cluster").new_database()
+
+
+@pytest.fixture
+def database(database_url):
+    """The clinic's database at database_url, migrated to the newest schema."""
+    from vrmi.clinic.database import Database
+
+    db = Database(database_url)
+    db.migrate()
+    yield db
+    db.dispose()

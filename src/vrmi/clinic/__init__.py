@@ -1,0 +1,1 @@
+"""The clinic's server: records, accounts, audit, encrypted storage (see docs/clinic.md)."""
