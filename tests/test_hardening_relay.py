@@ -29,9 +29,10 @@ from test_streaming_server import (  # noqa: F401  (tls: fixture)
     until,
 )
 from vrmi.streaming import limits, wire
+from vrmi.streaming.blobs import Blob
 from vrmi.streaming.outbox import Viewer
 from vrmi.streaming.quic_config import configuration
-from vrmi.streaming.rooms import Blob, Room
+from vrmi.streaming.rooms import Room
 
 # Within the control limit: a JSON decoder recurses at each bracket before it finds them unclosed.
 NESTED = b'{"kind":"ping","t":' + b"[" * 8000

@@ -26,4 +26,5 @@ class Refused(VrmiError):
 
 
 class BlobRefused(VrmiError):
-    """The relay would not take a blob (it has no memory left for it); the stream goes on."""
+    """The relay would not take a blob (no memory left for it, or the clinic could not keep
+    it); the stream goes on."""

@@ -2,8 +2,8 @@
 
 Transport-free: the WebSocket and QUIC handlers in server.py and quic_relay.py
 feed raw messages in and send out what comes back, so both legs share one
-set of rules. Tokens are stored only as SHA-256 hashes; a leaked registry
-dump (or a log line) cannot be replayed.
+set of rules. Where the grants are kept (grants.py) and where a room's blobs are
+kept besides memory (a `BlobKeeper`) are the clinic's server's to choose.
 """
 
 from __future__ import annotations
@@ -14,11 +14,13 @@ import logging
 import secrets
 import time
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import Any, Protocol
 
 from vrmi.streaming import wire
-from vrmi.streaming.errors import AuthError, WireError
+from vrmi.streaming.blobs import Blob, BlobKeeper, BlobMemory, Partial
+from vrmi.streaming.errors import AuthError, BlobRefused, WireError
+from vrmi.streaming.grants import Grant, GrantStore, MemoryGrants, token_hash
 from vrmi.streaming.limits import (
     BLOB_MEMORY,
     CODE_FAILURES_PER_MINUTE,
@@ -53,63 +55,14 @@ class Connection(Protocol):
     async def close(self, *, code: int = ..., message: bytes = ...) -> object: ...
 
 
-def _hash(token: str) -> str:
-    return hashlib.sha256(token.encode()).hexdigest()
-
-
-@dataclass
-class Grant:
-    room_id: str
-    scope: str
-    expires: float  # time.time()
-    revoked: bool = False
-
-
-@dataclass
-class _Partial:
-    size: int
-    count: int
-    chunks: dict[int, bytes] = field(default_factory=dict)
-
-    def missing(self) -> list[int]:
-        return [i for i in range(self.count) if i not in self.chunks]
-
-
-@dataclass
-class Blob:
-    digest: str  # hex SHA-256
-    data: bytes
-
-
-class BlobMemory:
-    """The bytes the rooms' blobs hold, stored or arriving, against one limit for the relay.
-
-    A room may hold up to MAX_BLOB per blob kind, and as much again arriving; many rooms
-    together would run a relay out of memory. An offer is reserved its whole size when it is
-    accepted, so the relay answers one it cannot hold at once (`refused`), not halfway; a
-    reservation ends with the blob's next version, a room's closing, or PARTIAL_IDLE_S
-    without a message from the room's patient (Registry.prune).
-    """
-
-    def __init__(self, limit: int = BLOB_MEMORY) -> None:
-        self.limit, self.used = int(limit), 0
-
-    def reserve(self, size: int) -> bool:
-        if self.used + size > self.limit:
-            return False
-        self.used += size
-        return True
-
-    def release(self, size: int) -> None:
-        self.used -= size
-
-
 class Room:
     """The latest stream header, pose and blobs of one patient, and its doctors."""
 
-    def __init__(self, room_id: str, memory: BlobMemory | None = None) -> None:
+    def __init__(self, room_id: str, memory: BlobMemory | None = None,
+                 keeper: BlobKeeper | None = None) -> None:
         self.id = room_id
         self.memory = memory or BlobMemory()
+        self.keeper = keeper
         self.closed = False  # drop_blobs() ran: late messages must not hold memory again
         # A connected patient pings every 2 s: uploads go idle only once it has gone.
         self._patient_heard = time.monotonic()
@@ -117,7 +70,7 @@ class Room:
         self.stream: dict[str, Any] | None = None
         self.latest_pose: bytes | None = None
         self.blobs: dict[str, Blob] = {}
-        self._partial: dict[tuple[str, bytes], _Partial] = {}
+        self._partial: dict[tuple[str, bytes], Partial] = {}
         self.viewers: set[Viewer] = set()
         self.patient: Connection | None = None  # the live patient connection, one at a time
         # Every open connection (patient and doctors) -> (its token, its scope), so that
@@ -231,25 +184,39 @@ class Room:
             raise WireError(f"chunk: {c.blob} was not offered")
         if part.size != c.size:
             raise WireError(f"chunk: size {c.size} differs from the offer's {part.size}")
+        if c.index not in part.chunks and self.keeper is not None:
+            self.keeper.chunk(self.id, c.blob, c.digest.hex(), c.index, c.data)
         part.chunks[c.index] = c.data
         if part.missing():
             return []
-        del self._partial[(c.blob, c.digest)]
+        return self._complete(c.blob, c.digest, part)
+
+    def _complete(self, name: str, digest: bytes, part: Partial) -> list[bytes]:
+        """Every chunk is in: check the whole, have it kept, and tell the patient."""
+        del self._partial[(name, digest)]
         whole = b"".join(part.chunks[i] for i in range(part.count))
-        if hashlib.sha256(whole).digest() != c.digest:
+        if hashlib.sha256(whole).digest() != digest:
             # Discarded, and asked for again: every chunk, into a fresh partial.
-            self.reject(WireError(f"chunk: {c.blob} does not match its SHA-256 when whole"))
-            fresh = self._partial[(c.blob, c.digest)] = _Partial(part.size, part.count)
-            return [wire.encode_control({"kind": "need", "blob": c.blob, "sha256": c.digest.hex(),
+            self.reject(WireError(f"chunk: {name} does not match its SHA-256 when whole"))
+            fresh = self._partial[(name, digest)] = Partial(part.size, part.count)
+            return [wire.encode_control({"kind": "need", "blob": name, "sha256": digest.hex(),
                                          "missing": fresh.missing()})]
-        old = self.blobs.get(c.blob)
-        self.blobs[c.blob] = Blob(c.digest.hex(), whole)
+        if self.keeper is not None:
+            try:  # acknowledged only once it is kept: a full disk refuses it, loses nothing
+                self.keeper.stored(self.id, name, digest.hex(), whole)
+            except BlobRefused as e:
+                self.memory.release(part.size)
+                self.stats["blobs_refused"] += 1
+                return [wire.encode_control({"kind": "refused", "blob": name,
+                                             "sha256": digest.hex(), "reason": str(e)})]
+        old = self.blobs.get(name)
+        self.blobs[name] = Blob(digest.hex(), whole)
         if old is not None:  # the new version's bytes were reserved with its offer
             self.memory.release(len(old.data))
-        self.stats[f"blobs_stored:{c.blob}"] += 1
-        self.broadcast(wire.encode_control({"kind": "blob", "blob": c.blob, "sha256": c.digest.hex(),
+        self.stats[f"blobs_stored:{name}"] += 1
+        self.broadcast(wire.encode_control({"kind": "blob", "blob": name, "sha256": digest.hex(),
                                             "size": len(whole)}), in_state=True)
-        return [wire.encode_control({"kind": "stored", "blob": c.blob, "sha256": c.digest.hex()})]
+        return [wire.encode_control({"kind": "stored", "blob": name, "sha256": digest.hex()})]
 
     def _control(self, msg: dict[str, Any]) -> list[bytes]:
         kind = msg["kind"]
@@ -261,10 +228,10 @@ class Room:
             self.broadcast_state()
             return []
         if kind == "offer":
-            return [self._offer(msg)]
+            return self._offer(msg)
         raise WireError(f"control: unknown kind {kind!r}")
 
-    def _offer(self, msg: dict[str, Any]) -> bytes:
+    def _offer(self, msg: dict[str, Any]) -> list[bytes]:
         """A blob the patient would send: reply with the chunks still needed (resume)."""
         name, size, digest_hex = msg.get("blob"), msg.get("size"), msg.get("sha256")
         if name not in wire.BLOB_KINDS or not isinstance(size, int) or not 0 <= size <= wire.MAX_BLOB:
@@ -287,11 +254,16 @@ class Room:
         else:
             if key not in self._partial:
                 if not self.memory.reserve(size):
-                    return self._refuse(name, digest_hex, size)
-                self._partial[key] = _Partial(size, wire.chunk_count(size))
+                    return [self._refuse(name, digest_hex, size)]
+                part = self._partial[key] = Partial(size, wire.chunk_count(size))
+                if self.keeper is not None:  # what arrived before a restart
+                    kept = self.keeper.resume(self.id, name, digest_hex, size)
+                    part.chunks.update((i, d) for i, d in kept.items() if 0 <= i < part.count)
+                    if not part.missing():
+                        return self._complete(name, digest, part)
             missing = self._partial[key].missing()
-        return wire.encode_control({"kind": "need", "blob": name, "sha256": digest_hex,
-                                    "missing": missing})
+        return [wire.encode_control({"kind": "need", "blob": name, "sha256": digest_hex,
+                                     "missing": missing})]
 
     def _refuse(self, name: str, digest_hex: str, size: int) -> bytes:
         """The answer to an offer the relay's memory cannot hold. The patient learns why, not
@@ -362,21 +334,29 @@ def _check_stream(stream: object) -> dict[str, Any]:
 
 
 class Registry:
-    """All rooms and their tokens. Tokens: 256-bit random, expiring, revocable."""
+    """All rooms and their tokens. Tokens: 256-bit random, expiring, revocable.
+
+    grants: where the grants are kept (memory by default); keeper: where the rooms' blobs
+    are kept besides memory; may_reopen(room_id): whether a room that a valid grant names
+    but this process does not hold (after a restart, or on another instance) may be
+    opened; without it such a room is closed."""
 
     def __init__(self, token_ttl_s: float = TOKEN_TTL_S, code_ttl_s: float = CODE_TTL_S,
-                 blob_memory: int = BLOB_MEMORY) -> None:
+                 blob_memory: int = BLOB_MEMORY, grants: GrantStore | None = None,
+                 keeper: BlobKeeper | None = None,
+                 may_reopen: Callable[[str], bool] | None = None) -> None:
         self.token_ttl_s, self.code_ttl_s = token_ttl_s, code_ttl_s
         self.blob_memory = BlobMemory(blob_memory)  # shared by all rooms
         self.rooms: dict[str, Room] = {}
-        self._grants: dict[str, Grant] = {}  # sha256(token) -> grant
+        self.grants = grants if grants is not None else MemoryGrants()
+        self.keeper, self.may_reopen = keeper, may_reopen
         self._codes: dict[str, tuple[str, float]] = {}  # code -> (room id, expires)
         self._code_failures: deque[float] = deque()  # all clients
         self._client_failures: dict[str, deque[float]] = {}  # per client address
 
     def _issue(self, room_id: str, scope: str) -> str:
         token = secrets.token_urlsafe(32)
-        self._grants[_hash(token)] = Grant(room_id, scope, time.time() + self.token_ttl_s)
+        self.grants.add(token_hash(token), Grant(room_id, scope, time.time() + self.token_ttl_s))
         return token
 
     def _new_code(self, room_id: str) -> str:
@@ -387,13 +367,25 @@ class Registry:
 
     def create_room(self) -> tuple[Room, str, str, str]:
         """-> (room, doctor token, patient token, patient short code)."""
-        room = Room(secrets.token_hex(8), self.blob_memory)
-        self.rooms[room.id] = room
+        room = self.open_room(secrets.token_hex(8))
         return room, self._issue(room.id, DOCTOR), self._issue(room.id, PATIENT), self._new_code(room.id)
+
+    def open_room(self, room_id: str) -> Room:
+        """The room of this id, opened with the blobs its keeper holds if it is not open."""
+        room = self.rooms.get(room_id)
+        if room is None:
+            room = self.rooms[room_id] = Room(room_id, self.blob_memory, self.keeper)
+            for name, data in (self.keeper.restore(room_id) if self.keeper else {}).items():
+                if self.blob_memory.reserve(len(data)):
+                    room.blobs[name] = Blob(hashlib.sha256(data).hexdigest(), data)
+                else:
+                    event("blob_not_restored", logging.WARNING, room=room_id, blob=name,
+                          bytes=len(data))
+        return room
 
     def authorize(self, token: str | None, scope: str) -> Room:
         """The room a token opens for scope; AuthError 401 or 403 otherwise."""
-        grant = self._grants.get(_hash(token)) if token else None
+        grant = self.grants.get(token_hash(token)) if token else None
         if grant is None:
             raise AuthError(401, "no valid token")
         if grant.revoked:
@@ -404,7 +396,9 @@ class Registry:
             raise AuthError(403, f"a {grant.scope} token cannot act as {scope}")
         room = self.rooms.get(grant.room_id)
         if room is None:
-            raise AuthError(403, "room closed")
+            if self.may_reopen is None or not self.may_reopen(grant.room_id):
+                raise AuthError(403, "room closed")
+            room = self.open_room(grant.room_id)
         return room
 
     def _forget_old_failures(self, now: float) -> None:
@@ -433,9 +427,7 @@ class Registry:
         return self._issue(entry[0], PATIENT)
 
     def revoke(self, room: Room, scope: str) -> None:
-        for g in self._grants.values():
-            if g.room_id == room.id and g.scope == scope:
-                g.revoked = True
+        self.grants.revoke(room.id, scope)
         if scope == PATIENT:
             self._codes = {c: v for c, v in self._codes.items() if v[0] != room.id}
 
@@ -455,10 +447,10 @@ class Registry:
         that no unexpired, unrevoked token opens any more, and abandoned uploads; -> the rooms
         removed (the caller closes their connections)."""
         now = time.time()
-        self._grants = {h: g for h, g in self._grants.items() if g.expires > now}
+        self.grants.prune(now)
         self._codes = {c: v for c, v in self._codes.items() if v[1] > now}
         self._forget_old_failures(now)
-        live = {g.room_id for g in self._grants.values() if not g.revoked}
+        live = self.grants.live_rooms()
         gone = [r for rid, r in self.rooms.items() if rid not in live]
         for room in gone:
             self.close_room(room)
