@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/connections.py [--step 128] [-o out/bench/connections.json]
 
-`vrmi serve` runs in its own process with its default limits. Idle doctors (WebSockets that
+`vrmi relay` runs in its own process with its default limits. Idle doctors (WebSockets that
 answer the relay's heartbeat and nothing else, in a room of their own, spread over loopback
 source addresses as many clients would be) are opened step by step; after each step a live
 room (a patient publishing 30 Hz poses over WSS, a doctor watching) is checked: every pose
@@ -107,7 +107,7 @@ async def _hold(http: aiohttp.ClientSession, url: str, token: str, pin: aiohttp.
 
 
 async def _measure(step: int, limit: int, max_connections: int) -> dict[str, Any]:
-    proc = subprocess.Popen([sys.executable, "-m", "vrmi.cli", "serve", "--port", "0", "--no-quic",
+    proc = subprocess.Popen([sys.executable, "-m", "vrmi.cli", "relay", "--port", "0", "--no-quic",
                              "--max-connections", str(max_connections)],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     held: list[asyncio.Task] = []
@@ -117,7 +117,7 @@ async def _measure(step: int, limit: int, max_connections: int) -> dict[str, Any
         line = await asyncio.get_running_loop().run_in_executor(None, proc.stdout.readline)
         m = re.match(r"doctor key: (https://[^/]+)/#key=(\S+)", line)
         if m is None:
-            raise RuntimeError(f"vrmi serve printed {line!r}")
+            raise RuntimeError(f"vrmi relay printed {line!r}")
         base, key = m.groups()
         async with aiohttp.ClientSession() as http:  # unpinned for these two; the rooms say the pin
             rooms = []
@@ -161,7 +161,7 @@ async def _measure(step: int, limit: int, max_connections: int) -> dict[str, Any
 
 def measure_max_connections(step: int = 128, limit: int = 4096,
                             max_connections: int = Limits.max_connections) -> dict[str, Any]:
-    """Idle connections held by a `vrmi serve` (its default limits, or max_connections to look
+    """Idle connections held by a `vrmi relay` (its default limits, or max_connections to look
     past its cap) while a live room is served normally -> {"max_connections_held", "stopped_by"
     ("refused": the cap; "live room degraded"; "limit": step's idle connections reached limit),
     "relay_max_connections", "live_p50_ms_limit", "checks": [per step: idle_connections, poses,
@@ -178,7 +178,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--step", type=int, default=128)
     parser.add_argument("--max-connections", type=int, default=Limits.max_connections,
-                        help="the relay's cap (default: vrmi serve's)")
+                        help="the relay's cap (default: vrmi relay's)")
     parser.add_argument("-o", "--out", type=Path, default=Path("out/bench/connections.json"))
     args = parser.parse_args()
     result = measure_max_connections(args.step, max_connections=args.max_connections)

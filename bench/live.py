@@ -4,7 +4,7 @@
 
 Latency is the real chain: `vrmi patient` tracks the synthetic sample video
 live (capture time = when a frame is grabbed, paced at the video's rate) and
-publishes over WSS or QUIC to a `vrmi serve` subprocess, and the doctor's page
+publishes over WSS or QUIC to a `vrmi relay` subprocess, and the doctor's page
 in headless Chromium measures capture-to-display (the animation-frame callback
 after the render that first showed the pose), on the server's clock, and
 capture-to-arrival (arrival_median_ms: the patient's pipeline, relay and
@@ -58,7 +58,7 @@ def vrmi(command, *args, prefix=(), **kw):
 
 
 class Server:
-    """`vrmi serve` as a subprocess; rooms made through its API."""
+    """`vrmi relay` as a subprocess; rooms made through its API."""
 
     def __init__(self, host: str, config: Path, port: int | None = None, stderr=subprocess.DEVNULL):
         """port: default any free one on loopback, else 8443 (a fixed one survives a restart);
@@ -67,12 +67,12 @@ class Server:
             port = 0 if host == "127.0.0.1" else 8443
         # This checkout's code, whichever environment's vrmi is installed
         env = {"VRMI_CONFIG_DIR": str(config), "PATH": "/usr/bin:/bin", "PYTHONPATH": str(REPO / "src")}
-        self.proc = vrmi("serve", "--host", host, "--port", str(port),
+        self.proc = vrmi("relay", "--host", host, "--port", str(port),
                          stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
         line = self.proc.stdout.readline()
         m = re.match(r"doctor key: (https://[^/]+)/#key=(\S+)", line)
         if not m:
-            raise RuntimeError(f"vrmi serve did not start: {line!r}")
+            raise RuntimeError(f"vrmi relay did not start: {line!r}")
         self.base, self.key = m.groups()
         self.ca = ssl.create_default_context(cafile=str(config / "tls" / "cert.pem"))
         self.ca.check_hostname = False

@@ -3,7 +3,7 @@ under 5 % loss and 50 ms delay each way; the relay's memory and CPU over time.
 
     .venv/bin/python bench/soak.py [--minutes 3] [--rooms 20] [--upload-gap-s 5] [-o out/bench/soak.json]
 
-One `vrmi serve` subprocess (bench/live.py's Server). The patients and doctors of the live rooms
+One `vrmi relay` subprocess (bench/live.py's Server). The patients and doctors of the live rooms
 are one driver process (this file, --driver) in bench/live.py's network namespace, behind the
 veth pair with its impairment (tc netem, else bench/impair.py's iptables loss + NFQUEUE delay),
 so both legs cross the impaired link: each room has a real Publisher sending synthetic 30 Hz

@@ -340,11 +340,11 @@ def test_without_a_trusted_proxy_forwarded_headers_are_ignored(tls):  # noqa: F8
 def test_serve_takes_trusted_proxies():
     import argparse
 
-    from vrmi.cli import serve as serve_command
+    from vrmi.cli import relay as relay_command
 
     parser = argparse.ArgumentParser()
-    serve_command.add_parser(parser.add_subparsers())
-    args = parser.parse_args(["serve", "--trusted-proxy", "10.0.0.1", "--trusted-proxy", "fd00::/8"])
+    relay_command.add_parser(parser.add_subparsers())
+    args = parser.parse_args(["relay", "--trusted-proxy", "10.0.0.1", "--trusted-proxy", "fd00::/8"])
     assert args.trusted_proxy == ["10.0.0.1", "fd00::/8"]
 
 

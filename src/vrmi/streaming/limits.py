@@ -3,7 +3,7 @@
 docs/limits.md is their table (each with its reason and the test that checks it); the
 modules that enforce them import them from here, so the table and the code read the same
 numbers. The constants are the protocol's (both ends rely on them); Limits holds what an
-operator may tune, with the defaults `vrmi serve` runs with.
+operator may tune, with the defaults `vrmi relay` and `vrmi serve` run with.
 """
 
 from __future__ import annotations

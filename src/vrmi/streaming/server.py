@@ -91,12 +91,16 @@ class RelayServer:
 
     limits: what each connection may do and how many there may be (limits.Limits);
     trusted_proxies: reverse proxies (addresses or networks) whose forwarded client
-    address is believed, for the wrong-code throttle; nobody's by default."""
+    address is believed, for the wrong-code throttle; nobody's by default.
+    room_api: the relay's own room API (a doctor key makes rooms, links carry tokens):
+    the relay alone has it; the clinic's server has its own (vrmi.clinic.api) in routes,
+    which are served besides the pages, the WebSockets and /api/health."""
 
     def __init__(self, cert: Path, key: Path, host: str = "127.0.0.1", port: int = 8443,
                  registry: Registry | None = None, doctor_key: str | None = None,
                  public_host: str | None = None, prune_interval_s: float = PRUNE_INTERVAL_S,
-                 limits: Limits | None = None, trusted_proxies: Iterable[str] = ()) -> None:
+                 limits: Limits | None = None, trusted_proxies: Iterable[str] = (),
+                 room_api: bool = True, routes: Iterable[web.AbstractRouteDef] = ()) -> None:
         self.cert, self.key, self.host, self.port = Path(cert), Path(key), host, port
         self.public_host = public_host or host
         self.registry = registry or Registry()
@@ -116,6 +120,7 @@ class RelayServer:
         self._http: HttpGate | None = None
         self._tasks: set[asyncio.Task] = set()
         self._index, self._csp = self._page()
+        self.room_api, self.routes = room_api, list(routes)
 
     # --- lifecycle ---------------------------------------------------------------------
 
@@ -124,19 +129,17 @@ class RelayServer:
         app = web.Application(client_max_size=MAX_REQUEST_BODY, middlewares=[self._headers])
         app.add_routes([
             web.get("/", self._page_handler),
-            web.get("/join", self._page_handler),
+            *([web.get("/join", self._page_handler)] if self.room_api else []),
             web.get("/favicon.ico", _no_content),
             web.get("/web/{path:.+}", self._static(WEB_DIR)),
             web.get("/three/{path:(build|examples/jsm)/.+}", self._static(self.three)),
             *([web.get(r"/iwer/{path:build/iwer\.module\.js}", self._static(self.iwer))]
               if self.iwer else []),
             web.get("/api/health", self._health),
-            web.post("/api/rooms", self._create_room),
-            web.post("/api/redeem", self._redeem),
+            *(self._room_routes() if self.room_api else []),
             web.get("/api/room", self._room_info),
-            web.post("/api/room/invite", self._reinvite),
-            web.delete("/api/room", self._close_room),
             web.get("/api/room/blob/{name}", self._blob),
+            *self.routes,
             web.get("/ws/patient", self._ws_patient),
             web.get("/ws/doctor", self._ws_doctor),
         ])
@@ -155,6 +158,11 @@ class RelayServer:
         self._tasks.add(asyncio.create_task(self._prune_loop()))
         event("server_started", host=self.host, port=self.port, cert_sha256=self.fingerprint)
         return self.port
+
+    def _room_routes(self) -> list[web.AbstractRouteDef]:
+        return [web.post("/api/rooms", self._create_room), web.post("/api/redeem", self._redeem),
+                web.post("/api/room/invite", self._reinvite),
+                web.delete("/api/room", self._close_room)]
 
     async def stop(self) -> None:
         for t in self._tasks:

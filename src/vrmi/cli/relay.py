@@ -1,4 +1,6 @@
-"""vrmi serve: the relay server that hosts inspection rooms (HTTPS + WSS, optional QUIC)."""
+"""vrmi relay: the relay alone, rooms in memory (HTTPS + WSS, optional QUIC). For tests,
+benchmarks and a quick look: it keeps nothing, and a doctor key opens every room. A clinic
+runs `vrmi serve`."""
 
 from __future__ import annotations
 
@@ -9,9 +11,10 @@ from vrmi.streaming.limits import Limits
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("serve", help="host inspection rooms for doctors and patients",
-                       description="Serve the doctor's page and relay live hand poses over TLS. "
-                                   "Prints a doctor link (keep it private) that creates rooms.")
+    p = sub.add_parser("relay", help="the relay alone: rooms in memory, no records (tests, benches)",
+                       description="Serve the doctor's page and relay live hand poses over TLS, "
+                                   "keeping nothing. Prints a doctor link (keep it private) that "
+                                   "creates rooms. A clinic runs `vrmi serve`.")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8443, help="TCP port for HTTPS/WSS (and UDP for QUIC)")
     p.add_argument("--public-host", help="host name for links, when it differs from --host")
