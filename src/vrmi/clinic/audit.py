@@ -13,12 +13,17 @@ import json
 import threading
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from vrmi.clinic.schema import AuditEvent, utcnow
+from vrmi.clinic.fields import PATIENT_BIRTH_DATE, PATIENT_NAME
+from vrmi.clinic.schema import AuditEvent, Clinician, Patient, Recording, Visit, utcnow
+from vrmi.errors import VrmiError
+
+if TYPE_CHECKING:
+    from vrmi.clinic.vault import Sealer
 
 GENESIS = "0" * 64
 # PostgreSQL: one writer of the chain's head at a time, across server instances.
@@ -84,3 +89,57 @@ def verify(s: Session, batch: int = 1000) -> Verdict:
             if event_hash(e) != e.hash:
                 return Verdict(n, e.seq, "its fields were changed after it was recorded")
             prev, expect, n, last = e.hash, expect + 1, n + 1, e.seq
+
+
+def _event(e: AuditEvent) -> dict[str, Any]:
+    return {"seq": e.seq, "at": _utc(e.at), "actor": e.actor, "action": e.action,
+            "outcome": e.outcome, "visit": e.visit_id, "recording": e.recording_id,
+            "address": e.address, "detail": e.detail}
+
+
+def _recording(r: Recording) -> dict[str, Any]:
+    return {"id": r.id, "kind": r.kind, "source": r.source, "created_at": _utc(r.created_at),
+            "size": r.size, "sha256": r.sha256, "duration_s": r.duration_s, "parent": r.parent_id}
+
+
+def _people(s: Session, events: list[AuditEvent]) -> dict[str, dict[str, str]]:
+    """The clinicians the events name, by their actor name."""
+    ids = {int(a.split(":", 1)[1]) for a in {e.actor for e in events}
+           if a.startswith("clinician:") and a.split(":", 1)[1].isdigit()}
+    return {f"clinician:{c.id}": {"username": c.username, "display_name": c.display_name,
+                                  "role": c.role}
+            for c in s.scalars(sa.select(Clinician).where(Clinician.id.in_(ids)))} if ids else {}
+
+
+def export_patient(s: Session, patient_id: str, sealer: Sealer | None = None) -> dict[str, Any]:
+    """What a disclosure request needs: every event about the patient (who: actor, what:
+    action and outcome, when: at, from where: address), the clinicians those events name,
+    and the patient's visits and recordings. sealer: opens the name and birth date; without
+    it they are left out. A deleted patient's events are still there."""
+    patient = s.get(Patient, patient_id)
+    visits = list(s.scalars(sa.select(Visit).where(Visit.patient_id == patient_id)
+                            .order_by(Visit.created_at, Visit.id)))
+    ids = [v.id for v in visits]
+    events = list(s.scalars(sa.select(AuditEvent).where(
+        sa.or_(AuditEvent.patient_id == patient_id, AuditEvent.visit_id.in_(ids)))
+        .order_by(AuditEvent.seq)))
+    if patient is None and not events:
+        raise VrmiError(f"patient {patient_id}: no such patient, and no audit event about one")
+    recordings: dict[str, list[dict[str, Any]]] = {i: [] for i in ids}
+    for r in s.scalars(sa.select(Recording).where(Recording.visit_id.in_(ids))
+                       .order_by(Recording.created_at, Recording.id)):
+        recordings[r.visit_id].append(_recording(r))
+    about: dict[str, Any] = {"id": patient_id, "exists": patient is not None}
+    if patient is not None:
+        about |= {"reference": patient.reference, "owner": f"clinician:{patient.owner_id}",
+                  "created_at": _utc(patient.created_at)}
+        if sealer is not None:
+            about |= {"name": sealer.open_text(patient.name_sealed, PATIENT_NAME),
+                      "birth_date": sealer.open_text(patient.birth_date_sealed,
+                                                          PATIENT_BIRTH_DATE)}
+    return {"patient": about, "exported_at": _utc(utcnow()),
+            "events": [_event(e) for e in events], "people": _people(s, events),
+            "visits": [{"id": v.id, "state": v.state, "protocol": v.protocol,
+                        "clinician": f"clinician:{v.clinician_id}", "created_at": _utc(v.created_at),
+                        "closed_at": _utc(v.closed_at) if v.closed_at else None,
+                        "recordings": recordings[v.id]} for v in visits]}
