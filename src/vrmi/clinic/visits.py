@@ -3,8 +3,8 @@
 Plain functions over a Session (the caller's transaction, `access.session(db)`). The ones
 that look a record up by id for a clinician check access themselves; the ones handed a
 Visit trust their caller to have got it from `access.require_visit` or a device credential
-(`invitations.device_for`), and take the audit trail's `actor` ("clinician:ID",
-"device:ID"). `address`: the client's address, for the audit trail.
+(`invitations.device_for`), and loaded in the same session; they take the audit trail's
+`actor` ("clinician:ID", "device:ID"). `address`: the client's address, for the audit trail.
 
 Names and birth dates are sealed, so the database cannot search them: a search decrypts
 the names of the patients the clinician may see, in the server (the page is cut after).
@@ -124,13 +124,13 @@ def _matches(sealer: Sealer, needle: str, pid: str, reference: str | None,
 def list_patients(s: Session, sealer: Sealer, clinician: Clinician, *, search: str | None = None,
                   limit: int = 50, offset: int = 0, address: str | None = None) -> list[PatientView]:
     """The patients the clinician may see, the most recently visited (or created) first.
-    search: a part of the id, the reference or the name, any case."""
+    search: a part of the id, the reference or the name, any case (blank: no search)."""
     if not 1 <= limit <= 500 or offset < 0:
         raise Refusal(f"limit {limit}, offset {offset}: limit 1 to 500, offset 0 or more", 400)
     last = _last_visit()
     order = (sa.func.coalesce(last, Patient.created_at).desc(), Patient.id)
     q = visible_patients(clinician).add_columns(last).order_by(*order)
-    needle = _text(search, "search")
+    needle = _text(search, "search") if search and search.strip() else None
     if needle is not None:
         # Every visible patient's name is opened here: the database holds them sealed.
         rows = s.execute(q.with_only_columns(Patient.id, Patient.reference, Patient.name_sealed))
