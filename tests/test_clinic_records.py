@@ -276,3 +276,28 @@ def test_the_audit_export_lists_who_did_what_to_the_patients_record(database, vi
     assert [(x["id"], x["kind"], x["size"], x["sha256"], x["duration_s"]) for x in shown["recordings"]] \
         == [(r.id, "video", 1234, SHA, 12.5)]
     assert all(e["at"].endswith("+00:00") for e in found["events"])
+
+
+def test_of_two_devices_redeeming_at_once_one_gets_the_visit(database, visit):
+    import threading
+
+    doctor, v = visit
+    with database.session() as s:
+        secret, _ = invitations.issue_invitation(s, v, 60, actor="system")
+    start, got = threading.Barrier(2), []
+
+    def device(address: str) -> None:
+        start.wait()
+        try:
+            with access.session(database) as s:
+                invitations.redeem(s, secret, address)
+            got.append("bound")
+        except Exception as e:  # what the loser gets is the point
+            got.append(type(e).__name__)
+
+    threads = [threading.Thread(target=device, args=(f"10.0.0.{i}",)) for i in (1, 2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(got) == ["InvitationUsed", "bound"]
