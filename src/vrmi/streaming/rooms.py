@@ -33,6 +33,7 @@ from vrmi.streaming.limits import (
     TOKEN_TTL_S,
 )
 from vrmi.streaming.log import event
+from vrmi.streaming.observer import RoomObserver
 from vrmi.streaming.outbox import Viewer
 
 PATIENT, DOCTOR = "patient", "doctor"
@@ -125,6 +126,8 @@ class Room:
         self.connections: dict[Connection, tuple[str | None, str]] = {}
         self.stats: Counter = Counter()
         self._last_seq: int | None = None
+        self.observer: RoomObserver | None = None  # other server instances (observer.py)
+        self.remote_state_message: bytes | None = None  # the state another instance relays
 
     # --- doctors -----------------------------------------------------------------------
 
@@ -132,7 +135,7 @@ class Room:
         """A new doctor: gets the room's state and latest pose at once."""
         v = Viewer()
         self.viewers.add(v)
-        v.push_state(self.state_message())
+        v.push_state(self.shown_state())
         if self.latest_pose is not None:
             v.push_pose(self.latest_pose)
         return v
@@ -150,14 +153,38 @@ class Room:
             "blobs": {k: {"sha256": b.digest, "size": len(b.data)} for k, b in self.blobs.items()},
         })
 
+    def shown_state(self) -> bytes:
+        """This room's own state while the patient is connected here, else another instance's."""
+        if self.patient is None and self.remote_state_message is not None:
+            return self.remote_state_message
+        return self.state_message()
+
     def broadcast(self, message: bytes, in_state: bool = False) -> None:
-        for v in self.viewers:
-            v.push_control(message, in_state)
+        if self.observer is not None:
+            self.observer.notice(self.id, message, in_state)
+        self.remote_notice(message, in_state)
 
     def broadcast_state(self) -> None:
-        message = self.state_message()
+        if self.observer is not None:
+            self.observer.state(self.id, self.state_message())
+        self.remote_state(self.remote_state_message)  # the state the doctors here see, again
+
+    def remote_pose(self, frame: bytes) -> None:
+        """remote_*: from another instance (observer.py) to the doctors here, never back out;
+        while the patient is connected here, its own poses and state win."""
+        if self.patient is None:
+            self._send_pose(frame)
+
+    def remote_state(self, message: bytes | None) -> None:
+        """message: the state another instance tells; None: none tells one any more."""
+        self.remote_state_message = message
+        shown = self.shown_state()
         for v in self.viewers:
-            v.push_state(message)
+            v.push_state(shown)
+
+    def remote_notice(self, message: bytes, in_state: bool = False) -> None:
+        for v in self.viewers:
+            v.push_control(message, in_state)
 
     def on_doctor_message(self, data: bytes) -> list[bytes]:
         """A doctor may only ping (for clock sync); anything else is counted and ignored."""
@@ -220,9 +247,14 @@ class Room:
             return
         self._last_seq = pose.seq
         self.stats["poses_in"] += 1
-        self.latest_pose = bytes(data)
+        self._send_pose(frame := bytes(data))
+        if self.observer is not None:
+            self.observer.pose(self.id, frame)
+
+    def _send_pose(self, frame: bytes) -> None:
+        self.latest_pose = frame
         for v in self.viewers:
-            v.push_pose(self.latest_pose)
+            v.push_pose(frame)
 
     def _chunk(self, data: bytes) -> list[bytes]:
         c = wire.decode_chunk(data)  # a chunk that fails its hash is discarded here
@@ -385,9 +417,10 @@ class Registry:
         self._codes[code] = (room_id, time.time() + self.code_ttl_s)
         return code
 
-    def create_room(self) -> tuple[Room, str, str, str]:
-        """-> (room, doctor token, patient token, patient short code)."""
-        room = Room(secrets.token_hex(8), self.blob_memory)
+    def create_room(self, room_id: str | None = None) -> tuple[Room, str, str, str]:
+        """room_id: one the other server instances know it by; fresh by default.
+        -> (room, doctor token, patient token, patient short code)."""
+        room = Room(room_id or secrets.token_hex(8), self.blob_memory)
         self.rooms[room.id] = room
         return room, self._issue(room.id, DOCTOR), self._issue(room.id, PATIENT), self._new_code(room.id)
 
