@@ -194,8 +194,12 @@ async def measure(nats_url: str, tls: tuple[Path, Path], frames: int = 200,
             await doctor.wait(lambda d: sent[-1] in d.poses())
         await patient.ws.close()
         figures = {}
-        for name, doctor in (("same", same), ("cross", cross)):
+        for name, doctor, instance in (("same", same, cluster.instances[0]),
+                                       ("cross", cross, cluster.instances[1])):
             ms = sorted(_latencies_ms(doctor))
+            # A frame not received was replaced in the doctor's outbox (latest wins), if not lost.
+            (viewer,) = instance.server.registry.rooms[cluster.room_id].viewers
+            figures[f"{name}_instance_frames_replaced"] = viewer.replaced
             figures[f"{name}_instance_latency_ms_median"] = round(statistics.median(ms), 3)
             figures[f"{name}_instance_latency_ms_p95"] = round(ms[int(0.95 * (len(ms) - 1))], 3)
             figures[f"{name}_instance_frames_received"] = len(ms)
