@@ -3,6 +3,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -330,3 +331,30 @@ def test_writer_refuses_frames_that_break_the_contract(tmp_path: Path) -> None:
     with pytest.raises(SessionError, match="closed"):
         w.write_pose(make_frame(1))
     assert os.listdir(tmp_path) == ["s.mcap"]
+
+
+def test_sessions_are_readable_by_their_owner_only(tmp_path: Path) -> None:
+    """Health data: the .partial is made 0600 (even over an older one of another mode), and so
+    is the session it becomes."""
+    path = tmp_path / "s.mcap"
+    old = tmp_path / "s.mcap.partial"
+    old.write_bytes(b"an earlier run's leftovers")
+    old.chmod(0o644)
+    with SessionWriter(path, make_header()) as w:
+        w.write_pose(make_frame(0))
+        assert stat.S_IMODE(w.partial_path.stat().st_mode) == 0o600
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600 and not old.exists()
+
+
+def test_process_leaves_no_partial_when_writing_fails(tmp_path: Path) -> None:
+    """`vrmi process`'s write_session: a failure half way (a report JSON cannot hold) leaves
+    neither the session nor its .partial."""
+    from types import SimpleNamespace
+
+    from vrmi.pipeline.offline import write_session
+
+    path = tmp_path / "s.mcap"
+    track = SimpleNamespace(header=make_header(), frames=FRAMES, video_jpegs=[])
+    with pytest.raises(SessionError, match="cannot store the summary"):
+        write_session(path, track, None, {"not json": object()})  # type: ignore[arg-type]
+    assert list(tmp_path.iterdir()) == []

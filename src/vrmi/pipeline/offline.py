@@ -21,7 +21,7 @@ from vrmi.hand.mano import load_mano
 from vrmi.pose import Track, TrackOptions, track
 from vrmi.pose.refine import refine_track
 from vrmi.pose.smoothing import OneEuroSettings
-from vrmi.recording import SessionWriter, check_writable
+from vrmi.recording import SessionWriter, check_writable, partial_path
 from vrmi.records import PoseFrame
 from vrmi.streaming.wire import encode_pose, wire_pose
 from vrmi.texture import FusionOptions, KeyFrameChooser, TextureFuser
@@ -120,9 +120,8 @@ def write_session(path: str | Path, t: Track, texture: Texture | None, report: d
     """The track's poses, video frames (when kept), texture channels and report as a
     session at path; on any failure it raises, nothing is left there, not even the .partial
     (killed, the process leaves the .partial, readable as far as it got: docs/session.md)."""
-    writer = SessionWriter(path, t.header)
     try:
-        with writer as w:
+        with SessionWriter(path, t.header) as w:
             for f in t.frames:
                 w.write_pose(f)
             for f, jpeg in zip(t.frames, t.video_jpegs):
@@ -131,7 +130,8 @@ def write_session(path: str | Path, t: Track, texture: Texture | None, report: d
                 write_session_blobs(w, *texture, t.frames[-1].time_s)
             w.write_summary({"report": report, "created_unix": time.time()})
     except BaseException:
-        writer.partial_path.unlink(missing_ok=True)
+        # Even a writer that failed to start may have made its .partial.
+        partial_path(path).unlink(missing_ok=True)
         raise
 
 

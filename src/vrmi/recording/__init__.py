@@ -5,6 +5,7 @@ the file layout is in docs/session.md.
 """
 
 from vrmi.recording.session import Session, SessionError, open_session
-from vrmi.recording.writer import SessionWriter, check_writable
+from vrmi.recording.writer import SessionWriter, check_writable, partial_path
 
-__all__ = ["Session", "SessionError", "SessionWriter", "check_writable", "open_session"]
+__all__ = ["Session", "SessionError", "SessionWriter", "check_writable", "open_session",
+           "partial_path"]

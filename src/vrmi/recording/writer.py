@@ -21,9 +21,12 @@ from vrmi.recording.errors import SessionError
 from vrmi.records import MeshSessionHeader, PoseFrame, SessionHeader
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
+_BINARY = getattr(os, "O_BINARY", 0)  # Windows: no newline translation
 
 
-def _partial_path(path: Path) -> Path:
+def partial_path(path: str | Path) -> Path:
+    """Where a session for path is written until it is complete."""
+    path = Path(path)
     return path.with_name(path.name + ".partial")
 
 
@@ -56,7 +59,7 @@ class SessionWriter:
     def __init__(self, path: str | Path, header: SessionHeader | MeshSessionHeader, *,
                  compression: Literal["zstd", "lz4"] = "zstd", flush_every: int = 30) -> None:
         self.path = Path(path)
-        self.partial_path = _partial_path(self.path)
+        self.partial_path = partial_path(self.path)
         if compression not in _COMPRESSION:
             raise SessionError(f"{self.path}: unknown compression {compression!r} (zstd or lz4)")
         if flush_every < 1:
@@ -65,7 +68,11 @@ class SessionWriter:
                                       lambda: codec.header_to_json(header))
         check_writable(self.path)
         try:
-            self._file: BinaryIO = open(self.partial_path, "wb")
+            # Health data: readable by its owner only. A .partial an earlier run left would
+            # keep its own mode, so it goes first.
+            self.partial_path.unlink(missing_ok=True)
+            fd = os.open(self.partial_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | _BINARY, 0o600)
+            self._file: BinaryIO = os.fdopen(fd, "wb")
         except OSError as exc:
             raise SessionError(f"{self.path}: cannot write a session there "
                                f"({exc.strerror or exc}: {self.partial_path})") from exc
