@@ -2,7 +2,7 @@
 AES-256-GCM in 1 MiB segments, against a plain file written the same way (1 MiB writes,
 fsync, rename, the folder fsynced), in the same process, the median of a few runs; and the
 relay's wire, CHUNK_MB MB in 64 KiB chunks, each its own file (UploadStore.put_chunk against
-plain files written the same way).
+plain files written the same way: renamed into place, not fsynced).
 
     .venv/bin/python bench/clinic_vault.py [--mb 256] [--chunk-mb 32] [--runs 5]
                                            [-o out/bench/clinic_vault.json]
@@ -32,15 +32,17 @@ FIGURES = ("upload_mb_per_s_encrypted", "upload_mb_per_s_plain", "download_mb_pe
            "download_mb_per_s_plain", "chunks_64k_mb_per_s_encrypted", "chunks_64k_mb_per_s_plain")
 
 
-def _plain_write(folder: Path, piece: bytes, count: int) -> Path:
+def _plain_write(folder: Path, piece: bytes, count: int, durable: bool = True) -> Path:
     temp, path = folder / f".{secrets.token_hex(8)}.tmp", folder / secrets.token_hex(16)
     with open(os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600), "wb") as f:
         for _ in range(count):
             f.write(piece)
         f.flush()
-        os.fsync(f.fileno())
+        if durable:
+            os.fsync(f.fileno())
     os.replace(temp, path)
-    fsync_dir(folder)
+    if durable:
+        fsync_dir(folder)
     return path
 
 
@@ -95,11 +97,12 @@ def measure(mb: int = 256, runs: int = 5, folder: Path | None = None, chunk_mb: 
                 _timed(lambda: _plain_write(plain_folder, piece, mb).unlink()))
             seconds["download_mb_per_s_encrypted"].append(_timed(lambda: _encrypted_read(store, key)))
             seconds["download_mb_per_s_plain"].append(_timed(lambda: _plain_read(path)))
-            # The relay's wire: 64 KiB chunks, each its own file, fsynced, renamed.
+            # The relay's wire: 64 KiB chunks, each its own file, renamed, not fsynced.
             seconds["chunks_64k_mb_per_s_encrypted"].append(
                 _timed(lambda: _encrypted_chunks(uploads, chunk, chunk_mb)))
             seconds["chunks_64k_mb_per_s_plain"].append(_timed(
-                lambda: [_plain_write(plain_folder, chunk, 1) for _ in range(chunk_mb * PIECE // CHUNK)]))
+                lambda: [_plain_write(plain_folder, chunk, 1, durable=False)
+                         for _ in range(chunk_mb * PIECE // CHUNK)]))
     return {"mb": mb, "chunk_mb": chunk_mb, "runs": runs, "segment_bytes": PIECE,
             **{name: round((chunk_mb if "chunks" in name else mb) / statistics.median(s), 1)
                for name, s in seconds.items()}}

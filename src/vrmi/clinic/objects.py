@@ -179,8 +179,9 @@ class ObjectWriter:
     As a context manager, leaving without commit() aborts."""
 
     def __init__(self, key: str, what: str, name: bytes, path: Path, temp_dir: Path,
-                 wrap: AESGCM, segment: int) -> None:
+                 wrap: AESGCM, segment: int, durable: bool = True) -> None:
         self.key = key
+        self._durable = durable
         self._what = what
         self._path = path
         self._temp = temp_dir / f".{secrets.token_hex(8)}.tmp"
@@ -210,11 +211,13 @@ class ObjectWriter:
                                 f"not the {expect_sha256} declared")
             with _io(f"{self._what}: cannot store it at {self._path}"):
                 self._file.flush()
-                os.fsync(self._file.fileno())
+                if self._durable:
+                    os.fsync(self._file.fileno())
                 self._file.close()
                 make_private_dir(self._path.parent)
                 os.replace(self._temp, self._path)
-                fsync_dir(self._path.parent)
+                if self._durable:
+                    fsync_dir(self._path.parent)
         except BaseException:
             self.abort()
             raise
@@ -313,8 +316,9 @@ class ObjectStore:
         return removed
 
     # Sealed files in the object format, for the upload store's chunks as for objects.
-    def _writer(self, key: str, what: str, name: bytes, path: Path, temp_dir: Path) -> ObjectWriter:
-        return ObjectWriter(key, what, name, path, temp_dir, self._wrap, self._segment)
+    def _writer(self, key: str, what: str, name: bytes, path: Path, temp_dir: Path,
+                durable: bool = True) -> ObjectWriter:
+        return ObjectWriter(key, what, name, path, temp_dir, self._wrap, self._segment, durable)
 
     def _open(self, path: Path, name: bytes, what: str) -> Iterator[bytes]:
         with _io(f"{what}: cannot read it"):
@@ -330,9 +334,12 @@ class UploadStore:
     (put_chunk, any order, a resent index replaces its chunk); tus appends at an offset
     (append: the next chunk, its bytes at the upload's end). Each chunk is sealed as an
     object is (its own data key, name "chunk:UPLOAD:INDEX") and renamed into place whole, so
-    after a crash a chunk is whole or absent, and a tus upload's offset is the end of its last
-    whole chunk. One writer per upload at a time: the relay serialises a room's chunks, tus
-    locks the upload while it appends."""
+    after kill -9 a chunk is whole or absent, and a tus upload's offset is the end of its last
+    whole chunk. Chunks are not fsynced (one fsync per 64 KiB chunk would cap an upload at a
+    few MB/s): a power cut may lose or tear the last ones, and chunks() then finds them
+    failing their tags and removes them, so the sender sends them again (both wires resume
+    from what the server says it has). assemble()'s object is fsynced. One writer per upload
+    at a time: the relay serialises a room's chunks, tus locks the upload while it appends."""
 
     def __init__(self, root: str | os.PathLike, objects: ObjectStore) -> None:
         self.root = Path(root)
@@ -347,7 +354,7 @@ class UploadStore:
             make_private_dir(folder)
         with self._objects._writer(f"{upload_id}.{index}", f"upload {upload_id} chunk {index}",
                                    self._name(upload_id, index), folder / f"{index}.chunk",
-                                   folder) as w:
+                                   folder, durable=False) as w:
             w.write(data)
             w.commit()
 
