@@ -4,6 +4,7 @@ frames, the session written with a report of the run."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import time
@@ -130,8 +131,10 @@ def write_session(path: str | Path, t: Track, texture: Texture | None, report: d
                 write_session_blobs(w, *texture, t.frames[-1].time_s)
             w.write_summary({"report": report, "created_unix": time.time()})
     except BaseException:
-        # Even a writer that failed to start may have made its .partial.
-        partial_path(path).unlink(missing_ok=True)
+        # Even a writer that failed to start may have made its .partial; an error removing
+        # it (its folder is a file, say) must not hide the one that stopped the writer.
+        with contextlib.suppress(OSError):
+            partial_path(path).unlink(missing_ok=True)
         raise
 
 
