@@ -36,7 +36,7 @@ from services.nats import NatsServer, find_nats_server  # noqa: E402
 from vrmi.clinic.broker import Broker, NatsBroker  # noqa: E402
 from vrmi.clinic.fanout import HEARTBEAT_S, Fanout  # noqa: E402
 from vrmi.streaming import wire  # noqa: E402
-from vrmi.streaming.rooms import Registry  # noqa: E402
+from vrmi.streaming.registry import Registry  # noqa: E402
 from vrmi.streaming.server import RelayServer  # noqa: E402
 from vrmi.streaming.tls import ensure_self_signed  # noqa: E402
 

@@ -293,5 +293,3 @@ def test_the_csrf_value_belongs_to_one_session(database, sealer, alice):
     assert not accounts.check_csrf(second, token)
     assert not accounts.check_csrf(first, None) and not accounts.check_csrf(first, "é" + token)
     assert accounts.COOKIE_NAME == "vrmi_session"
-    assert dict(accounts.COOKIE) == {"httponly": True, "secure": True, "samesite": "Strict",
-                                     "path": "/"}

@@ -23,7 +23,8 @@ from vrmi.streaming.publisher import Publisher
 from vrmi.streaming.quic_config import configuration
 from vrmi.streaming.quic_link import QuicLink
 from vrmi.streaming.quic_relay import QuicRelay
-from vrmi.streaming.rooms import PATIENT, Registry, Room
+from vrmi.streaming.registry import Registry
+from vrmi.streaming.rooms import PATIENT, Room
 from vrmi.streaming.server import RelayServer
 from vrmi.streaming.tls import ensure_self_signed
 
@@ -505,7 +506,7 @@ def test_vrmi_upload_delivers_a_session(tls, tmp_path):
 
 
 def test_wrong_codes_are_throttled_per_client():
-    from vrmi.streaming.rooms import CODE_FAILURES_TOTAL_PER_MINUTE
+    from vrmi.streaming.registry import CODE_FAILURES_TOTAL_PER_MINUTE
 
     reg = Registry()
     _, _, _, code = reg.create_room()
@@ -691,7 +692,7 @@ def test_a_room_holds_each_blob_once_in_the_relays_memory(monkeypatch):
     one offered again, or left when the patient has been silent for PARTIAL_IDLE_S frees its
     reservation; a closed room gives back everything, and messages that reach it while its
     connections are being ended hold nothing again."""
-    import vrmi.streaming.rooms as rooms
+    import vrmi.streaming.registry as registry_module
 
     registry = Registry(blob_memory=1 << 20)
     room, *_ = registry.create_room()
@@ -719,7 +720,7 @@ def test_a_room_holds_each_blob_once_in_the_relays_memory(monkeypatch):
     assert registry.blob_memory.used == 100_000 and len(room.blobs["texture"].data) == 100_000
     # Two uploads arriving, one waiting its turn behind the other: kept while the patient
     # is heard from (pings, chunks of the other), dropped once it has been silent too long.
-    monkeypatch.setattr(rooms, "PARTIAL_IDLE_S", 0.3)
+    monkeypatch.setattr(registry_module, "PARTIAL_IDLE_S", 0.3)
     upload(bytes(150_000), whole=False, name="recording")
     upload(bytes(100_000), whole=False, name="model")
     for _ in range(4):

@@ -34,7 +34,8 @@ from vrmi.reconstruct.stereo import StereoCalibration
 from vrmi.recording import SessionError, codec, open_session
 from vrmi.streaming import wire
 from vrmi.streaming.errors import WireError
-from vrmi.streaming.rooms import Registry, Room
+from vrmi.streaming.registry import Registry
+from vrmi.streaming.rooms import Room
 from vrmi.texture.photos import load_photo
 
 # What a decoder may raise on bad input: the project's own errors. WireError is a ValueError

@@ -15,7 +15,7 @@ import sys
 from vrmi import __version__
 from vrmi.errors import VrmiError
 
-COMMANDS = ["synth", "process", "evaluate", "export", "overlay", "texture", "reconstruct", "relay",
+COMMANDS = ["synth", "process", "evaluate", "export", "overlay", "texture", "reconstruct", "serve", "relay",
             "patient", "upload", "clinician", "audit"]
 
 

@@ -63,7 +63,7 @@ async def _serve(args) -> None:
     from pathlib import Path
 
     from vrmi.streaming.log import setup_logging
-    from vrmi.streaming.rooms import Registry
+    from vrmi.streaming.registry import Registry
     from vrmi.streaming.server import RelayServer
     from vrmi.streaming.tls import ensure_self_signed
 

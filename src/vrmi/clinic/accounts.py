@@ -20,7 +20,6 @@ import statistics
 import time
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
-from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import pyotp
@@ -45,10 +44,9 @@ SIGNIN_REFUSED = "wrong username or password, or wrong one-time code"
 SESSION_ENDED = "not signed in, or signed out after being idle: sign in again"
 TOUCH_S = 5.0  # last_seen_at is written at most this often (a fraction of idle_s when shorter)
 
-# The session cookie, as aiohttp's `response.set_cookie(COOKIE_NAME, secret, **COOKIE)` takes
-# it. No max_age: a browser-session cookie; the idle time is enforced here, on the server.
+# The session cookie's name (its attributes: api.ClinicianApi.signin). No max_age: a
+# browser-session cookie; the idle time is enforced here, on the server.
 COOKIE_NAME = "vrmi_session"
-COOKIE = MappingProxyType({"httponly": True, "secure": True, "samesite": "Strict", "path": "/"})
 
 _USERNAME = re.compile(r"[a-z0-9][a-z0-9._@+-]{0,63}")
 # argon2-cffi's defaults: argon2id, t=3, m=64 MiB, p=4. A hash made with other parameters

@@ -55,6 +55,17 @@ class DbGrants:
         return (ws is None or ws.ended_at is not None
                 or schema.utcnow().timestamp() - _epoch(ws.last_seen_at) > self.idle_s)
 
+    @staticmethod
+    def holder(s, token: str | None) -> str:
+        """Whom a token was issued to, as an audit actor: a doctor's clinician, a device."""
+        row = s.get(schema.Grant, token_hash(token)) if token else None
+        if row is None:
+            return "anonymous"
+        if row.device_id is not None:
+            return f"device:{row.device_id}"
+        ws = s.get(schema.WebSession, row.session_hash) if row.session_hash else None
+        return f"clinician:{ws.clinician_id}" if ws else "anonymous"
+
     def revoke(self, room_id: str, scope: str) -> None:
         with self.db.session() as s:
             s.execute(sa.update(schema.Grant).where(schema.Grant.visit_id == room_id,

@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 from vrmi.clinic import audit
 from vrmi.clinic.access import Refusal, changed
 from vrmi.clinic.schema import AuditEvent, Device, Grant, Invitation, Visit, utcnow
-from vrmi.streaming.rooms import CODE_ALPHABET
+from vrmi.streaming.registry import CODE_ALPHABET
 
 MAX_INVITATION_TTL_S = 30 * 86400
 DEVICE_TTL_S = 30 * 86400

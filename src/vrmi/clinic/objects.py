@@ -372,6 +372,12 @@ class UploadStore:
                     path.unlink(missing_ok=True)
         return whole
 
+    def kept(self, upload_id: str) -> dict[int, bytes]:
+        """The chunks that verify, opened: the relay's resume after a restart (its room holds
+        an upload's chunks in memory until the whole blob is checked)."""
+        whole, files = self.chunks(upload_id), self._files(upload_id)
+        return {i: b"".join(self._open_chunk(upload_id, i, files[i])) for i in sorted(whole)}
+
     def offset(self, upload_id: str) -> int:
         """tus's Upload-Offset: the bytes of the chunks that verify, from chunk 0 to the first gap."""
         whole = self.chunks(upload_id)

@@ -48,7 +48,8 @@ from vrmi.streaming.limits import (
 )
 from vrmi.streaming.log import event
 from vrmi.streaming.outbox import Viewer
-from vrmi.streaming.rooms import DOCTOR, PATIENT, Registry, Room
+from vrmi.streaming.registry import Registry
+from vrmi.streaming.rooms import DOCTOR, PATIENT, Room
 from vrmi.streaming.tls import fingerprint, server_context
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
@@ -138,7 +139,6 @@ class RelayServer:
             web.get("/api/health", self._health),
             *(self._room_routes() if self.room_api else []),
             web.get("/api/room", self._room_info),
-            web.get("/api/room/blob/{name}", self._blob),
             *self.routes,
             web.get("/ws/patient", self._ws_patient),
             web.get("/ws/doctor", self._ws_doctor),
@@ -161,7 +161,7 @@ class RelayServer:
 
     def _room_routes(self) -> list[web.AbstractRouteDef]:
         return [web.post("/api/rooms", self._create_room), web.post("/api/redeem", self._redeem),
-                web.post("/api/room/invite", self._reinvite),
+                web.post("/api/room/invite", self._reinvite), web.get("/api/room/blob/{name}", self._blob),
                 web.delete("/api/room", self._close_room)]
 
     async def stop(self) -> None:
@@ -186,7 +186,7 @@ class RelayServer:
         for room in self.registry.prune():
             event("room_expired", room=room.id)
             room.broadcast(wire.encode_control({"kind": "closed"}))
-            await self._end_connections(room, b"room expired")
+            await self.end_connections(room, b"room expired")
         for room in list(self.registry.rooms.values()):
             for conn, (token, scope) in list(room.connections.items()):
                 try:
@@ -196,7 +196,7 @@ class RelayServer:
                     event("connection_ended", room=room.id, scope=scope, reason=e.reason)
                     await conn.close(code=4000 + e.status, message=e.reason.encode())
 
-    async def _end_connections(self, room: Room, reason: bytes) -> None:
+    async def end_connections(self, room: Room, reason: bytes) -> None:
         """Close every connection of a room (doctors get what is queued first, a while)."""
         for _ in range(round(CLOSE_DRAIN_S / 0.01)):
             if not any(v.pending for v in room.viewers):
@@ -353,7 +353,7 @@ class RelayServer:
         room = self._authorize(request, DOCTOR)
         self.registry.close_room(room)
         room.broadcast(wire.encode_control({"kind": "closed"}))
-        await self._end_connections(room, b"room closed")
+        await self.end_connections(room, b"room closed")
         event("room_closed", room=room.id)
         return web.json_response({"closed": room.id})
 

@@ -2,6 +2,7 @@
 // its bones from the streamed rotations, interpolating between frames. This module makes the
 // page's one state object (state.js) and wires the others to it and to each other.
 // three.js comes from the server's /three/ (node_modules, no CDN).
+import { startClinic } from './clinic.js';
 import { connect, createRoom } from './connection.js';
 import { loadMeshes, loadModel, loadTexture } from './model.js';
 import { loadKeyframes, updateMoment } from './moment.js';
@@ -53,10 +54,14 @@ function frame(state) {
   if (state.stats.rendered % 10 === 0) ui.updateStatus(state);
 }
 
-function join(state, fragment) {
+async function join(state, fragment) {
   const on = { pose: (buffer) => onPose(state, buffer), blob: (name, sha) => loadBlob(state, name, sha) };
   const key = fragment.get('key');
+  const watch = (token) => { state.link.token = token; connect(state, on); };
   if (state.link.token) connect(state, on);
+  else if (!key && await startClinic(state, fragment.get('visit'), watch)) {
+    if (!state.link.token) state.stats.server = 'sign in, then open a visit';
+  }
   else if (key) {
     ui.offerNewRoom(async () => {
       const room = await createRoom(state, key);
@@ -64,7 +69,7 @@ function join(state, fragment) {
     });
   } else if (fragment.get('token')) {
     state.stats.server = `patient invitation: on the patient's computer run  vrmi patient --source 0 --join '${location.href}'`;
-  } else state.stats.server = 'no room: open the doctor link that vrmi serve printed';
+  } else state.stats.server = 'no room: open the doctor link that vrmi relay printed';
 }
 
 async function start(fragment) {
@@ -76,7 +81,7 @@ async function start(fragment) {
   state.scene.renderer.setAnimationLoop(() => frame(state));
   window.addEventListener('resize', () => fitToWindow(state.scene));
   exposeForTests(state);
-  join(state, fragment);
+  await join(state, fragment);
 }
 
 await start(new URLSearchParams(location.hash.slice(1)));

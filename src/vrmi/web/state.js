@@ -23,6 +23,8 @@ export function createState(token, scene) {
     // and the shader's uniforms (map, mix).
     moment: { keyframes: [], sha: null, loads: 0, recording: null, index: -1, failed: -1, loading: false,
       texture: null, map: { value: null }, mix: { value: 0 } },
+    // The clinic's side (clinic.js): the CSRF value of the signed-in session, who, which visit.
+    clinic: { csrf: null, me: null, patient: null, visit: null },
     view: { source: 'live', paused: false, speed: 1, playUs: 0, following: true },
     // The panel's view choices, read from the page by ui.js.
     display: { surface: null, wireframe: false, skeleton: false, lighting: null },

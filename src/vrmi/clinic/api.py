@@ -1,0 +1,259 @@
+"""The clinicians' routes: sign-in, patients, visits, invitations, watching, recordings.
+
+Every route but sign-in needs the session cookie; every state-changing one also the
+X-Vrmi-CSRF header (the value the sign-in answered), so a page elsewhere cannot act with
+the cookie. What a clinician may not see answers 404, as what does not exist does.
+
+    POST   /api/signin                   {username, password, totp?} -> {clinician, csrf} + cookie
+    POST   /api/signout
+    GET    /api/me                       -> {clinician, csrf}
+    GET    /api/patients?q=              -> {patients: [...]}, most recent visit first
+    POST   /api/patients                 {reference?, name?, birth_date?} -> 201 {patient}
+    DELETE /api/patients/ID              the patient, their visits and every stored object
+    GET    /api/patients/ID/visits       -> {visits: [...]}
+    POST   /api/patients/ID/visits       {protocol?, invite_hours?} -> 201 {visit, invite, code, expires_at}
+    GET    /api/visits/ID                -> {visit, recordings, notices}
+    POST   /api/visits/ID/invite         a new link and code; the old ones stop working
+    POST   /api/visits/ID/close
+    POST   /api/visits/ID/watch          -> {token}: the relay's doctor token, ends with the session
+    GET    /api/recordings/ID            the stored bytes (audited)
+"""
+
+from __future__ import annotations
+
+from datetime import date, timedelta
+from typing import Any
+
+from aiohttp import web
+
+from vrmi.clinic import access as acl
+from vrmi.clinic import accounts, audit, invitations, schema, visits
+from vrmi.clinic.http import address, fail, field, in_session, json_body
+from vrmi.streaming.rooms import DOCTOR
+
+Routes = list[web.AbstractRouteDef]
+
+
+def _iso(at) -> str | None:
+    return None if at is None else at.isoformat()
+
+
+def _visit_json(v: schema.Visit, recordings: int | None = None) -> dict[str, Any]:
+    return {"id": v.id, "patient_id": v.patient_id, "state": v.state, "protocol": v.protocol,
+            "created_at": _iso(v.created_at), "closed_at": _iso(v.closed_at),
+            **({"recordings": recordings} if recordings is not None else {})}
+
+
+def _patient_json(p: visits.PatientView) -> dict[str, Any]:
+    return {"id": p.id, "reference": p.reference, "name": p.name,
+            "birth_date": p.birth_date.isoformat() if p.birth_date else None,
+            "created_at": _iso(p.created_at), "last_visit_at": _iso(p.last_visit_at)}
+
+
+def _recording_json(r: schema.Recording) -> dict[str, Any]:
+    return {"id": r.id, "kind": r.kind, "source": r.source, "size": r.size, "sha256": r.sha256,
+            "duration_s": r.duration_s, "parent_id": r.parent_id, "created_at": _iso(r.created_at)}
+
+
+class ClinicianApi:
+    def __init__(self, server) -> None:
+        self.server = server
+        self.idle_s = server.config.idle_s
+
+    def routes(self) -> Routes:
+        return [web.post("/api/signin", self.signin), web.post("/api/signout", self.signout),
+                web.get("/api/me", self.me),
+                web.get("/api/patients", self.patients), web.post("/api/patients", self.new_patient),
+                web.delete("/api/patients/{id}", self.delete_patient),
+                web.get("/api/patients/{id}/visits", self.visits),
+                web.post("/api/patients/{id}/visits", self.new_visit),
+                web.get("/api/visits/{id}", self.visit),
+                web.post("/api/visits/{id}/invite", self.reinvite),
+                web.post("/api/visits/{id}/close", self.close),
+                web.post("/api/visits/{id}/watch", self.watch),
+                web.get("/api/recordings/{id}", self.recording)]
+
+    # --- who is asking --------------------------------------------------------------------
+
+    async def _who(self, request: web.Request) -> tuple[schema.Clinician, str | None]:
+        """The signed-in clinician (401 otherwise) and the client's address; a request that
+        changes something must carry the session's CSRF value."""
+        secret = request.cookies.get(accounts.COOKIE_NAME)
+        clinician = await in_session(self.server, lambda s: accounts.check_session(s, secret, self.idle_s))
+        if request.method not in ("GET", "HEAD") and not accounts.check_csrf(
+                secret or "", request.headers.get("X-Vrmi-CSRF")):
+            raise fail(403, "this request lacks the page's X-Vrmi-CSRF value; reload the page")
+        return clinician, address(self.server, request)
+
+    def _me_json(self, clinician: schema.Clinician, secret: str) -> dict[str, Any]:
+        return {"clinician": {"username": clinician.username, "name": clinician.display_name,
+                              "role": clinician.role},
+                "csrf": accounts.csrf_token(secret), "idle_s": self.idle_s}
+
+    # --- sign-in ---------------------------------------------------------------------------
+
+    async def signin(self, request: web.Request) -> web.Response:
+        body = await json_body(request, self.server.relay.limits)
+        username = field(body, "username", max_len=64)
+        password = field(body, "password", max_len=accounts.MAX_PASSWORD)
+        totp = field(body, "totp", required=False, max_len=16)
+        sealer, where = self.server.clinic.sealer, address(self.server, request) or "unknown"
+        secret, clinician = await in_session(
+            self.server, lambda s: accounts.sign_in(s, username, password, totp, where, sealer))
+        response = web.json_response(self._me_json(clinician, secret))
+        # HttpOnly: no script reads it; Strict: no other site's page sends it.
+        response.set_cookie(accounts.COOKIE_NAME, secret, httponly=True, secure=True,
+                            samesite="Strict", path="/")
+        return response
+
+    async def signout(self, request: web.Request) -> web.Response:
+        await self._who(request)
+        secret = request.cookies.get(accounts.COOKIE_NAME)
+        await in_session(self.server, lambda s: accounts.sign_out(s, secret))
+        response = web.json_response({"signed_out": True})
+        response.del_cookie(accounts.COOKIE_NAME, path="/")
+        return response
+
+    async def me(self, request: web.Request) -> web.Response:
+        clinician, _ = await self._who(request)
+        return web.json_response(self._me_json(clinician, request.cookies[accounts.COOKIE_NAME]))
+
+    # --- patients --------------------------------------------------------------------------
+
+    async def patients(self, request: web.Request) -> web.Response:
+        clinician, where = await self._who(request)
+        q = request.query.get("q", "").strip()[:64] or None
+        found = await in_session(self.server, lambda s: visits.list_patients(
+            s, self.server.clinic.sealer, clinician, search=q, address=where))
+        return web.json_response({"patients": [_patient_json(p) for p in found]})
+
+    async def new_patient(self, request: web.Request) -> web.Response:
+        clinician, where = await self._who(request)
+        body = await json_body(request, self.server.relay.limits)
+        born = field(body, "birth_date", required=False, max_len=10)
+        try:
+            birth = date.fromisoformat(born) if born else None
+        except ValueError:
+            raise fail(400, "birth_date: expected YYYY-MM-DD") from None
+        reference = field(body, "reference", required=False, max_len=64)
+        name = field(body, "name", required=False)
+        p = await in_session(self.server, lambda s: visits.create_patient(
+            s, self.server.clinic.sealer, clinician, reference=reference, name=name, birth_date=birth,
+            address=where))
+        return web.json_response({"patient": _patient_json(p)}, status=201)
+
+    async def delete_patient(self, request: web.Request) -> web.Response:
+        clinician, where = await self._who(request)
+        pid = request.match_info["id"]
+        keys = await in_session(self.server,
+                                lambda s: visits.delete_patient(s, clinician, pid, address=where))
+        for key in keys:  # the records are gone already: an object left behind is unreachable
+            self.server.clinic.objects.delete(key)
+        return web.json_response({"deleted": pid, "objects": len(keys)})
+
+    # --- visits ----------------------------------------------------------------------------
+
+    async def visits(self, request: web.Request) -> web.Response:
+        clinician, where = await self._who(request)
+        pid = request.match_info["id"]
+
+        def work(s):
+            vs = visits.list_visits(s, clinician, pid, address=where)
+            return [_visit_json(v, len(visits.list_recordings(s, v, actor=acl.actor(clinician))))
+                    for v in vs]
+
+        return web.json_response({"visits": await in_session(self.server, work)})
+
+    async def new_visit(self, request: web.Request) -> web.Response:
+        clinician, where = await self._who(request)
+        body = await json_body(request, self.server.relay.limits)
+        hours = field(body, "invite_hours", (int, float), required=False)
+        ttl = self.server.config.invite_ttl_s if hours is None else float(hours) * 3600
+        if not 0 < ttl <= 90 * 24 * 3600:
+            raise fail(400, "invite_hours: more than 0 and at most 90 days")
+        protocol = field(body, "protocol", required=False, max_len=64) or "standard"
+        pid = request.match_info["id"]
+
+        def work(s):
+            v = visits.create_visit(s, clinician, pid, protocol=protocol, address=where)
+            secret, code = invitations.issue_invitation(s, v, ttl, actor=acl.actor(clinician), address=where)
+            return v, secret, code
+
+        v, secret, code = await in_session(self.server, work)
+        return web.json_response({"visit": _visit_json(v, 0), **self._invitation(secret, code, ttl)},
+                                 status=201)
+
+    def _invitation(self, secret: str, code: str, ttl_s: float) -> dict[str, Any]:
+        return {"invite": self.server.invite_link(secret), "code": code,
+                "expires_at": _iso(schema.utcnow() + timedelta(seconds=ttl_s))}
+
+    async def visit(self, request: web.Request) -> web.Response:
+        clinician, where = await self._who(request)
+        vid = request.match_info["id"]
+
+        def work(s):
+            v = acl.require_visit(s, clinician, vid, address=where)
+            recs = visits.list_recordings(s, v, actor=acl.actor(clinician), address=where)
+            return {"visit": _visit_json(v, len(recs)), "recordings": [_recording_json(r) for r in recs],
+                    "notices": self._notices(s, v.id)}
+
+        return web.json_response(await in_session(self.server, work))
+
+    @staticmethod
+    def _notices(s, visit_id: str) -> list[dict[str, Any]]:
+        return [{"at": _iso(n.at), "action": n.action, "message": n.message}
+                for n in invitations.notices(s, visit_id)]
+
+    async def reinvite(self, request: web.Request) -> web.Response:
+        clinician, where = await self._who(request)
+        vid, ttl = request.match_info["id"], self.server.config.invite_ttl_s
+
+        def work(s):
+            v = acl.require_visit(s, clinician, vid, address=where)
+            return invitations.issue_invitation(s, v, ttl, actor=acl.actor(clinician), address=where)
+
+        secret, code = await in_session(self.server, work)
+        return web.json_response(self._invitation(secret, code, ttl))
+
+    async def close(self, request: web.Request) -> web.Response:
+        clinician, where = await self._who(request)
+        vid = request.match_info["id"]
+
+        def work(s):
+            v = acl.require_visit(s, clinician, vid, address=where)
+            visits.close_visit(s, v, actor=acl.actor(clinician), address=where)
+
+        await in_session(self.server, work)
+        await self.server.end_room(vid, b"visit closed")
+        return web.json_response({"closed": vid})
+
+    async def watch(self, request: web.Request) -> web.Response:
+        """A doctor token for the visit's live room, bound to this web session."""
+        clinician, where = await self._who(request)
+        vid, secret = request.match_info["id"], request.cookies[accounts.COOKIE_NAME]
+
+        def work(s):
+            v = acl.require_visit(s, clinician, vid, address=where)
+            audit.record(s, acl.actor(clinician), "watch", patient_id=v.patient_id, visit_id=v.id,
+                         address=where)
+            return _visit_json(v), self._notices(s, v.id)
+
+        visit, notices = await in_session(self.server, work)
+        token = self.server.clinic.grants.issue(vid, DOCTOR, self.idle_s * 4,
+                                                session_hash=accounts.session_hash(secret))
+        return web.json_response({"token": token, "visit": visit, "notices": notices})
+
+    async def recording(self, request: web.Request) -> web.Response:
+        clinician, where = await self._who(request)
+        rid = request.match_info["id"]
+
+        def work(s):
+            r = acl.require_recording(s, clinician, rid, address=where)
+            visits.open_recording(s, r, "download", actor=acl.actor(clinician), address=where)
+            return r.object_key
+
+        key = await in_session(self.server, work)
+        data = await self.server.read_object(key)
+        return web.Response(body=data, content_type="application/octet-stream",
+                            headers={"Content-Disposition": f'attachment; filename="{rid}"'})
+

@@ -1,0 +1,157 @@
+"""One `vrmi serve`: the clinic's records, its encrypted objects, the relay, the API.
+
+Opening order matters for "nothing lost": the master key is checked against the data before
+anything is written, the schema is migrated before the first request, and the relay starts
+last, so no request meets a half-open clinic.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import sqlalchemy as sa
+
+from vrmi.clinic import audit, schema
+from vrmi.clinic.broker import NatsBroker
+from vrmi.clinic.database import Database, default_url, safe_url
+from vrmi.clinic.fanout import Fanout
+from vrmi.clinic.grants import DbGrants
+from vrmi.clinic.keeper import VisitKeeper
+from vrmi.clinic.objects import ObjectStore, UploadStore
+from vrmi.clinic.vault import Sealer, check_master_key, load_master_key
+from vrmi.streaming.limits import Limits
+from vrmi.streaming.log import event
+from vrmi.streaming.quic_relay import QuicRelay
+from vrmi.streaming.registry import Registry
+from vrmi.streaming.rooms import Room
+from vrmi.streaming.server import RelayServer
+from vrmi.streaming.tls import ensure_self_signed
+
+
+@dataclass(frozen=True)
+class ClinicConfig:
+    data: Path
+    database: str | None = None  # a URL; None: SQLite in data
+    master_key_file: Path | None = None  # None: $VRMI_MASTER_KEY, else data/master.key
+    host: str = "127.0.0.1"
+    port: int = 8443
+    public_host: str | None = None
+    cert: Path | None = None  # None: a self-signed one, made on first start
+    key: Path | None = None
+    quic: bool = True
+    idle_s: float = 15 * 60  # automatic logoff
+    invite_ttl_s: float = 7 * 24 * 3600  # a visit's invitation, unless the visit says otherwise
+    device_ttl_s: float = 30 * 24 * 3600  # a redeemed device's credential and room tokens
+    broker: str | None = None  # nats://HOST:PORT; None: one instance, nothing crosses
+    upload_memory: int = 2048 << 20
+    limits: Limits = field(default_factory=Limits)
+    trusted_proxies: tuple[str, ...] = ()
+
+
+class Clinic:
+    """The open records: database, sealed fields, objects, the relay's grants."""
+
+    def __init__(self, config: ClinicConfig) -> None:
+        self.config = config
+        data = config.data
+        data.mkdir(parents=True, exist_ok=True, mode=0o700)
+        os.chmod(data, 0o700)
+        key = load_master_key(config.master_key_file, data)
+        check_master_key(data, key)
+        self.db = Database(config.database or default_url(data))
+        self.db.migrate()
+        self.sealer = Sealer(key)
+        self.objects = ObjectStore(data / "objects", key)
+        self.objects.sweep()  # what a writer killed mid-object left
+        self.uploads = UploadStore(data / "uploads", self.objects)
+        self.grants = DbGrants(self.db, config.idle_s)
+        event("clinic_opened", database=safe_url(self.db.url).split("?")[0].split("/")[0])
+
+    def visit_open(self, visit_id: str) -> bool:
+        """Whether a grant's room may be reopened: its visit exists and is not closed."""
+        with self.db.session() as s:
+            state = s.scalar(sa.select(schema.Visit.state).where(schema.Visit.id == visit_id))
+        return state is not None and state != "closed"
+
+    def close(self) -> None:
+        self.db.dispose()
+
+
+class ClinicServer:
+    def __init__(self, config: ClinicConfig) -> None:
+        from vrmi.clinic.api import ClinicianApi
+        from vrmi.clinic.device_api import DeviceApi
+
+        self.config = config
+        self.clinic = Clinic(config)
+        hosts = tuple(h for h in (config.host, config.public_host) if h and h not in ("0.0.0.0", "::"))
+        cert, key = ((config.cert, config.key) if config.cert and config.key
+                     else ensure_self_signed(config.data / "tls", hosts=hosts))
+        self.registry = Registry(config.device_ttl_s, blob_memory=config.upload_memory,
+                                 grants=self.clinic.grants, keeper=VisitKeeper(self.clinic),
+                                 may_reopen=self.clinic.visit_open, on_open=self._opened)
+        self.relay = RelayServer(cert, key, config.host, config.port, self.registry,
+                                 public_host=config.public_host, limits=config.limits,
+                                 trusted_proxies=config.trusted_proxies, room_api=False,
+                                 routes=ClinicianApi(self).routes() + DeviceApi(self).routes())
+        self.quic: QuicRelay | None = None
+        self.fanout: Fanout | None = None  # with a broker: rooms shared by the instances
+
+    def _opened(self, room: Room) -> None:
+        if self.fanout is not None:
+            self.fanout.open(room)
+
+    async def start(self) -> int:
+        if self.config.broker:
+            self.fanout = Fanout(await NatsBroker.connect(self.config.broker))
+            await self.fanout.start()
+        port = await self.relay.start()
+        if self.config.quic:
+            self.quic = QuicRelay(self.relay)
+            await self.quic.start()
+        with self.clinic.db.session() as s:
+            audit.record(s, "system", "server_started", detail={"port": port})
+        return port
+
+    async def stop(self) -> None:
+        if self.quic:
+            self.quic.stop()
+        await self.relay.stop()
+        if self.fanout is not None:
+            await self.fanout.stop()
+            await self.fanout.broker.close()
+        self.clinic.close()
+
+    async def read_object(self, key: str) -> bytes:
+        """A stored object, opened; one that fails its authentication tag is never served."""
+        from vrmi.clinic.http import fail
+        from vrmi.clinic.vault import TamperedError
+
+        try:
+            return await asyncio.to_thread(self.clinic.objects.read, key)
+        except TamperedError as e:
+            event("object_tampered", logging.ERROR, object=key)
+            with self.clinic.db.session() as s:
+                audit.record(s, "system", "object_tampered", outcome="failed", detail={"object": key})
+            raise fail(500, "this recording is damaged in storage and cannot be shown; "
+                            "the clinic's administrator has been told") from e
+
+    async def end_room(self, visit_id: str, reason: bytes) -> None:
+        """End a visit's live room: its grants revoked, its connections closed."""
+        room = self.registry.rooms.get(visit_id)
+        self.clinic.grants.revoke(visit_id, "patient")
+        self.clinic.grants.revoke(visit_id, "doctor")
+        if room is not None:
+            self.registry.close_room(room)
+            await self.relay.end_connections(room, reason)
+
+    @property
+    def base_url(self) -> str:
+        return self.relay.base_url
+
+    def invite_link(self, secret: str) -> str:
+        return f"{self.relay.base_url}/join#invite={secret}&fp={self.relay.fingerprint}"
