@@ -1,0 +1,22 @@
+// The patient page's state: one object, made here, that main.js passes to every module's
+// functions. The modules themselves hold constants only.
+
+/** language: strings.js's code for the browser's languages (the visit may change it). */
+export function createState(language) {
+  return {
+    language,
+    screen: 'loading',
+    // From the server (visit.js): the visit and this device's credential for it.
+    visit: null, device: null, errorKey: null,
+    // facing: 'user' (front) or 'environment' (back); count: the cameras the browser lists.
+    camera: { stream: null, facing: 'user', count: 0, problem: null },
+    // MediaPipe Hands (detector.js): the solution object and its latest results.
+    detector: { hands: null, latest: null, loading: null },
+    // The guided capture: the protocol's run, the last observation and advice, the photos
+    // taken (blobs by side) and per-detection timings (ms) for the tests and the bench.
+    capture: { running: false, run: null, last: null, advice: null, notice: null, detections: 0,
+      detectMs: [], photos: {}, photoUrls: [], finished: false },
+    // The hand's length: mm, and where the scale comes from (records.py's scale_source).
+    length: { mm: null, source: null },
+  };
+}

@@ -1,0 +1,77 @@
+// Usage: node tests/js/patient_page.mjs PLAN_JSON
+//
+// Drives the patient's page in headless Debian Chromium (/usr/bin/chromium via playwright-core,
+// or VRMI_CHROMIUM) with a video file as its camera. PLAN: {video: FILE.y4m | null, phone: bool,
+// allowCamera: bool, steps: [...]}, each step one of
+//   {goto: URL}                  open URL
+//   {reload: true}               reload the page
+//   {until: EXPR, timeout_ms}    wait until EXPR (JavaScript over s = window.vrmiPatient.stats()) holds
+//   {tap: SELECTOR}              tap (phone) or click it
+//   {fill: SELECTOR, text}       type text into it
+//   {shot: FILE.png}             a screenshot
+// phone: a 390x844 touch viewport (is_mobile, has_touch); else a 1280x800 desktop one.
+// allowCamera: the camera permission granted (Chromium's fake UI accepts); else refused.
+// Prints one JSON line: {stats: [stats after each step], pageErrors}; exit 2 when a step failed.
+import { createRequire } from 'node:module';
+
+const require = createRequire(import.meta.url);
+const plan = JSON.parse(process.argv[2] || 'null');
+if (!plan) { console.error('usage: patient_page.mjs PLAN_JSON'); process.exit(2); }
+
+const { chromium } = require('playwright-core');
+const args = ['--headless', '--no-sandbox', '--no-first-run', '--disable-background-networking',
+  '--disable-component-update', '--disable-sync', '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
+  '--use-fake-device-for-media-stream', '--autoplay-policy=no-user-gesture-required'];
+if (plan.video) args.push(`--use-file-for-fake-video-capture=${plan.video}`);
+if (plan.allowCamera) args.push('--use-fake-ui-for-media-stream');
+const browser = await chromium.launch({ executablePath: process.env.VRMI_CHROMIUM || '/usr/bin/chromium', args });
+const view = plan.phone
+  ? { viewport: { width: 390, height: 844 }, deviceScaleFactor: 2, isMobile: true, hasTouch: true }
+  : { viewport: { width: 1280, height: 800 } };
+const context = await browser.newContext({ ignoreHTTPSErrors: true, locale: plan.locale || 'en-US', ...view });
+if (!plan.allowCamera) await context.clearPermissions();
+const page = await context.newPage();
+const pageErrors = [];
+page.on('pageerror', (e) => pageErrors.push(String(e && e.message ? e.message : e)));
+// A failed load is named by its response (the console's line does not say which); the API's
+// refusals are answers the page shows, not errors.
+page.on('console', (m) => { if (m.type() === 'error' && !m.text().startsWith('Failed to load resource')) pageErrors.push(m.text()); });
+page.on('response', (r) => { if (r.status() >= 400 && !new URL(r.url()).pathname.startsWith('/api/')) pageErrors.push(`${r.status()} ${r.url().split('#')[0]}`); });
+page.on('requestfailed', (r) => pageErrors.push(`request failed: ${r.url().split('#')[0]}`));
+const stats = () => page.evaluate(() => (window.vrmiPatient ? window.vrmiPatient.stats() : null));
+
+async function until(expr, timeoutMs) {
+  const test = new Function('s', `return (${expr});`); // in node, not the page (its CSP has no eval)
+  const end = Date.now() + timeoutMs;
+  for (;;) {
+    const s = await stats().catch(() => null);
+    if (s && test(s)) return;
+    if (Date.now() > end) throw new Error(`timed out after ${timeoutMs} ms waiting for ${expr}: ${JSON.stringify(s)}`);
+    await new Promise((r) => setTimeout(r, 100));
+  }
+}
+
+async function run(step) {
+  if (step.goto) await page.goto(step.goto);
+  if (step.reload) await page.reload();
+  if (step.until) await until(step.until, step.timeout_ms ?? 60_000);
+  if (step.tap) await (plan.phone ? page.tap(step.tap) : page.click(step.tap));
+  if (step.fill) await page.fill(step.fill, step.text);
+  if (step.shot) await page.screenshot({ path: step.shot });
+}
+
+const out = { stats: [], pageErrors };
+let status = 0;
+try {
+  for (const step of plan.steps) {
+    await run(step);
+    out.stats.push(await stats());
+  }
+} catch (e) {
+  out.error = String(e && e.message ? e.message : e);
+  status = 2;
+} finally {
+  await browser.close();
+}
+process.stdout.write(JSON.stringify(out) + '\n');
+process.exit(status);
