@@ -22,32 +22,42 @@ from vrmi.clinic import audit, invitations, schema
 from vrmi.clinic.http import address, bearer_token, fail, field, in_session, json_body
 from vrmi.streaming.errors import AuthError
 from vrmi.streaming.rooms import DOCTOR, PATIENT
-from vrmi.streaming.server import WEB_DIR, bearer
+from vrmi.streaming.server import WEB_DIR, bearer, find_node_package, static_files
 
 
 def _for_patient(s, v: schema.Visit) -> dict[str, Any]:
     clinician = s.get(schema.Clinician, v.clinician_id)
     clinic = s.get(schema.Setting, "clinic_name")
-    return {"id": v.id, "state": v.state, "protocol": v.protocol,
+    # The page's step ids (palm, back, fist, spread, thumb, turn); [] is all, the standard.
+    steps = [] if v.protocol == "standard" else v.protocol.split(",")
+    return {"id": v.id, "state": v.state, "protocol": steps,
             "clinician": clinician.display_name if clinician else None,
             "clinic": clinic.value.get("name") if clinic else None}
+
+
+# The patient's page: its own modules only, MediaPipe's WebAssembly, the camera's blobs.
+PATIENT_CSP = ("default-src 'self'; script-src 'self' 'wasm-unsafe-eval'; img-src 'self' blob: data:; "
+               "media-src 'self' blob:; connect-src 'self'; style-src 'self'; object-src 'none'; "
+               "base-uri 'none'; frame-ancestors 'none'")
+# What the page's MediaPipe Hands loads from /mediapipe/ (npm @mediapipe/hands).
+MEDIAPIPE = r"/mediapipe/{path:[a-z_]+\.(?:js|binarypb|data|wasm|tflite)}"
 
 
 class DeviceApi:
     def __init__(self, server) -> None:
         self.server = server
+        self._page = (WEB_DIR / "patient" / "index.html").read_bytes()
+        self.mediapipe = find_node_package("@mediapipe/hands", "hands.js")
 
     def routes(self) -> list[web.AbstractRouteDef]:
-        return [web.get("/join", self.page), web.post("/api/join", self.join),
+        static = [web.get(MEDIAPIPE, static_files(self.mediapipe))] if self.mediapipe else []
+        return [web.get("/join", self.page), *static, web.post("/api/join", self.join),
                 web.get("/api/device/visit", self.visit), web.post("/api/device/connect", self.connect),
                 web.get("/api/room/blob/{name}", self.blob)]
 
     async def page(self, request: web.Request) -> web.Response:
-        page = WEB_DIR / "patient" / "index.html"
-        if not page.is_file():  # the patient's page arrives with #15; the doctor's page says how
-            return await self.server.relay._page_handler(request)
-        return web.Response(body=page.read_bytes(), content_type="text/html",
-                            headers={"Content-Security-Policy": self.server.relay._csp})
+        return web.Response(body=self._page, content_type="text/html",
+                            headers={"Content-Security-Policy": PATIENT_CSP})
 
     async def join(self, request: web.Request) -> web.Response:
         body = await json_body(request, self.server.relay.limits)

@@ -59,7 +59,7 @@ IWER_MODULE = "build/iwer.module.js"
 def find_node_package(name: str, marker: str) -> Path | None:
     """node_modules/NAME, installed by `npm ci` (no CDN): $VRMI_<NAME>_DIR, the working
     folder, or the source checkout this package runs from; None when not installed."""
-    env = os.environ.get(f"VRMI_{name.upper()}_DIR")
+    env = os.environ.get(f"VRMI_{re.sub('[^A-Z]+', '_', name.upper()).strip('_')}_DIR")
     candidates = [Path(env)] if env else []
     candidates += [Path.cwd() / "node_modules" / name]
     candidates += [p / "node_modules" / name for p in Path(__file__).resolve().parents]
@@ -82,6 +82,25 @@ def bearer(request: web.Request) -> str | None:
         if proto.startswith("bearer."):
             return proto[7:]
     return None
+
+
+def static_files(root: Path):
+    """A handler serving the files under root at {path} (nothing outside it)."""
+    root = root.resolve()
+    types = {".js": "text/javascript", ".css": "text/css", ".html": "text/html",
+             ".json": "application/json", ".png": "image/png", ".wasm": "application/wasm",
+             ".svg": "image/svg+xml"}
+
+    async def handler(request: web.Request) -> web.StreamResponse:
+        target = (root / request.match_info["path"]).resolve()
+        if root not in target.parents or not target.is_file():
+            raise web.HTTPNotFound()
+        # Plain bytes, not FileResponse: its sendfile fallback over TLS raises when a
+        # client hangs up mid-file.
+        return web.Response(body=target.read_bytes(),
+                            content_type=types.get(target.suffix, "application/octet-stream"))
+
+    return handler
 
 
 _IMPORTMAP = re.compile(rb'<script type="importmap">(.*?)</script>', re.S)
@@ -132,9 +151,9 @@ class RelayServer:
             web.get("/", self._page_handler),
             *([web.get("/join", self._page_handler)] if self.room_api else []),
             web.get("/favicon.ico", _no_content),
-            web.get("/web/{path:.+}", self._static(WEB_DIR)),
-            web.get("/three/{path:(build|examples/jsm)/.+}", self._static(self.three)),
-            *([web.get(r"/iwer/{path:build/iwer\.module\.js}", self._static(self.iwer))]
+            web.get("/web/{path:.+}", static_files(WEB_DIR)),
+            web.get("/three/{path:(build|examples/jsm)/.+}", static_files(self.three)),
+            *([web.get(r"/iwer/{path:build/iwer\.module\.js}", static_files(self.iwer))]
               if self.iwer else []),
             web.get("/api/health", self._health),
             *(self._room_routes() if self.room_api else []),
@@ -259,22 +278,6 @@ class RelayServer:
     async def _page_handler(self, request: web.Request) -> web.Response:
         return web.Response(body=self._index, content_type="text/html",
                             headers={"Content-Security-Policy": self._csp})
-
-    def _static(self, root: Path):
-        root = root.resolve()
-        types = {".js": "text/javascript", ".css": "text/css", ".html": "text/html",
-                 ".json": "application/json", ".png": "image/png", ".wasm": "application/wasm"}
-
-        async def handler(request: web.Request) -> web.StreamResponse:
-            target = (root / request.match_info["path"]).resolve()
-            if root not in target.parents or not target.is_file():
-                raise web.HTTPNotFound()
-            # Plain bytes, not FileResponse: its sendfile fallback over TLS raises when a
-            # client hangs up mid-file.
-            return web.Response(body=target.read_bytes(),
-                                content_type=types.get(target.suffix, "application/octet-stream"))
-
-        return handler
 
     # --- the room API --------------------------------------------------------------------
 
