@@ -6,6 +6,10 @@
 //   {"until": "EXPR", "timeout_ms": N}  waits until EXPR (JavaScript over s = window.vrmi.stats())
 //                                       is true, polling every 100 ms
 //   {"shot": "FILE.png"}                a screenshot
+//   {"fill": {"#id": "text", ...}}      types into the page's fields, as a user would
+//   {"click": "SELECTOR"}               clicks an element (it must be visible)
+//   {"text": "SELECTOR"}                answers the element's text as "text"; with "expect":
+//                                       "WORDS", waits until the text holds them
 // and answers each with one JSON line: {stats, pageErrors} or {error, stats, pageErrors}.
 // The browser closes at the end of stdin. Exit status 0, or 2 when the page could not be opened.
 import { createInterface } from 'node:readline';
@@ -15,7 +19,8 @@ import { openDoctorPage } from './doctor_browser.mjs';
 const url = process.argv[2];
 if (!url) { console.error('usage: page_driver.mjs URL'); process.exit(2); }
 const { browser, page, pageErrors } = await openDoctorPage(url);
-const stats = () => page.evaluate(() => (window.vrmi ? window.vrmi.stats() : null));
+// null while the page navigates (a reload destroys the context being evaluated in).
+const stats = () => page.evaluate(() => (window.vrmi ? window.vrmi.stats() : null)).catch(() => null);
 
 async function until(expr, timeoutMs) {
   const test = new Function('s', `return (${expr});`); // in node, not the page (its CSP has no eval)
@@ -28,11 +33,25 @@ async function until(expr, timeoutMs) {
   }
 }
 
+async function act(request) {
+  for (const [selector, value] of Object.entries(request.fill ?? {})) await page.fill(selector, value);
+  if (request.click) await page.click(request.click, { timeout: 10_000 });
+  if (!request.text) return undefined;
+  const end = Date.now() + (request.timeout_ms ?? 20_000);
+  for (;;) {
+    const text = await page.locator(request.text).innerText({ timeout: 10_000 });
+    if (!request.expect || text.includes(request.expect)) return text;
+    if (Date.now() > end) throw new Error(`${request.text} says ${JSON.stringify(text)}, not ${request.expect}`);
+    await new Promise((r) => setTimeout(r, 100));
+  }
+}
+
 async function answer(request) {
   try {
+    const text = await act(request);
     if (request.shot) await page.screenshot({ path: request.shot });
     const s = request.until ? await until(request.until, request.timeout_ms ?? 60_000) : await stats();
-    return { stats: s, pageErrors };
+    return { stats: s, pageErrors, text };
   } catch (e) {
     return { error: String(e && e.message ? e.message : e), stats: await stats().catch(() => null), pageErrors };
   }
