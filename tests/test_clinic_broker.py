@@ -195,7 +195,7 @@ async def drain(viewer: Viewer) -> list[bytes]:
 def test_the_room_seam_tells_its_observer_and_never_echoes_remote_traffic():
     async def body():
         room, told = Room("r1"), Told()
-        room.observer = told
+        room.observers.append(told)
         elsewhere = wire.encode_control({"kind": "state", "patient": "live", "stream": STREAM,
                                          "blobs": {}})
         frame = wire.encode_pose(wire.WirePose(7, 1, False, 0.0, np.zeros(3), np.zeros((0, 4))))

@@ -139,7 +139,7 @@ def test_signin_visit_device_binding_upload_and_restart(tmp_path, database_url):
         with server.clinic.db.session() as s:
             assert audit.verify(s).broken_at is None
             actions = set(s.scalars(sa.select(schema.AuditEvent.action)))
-        assert {"signin", "upload", "watch", "server_started"} <= actions, actions
+        assert {"signin", "add_recording", "watch", "server_started", "download_recording"} <= actions
 
     run(tmp_path, database_url, first, second)
 

@@ -18,7 +18,7 @@ from typing import Any
 import sqlalchemy as sa
 from aiohttp import web
 
-from vrmi.clinic import audit, invitations, schema
+from vrmi.clinic import audit, invitations, schema, visits
 from vrmi.clinic.http import address, bearer_token, fail, field, in_session, json_body
 from vrmi.streaming.errors import AuthError
 from vrmi.streaming.rooms import DOCTOR, PATIENT
@@ -114,10 +114,8 @@ class DeviceApi:
                 .order_by(schema.Recording.created_at.desc()).limit(1)).first()
             if r is None:
                 raise fail(404, f"the visit holds no {name}")
-            v = s.get(schema.Visit, room.id)
-            audit.record(s, self.server.clinic.grants.holder(s, token), "view_recording",
-                         patient_id=v.patient_id, visit_id=v.id, recording_id=r.id, address=where,
-                         detail={"kind": name})
+            visits.open_recording(s, r, "view", actor=self.server.clinic.grants.holder(s, token),
+                                  address=where)
             return r
 
         r = await in_session(self.server, work)

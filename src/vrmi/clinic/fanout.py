@@ -105,7 +105,7 @@ class Fanout:
         if room.id in self._subscriptions:
             return self._subscriptions[room.id]
         self.rooms[room.id] = room
-        room.observer = self
+        room.observers.append(self)
         task = self._subscriptions[room.id] = self._spawn(self._subscribe(room))
         return task
 
@@ -123,7 +123,7 @@ class Fanout:
         """Stop relaying room -> a task done once its subscription has ended."""
         if self.rooms.get(room.id) is room:
             del self.rooms[room.id]
-            room.observer = None
+            room.observers.remove(self)
         self._heard.pop(room.id, None)
         return self._spawn(self._unsubscribe(self._subscriptions.pop(room.id, None)))
 

@@ -10,7 +10,8 @@ import logging
 
 import sqlalchemy as sa
 
-from vrmi.clinic import audit, schema
+from vrmi.clinic import schema, visits
+from vrmi.clinic.access import Refusal
 from vrmi.clinic.objects import new_key
 from vrmi.errors import VrmiError
 from vrmi.streaming.errors import BlobRefused
@@ -53,15 +54,14 @@ class VisitKeeper:
         try:
             info = self.clinic.objects.put(key, data)
             with self.clinic.db.session() as s:
-                rec = schema.Recording(visit_id=room_id, kind=name, source="upload",
-                                       object_key=key, sha256=info.sha256, size=info.size)
-                s.add(rec)
-                s.flush()
-                patient = s.scalar(sa.select(schema.Visit.patient_id)
-                                   .where(schema.Visit.id == room_id))
-                audit.record(s, device_actor(s, room_id), "upload", patient_id=patient,
-                             visit_id=room_id, recording_id=rec.id,
-                             detail={"kind": name, "bytes": info.size})
+                visit = s.get(schema.Visit, room_id)
+                if visit is None:
+                    raise Refusal("this visit no longer exists", 404)
+                visits.add_recording(s, visit, name, "upload", key, info.sha256, info.size,
+                                     actor=device_actor(s, room_id))
+        except Refusal as e:  # the visit was closed meanwhile: the patient is told why
+            self._forget(key)
+            raise BlobRefused(str(e)) from None
         except (OSError, VrmiError, sa.exc.SQLAlchemyError) as e:
             self._forget(key)
             event("blob_not_kept", logging.ERROR, room=room_id, blob=name, error=type(e).__name__)

@@ -21,6 +21,7 @@ from vrmi.clinic.database import Database, default_url, safe_url
 from vrmi.clinic.fanout import Fanout
 from vrmi.clinic.grants import DbGrants
 from vrmi.clinic.keeper import VisitKeeper
+from vrmi.clinic.live import LiveRecorder
 from vrmi.clinic.objects import ObjectStore, UploadStore
 from vrmi.clinic.vault import Sealer, check_master_key, load_master_key
 from vrmi.streaming.limits import Limits
@@ -100,8 +101,10 @@ class ClinicServer:
                                  routes=ClinicianApi(self).routes() + DeviceApi(self).routes())
         self.quic: QuicRelay | None = None
         self.fanout: Fanout | None = None  # with a broker: rooms shared by the instances
+        self.recorder = LiveRecorder(self.clinic)
 
     def _opened(self, room: Room) -> None:
+        room.observers.append(self.recorder)
         if self.fanout is not None:
             self.fanout.open(room)
 
@@ -109,6 +112,7 @@ class ClinicServer:
         if self.config.broker:
             self.fanout = Fanout(await NatsBroker.connect(self.config.broker))
             await self.fanout.start()
+        self.recorder.recover()  # takes a crash cut, kept before anything new comes in
         port = await self.relay.start()
         if self.config.quic:
             self.quic = QuicRelay(self.relay)
@@ -121,6 +125,7 @@ class ClinicServer:
         if self.quic:
             self.quic.stop()
         await self.relay.stop()
+        self.recorder.finish_all()
         if self.fanout is not None:
             await self.fanout.stop()
             await self.fanout.broker.close()

@@ -1,7 +1,8 @@
-"""The seam through which a room's live traffic reaches other server instances.
+"""The seam through which a room's live traffic reaches whoever else hears it: other server
+instances, and the clinic's recorder of live takes (vrmi.clinic.live).
 
-A room (rooms.Room) tells its observer what it sends its doctors here; the observer (the
-clinic's fanout, vrmi.clinic.fanout) carries it to the same room on the other instances,
+A room (rooms.Room) tells its observers what it sends its doctors here; the clinic's fanout
+(vrmi.clinic.fanout) carries it to the same room on the other instances,
 which take it in through Room.remote_pose, remote_state and remote_notice: those push to
 their own doctors only and never call an observer, so nothing echoes back and forth. The
 streaming layer knows nothing of the broker behind it.

@@ -67,7 +67,8 @@ class Room:
         self.connections: dict[Connection, tuple[str | None, str]] = {}
         self.stats: Counter = Counter()
         self._last_seq: int | None = None
-        self.observer: RoomObserver | None = None  # other server instances (observer.py)
+        # Who else hears the room (observer.py): other server instances, the live recorder.
+        self.observers: list[RoomObserver] = []
         self.remote_state_message: bytes | None = None  # the state another instance relays
 
     # --- doctors -----------------------------------------------------------------------
@@ -101,13 +102,13 @@ class Room:
         return self.state_message()
 
     def broadcast(self, message: bytes, in_state: bool = False) -> None:
-        if self.observer is not None:
-            self.observer.notice(self.id, message, in_state)
+        for o in self.observers:
+            o.notice(self.id, message, in_state)
         self.remote_notice(message, in_state)
 
     def broadcast_state(self) -> None:
-        if self.observer is not None:
-            self.observer.state(self.id, self.state_message())
+        for o in self.observers:
+            o.state(self.id, self.state_message())
         self.remote_state(self.remote_state_message)  # the state the doctors here see, again
 
     def remote_pose(self, frame: bytes) -> None:
@@ -189,8 +190,8 @@ class Room:
         self._last_seq = pose.seq
         self.stats["poses_in"] += 1
         self._send_pose(frame := bytes(data))
-        if self.observer is not None:
-            self.observer.pose(self.id, frame)
+        for o in self.observers:
+            o.pose(self.id, frame)
 
     def _send_pose(self, frame: bytes) -> None:
         self.latest_pose = frame
