@@ -34,6 +34,8 @@ def add_parser(sub) -> None:
                    help="sign a clinician out after this long without a request (default 15)")
     p.add_argument("--invite-days", type=float, default=7.0,
                    help="how long a visit's invitation can be redeemed (default 7 days)")
+    p.add_argument("--retention-days", type=float,
+                   help="delete recordings older than this, each deletion audited (default: keep)")
     p.add_argument("--broker", help="nats://HOST:PORT: live frames cross to the other instances "
                                     "on the same database (default: one instance)")
     p.add_argument("--upload-memory-mib", type=int, default=2048,
@@ -59,6 +61,8 @@ def config(args):
                  "max_connections_per_address"):
         if not getattr(args, flag) > 0:
             raise VrmiError(f"--{flag.replace('_', '-')} {getattr(args, flag)}: more than 0")
+    if args.retention_days is not None and not args.retention_days > 0:
+        raise VrmiError(f"--retention-days {args.retention_days}: more than 0")
     try:
         TrustedProxies(args.trusted_proxy)
     except ValueError as e:
@@ -67,7 +71,7 @@ def config(args):
         data=args.data, database=args.database, master_key_file=args.master_key_file,
         host=args.host, port=args.port, public_host=args.public_host, cert=args.cert, key=args.key,
         quic=not args.no_quic, idle_s=args.idle_minutes * 60, invite_ttl_s=args.invite_days * 86400,
-        broker=args.broker, upload_memory=args.upload_memory_mib << 20,
+        broker=args.broker, retention_days=args.retention_days, upload_memory=args.upload_memory_mib << 20,
         limits=Limits(max_connections=args.max_connections,
                       max_connections_per_address=args.max_connections_per_address),
         trusted_proxies=tuple(args.trusted_proxy))
@@ -79,6 +83,7 @@ def run(args) -> int:
 
 
 async def _serve(cfg) -> None:
+    from vrmi.clinic import accounts
     from vrmi.clinic.server import ClinicServer
     from vrmi.streaming.log import setup_logging
 
@@ -87,6 +92,10 @@ async def _serve(cfg) -> None:
     await server.start()
     print(f"clinic: {server.base_url}/\ncertificate sha256: {server.relay.fingerprint}\n"
           f"data: {cfg.data}", flush=True)
+    with server.clinic.db.session() as s:
+        if not accounts.list_clinicians(s):
+            print(f"no clinician yet: add the first with  vrmi clinician add USERNAME --name "
+                  f"'Dr ...' --admin --data {cfg.data}", flush=True)
     try:
         await asyncio.Event().wait()
     finally:

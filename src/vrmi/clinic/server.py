@@ -23,6 +23,7 @@ from vrmi.clinic.grants import DbGrants
 from vrmi.clinic.keeper import VisitKeeper
 from vrmi.clinic.live import LiveRecorder
 from vrmi.clinic.objects import ObjectStore, UploadStore
+from vrmi.clinic.retention import SWEEP_S, expire
 from vrmi.clinic.vault import Sealer, check_master_key, load_master_key
 from vrmi.streaming.limits import Limits
 from vrmi.streaming.log import event
@@ -48,6 +49,7 @@ class ClinicConfig:
     invite_ttl_s: float = 7 * 24 * 3600  # a visit's invitation, unless the visit says otherwise
     device_ttl_s: float = 30 * 24 * 3600  # a redeemed device's credential and room tokens
     broker: str | None = None  # nats://HOST:PORT; None: one instance, nothing crosses
+    retention_days: float | None = None  # recordings older are deleted; None keeps them
     upload_memory: int = 2048 << 20
     limits: Limits = field(default_factory=Limits)
     trusted_proxies: tuple[str, ...] = ()
@@ -102,6 +104,7 @@ class ClinicServer:
         self.quic: QuicRelay | None = None
         self.fanout: Fanout | None = None  # with a broker: rooms shared by the instances
         self.recorder = LiveRecorder(self.clinic)
+        self._sweeper: asyncio.Task | None = None
 
     def _opened(self, room: Room) -> None:
         room.observers.append(self.recorder)
@@ -114,6 +117,8 @@ class ClinicServer:
             await self.fanout.start()
         self.recorder.recover()  # takes a crash cut, kept before anything new comes in
         port = await self.relay.start()
+        if self.config.retention_days is not None:
+            self._sweeper = asyncio.create_task(self._retention(self.config.retention_days))
         if self.config.quic:
             self.quic = QuicRelay(self.relay)
             await self.quic.start()
@@ -121,7 +126,19 @@ class ClinicServer:
             audit.record(s, "system", "server_started", detail={"port": port})
         return port
 
+    async def _retention(self, days: float) -> None:
+        while True:
+            try:
+                n = await asyncio.to_thread(expire, self.clinic.db, self.clinic.objects, days)
+                if n:
+                    event("retention_deleted", recordings=n, days=days)
+            except Exception as e:  # a failed sweep must not end the loop; the next one retries
+                event("retention_failed", logging.ERROR, error=type(e).__name__)
+            await asyncio.sleep(SWEEP_S)
+
     async def stop(self) -> None:
+        if self._sweeper is not None:
+            self._sweeper.cancel()
         if self.quic:
             self.quic.stop()
         await self.relay.stop()
