@@ -157,3 +157,16 @@ def test_no_cookie_no_csrf_nothing_served(tmp_path, database_url):
         assert (await b.call("GET", f"/api/visits/{v['visit']['id']}"))[0] == 401
 
     run(tmp_path, database_url, body)
+
+
+def test_wrong_invitation_codes_are_throttled_per_address(tmp_path, database_url):
+    from vrmi.streaming.limits import CODE_FAILURES_PER_MINUTE
+
+    async def body(server, b):
+        for i in range(CODE_FAILURES_PER_MINUTE):
+            status, said = await b.call("POST", "/api/join", {"code": f"ZZZZ-{i:04d}"})
+            assert status == 401 and "invitation" in said["error"]
+        status, said = await b.call("POST", "/api/join", {"code": "ZZZZ-9999"})
+        assert status == 429 and "wait a minute" in said["error"]
+
+    run(tmp_path, database_url, body)

@@ -21,6 +21,8 @@ from aiohttp import web
 from vrmi.clinic import audit, invitations, schema, visits
 from vrmi.clinic.http import address, bearer_token, fail, field, in_session, json_body
 from vrmi.streaming.errors import AuthError
+from vrmi.streaming.guard import WrongGuesses
+from vrmi.streaming.limits import CODE_FAILURES_PER_MINUTE, CODE_FAILURES_TOTAL_PER_MINUTE
 from vrmi.streaming.rooms import DOCTOR, PATIENT
 from vrmi.streaming.server import WEB_DIR, bearer, find_node_package, static_files
 
@@ -48,6 +50,7 @@ class DeviceApi:
         self.server = server
         self._page = (WEB_DIR / "patient" / "index.html").read_bytes()
         self.mediapipe = find_node_package("@mediapipe/hands", "hands.js")
+        self.wrong = WrongGuesses(CODE_FAILURES_PER_MINUTE, CODE_FAILURES_TOTAL_PER_MINUTE)
 
     def routes(self) -> list[web.AbstractRouteDef]:
         static = [web.get(MEDIAPIPE, static_files(self.mediapipe))] if self.mediapipe else []
@@ -65,12 +68,18 @@ class DeviceApi:
         if not secret:
             raise fail(400, 'send {"invite": "..."} from the link, or {"code": "ABCD-EFGH"}')
         where, ttl = address(self.server, request), self.server.config.device_ttl_s
+        if self.wrong.blocked(where):
+            raise fail(429, "too many wrong codes or links; wait a minute", retry_after_s=60)
 
         def work(s):
             credential, v = invitations.redeem(s, secret, where, device_ttl_s=ttl)
             return credential, _for_patient(s, v)
 
-        credential, visit = await in_session(self.server, work)
+        try:
+            credential, visit = await in_session(self.server, work)
+        except web.HTTPUnauthorized:  # an unknown secret or code: a guess, counted
+            self.wrong.failed(where)
+            raise
         return web.json_response({"device": credential, "visit": visit})
 
     async def visit(self, request: web.Request) -> web.Response:

@@ -9,12 +9,41 @@ import asyncio
 import ipaddress
 import json
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterable, Mapping
 from http import HTTPStatus
 from typing import cast
 
 from vrmi.streaming.limits import Limits
+
+
+class WrongGuesses:
+    """Wrong codes in the last minute, per client address (so that one client cannot lock out
+    the others) and from all together (a cap on a distributed guess)."""
+
+    def __init__(self, per_client: int, total: int) -> None:
+        self.per_client, self.total = per_client, total
+        self._all: deque[float] = deque()
+        self._clients: dict[str, deque[float]] = {}
+
+    def forget_old(self, now: float) -> None:
+        while self._all and self._all[0] < now - 60:
+            self._all.popleft()
+        for client, failures in list(self._clients.items()):
+            while failures and failures[0] < now - 60:
+                failures.popleft()
+            if not failures:
+                del self._clients[client]
+
+    def blocked(self, client: str | None) -> bool:
+        self.forget_old(time.time())
+        return (len(self._clients.get(str(client), ())) >= self.per_client
+                or len(self._all) >= self.total)
+
+    def failed(self, client: str | None) -> None:
+        now = time.time()
+        self._all.append(now)
+        self._clients.setdefault(str(client), deque()).append(now)
 
 
 class Rate:

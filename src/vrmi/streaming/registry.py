@@ -8,12 +8,12 @@ import hashlib
 import logging
 import secrets
 import time
-from collections import deque
 from collections.abc import Callable
 
 from vrmi.streaming.blobs import Blob, BlobKeeper, BlobMemory
 from vrmi.streaming.errors import AuthError
 from vrmi.streaming.grants import Grant, GrantStore, MemoryGrants, token_hash
+from vrmi.streaming.guard import WrongGuesses
 from vrmi.streaming.limits import (
     BLOB_MEMORY,
     CODE_FAILURES_PER_MINUTE,
@@ -50,8 +50,7 @@ class Registry:
         self.grants = grants if grants is not None else MemoryGrants()
         self.keeper, self.may_reopen, self.on_open = keeper, may_reopen, on_open
         self._codes: dict[str, tuple[str, float]] = {}  # code -> (room id, expires)
-        self._code_failures: deque[float] = deque()  # all clients
-        self._client_failures: dict[str, deque[float]] = {}  # per client address
+        self.wrong_codes = WrongGuesses(CODE_FAILURES_PER_MINUTE, CODE_FAILURES_TOTAL_PER_MINUTE)
 
     def _issue(self, room_id: str, scope: str) -> str:
         token = secrets.token_urlsafe(32)
@@ -103,28 +102,14 @@ class Registry:
             room = self.open_room(grant.room_id)
         return room
 
-    def _forget_old_failures(self, now: float) -> None:
-        while self._code_failures and self._code_failures[0] < now - 60:
-            self._code_failures.popleft()
-        for client, failures in list(self._client_failures.items()):
-            while failures and failures[0] < now - 60:
-                failures.popleft()
-            if not failures:
-                del self._client_failures[client]
-
     def redeem(self, code: str, client: str | None = None) -> str:
         """A short code -> a fresh patient token. Single-use; failures are throttled per
         client address (so one client cannot lock out the others), with an overall cap."""
-        now = time.time()
-        self._forget_old_failures(now)
-        mine = self._client_failures.get(str(client), ())
-        if (len(mine) >= CODE_FAILURES_PER_MINUTE
-                or len(self._code_failures) >= CODE_FAILURES_TOTAL_PER_MINUTE):
+        if self.wrong_codes.blocked(client):
             raise AuthError(429, "too many wrong codes; wait a minute")
         entry = self._codes.pop(str(code).strip().upper(), None)
-        if entry is None or now > entry[1] or entry[0] not in self.rooms:
-            self._code_failures.append(now)
-            self._client_failures.setdefault(str(client), deque()).append(now)
+        if entry is None or time.time() > entry[1] or entry[0] not in self.rooms:
+            self.wrong_codes.failed(client)
             raise AuthError(401, "no valid code")
         return self._issue(entry[0], PATIENT)
 
@@ -151,7 +136,7 @@ class Registry:
         now = time.time()
         self.grants.prune(now)
         self._codes = {c: v for c, v in self._codes.items() if v[1] > now}
-        self._forget_old_failures(now)
+        self.wrong_codes.forget_old(now)
         live = self.grants.live_rooms()
         gone = [r for rid, r in self.rooms.items() if rid not in live]
         for room in gone:
