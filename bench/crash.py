@@ -23,30 +23,40 @@ handler, finally or atexit of it runs.
   the kills) or at a moment within 5 s of its poses reaching the doctor. Then the relay must
   still answer /api/health, the doctor must be told the patient is offline (if it was live),
   and the next `vrmi patient` of the same invitation must reach the doctor again.
-- serve: `vrmi serve` on a fixed port is killed at a moment within an upload to it (uniform
-  over 1.5 upload lengths), and started again with the same configuration folder. Reported:
-  how long the restart takes, whether the certificate (the invitation's pin) survives, and
-  what of the acknowledged uploads and the rooms' tokens survives (today the relay holds
-  rooms in memory, so nothing does: serve.acknowledged_lost counts it; issue 14 adds
-  persistence).
+- serve: the clinic's `vrmi serve` (bench/clinic_proc.py: SQLite in its data folder, a fixed
+  port, a clinician signed in over HTTPS who makes a patient and a visit per run, whose
+  invitation `vrmi upload` redeems as the patient's device) is killed while the upload has a
+  seeded number of its chunks on the server's disk (half the kills) or within 1 s after the
+  upload said it was delivered, and started again on the same data and port. Then every
+  patient, visit, device, acknowledged recording (downloaded, its SHA-256 checked) of every
+  run so far, and the clinician's web session, must be there through the API; `vrmi audit
+  verify` must hold with no fewer events than before the kill, each visit's audit events
+  there; and the interrupted upload must resume (upload_resumed with chunks_kept in the
+  server's log) and finish. serve.kept_all says all of it held.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import hashlib
 import json
 import os
 import random
+import re
+import shutil
 import signal
-import socket
+import sqlite3
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
+from clinic_proc import Clinician, ClinicProcess, add_clinician, browser, child_env, cli, store_args
 from live import CLI, REPO, Server, doctor_socket, vrmi, watch
-from soak import acknowledged, doctor_get, fetch_lost, percentiles, rehost, sample_session, upload_digests
+from soak import acknowledged, doctor_get, fetch_lost, percentiles, rehost, sample_session
 from vrmi.recording import open_session  # (importing live put src on the path)
 from vrmi.recording.session import SessionError
 from vrmi.streaming import wire
@@ -90,19 +100,13 @@ def reap_orphans(pids: list[int]) -> int:
 
 
 def start_server(config: Path, log: Path, port: int | None = None) -> Server:
-    """`vrmi serve` on loopback, its JSON log appended to log; a failed start says what it logged."""
+    """`vrmi relay` on loopback, its JSON log appended to log; a failed start says what it logged."""
     with log.open("a") as f:
         try:
             return Server("127.0.0.1", config, port=port, stderr=f)
         except RuntimeError as e:
             tail = log.read_text().strip().splitlines()[-5:]
             raise RuntimeError(f"{e}; its log ends: {tail}") from None
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # --- vrmi process ---------------------------------------------------------------------------------
@@ -399,58 +403,173 @@ async def crash_patient(server: Server, video: Path, runs: int, rng: random.Rand
 
 # --- vrmi serve -----------------------------------------------------------------------------------
 
-async def crash_serve(session: Path, work: Path, runs: int, rng: random.Random, upload_s: float,
-                      after_delivery: bool = False) -> dict:
-    """runs kills of `vrmi serve` during an upload to it (within 1.5 upload_s of its start) or, half
-    of them (all with after_delivery), within 1 s after the upload said it was delivered."""
-    expected = await asyncio.to_thread(upload_digests, session)
-    config, port, results, log = work / "serve-config", free_port(), [], work / "serve.log"
-    server: Server | None = None
+def wait_chunks(uploads: Path, count: int, proc: subprocess.Popen) -> bool:
+    """Poll (2 ms) until one upload under uploads holds count chunks on the server's disk ->
+    True; False once proc (the upload) ended first."""
+    while proc.poll() is None:
+        try:
+            folders = [e.path for e in os.scandir(uploads) if e.is_dir()]
+            if any(sum(n.endswith(".chunk") for n in os.listdir(f)) >= count for f in folders):
+                return True
+        except OSError:  # a folder removed as its blob was stored
+            pass
+        time.sleep(0.002)
+    return False
+
+
+def audit_verify(server: ClinicProcess) -> tuple[bool, int]:
+    """`vrmi audit verify` on the server's records -> (the chain holds, events checked)."""
+    r = cli("audit", "verify", *store_args(server.data, server.database))
+    m = re.match(r"(\d+) events checked", r.stdout)
+    return r.returncode == 0, int(m.group(1)) if m else 0
+
+
+def audit_committed(data: Path) -> int:
+    """The audit events committed to the server's SQLite database now (read-only, at once:
+    the moment before a kill)."""
+    with contextlib.closing(sqlite3.connect(f"file:{data / 'clinic.db'}?mode=ro", uri=True)) as db:
+        return db.execute("SELECT count(*) FROM audit_events").fetchone()[0]
+
+
+def audit_actions(server: ClinicProcess, patient: str) -> Counter:
+    """The actions of the audit events about a patient (`vrmi audit export`), counted."""
+    r = cli("audit", "export", "--patient", patient, *store_args(server.data, server.database))
+    return Counter(e["action"] for e in json.loads(r.stdout)["events"]) if r.returncode == 0 else Counter()
+
+
+def device_credential(home: Path) -> str | None:
+    """The credential the patient's device kept (its one visit) under XDG_DATA_HOME home."""
+    kept = sorted((home / "vrmi" / "devices").glob("*"))
+    return kept[0].read_text().strip() if kept else None
+
+
+async def missing_after_restart(doctor: Clinician, made: list[dict], expected: dict[str, str]) -> list[str]:
+    """What of the visits made (each with the blobs its upload was acknowledged) the restarted
+    server lacks, asked as the clinician (whose web session must have survived) and as each
+    patient's device; every acknowledged recording downloaded and its SHA-256 checked."""
+    missing = []
+    listed = {p["id"] for p in (await doctor.ok("GET", "/api/patients"))["patients"]}
+    for v in made:
+        if v["patient"] not in listed:
+            missing.append(f"patient {v['patient']}")
+        status, body = await doctor.call("GET", f"/api/visits/{v['visit']}")
+        if status != 200:
+            missing.append(f"visit {v['visit']} ({status})")
+            continue
+        for name in v["acknowledged"]:
+            rec = next((r for r in body["recordings"]
+                        if r["kind"] == name and r["sha256"] == expected[name]), None)
+            status, data = await doctor.download(rec["id"]) if rec else (404, b"")
+            if status != 200 or hashlib.sha256(data).hexdigest() != expected[name]:
+                missing.append(f"recording {name} of visit {v['visit']} ({status})")
+        async with doctor.http.get(doctor.at.base + "/api/device/visit", ssl=doctor.at.pin(),
+                                   headers={"Authorization": f"Bearer {v['device']}"}) as r:
+            if r.status != 200:
+                missing.append(f"device of visit {v['visit']} ({r.status})")
+    return missing
+
+
+def audit_kept(server: ClinicProcess, made: list[dict], events_before: int) -> list[str]:
+    """The audit trail after a restart: the chain holds, no event recorded before the kill is
+    gone, and each visit's creation, invitation, device and acknowledged uploads are there."""
+    holds, events = audit_verify(server)
+    missing = [] if holds else ["the audit chain is broken"]
+    if events < events_before:
+        missing.append(f"audit events: {events} after the restart, {events_before} before the kill")
+    for v in made:
+        have = audit_actions(server, v["patient"])
+        want = Counter({"create_patient": 1, "create_visit": 1, "issue_invitation": 1,
+                        "redeem_invitation": 1, "upload": len(v["acknowledged"])})
+        missing += [f"audit {action} of patient {v['patient']}" for action, n in want.items()
+                    if have[action] < n]
+    return missing
+
+
+async def kill_during_upload(server: ClinicProcess, proc: subprocess.Popen, phase: str,
+                             chunks: int, rng: random.Random) -> dict:
+    """Wait for the phase's moment, then kill -9 the server -> what was chosen."""
+    r: dict = {"phase": phase}
+    if phase == "uploading":
+        r["at_chunks"] = rng.randint(1, max(1, chunks - 1))
+        if not await asyncio.to_thread(wait_chunks, server.data / "uploads", r["at_chunks"], proc):
+            r["phase"] = "delivered (the upload ended before its chunks were on disk)"
+    else:
+        await asyncio.to_thread(proc.wait)  # a few lines of output: no pipe fills up
+        r["at_s"] = round(rng.uniform(0, 1.0), 2)
+        await asyncio.sleep(r["at_s"])
+    r["audit_events_before"] = audit_committed(server.data)
+    r["killed"] = server.proc is not None and server.proc.poll() is None
+    server.kill9()
+    return r
+
+
+async def crash_serve(session: Path, work: Path, runs: int, rng: random.Random,
+                      after_delivery: bool = False, mid_upload: bool = False) -> dict:
+    """runs kills of the clinic's `vrmi serve` (SQLite in its data folder), each restarted on
+    the same data and port: half of them (all with mid_upload, none with after_delivery) once
+    an upload to it has a seeded number of its chunks on the server's disk, the rest within
+    1 s after the upload said it was delivered. After each restart, everything acknowledged
+    of every run so far must be there (missing_after_restart, audit_kept) and an interrupted
+    upload must resume (the server logs upload_resumed with chunks_kept) and finish."""
+    from vrmi.pipeline.upload import prepare_upload
+
+    blobs = prepare_upload(session).blobs
+    expected = {k: hashlib.sha256(v).hexdigest() for k, v in blobs.items()}
+    chunks = max(-(-len(v) // wire.CHUNK_SIZE) for v in blobs.values())
+    data, log = work / "serve-data", work / "serve.log"
+    shutil.rmtree(data, ignore_errors=True)
+    add_clinician(data, "ada")
+    server, made, results = ClinicProcess(data, log), [], []
     try:
-        server = start_server(config, log, port)
-        for _ in range(runs):
-            room = await asyncio.to_thread(server.room)
-            proc = vrmi("upload", str(session), "--join", room["invite"], "--timeout", "60",
-                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            phase = "delivered" if after_delivery or rng.random() < 0.5 else "uploading"
-            if phase == "delivered":
-                await asyncio.to_thread(proc.wait)  # a few lines of output: no pipe fills up
-            at = rng.uniform(0, 1.0 if phase == "delivered" else 1.5 * upload_s)
-            await asyncio.sleep(at)
-            r = {"phase": phase, "killed": kill9(server.proc), "at_s": round(at, 2)}
-            results.append(r)
-            began = time.monotonic()
-            try:
-                server = start_server(config, log, port)
-            except RuntimeError as e:
-                server, r["restart_s"], r["restart_error"] = None, None, str(e)
-                proc.kill()
-                break
-            r["restart_s"] = round(time.monotonic() - began, 2)
-            out, err = await asyncio.to_thread(proc.communicate)
-            acked = acknowledged(out)
-            status, _ = await asyncio.to_thread(doctor_get, server, room["doctor_token"], "/api/room")
-            lost = await asyncio.to_thread(fetch_lost, server, room["doctor_token"],
-                                           {b: expected[b] for b in acked})
-            fresh = await asyncio.to_thread(server.room)
-            r.update({"acknowledged_before": acked, "acknowledged_lost": sorted(lost),
-                      "old_doctor_token_status": status,
-                      "certificate_survives": fresh["cert_sha256"] == room["cert_sha256"],
-                      "upload_rc": proc.returncode, "upload_said": said(err)})
+        async with browser() as http:
+            doctor = Clinician(http, server)
+            await doctor.sign_in("ada")
+            for i in range(runs):
+                v = await doctor.new_visit(f"CRASH-{i}")
+                home = work / f"serve-device-{i}"
+                shutil.rmtree(home, ignore_errors=True)
+                proc = vrmi("upload", str(session), "--join", v["invite"], "--timeout", "60",
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env(home))
+                phase = ("uploading" if mid_upload or not after_delivery and rng.random() < 0.5
+                         else "delivered")
+                r = await kill_during_upload(server, proc, phase, chunks, rng)
+                results.append(r)
+                began = time.monotonic()
+                try:
+                    server.start()
+                except RuntimeError as e:
+                    r["restart_s"], r["restart_error"] = None, str(e)
+                    proc.kill()
+                    break
+                r["restart_s"] = round(time.monotonic() - began, 2)
+                r["certificate_survives"] = server.fingerprint == doctor.at.fingerprint
+                out, err = await asyncio.to_thread(proc.communicate)
+                v["acknowledged"], v["device"] = acknowledged(out), device_credential(home)
+                made.append(v)
+                r.update({"acknowledged": v["acknowledged"], "upload_rc": proc.returncode,
+                          "upload_said": said(err),
+                          "chunks_kept": [e["chunks_kept"] for e in server.events("upload_resumed")]})
+                r["missing"] = (await missing_after_restart(doctor, made, expected)
+                                + await asyncio.to_thread(audit_kept, server, made, r["audit_events_before"]))
+                r["resumed"] = proc.returncode == 0 and sum(r["chunks_kept"]) > 0
     finally:
-        if server is not None:
-            server.close()
+        server.stop()
+    return serve_summary(results)
+
+
+def serve_summary(results: list[dict]) -> dict:
     done = [r for r in results if r["restart_s"] is not None]
+    cut = [r for r in done if r["phase"] == "uploading"]
     return {"runs": results, "kills": sum(r["killed"] for r in results),
             "restarted": len(done), "restart_s": percentiles([r["restart_s"] for r in done], (50, 90)),
-            "acknowledged_lost": sum(len(r["acknowledged_lost"]) for r in done),
-            "acknowledged": sum(len(r["acknowledged_before"]) for r in done),
-            "rooms_survive": sum(r["old_doctor_token_status"] == 200 for r in done),
-            # An upload whose relay restarted under it is refused (401): it should end with status 2
-            # and one line, not a traceback.
-            "upload_unclean_exits": sum(r["upload_rc"] not in (0, 2) or r["upload_said"]["traceback"]
-                                        for r in done),
-            "certificate_survives": all(r["certificate_survives"] for r in done)}
+            "acknowledged": sum(len(r["acknowledged"]) for r in done),
+            "missing_after_restart": sum(len(r["missing"]) for r in done),
+            "interrupted_uploads": len(cut), "uploads_not_resumed": sum(not r["resumed"] for r in cut),
+            # After its server's restart an upload goes on and ends well: status 0, no traceback.
+            "upload_unclean_exits": sum(r["upload_rc"] != 0 or r["upload_said"]["traceback"] for r in done),
+            "certificate_survives": all(r["certificate_survives"] for r in done),
+            "kept_all": bool(done) and len(done) == len(results) and not any(r["missing"] for r in done)
+            and not any(not r["resumed"] for r in cut)}
 
 
 # --- the run --------------------------------------------------------------------------------------
@@ -466,8 +585,7 @@ async def network_parts(args, video: Path, session: Path, work: Path) -> dict:
     finally:
         server.close()
     if args.serve:
-        upload_s = result.get("upload", {}).get("calibration_seconds", 6.0)
-        result["serve"] = await crash_serve(session, work, args.serve, random.Random(args.seed + 3), upload_s)
+        result["serve"] = await crash_serve(session, work, args.serve, random.Random(args.seed + 3))
     return result
 
 

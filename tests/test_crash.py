@@ -55,11 +55,16 @@ def test_patient_killed_the_relay_serves_on_and_takes_it_back(server, sample):
 
 
 def test_serve_killed_restarts_with_its_certificate(session, tmp_path):
-    # Killed once the upload was acknowledged: what the relay said it holds should survive.
-    r = asyncio.run(crash.crash_serve(session, tmp_path, 1, random.Random(SEED), upload_s=4.0,
-                                      after_delivery=True))
+    # The clinic's server killed mid-upload (chunks on its disk), then once an upload was
+    # acknowledged: after each restart everything acknowledged is there and the upload resumed.
+    r = asyncio.run(crash.crash_serve(session, tmp_path, 1, random.Random(SEED), mid_upload=True))
     assert r["kills"] == 1 and r["restarted"] == 1, r["runs"]
     assert r["certificate_survives"], r["runs"]  # the invitations' pin still holds
-    if r["acknowledged_lost"]:
-        pytest.xfail(f"issue 14: the relay holds rooms in memory; {r['acknowledged_lost']} acknowledged "
-                     "blobs were gone after the restart")
+    (run,) = r["runs"]
+    assert run["phase"] == "uploading" and sum(run["chunks_kept"]) > 0, run
+    assert r["missing_after_restart"] == 0 and r["uploads_not_resumed"] == 0, r["runs"]
+    assert r["upload_unclean_exits"] == 0 and r["kept_all"], r["runs"]
+    r = asyncio.run(crash.crash_serve(session, tmp_path, 1, random.Random(SEED), after_delivery=True))
+    (run,) = r["runs"]
+    assert run["phase"] == "delivered" and run["acknowledged"], run
+    assert r["missing_after_restart"] == 0 and r["kept_all"], r["runs"]
