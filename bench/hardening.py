@@ -93,8 +93,10 @@ def main() -> int:
         notes["soak_impairment"] = f"the soak ran without loss or delay: {soak['impairment_unavailable']}"
     if "serve" in crash:
         s = crash["serve"]
-        notes["crash_serve"] = (f"{s['acknowledged_lost']} of {s['acknowledged']} blobs acknowledged before "
-                                "a kill -9 of vrmi serve were gone after its restart (rooms in memory)")
+        notes["crash_serve"] = (f"{s['restarted']} restarts of the clinic's vrmi serve after kill -9: "
+                                f"{s['missing_after_restart']} acknowledged records missing, "
+                                f"{s['uploads_not_resumed']} of {s['interrupted_uploads']} interrupted "
+                                "uploads not resumed")
     (OUT / "hardening.json").write_text(json.dumps(result, indent=2) + "\n")
     (OUT / "hardening-notes.json").write_text(json.dumps(notes, indent=2) + "\n")
     print(json.dumps(result, indent=2))

@@ -18,7 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
 from clinic_instances import join  # noqa: E402
-from clinic_proc import ClinicProcess, Clinician, add_clinician, browser, cli, store_args  # noqa: E402
+from clinic_proc import Clinician, ClinicProcess, add_clinician, browser, cli, store_args  # noqa: E402
 from test_clinic_faults import key_file  # noqa: E402
 from test_streaming_server import STREAM  # noqa: E402
 from vrmi.streaming.invitation import tls_for  # noqa: E402
