@@ -5,7 +5,7 @@ a browser's WebSocket in the subprotocol list as "bearer.<token>", never in a
 URL, so no access log can hold one):
 
     GET    /                     the doctor's page (vrmi/web), three.js at /three/, and the
-                                 IWER WebXR emulator at /iwer/ when node_modules has it
+                                 IWER WebXR emulator at /iwer/ when installed (find_node_package)
     GET    /api/health           liveness and counters, nothing about rooms' content
     POST   /api/rooms            new room (Bearer: the server's doctor key)
     POST   /api/redeem           {"code"} -> a patient token (single use)
@@ -56,11 +56,12 @@ IWER_MODULE = "build/iwer.module.js"
 
 
 def find_node_package(name: str, marker: str) -> Path | None:
-    """node_modules/NAME, installed by `npm ci` (no CDN): $VRMI_<NAME>_DIR, the working
-    folder, or the source checkout this package runs from; None when not installed."""
+    """The npm package NAME (no CDN): $VRMI_<NAME>_DIR, else the copy a built wheel carries
+    (web/vendor, packed by setup.py), else node_modules/NAME from `npm ci` in the working
+    folder or the source checkout this package runs from; None when not installed."""
     env = os.environ.get(f"VRMI_{name.upper()}_DIR")
     candidates = [Path(env)] if env else []
-    candidates += [Path.cwd() / "node_modules" / name]
+    candidates += [WEB_DIR / "vendor" / name, Path.cwd() / "node_modules" / name]
     candidates += [p / "node_modules" / name for p in Path(__file__).resolve().parents]
     return next((c for c in candidates if (c / marker).is_file()), None)
 
@@ -68,7 +69,8 @@ def find_node_package(name: str, marker: str) -> Path | None:
 def find_three() -> Path:
     three = find_node_package("three", "build/three.module.js")
     if three is None:
-        raise VrmiError("three.js not found: run `npm ci` in the vrmi checkout, or set VRMI_THREE_DIR")
+        raise VrmiError("three.js not found: install a built vrmi wheel, or run `npm ci` in the vrmi "
+                        "checkout, or set VRMI_THREE_DIR")
     return three
 
 
@@ -245,6 +247,7 @@ class RelayServer:
     def _secure(request: web.Request, response: web.StreamResponse) -> None:
         response.headers.setdefault("X-Content-Type-Options", "nosniff")
         response.headers.setdefault("Referrer-Policy", "no-referrer")
+        response.headers["Strict-Transport-Security"] = "max-age=31536000"  # every route is HTTPS
         if request.path.startswith("/api/"):
             response.headers["Cache-Control"] = "no-store"
 

@@ -25,15 +25,17 @@ def config_dir() -> Path:
 
 
 def ensure_self_signed(folder: Path | None = None, hosts: tuple[str, ...] = ()) -> tuple[Path, Path]:
-    """(cert, key) paths under folder (default config_dir()/tls), made on first use."""
+    """(cert, key) paths under folder (default config_dir()/tls), made on first use, and made
+    anew when the one kept there is a CA certificate (older vrmi made those) or does not name
+    every one of hosts."""
     folder = folder or config_dir() / "tls"
     cert, key = folder / "cert.pem", folder / "key.pem"
-    if cert.exists() and key.exists():
+    if cert.exists() and key.exists() and _fits(cert, hosts):
         return cert, key
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
     private = ec.generate_private_key(ec.SECP256R1())
     names = {"localhost", socket.gethostname(), *hosts}
@@ -52,7 +54,14 @@ def ensure_self_signed(folder: Path | None = None, hosts: tuple[str, ...] = ()) 
         .not_valid_before(now - datetime.timedelta(minutes=5))
         .not_valid_after(now + datetime.timedelta(days=825))
         .add_extension(x509.SubjectAlternativeName(alt), critical=False)
-        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        # A server's certificate, not an authority: trusting it (by pin or as a CA file)
+        # lets it vouch for this server and for no other certificate.
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.KeyUsage(digital_signature=True, key_encipherment=True,
+                                     content_commitment=False, data_encipherment=False,
+                                     key_agreement=False, key_cert_sign=False, crl_sign=False,
+                                     encipher_only=False, decipher_only=False), critical=True)
+        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
         .sign(private, hashes.SHA256())
     )
     folder.mkdir(parents=True, exist_ok=True, mode=0o700)
@@ -65,6 +74,27 @@ def ensure_self_signed(folder: Path | None = None, hosts: tuple[str, ...] = ()) 
     cert.with_suffix(".tmp").write_bytes(certificate.public_bytes(serialization.Encoding.PEM))
     cert.with_suffix(".tmp").replace(cert)
     return cert, key
+
+
+def _fits(cert: Path, hosts: tuple[str, ...]) -> bool:
+    from cryptography import x509
+
+    try:
+        parsed = x509.load_pem_x509_certificate(cert.read_bytes())
+        is_ca = parsed.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
+        alt = parsed.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except (ValueError, x509.ExtensionNotFound):
+        return False
+    named = {str(n) for n in alt.get_values_for_type(x509.IPAddress)}
+    named |= set(alt.get_values_for_type(x509.DNSName))
+    return not is_ca and all(_canonical(h) in named for h in hosts)
+
+
+def _canonical(host: str) -> str:
+    try:
+        return str(ipaddress.ip_address(host))
+    except ValueError:
+        return host
 
 
 def fingerprint(cert_path: Path) -> str:
