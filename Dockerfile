@@ -32,7 +32,8 @@ RUN python3.11 -m venv /opt/vrmi \
 RUN useradd --system --uid 10001 --user-group --home-dir /data --shell /usr/sbin/nologin vrmi \
  && mkdir -p /data && chown vrmi:vrmi /data && chmod 0700 /data
 USER vrmi
-ENV PATH=/opt/vrmi/bin:$PATH HOME=/data VRMI_CONFIG_DIR=/data/config PYTHONUNBUFFERED=1
+# VRMI_DATA_DIR: `docker exec ... vrmi clinician ...` finds the same folder as the server.
+ENV PATH=/opt/vrmi/bin:$PATH HOME=/data VRMI_DATA_DIR=/data PYTHONUNBUFFERED=1
 VOLUME /data
 # HTTPS and WSS on TCP; the QUIC uplink on UDP, same number.
 EXPOSE 8443/tcp 8443/udp

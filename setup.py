@@ -3,7 +3,7 @@
 Everything else about the package is in pyproject.toml. A built wheel (`pip wheel .`) holds,
 under vrmi/web/vendor/NAME/, the files of node_modules/NAME that the pages load: the modules
 they import (three.js, its addons, IWER), what those import in turn, and the folders they
-name by path (three's Draco decoder); and each package's LICENSE. The server serves them from
+name by path (three's Draco decoder, MediaPipe Hands); and each package's LICENSE. The server serves them from
 there (streaming/server.py, find_node_package), so an installed wheel needs no checkout.
 
 node_modules comes from `npm ci` in the checkout, or $VRMI_NODE_MODULES (for a build from an
@@ -23,12 +23,13 @@ from setuptools.command.build_py import build_py
 
 HERE = Path(__file__).resolve().parent
 PAGES = HERE / "src" / "vrmi" / "web"
-# The URL prefix the server serves each package at (streaming/server.py) -> its npm name.
-SERVED = {"/three/": "three", "/iwer/": "iwer"}
+# The URL prefix the server serves each package at (streaming/server.py, clinic/device_api.py)
+# -> its npm name.
+SERVED = {"/three/": "three", "/iwer/": "iwer", "/mediapipe/": "@mediapipe/hands"}
 # Bare specifiers the pages' import map resolves (web/index.html) -> file under node_modules.
 BARE = {"three": "three/build/three.module.js", "three/addons/": "three/examples/jsm/"}
 _IMPORT = re.compile(r"""(?:\bfrom|\bimport)\s*\(?\s*(['"])([^'"\n]+)\1""")
-_PATH = re.compile(r"""(['"])(/(?:""" + "|".join(SERVED.values()) + r""")/[^'"\n]+)\1""")
+_PATH = re.compile(r"""(['"])((?:""" + "|".join(map(re.escape, SERVED)) + r""")[^'"\n]*)\1""")
 
 
 def _to_module(specifier: str) -> str | None:
@@ -39,7 +40,7 @@ def _to_module(specifier: str) -> str | None:
             return target + specifier[len(prefix):]
     for prefix, name in SERVED.items():
         if specifier.startswith(prefix):
-            return name + "/" + specifier[len(prefix):]
+            return f"{name}/{specifier[len(prefix):]}"
     return None
 
 
@@ -47,7 +48,8 @@ def needed_files(node_modules: Path) -> set[str]:
     """Paths under node_modules that the pages load, directly or through an import."""
     # (path under node_modules, whether to follow its imports): a folder named by path is
     # copied whole and not read (a decoder's wasm and its glue, loaded as plain scripts).
-    wanted: list[tuple[str, bool]] = [(f"{name}/LICENSE", False) for name in SERVED.values()]
+    wanted = [(f"{name}/LICENSE", False) for name in SERVED.values()
+              if (node_modules / name / "LICENSE").is_file()]
     for page in sorted(PAGES.rglob("*.js")):
         if "vendor" not in page.relative_to(PAGES).parts:
             text = page.read_text(encoding="utf-8")

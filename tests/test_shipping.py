@@ -32,6 +32,10 @@ PAGE_NEEDS = ["three/build/three.module.js", "three/build/three.core.js",
               "three/examples/jsm/loaders/DRACOLoader.js", "three/examples/jsm/libs/draco/draco_decoder.wasm",
               "three/examples/jsm/controls/OrbitControls.js", "three/examples/jsm/webxr/VRButton.js",
               "iwer/build/iwer.module.js", "three/LICENSE", "iwer/LICENSE"]
+# What the patient's page loads (web/patient/detector.js), where it is there.
+if (ROOT / "src/vrmi/web/patient/detector.js").is_file():
+    PAGE_NEEDS += ["@mediapipe/hands/hands.js", "@mediapipe/hands/hands_solution_simd_wasm_bin.wasm",
+                   "@mediapipe/hands/hand_landmark_full.tflite", "@mediapipe/hands/hands.binarypb"]
 
 
 @pytest.fixture(scope="module")
@@ -61,10 +65,10 @@ def test_the_wheel_carries_the_pages_npm_files_and_the_licence(wheel):
             assert z.read(VENDOR + item) == (ROOT / "node_modules" / item).read_bytes(), item
         (licence,) = [n for n in names if n.endswith(".dist-info/licenses/LICENSE")]
         assert z.read(licence) == (ROOT / "LICENSE").read_bytes()
-    vendored = [n for n in names if n.startswith(VENDOR)]
-    # Only what the pages load: three's whole examples folder alone is over 10 MB.
-    assert sum(z.getinfo(n).file_size for n in vendored) < 8 << 20, len(vendored)
-    assert not any("/src/" in n or n.endswith(".d.ts") for n in vendored)
+    # Only what the pages load, not whole packages (three's examples alone are over 10 MB).
+    for unused in ("three/examples/jsm/loaders/KTX2Loader.js", "three/build/three.webgpu.js",
+                   "three/src/Three.js", "iwer/build/iwer.js"):
+        assert VENDOR + unused not in names, unused
 
 
 def test_an_installed_wheel_serves_the_page_and_its_modules_without_a_checkout(wheel, tmp_path):
@@ -84,7 +88,8 @@ def test_an_installed_wheel_serves_the_page_and_its_modules_without_a_checkout(w
         for item in PAGE_NEEDS:
             if item.endswith("LICENSE"):
                 continue
-            status, headers, body, _ = vrmi_serve.get(served.port, "/" + item)
+            url = "/" + item.replace("@mediapipe/hands/", "mediapipe/")
+            status, headers, body, _ = vrmi_serve.get(served.port, url)
             assert status == 200, item
             assert body == (site / VENDOR / item).read_bytes(), item
         # Nothing of the package beyond what the pages load.

@@ -396,14 +396,18 @@ def test_quic_uplink_datagrams_reach_a_wss_doctor(tls):
         await ws.close()
 
 
-def test_a_quic_link_can_trust_the_server_by_a_ca_file(tls):
+def test_a_quic_link_can_trust_the_server_by_a_ca_file(tmp_path):
     """Without a pinned fingerprint the QUIC link verifies the relay against --cafile's CAs
-    (the self-signed certificate is its own CA here)."""
-    @serve(tls, quic=True)
+    (a clinic's CA, which issued the server's certificate)."""
+    from services.certificates import issue
+
+    ca, cert, key = issue(tmp_path, ("localhost", "127.0.0.1"))
+
+    @serve((cert, key), quic=True)
     async def body(server, http, pin):
         room = await new_room(server, http, pin)
         inv = parse_invitation(room["invite"].split("&fp=")[0])
-        link = await QuicLink.open(inv, tls_for(inv, str(tls[0])))
+        link = await QuicLink.open(inv, tls_for(inv, str(ca)))
         await link.close()
 
 

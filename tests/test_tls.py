@@ -4,7 +4,6 @@ the certificate it serves, its own or the operator's; every HTTPS answer carries
 
 from __future__ import annotations
 
-import datetime
 import hashlib
 import ipaddress
 import sys
@@ -12,12 +11,11 @@ from pathlib import Path
 
 import pytest
 from cryptography import x509
-from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+from cryptography.hazmat.primitives import serialization
+from cryptography.x509.oid import ExtendedKeyUsageOID
 
 import vrmi
-from services import vrmi_serve
+from services import certificates, vrmi_serve
 from vrmi.streaming.tls import ensure_self_signed, fingerprint
 
 HSTS = "max-age=31536000"
@@ -55,8 +53,8 @@ def test_a_kept_certificate_is_reused_while_it_fits_and_made_anew_when_not(tmp_p
     assert "other.example" in alt.get_values_for_type(x509.DNSName)
     # A CA certificate that older vrmi made: replaced by a server's certificate.
     private = serialization.load_pem_private_key(key.read_bytes(), None)
-    cert.write_bytes(_certificate(private, private, "vrmi local server", ca=True,
-                                  hosts=("other.example",)).public_bytes(serialization.Encoding.PEM))
+    cert.write_bytes(certificates.certificate(private, private, "vrmi local server", ca=True,
+                                              hosts=("other.example",)).public_bytes(serialization.Encoding.PEM))
     before = fingerprint(cert)
     cert, _ = ensure_self_signed(tmp_path, hosts=("other.example",))
     assert fingerprint(cert) != before
@@ -67,7 +65,7 @@ def test_a_kept_certificate_is_reused_while_it_fits_and_made_anew_when_not(tmp_p
 def test_serve_prints_the_served_certificates_fingerprint_and_sends_hsts(tmp_path, own):
     args: list[str] = []
     if own:
-        cert, key = _issued_certificate(tmp_path)
+        _, cert, key = certificates.issue(tmp_path, ("clinic.example",))
         args = ["--cert", str(cert), "--key", str(key)]
     # The vrmi this test imports, wherever the server's working folder is.
     source = {"PYTHONPATH": str(Path(vrmi.__file__).resolve().parents[1])}
@@ -85,29 +83,3 @@ def test_serve_prints_the_served_certificates_fingerprint_and_sends_hsts(tmp_pat
         assert status == 404 and headers["Strict-Transport-Security"] == HSTS
     finally:
         served.stop()
-
-
-def _issued_certificate(folder):
-    """A server certificate issued by a throwaway clinic CA, as an operator would bring."""
-    ca_key, server_key = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
-    server = _certificate(server_key, ca_key, "clinic.example", ca=False, hosts=("clinic.example",),
-                          issuer="Clinic CA")
-    cert, key = folder / "server.pem", folder / "server.key"
-    cert.write_bytes(server.public_bytes(serialization.Encoding.PEM))
-    key.write_bytes(server_key.private_bytes(serialization.Encoding.PEM,
-                                             serialization.PrivateFormat.PKCS8,
-                                             serialization.NoEncryption()))
-    return cert, key
-
-
-def _certificate(subject_key, issuer_key, name, ca, hosts, issuer=None) -> x509.Certificate:
-    now = datetime.datetime.now(datetime.UTC)
-    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
-    return (x509.CertificateBuilder().subject_name(subject)
-            .issuer_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, issuer)]) if issuer else subject)
-            .public_key(subject_key.public_key()).serial_number(x509.random_serial_number())
-            .not_valid_before(now - datetime.timedelta(minutes=5))
-            .not_valid_after(now + datetime.timedelta(days=30))
-            .add_extension(x509.SubjectAlternativeName([x509.DNSName(h) for h in hosts]), critical=False)
-            .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True)
-            .sign(issuer_key, hashes.SHA256()))

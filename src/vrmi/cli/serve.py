@@ -79,7 +79,6 @@ async def _serve(args) -> None:
 
         quic = QuicRelay(server)
         await quic.start()
-    print(f"certificate sha256: {server.fingerprint}", flush=True)  # for the operator to compare
     # Secrets go to stdout for the operator, never into the structured log (stderr).
     print(f"doctor key: {server.base_url}/#key={server.doctor_key}", flush=True)
     if args.create_room:

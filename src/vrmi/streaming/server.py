@@ -56,12 +56,12 @@ IWER_MODULE = "build/iwer.module.js"
 
 
 def find_node_package(name: str, marker: str) -> Path | None:
-    """The npm package NAME (no CDN): $VRMI_<NAME>_DIR, else the copy a built wheel carries
-    (web/vendor, packed by setup.py), else node_modules/NAME from `npm ci` in the working
-    folder or the source checkout this package runs from; None when not installed."""
+    """node_modules/NAME, installed by `npm ci` (no CDN): $VRMI_<NAME>_DIR, the working
+    folder, or the source checkout this package runs from; None when not installed."""
     env = os.environ.get(f"VRMI_{name.upper()}_DIR")
     candidates = [Path(env)] if env else []
-    candidates += [WEB_DIR / "vendor" / name, Path.cwd() / "node_modules" / name]
+    candidates += [WEB_DIR / "vendor" / name]  # before node_modules: a built wheel's copy (setup.py)
+    candidates += [Path.cwd() / "node_modules" / name]
     candidates += [p / "node_modules" / name for p in Path(__file__).resolve().parents]
     return next((c for c in candidates if (c / marker).is_file()), None)
 
