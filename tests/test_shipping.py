@@ -154,7 +154,7 @@ def _wheelhouse(wheel: Path, folder: Path) -> Iterator[str]:
         server.shutdown()
 
 
-def test_the_image_builds_runs_as_its_own_user_and_is_healthy(wheel, tmp_path):
+def test_the_image_builds_runs_as_its_own_user_and_is_healthy(request, tmp_path):
     """VRMI_DOCKER_BASE names another base image (one built from Debian's archive where no
     image registry can be reached)."""
     docker = _engine()
@@ -164,6 +164,7 @@ def test_the_image_builds_runs_as_its_own_user_and_is_healthy(wheel, tmp_path):
         pulled = run([docker, "pull", base], timeout=300)
         if pulled.returncode:
             pytest.skip(f"the base image {base} is not here and cannot be pulled: {pulled.stderr.strip()}")
+    wheel = request.getfixturevalue("wheel")  # built only once an engine can use it
     context = tmp_path / "context"
     (context / "dist").mkdir(parents=True)
     for name in ("Dockerfile", "constraints.txt"):
