@@ -167,7 +167,7 @@ def test_the_image_builds_runs_as_its_own_user_and_is_healthy(request, tmp_path)
     wheel = request.getfixturevalue("wheel")  # built only once an engine can use it
     context = tmp_path / "context"
     (context / "dist").mkdir(parents=True)
-    for name in ("Dockerfile", "constraints.txt"):
+    for name in ("Dockerfile", ".dockerignore", "constraints.txt"):  # as in a checkout, less its bulk
         shutil.copyfile(ROOT / name, context / name)
     shutil.copyfile(wheel, context / "dist" / wheel.name)
     tag = f"vrmi-test:{uuid.uuid4().hex[:12]}"
