@@ -5,7 +5,7 @@ a browser's WebSocket in the subprotocol list as "bearer.<token>", never in a
 URL, so no access log can hold one):
 
     GET    /                     the doctor's page (vrmi/web), three.js at /three/, and the
-                                 IWER WebXR emulator at /iwer/ when node_modules has it
+                                 IWER WebXR emulator at /iwer/ when installed (find_node_package)
     GET    /api/health           liveness and counters, nothing about rooms' content
     POST   /api/rooms            new room (Bearer: the server's doctor key)
     POST   /api/redeem           {"code"} -> a patient token (single use)
@@ -61,6 +61,7 @@ def find_node_package(name: str, marker: str) -> Path | None:
     folder, or the source checkout this package runs from; None when not installed."""
     env = os.environ.get(f"VRMI_{re.sub('[^A-Z]+', '_', name.upper()).strip('_')}_DIR")
     candidates = [Path(env)] if env else []
+    candidates += [WEB_DIR / "vendor" / name]  # before node_modules: a built wheel's copy (setup.py)
     candidates += [Path.cwd() / "node_modules" / name]
     candidates += [p / "node_modules" / name for p in Path(__file__).resolve().parents]
     return next((c for c in candidates if (c / marker).is_file()), None)
@@ -69,7 +70,8 @@ def find_node_package(name: str, marker: str) -> Path | None:
 def find_three() -> Path:
     three = find_node_package("three", "build/three.module.js")
     if three is None:
-        raise VrmiError("three.js not found: run `npm ci` in the vrmi checkout, or set VRMI_THREE_DIR")
+        raise VrmiError("three.js not found: install a built vrmi wheel, or run `npm ci` in the vrmi "
+                        "checkout, or set VRMI_THREE_DIR")
     return three
 
 
@@ -272,6 +274,7 @@ class RelayServer:
     def _secure(request: web.Request, response: web.StreamResponse) -> None:
         response.headers.setdefault("X-Content-Type-Options", "nosniff")
         response.headers.setdefault("Referrer-Policy", "no-referrer")
+        response.headers["Strict-Transport-Security"] = "max-age=31536000"  # every route is HTTPS
         if request.path.startswith("/api/"):
             response.headers["Cache-Control"] = "no-store"
 
