@@ -197,3 +197,26 @@ def test_a_code_past_the_unit_sphere_still_decodes_to_a_rotation():
     q = wire.unpack_quats(code)
     assert np.linalg.norm(q[0]) == pytest.approx(1.0)
     assert q[0, 2] == 0.0 and np.allclose(q[0, [0, 1, 3]], 1 / np.sqrt(3))
+
+
+def test_the_pages_landmarks_encoder_matches_the_servers_decoder():
+    """wire.js's encodeLandmarks (the patient's page) -> streaming.landmarks' decoder, with a
+    hand and without."""
+    from vrmi.streaming.landmarks import WireLandmarks, decode_landmarks, encode_landmarks
+
+    rng = np.random.default_rng(3)
+    image, world = rng.uniform(0, 1, (21, 2)), rng.uniform(-0.1, 0.1, (21, 3))
+    found = {"seq": 9, "captureUs": 1_797_000_000_123_456, "score": 0.9, "width": 640,
+             "height": 360, "side": "left", "image": image.tolist(), "world": world.tolist()}
+    lost = {**found, "image": None, "world": None, "side": "right"}
+    items = [{"hex": json.dumps(m).encode().hex(), "as": "encode-landmarks"} for m in (found, lost)]
+    r = subprocess.run(["node", str(JS)], input=json.dumps(items), capture_output=True, text=True,
+                       timeout=30, check=True)
+    with_hand, without = (bytes.fromhex(h) for h in json.loads(r.stdout))
+    m = decode_landmarks(with_hand)
+    assert (m.seq, m.capture_us, m.width, m.height, m.side, m.found) == (9, found["captureUs"], 640, 360,
+                                                                        "left", True)
+    assert np.allclose(m.image, image, atol=1e-6) and np.allclose(m.world, world, atol=1e-7)
+    assert with_hand == encode_landmarks(WireLandmarks(9, found["captureUs"], True, 0.9, 640, 360,
+                                                       "left", image, world))
+    assert len(without) == 24 and not decode_landmarks(without).found

@@ -3,7 +3,7 @@
 // Decodes messages with the browser's decoder (src/vrmi/web/wire.js), so the
 // tests can hold it to the Python encoder, and reads image headers as the page does
 // (src/vrmi/web/images.js), held to PIL. stdin: a JSON list of
-// {"hex": "...", "as": "pose" | "recording" | "control" | "meshes" | "keyframes" | "encode-control" | "image"};
+// {"hex": "...", "as": "pose" | "recording" | "control" | "meshes" | "keyframes" | "encode-control" | "encode-landmarks" | "image"};
 // stdout: a JSON list of results, each the decoded value or {"error": message}.
 import { readFileSync } from 'node:fs';
 import path from 'node:path';
@@ -26,6 +26,7 @@ const out = items.map(({ hex, as }) => {
     if (as === 'keyframes') { const k = wire.decodeKeyframes(buffer); return { recording: k.recording, items: timed(k.items) }; }
     if (as === 'image') return images.imageHeader(buffer);
     if (as === 'encode-control') return Buffer.from(wire.encodeControl(JSON.parse(bytes.toString()))).toString('hex');
+    if (as === 'encode-landmarks') return Buffer.from(wire.encodeLandmarks(JSON.parse(bytes.toString()))).toString('hex');
     return { error: `unknown kind ${as}` };
   } catch (e) {
     return { error: e.message, wireError: e instanceof wire.WireError, imageError: e instanceof images.ImageError };

@@ -22,6 +22,7 @@ from vrmi.clinic.fanout import Fanout
 from vrmi.clinic.grants import DbGrants
 from vrmi.clinic.keeper import VisitKeeper
 from vrmi.clinic.live import LiveRecorder
+from vrmi.clinic.live_fit import LiveFits
 from vrmi.clinic.objects import ObjectStore, UploadStore
 from vrmi.clinic.retention import SWEEP_S, expire
 from vrmi.clinic.vault import Sealer, check_master_key, load_master_key
@@ -104,10 +105,12 @@ class ClinicServer:
         self.quic: QuicRelay | None = None
         self.fanout: Fanout | None = None  # with a broker: rooms shared by the instances
         self.recorder = LiveRecorder(self.clinic)
+        self.fits = LiveFits(self.registry)  # the browser's landmarks, fitted here
         self._sweeper: asyncio.Task | None = None
 
     def _opened(self, room: Room) -> None:
         room.observers.append(self.recorder)
+        room.fitter = self.fits
         if self.fanout is not None:
             self.fanout.open(room)
 
@@ -143,6 +146,7 @@ class ClinicServer:
             self.quic.stop()
         await self.relay.stop()
         self.recorder.finish_all()
+        self.fits.close()
         if self.fanout is not None:
             await self.fanout.stop()
             await self.fanout.broker.close()

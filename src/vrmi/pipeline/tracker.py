@@ -31,13 +31,14 @@ KEY_SPACING = 5  # frames between key frames, so they show different poses
 
 class LiveTracker:
     """step(image, t) per frame -> a PoseFrame. .model/.art/.shape exist once the side is known.
-    Make it and call it on one thread: its detector is MediaPipe's."""
+    Make it and call it on one thread: its detector is MediaPipe's. detect=False: no detector,
+    the detections come from elsewhere (a browser's) through step_detection."""
 
     def __init__(self, intrinsics: Intrinsics, hand_length_mm: float | None = None,
                  side: str | None = None, mano_path: str | None = None, mirrored: bool = False,
-                 smoothing: OneEuroSettings | None = OneEuroSettings()) -> None:
+                 smoothing: OneEuroSettings | None = OneEuroSettings(), detect: bool = True) -> None:
         self.intrinsics, self.hand_length_mm, self.mano_path = intrinsics, hand_length_mm, mano_path
-        self.detector = HandDetector(video=True, mirrored=mirrored)
+        self.detector = HandDetector(video=True, mirrored=mirrored) if detect else None
         self.model: HandModel | None = None
         self.shape: HandShape | None = None
         self.art: Articulation | None = None
@@ -52,7 +53,8 @@ class LiveTracker:
         self._steps = 0
 
     def close(self) -> None:
-        self.detector.close()
+        if self.detector is not None:
+            self.detector.close()
         self._pool.shutdown(wait=False, cancel_futures=True)
 
     def _start(self, side: str) -> None:
@@ -66,8 +68,12 @@ class LiveTracker:
     def step(self, image: np.ndarray, t: float) -> tuple[PoseFrame, bool]:
         """One frame, t its time in seconds -> (its pose, numbered from 0 in the order of the
         steps; whether the shape changed since the last step)."""
+        assert self.detector is not None, "a LiveTracker made with detect=False steps on detections"
+        return self.step_detection(self.detector.detect(image), t)
+
+    def step_detection(self, d: Detection | None, t: float) -> tuple[PoseFrame, bool]:
+        """step, on a detection made elsewhere (None: no hand in the frame)."""
         index, self._steps = self._steps, self._steps + 1
-        d = self.detector.detect(image)
         new_shape = self._collect_shape()
         if d is not None and self.model is None:
             self._sides[d.side] += 1

@@ -18,6 +18,7 @@ from typing import Any, Protocol
 from vrmi.streaming import wire
 from vrmi.streaming.blobs import Blob, BlobKeeper, BlobMemory, Partial
 from vrmi.streaming.errors import BlobRefused, WireError
+from vrmi.streaming.landmarks import LandmarkFitter, decode_landmarks
 from vrmi.streaming.limits import (
     MAX_FPS,
     MAX_JOINTS,
@@ -69,6 +70,7 @@ class Room:
         self._last_seq: int | None = None
         # Who else hears the room (observer.py): other server instances, the live recorder.
         self.observers: list[RoomObserver] = []
+        self.fitter: LandmarkFitter | None = None  # the server fits landmarks (landmarks.py)
         self.remote_state_message: bytes | None = None  # the state another instance relays
 
     # --- doctors -----------------------------------------------------------------------
@@ -171,10 +173,41 @@ class Room:
                 return []
             if kind == wire.CHUNK:
                 return self._chunk(data)
+            if kind == wire.LANDMARKS:
+                self._landmarks(data)
+                return []
             return self._control(wire.decode_control(data))
         except WireError as e:
             self.reject(e)
             return []
+
+    def _landmarks(self, data: bytes) -> None:
+        m = decode_landmarks(data)
+        if self.fitter is None:
+            raise WireError("landmarks: this relay does not fit poses; send pose frames")
+        self.stats["landmarks_in"] += 1
+        self.fitter.landmarks(self.id, m)
+
+    # --- what the server makes of the patient's landmarks (landmarks.LandmarkFitter) -------
+
+    def server_hello(self, stream: dict[str, Any]) -> None:
+        self._control({"kind": "hello", "stream": stream})
+
+    def server_pose(self, frame: bytes) -> None:
+        try:
+            self._pose(frame)
+        except WireError as e:
+            self.reject(e)
+
+    def server_blob(self, name: str, data: bytes) -> None:
+        """A blob the server made (the fitted hand's model): kept and told as an upload is."""
+        digest = hashlib.sha256(data).digest()
+        if not self.memory.reserve(len(data)):
+            self.reject(WireError(f"server blob: no memory for the {name}"))
+            return
+        part = self._partial[(name, digest)] = Partial(len(data), 1)
+        part.chunks[0] = data
+        self._complete(name, digest, part)
 
     def _pose(self, data: bytes) -> None:
         pose = wire.decode_pose(data)

@@ -1,7 +1,8 @@
 """vrmi's binary wire format (version 1), as docs/protocol.md specifies it.
 
 Every message starts with a version byte and a type byte: 1 pose frame,
-2 blob chunk, 3 control message (JSON). web/wire.js mirrors this module.
+2 blob chunk, 3 control message (JSON), 4 landmarks (streaming/landmarks.py). web/wire.js
+mirrors this module.
 
 A pose frame, little-endian:
 
@@ -114,6 +115,7 @@ def decode_pose(data: bytes) -> WirePose:
 
 CHUNK = 2
 CONTROL = 3
+LANDMARKS = 4  # a browser's detection, for the server to fit (streaming/landmarks.py)
 BLOB_KINDS = {"model": 1, "texture": 2, "recording": 3, "meshes": 4, "keyframes": 5}
 _BLOB_NAMES = {v: k for k, v in BLOB_KINDS.items()}
 _CHUNK_HEAD = struct.Struct("<BBBBIII32s32s")
@@ -216,7 +218,7 @@ def message_type(data: bytes) -> int:
         raise WireError(f"message: {len(data)} bytes, at most {MAX_MESSAGE}")
     if data[0] != VERSION:
         raise WireError(f"message: unsupported version {data[0]} (this side speaks {VERSION})")
-    if data[1] not in (POSE, CHUNK, CONTROL):
+    if data[1] not in (POSE, CHUNK, CONTROL, LANDMARKS):
         raise WireError(f"message: unknown type {data[1]}")
     return data[1]
 

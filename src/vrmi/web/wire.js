@@ -5,6 +5,7 @@ export const VERSION = 1;
 export const POSE = 1;
 export const CHUNK = 2;
 export const CONTROL = 3;
+export const LANDMARKS = 4;
 const HEAD = 23;
 const LEVELS = 1023;
 const RANGE = Math.SQRT1_2;
@@ -99,6 +100,29 @@ export function encodeControl(msg) {
   out[1] = CONTROL;
   out.set(body, 2);
   return out.buffer;
+}
+
+/** A browser's hand detection for the server to fit (streaming/landmarks.py, 444 bytes with a
+ * hand, 24 without): {seq, captureUs, score, width, height, side ('right'|'left'), image: 21
+ * [x, y] fractions of the frame, world: 21 [x, y, z] metres}, image null when no hand. */
+export function encodeLandmarks(m) {
+  const found = m.image !== null;
+  const out = new ArrayBuffer(found ? 444 : 24);
+  const dv = new DataView(out);
+  dv.setUint8(0, VERSION);
+  dv.setUint8(1, LANDMARKS);
+  dv.setUint8(2, found ? 1 : 0);
+  dv.setUint8(3, Math.round(Math.min(1, Math.max(0, m.score)) * 255));
+  dv.setUint32(4, m.seq >>> 0, true);
+  dv.setBigInt64(8, BigInt(Math.round(m.captureUs)), true);
+  dv.setUint16(16, m.width, true);
+  dv.setUint16(18, m.height, true);
+  dv.setUint8(20, m.side === 'left' ? 1 : 0);
+  if (found) {
+    m.image.forEach(([x, y], i) => { dv.setFloat32(24 + 8 * i, x, true); dv.setFloat32(28 + 8 * i, y, true); });
+    m.world.forEach((p, i) => p.forEach((v, k) => dv.setFloat32(192 + 12 * i + 4 * k, v, true)));
+  }
+  return out;
 }
 
 /** A blob of timed items from byte start ("meshes": Draco meshes; see decodeKeyframes)
