@@ -404,11 +404,12 @@ async def crash_patient(server: Server, video: Path, runs: int, rng: random.Rand
 # --- vrmi serve -----------------------------------------------------------------------------------
 
 def wait_chunks(uploads: Path, count: int, proc: subprocess.Popen) -> bool:
-    """Poll (2 ms) until one upload under uploads holds count chunks on the server's disk ->
-    True; False once proc (the upload) ended first."""
+    """Poll (2 ms) until one blob upload under uploads holds count chunks on the server's disk
+    -> True; False once proc (the upload) ended first. A blob's folder is named by a SHA-256
+    (clinic/keeper.py); the live take beside it (U-...) is not an upload of the patient's."""
     while proc.poll() is None:
         try:
-            folders = [e.path for e in os.scandir(uploads) if e.is_dir()]
+            folders = [e.path for e in os.scandir(uploads) if e.is_dir() and len(e.name) == 64]
             if any(sum(n.endswith(".chunk") for n in os.listdir(f)) >= count for f in folders):
                 return True
         except OSError:  # a folder removed as its blob was stored
@@ -479,7 +480,7 @@ def audit_kept(server: ClinicProcess, made: list[dict], events_before: int) -> l
     for v in made:
         have = audit_actions(server, v["patient"])
         want = Counter({"create_patient": 1, "create_visit": 1, "issue_invitation": 1,
-                        "redeem_invitation": 1, "upload": len(v["acknowledged"])})
+                        "redeem_invitation": 1, "add_recording": len(v["acknowledged"])})
         missing += [f"audit {action} of patient {v['patient']}" for action, n in want.items()
                     if have[action] < n]
     return missing

@@ -121,7 +121,7 @@ def test_a_full_disk_refuses_the_upload_before_it_is_acknowledged(tmp_path, data
     # What arrived stays as whole chunks, each sealed, for the upload sent again to resume from.
     assert all(p.suffix == ".chunk" for p in (data / "uploads").rglob("*") if p.is_file())
     actions = audit_actions(database_url)
-    assert "redeem_invitation" in actions and "upload" not in actions, actions
+    assert "redeem_invitation" in actions and "add_recording" not in actions, actions
     server = ClinicProcess(data, tmp_path / "serve.log", database=database_url)
 
     async def listed():

@@ -63,8 +63,9 @@ def test_session_live_frames_and_recordings_cross_instances(instances, tmp_path)
             await asyncio.wait_for(pub.publish_blob("recording", blob), 30)
             pub.stop()
             await task
-            (rec,) = await on_b.recordings(visit["visit"])
-            status, data = await on_b.download(rec["id"])
+            kinds = {r["kind"]: r for r in await on_b.recordings(visit["visit"])}
+            assert set(kinds) == {"live", "recording"}  # the live take, kept by A, listed by B
+            status, data = await on_b.download(kinds["recording"]["id"])
             assert status == 200 and data == blob  # stored by A, read by B
             assert (await on_a.ok("POST", "/api/signout"))["signed_out"]
             assert (await on_b.call("GET", "/api/me"))[0] == 401  # signed out everywhere
