@@ -22,9 +22,18 @@ from vrmi.streaming import wire
 from vrmi.streaming.errors import WireError
 
 T = TypeVar("T")
+
+
+class _TooLarge(web.HTTPClientError):
+    """413 with our own sentence: aiohttp's HTTPRequestEntityTooLarge wants its own sizes."""
+
+    status_code = 413
+
+
 _STATUS = {400: web.HTTPBadRequest, 401: web.HTTPUnauthorized, 403: web.HTTPForbidden,
            404: web.HTTPNotFound, 409: web.HTTPConflict, 410: web.HTTPGone,
-           413: web.HTTPRequestEntityTooLarge, 429: web.HTTPTooManyRequests,
+           412: web.HTTPPreconditionFailed, 413: _TooLarge,
+           415: web.HTTPUnsupportedMediaType, 429: web.HTTPTooManyRequests,
            500: web.HTTPInternalServerError, 503: web.HTTPServiceUnavailable}
 
 

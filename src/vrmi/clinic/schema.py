@@ -43,8 +43,9 @@ NAMING = {"ix": "ix_%(column_0_label)s", "uq": "uq_%(table_name)s_%(column_0_nam
 ROLES = ("clinician", "admin")
 VISIT_STATES = ("waiting", "connected", "recording", "processing", "ready", "closed")
 # What a visit's recordings hold: the relay's blob kinds, a live stream recorded as it came,
-# and a video the patient's page uploaded (#15).
-RECORDING_KINDS = ("recording", "model", "texture", "keyframes", "meshes", "live", "video")
+# and a video and the two photos (palm, back) the patient's page uploaded (#15).
+RECORDING_KINDS = ("recording", "model", "texture", "keyframes", "meshes", "live", "video",
+                   "palm_photo", "back_photo")
 JOB_STATES = ("queued", "processing", "ready", "failed")
 
 

@@ -85,19 +85,22 @@ class ClinicServer:
     def __init__(self, config: ClinicConfig) -> None:
         from vrmi.clinic.api import ClinicianApi
         from vrmi.clinic.device_api import DeviceApi
+        from vrmi.clinic.tus import TusApi
 
         self.config = config
         self.clinic = Clinic(config)
         hosts = tuple(h for h in (config.host, config.public_host) if h and h not in ("0.0.0.0", "::"))
         cert, key = ((config.cert, config.key) if config.cert and config.key
                      else ensure_self_signed(config.data / "tls", hosts=hosts))
+        self.tus = TusApi(self)  # the page's resumable uploads (#15)
         self.registry = Registry(config.device_ttl_s, blob_memory=config.upload_memory,
                                  grants=self.clinic.grants, keeper=VisitKeeper(self.clinic),
                                  may_reopen=self.clinic.visit_open, on_open=self._opened)
         self.relay = RelayServer(cert, key, config.host, config.port, self.registry,
                                  public_host=config.public_host, limits=config.limits,
                                  trusted_proxies=config.trusted_proxies, room_api=False,
-                                 routes=ClinicianApi(self).routes() + DeviceApi(self).routes())
+                                 routes=ClinicianApi(self).routes() + DeviceApi(self).routes()
+                                 + self.tus.routes())
         self.quic: QuicRelay | None = None
         self.fanout: Fanout | None = None  # with a broker: rooms shared by the instances
 

@@ -1,0 +1,208 @@
+"""The clinic's tus endpoint (clinic/tus.py) over real HTTPS, on SQLite and PostgreSQL: a video
+sent in parts becomes a recording of the visit with its size and SHA-256; a wrong offset,
+no credential, another visit's device, a file too large or not a video are refused; a body
+cut off keeps what came; HEAD after a restart answers the bytes kept; termination forgets."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import hashlib
+import os
+import time
+
+import aiohttp
+import pytest
+
+from test_clinic_server import add_clinician, new_visit, run
+from vrmi.clinic import schema, tus
+
+WEBM = b"\x1a\x45\xdf\xa3" + bytes(8)  # EBML's magic: how a WebM (Matroska) file begins
+JPEG = b"\xff\xd8\xff\xe0" + bytes(8)
+MIB = 1 << 20
+
+
+def metadata(**fields: str) -> str:
+    return ",".join(f"{k} {base64.b64encode(v.encode()).decode()}" for k, v in fields.items())
+
+
+class Device:
+    """A patient's device: the credential it redeemed, and tus requests made with it."""
+
+    def __init__(self, server, http: aiohttp.ClientSession, credential: str | None) -> None:
+        self.server, self.http, self.credential = server, http, credential
+        self.pin = aiohttp.Fingerprint(bytes.fromhex(server.relay.fingerprint))
+
+    @classmethod
+    async def join(cls, server, http, invite: str) -> Device:
+        secret = invite.split("#invite=")[1].split("&")[0]
+        pin = aiohttp.Fingerprint(bytes.fromhex(server.relay.fingerprint))
+        async with http.post(server.base_url + "/api/join", json={"invite": secret}, ssl=pin) as r:
+            assert r.status == 200, await r.text()
+            return cls(server, http, (await r.json())["device"])
+
+    async def call(self, method: str, path: str, data=None, **headers: str) -> tuple[int, dict, str]:
+        h = {"Tus-Resumable": tus.TUS_VERSION, **headers}
+        if self.credential:
+            h["Authorization"] = f"Bearer {self.credential}"
+        if method == "PATCH":
+            h.setdefault("Content-Type", tus.PATCH_TYPE)
+        async with self.http.request(method, self.server.base_url + path, data=data, headers=h,
+                                     ssl=self.pin) as r:
+            assert r.headers.get("Tus-Resumable") == tus.TUS_VERSION, (method, path, r.status)
+            return r.status, dict(r.headers), await r.text()
+
+    async def create(self, size: int, kind: str = "video", filetype: str = "video/webm") -> str:
+        status, headers, body = await self.call("POST", tus.PREFIX, **{
+            "Upload-Length": str(size), "Upload-Metadata": metadata(kind=kind, filetype=filetype,
+                                                                    filename="hand.webm")})
+        assert status == 201, body
+        return headers["Location"]
+
+    async def patch(self, url: str, offset: int, data) -> tuple[int, str]:
+        status, headers, body = await self.call("PATCH", url, data, **{"Upload-Offset": str(offset)})
+        return status, headers.get("Upload-Offset", body)
+
+    async def offset(self, url: str) -> int | None:
+        status, headers, _ = await self.call("HEAD", url)
+        return int(headers["Upload-Offset"]) if status == 200 else None
+
+
+async def visit_and_device(server, b, http) -> tuple[str, Device]:
+    add_clinician(server, "ada")
+    assert await b.sign_in("ada") == 200
+    v = await new_visit(b)
+    return v["visit"]["id"], await Device.join(server, http, v["invite"])
+
+
+def test_a_video_in_parts_becomes_the_visits_recording(tmp_path, database_url):
+    video = WEBM + os.urandom(9 * MIB)
+    started: list[str] = []
+
+    async def body(server, b):
+        server.video_uploaded = started.append  # the processing's hook
+        visit_id, dev = await visit_and_device(server, b, b.http)
+        status, headers, _ = await dev.call("OPTIONS", tus.PREFIX)
+        assert status == 204 and headers["Tus-Version"] == "1.0.0"
+        assert headers["Tus-Extension"] == "creation,termination"
+        assert int(headers["Tus-Max-Size"]) == tus.MAX_VIDEO
+        url = await dev.create(len(video))
+        assert await dev.offset(url) == 0
+        assert await dev.patch(url, 0, video[:5 * MIB]) == (204, str(5 * MIB))
+        assert await dev.offset(url) == 5 * MIB
+        assert (await dev.patch(url, 4 * MIB, video[4 * MIB:]))[0] == 409  # not where it is
+        status, _, text = await dev.call("PATCH", url, b"x", **{"Upload-Offset": str(5 * MIB),
+                                                                 "Content-Type": "text/plain"})
+        assert status == 415 and "offset+octet-stream" in text
+        assert await dev.patch(url, 5 * MIB, video[5 * MIB:]) == (204, str(len(video)))
+        assert await dev.offset(url) == len(video)  # whole: the receipt answers the end
+        status, v = await b.call("GET", f"/api/visits/{visit_id}")
+        (rec,) = v["recordings"]
+        assert (rec["kind"], rec["source"], rec["size"]) == ("video", "upload", len(video))
+        assert rec["sha256"] == hashlib.sha256(video).hexdigest()
+        assert started == [rec["id"]]
+        status, data = await b.call("GET", f"/api/recordings/{rec['id']}")
+        assert status == 200 and data == video
+        # A photo is an upload too, of its own kind.
+        photo = JPEG + os.urandom(1000)
+        url = await dev.create(len(photo), "palm_photo", "image/jpeg")
+        assert await dev.patch(url, 0, photo) == (204, str(len(photo)))
+        status, v = await b.call("GET", f"/api/visits/{visit_id}")
+        assert [r["kind"] for r in v["recordings"]] == ["video", "palm_photo"]
+        assert started == [rec["id"]]  # photos start no processing
+
+    run(tmp_path, database_url, body)
+
+
+def test_refusals(tmp_path, database_url):
+    async def body(server, b):
+        visit_id, dev = await visit_and_device(server, b, b.http)
+        url = await dev.create(1000)
+        nobody = Device(server, b.http, None)
+        assert (await nobody.call("HEAD", url))[0] == 401
+        assert (await nobody.call("POST", tus.PREFIX, **{"Upload-Length": "1000"}))[0] == 401
+        status, _, text = await dev.call("POST", tus.PREFIX, **{"Upload-Length": str(tus.MAX_VIDEO + 1)})
+        assert status == 413 and "1024 MiB" in text
+        status, _, text = await dev.call("POST", tus.PREFIX, **{
+            "Upload-Length": "1000", "Upload-Metadata": metadata(filetype="application/pdf")})
+        assert status == 415 and "not a video" in text
+        assert (await dev.call("POST", tus.PREFIX, **{"Upload-Defer-Length": "1"}))[0] == 400
+        status, _, text = await dev.call("POST", tus.PREFIX,
+                                         **{"Upload-Length": "10", "Tus-Resumable": "0.2"})
+        assert status == 412 and "1.0.0" in text
+        # Another visit's device is told it does not exist.
+        status, p = await b.call("POST", "/api/patients", {"reference": "MRN-2"})
+        status, v2 = await b.call("POST", f"/api/patients/{p['patient']['id']}/visits", {})
+        other = await Device.join(server, b.http, v2["invite"])
+        assert await other.offset(url) is None
+        assert (await other.call("HEAD", url))[0] == 404
+        assert (await other.patch(url, 0, WEBM))[0] == 404
+        assert (await other.call("DELETE", url))[0] == 404
+        # Not a video: refused once its first bytes come, nothing kept.
+        status, text = await dev.patch(url, 0, b"%PDF-1.7\n" + bytes(991))
+        assert status == 415 and "not a video" in text
+        assert await dev.offset(url) is None
+        # More than the upload's length.
+        url = await dev.create(100)
+        assert (await dev.patch(url, 0, WEBM + bytes(200)))[0] == 413
+        assert await dev.offset(url) == 0
+        with server.clinic.db.session() as s:
+            assert s.get(schema.Upload, url.rsplit("/", 1)[1]).visit_id == visit_id
+
+    run(tmp_path, database_url, body)
+
+
+def test_a_cut_body_keeps_what_came_and_a_restart_answers_it(tmp_path, database_url):
+    video = WEBM + os.urandom(7 * MIB)
+
+    async def cut_off():
+        yield video[:3 * MIB]
+        yield video[3 * MIB:6 * MIB]
+        await asyncio.sleep(0.5)
+        raise ConnectionResetError("the phone lost its network")
+
+    async def first(server, b):
+        _, dev = await visit_and_device(server, b, b.http)
+        url = await dev.create(len(video))
+        with pytest.raises(aiohttp.ClientError):
+            await dev.patch(url, 0, cut_off())
+        for _ in range(50):  # the server notices the cut, then appends what came
+            if await dev.offset(url) == 6 * MIB:
+                break
+            await asyncio.sleep(0.1)
+        assert await dev.offset(url) == 6 * MIB
+        return {"url": url, "device": dev.credential}
+
+    async def again(server, b, state):
+        dev = Device(server, b.http, state["device"])
+        url = state["url"]
+        assert await dev.offset(url) == 6 * MIB  # the chunks on disk, after a restart
+        began = time.perf_counter()
+        assert await dev.patch(url, 6 * MIB, video[6 * MIB:]) == (204, str(len(video)))
+        print(f"resumed {len(video) - 6 * MIB} bytes in {time.perf_counter() - began:.3f} s")
+        # Termination: an unfinished upload is forgotten; a whole one is the clinic's.
+        url2 = await dev.create(len(video))
+        assert await dev.patch(url2, 0, video[:MIB]) == (204, str(MIB))
+        assert (await dev.call("DELETE", url2))[0] == 204
+        assert await dev.offset(url2) is None
+        assert not (server.clinic.uploads.root / url2.rsplit("/", 1)[1]).exists()
+        status, _, text = await dev.call("DELETE", url)
+        assert status == 409 and "already received" in text
+
+    run(tmp_path, database_url, first, again)
+
+
+def test_upload_rate(tmp_path, database_url):
+    """The tus wire's bytes per second here (TLS, sealing, one PATCH of 32 MiB)."""
+    video = WEBM + os.urandom(32 * MIB)
+
+    async def body(server, b):
+        _, dev = await visit_and_device(server, b, b.http)
+        url = await dev.create(len(video))
+        began = time.perf_counter()
+        assert await dev.patch(url, 0, video) == (204, str(len(video)))
+        seconds = time.perf_counter() - began
+        print(f"tus_upload_bytes_per_s {len(video) / seconds:.0f} ({database_url.split(':')[0]})")
+        assert server.tus.received == len(video)
+
+    run(tmp_path, database_url, body)
