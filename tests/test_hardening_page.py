@@ -184,10 +184,12 @@ def test_a_huge_texture_is_refused_from_its_header_and_the_hand_keeps_its_own(se
 
 class Outage:
     """A TCP proxy in front of the relay that the test cuts and restores, as a network does:
-    cutting closes every connection through it and refuses new ones."""
+    cutting closes every connection through it and refuses new ones. up_rate (bytes a second,
+    None: as fast as it goes) paces what the clients send, as a slow uplink does."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, port: int) -> None:
         self.loop, self.port, self.down, self.writers = loop, port, False, set()
+        self.up_rate: float | None = None
         self.listener = asyncio.run_coroutine_threadsafe(
             asyncio.start_server(self._pipe, "127.0.0.1", 0), loop).result(10)
         self.url_port = self.listener.sockets[0].getsockname()[1]
@@ -199,16 +201,20 @@ class Outage:
         up_reader, up_writer = await asyncio.open_connection("127.0.0.1", self.port)
         self.writers |= {writer, up_writer}
 
-        async def pump(src, dst):
+        async def pump(src, dst, paced=False):
             try:
                 while data := await src.read(65536):
-                    dst.write(data)
-                    await dst.drain()
+                    step = 1024 if paced and self.up_rate else len(data)
+                    for i in range(0, len(data), step):
+                        dst.write(data[i:i + step])
+                        await dst.drain()
+                        if paced and self.up_rate:
+                            await asyncio.sleep(step / self.up_rate)
             except (ConnectionError, OSError):
                 pass
             finally:
                 dst.close()
-        await asyncio.gather(pump(reader, up_writer), pump(up_reader, writer))
+        await asyncio.gather(pump(reader, up_writer, paced=True), pump(up_reader, writer))
 
     def cut(self) -> None:
         def close_all():

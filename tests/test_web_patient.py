@@ -1,119 +1,110 @@
 """The patient's page (src/vrmi/web/patient) in headless Chromium with a real hand video as its
-camera, served over TLS with the clinic API's join routes by a small server of this test's
-own (the clinic's server implements them for real): the invitation is redeemed, consent comes
-before the camera, the detected hand is drawn over the preview, and the guidance follows the
-picture (a dark video, a video without a hand). Also the pure modules' node tests."""
+camera, against a real clinic's server (ClinicServer on SQLite, its own TLS): the invitation is
+redeemed at /api/join (a second device is refused), consent comes before the camera, the
+detected hand is drawn over the preview, the guidance follows the picture (a dark video, a
+video without a hand), and the guided capture's video and photo are sent with tus through a
+connection the test cuts halfway, then resumed after a reload. Also the pure modules' node tests."""
 
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
 import os
 import shutil
 import subprocess
 import threading
+import time
 from pathlib import Path
 
+import aiohttp
 import pytest
-from aiohttp import web
+import sqlalchemy as sa
 
-from vrmi.streaming.tls import ensure_self_signed, server_context
+from test_clinic_server import PASSWORD
+from test_hardening_page import Outage
+from vrmi.clinic import accounts, invitations, schema, visits
+from vrmi.clinic.server import ClinicConfig, ClinicServer
 
 REPO = Path(__file__).resolve().parent.parent
-WEB = REPO / "src" / "vrmi" / "web"
 MEDIAPIPE = REPO / "node_modules" / "@mediapipe" / "hands"
+TUS_JS = REPO / "node_modules" / "tus-js-client" / "dist" / "tus.min.js"
 DRIVER = REPO / "tests" / "js" / "patient_page.mjs"
 CHROMIUM = os.environ.get("VRMI_CHROMIUM", "/usr/bin/chromium")
 VIDEO = REPO.parent / "shared" / "testdata" / "video" / "mediapipe_samples" / "hand_landmarker_test_video.mp4"
-# The page's Content-Security-Policy as the clinic's server should send it: MediaPipe compiles
-# WebAssembly, the photos are shown from blob: URLs.
-CSP = ("default-src 'self'; script-src 'self' 'wasm-unsafe-eval'; img-src 'self' blob: data:; "
-       "media-src 'self' blob:; connect-src 'self'; style-src 'self'; object-src 'none'; "
-       "base-uri 'none'; frame-ancestors 'none'")
-VISIT = {"id": "v-7", "clinic": "Riverside Hand Clinic", "clinician": "Dr Ada Moreau",
-         "protocol": ["palm", "back", "fist", "spread", "thumb", "turn"]}
-DEVICE = "device-credential-7"
-# Invitations by secret: what /api/join answers.
-REFUSED = {
-    "used": (409, "this invitation was already used on another device; ask your clinic for a new link"),
-    "old": (401, "this invitation has expired"),
-    "gone": (403, "this invitation was revoked")}
-JOINS = web.AppKey("joins", list)
-TYPES = {".js": "text/javascript", ".css": "text/css", ".json": "application/json",
-         ".wasm": "application/wasm"}
+CLINIC, CLINICIAN = "Riverside Hand Clinic", "Dr Ada Moreau"
+SHOTS = Path(os.environ.get("VRMI_SHOTS", "")) if os.environ.get("VRMI_SHOTS") else None
 
 pytestmark = pytest.mark.skipif(shutil.which("node") is None or not Path(CHROMIUM).exists(),
                                 reason="needs node and Chromium")
 
 
-def static(root: Path):
-    async def handler(request: web.Request) -> web.Response:
-        target = (root / request.match_info["path"]).resolve()
-        if root.resolve() not in target.parents or not target.is_file():
-            raise web.HTTPNotFound()
-        return web.Response(body=target.read_bytes(),
-                            content_type=TYPES.get(target.suffix, "application/octet-stream"))
-    return handler
+class Clinic:
+    """A ClinicServer on its own event loop thread, with a clinician, and visits made for the
+    tests: each run of the page is a new browser, so each needs its own invitation."""
 
+    def __init__(self, data: Path) -> None:
+        self.loop = asyncio.new_event_loop()
+        threading.Thread(target=self.loop.run_forever, daemon=True).start()
+        self.server = ClinicServer(ClinicConfig(data=data, port=0, quic=False))
+        self.port = self.call(self.server.start())
+        self.base = self.server.base_url
+        with self.server.clinic.db.session() as s:
+            self.clinician = accounts.add_clinician(s, "ada", CLINICIAN, PASSWORD).id
+            s.add(schema.Setting(key="clinic_name", value={"name": CLINIC}))
 
-async def page(request: web.Request) -> web.Response:
-    return web.Response(body=(WEB / "patient" / "index.html").read_bytes(), content_type="text/html",
-                        headers={"Content-Security-Policy": CSP})
+    def call(self, coro, timeout_s: float = 30):
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
 
+    def invite(self, protocol: str = "standard") -> tuple[str, str]:
+        """A new patient's visit and its invitation -> (visit id, the link's secret)."""
+        with self.server.clinic.db.session() as s:
+            ada = s.get_one(schema.Clinician, self.clinician)
+            p = visits.create_patient(s, self.server.clinic.sealer, ada, reference="MRN-7")
+            v = visits.create_visit(s, ada, p.id, protocol=protocol)
+            secret, _ = invitations.issue_invitation(s, v, 3600, actor="clinician:1")
+            return v.id, secret
 
-async def join(request: web.Request) -> web.Response:
-    body = await request.json()
-    request.app[JOINS].append(body)
-    secret = body.get("invite") or body.get("code")
-    if secret in REFUSED:
-        status, error = REFUSED[secret]
-        return web.json_response({"error": error}, status=status)
-    if secret not in ("good", "ABCD-EFGH"):
-        return web.json_response({"error": "no such invitation"}, status=404)
-    return web.json_response({"device": DEVICE, "visit": VISIT})
+    def joins(self) -> int:
+        with self.server.clinic.db.session() as s:
+            return s.scalar(sa.select(sa.func.count()).select_from(schema.AuditEvent).where(
+                schema.AuditEvent.action == "redeem_invitation"))
 
+    async def clinician_view(self, visit_id: str) -> dict:
+        """GET /api/visits/ID as the signed-in clinician sees it."""
+        pin = aiohttp.Fingerprint(bytes.fromhex(self.server.relay.fingerprint))
+        async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as http:
+            async with http.post(self.base + "/api/signin", ssl=pin,
+                                 json={"username": "ada", "password": PASSWORD}) as r:
+                assert r.status == 200, await r.text()
+            async with http.get(f"{self.base}/api/visits/{visit_id}", ssl=pin) as r:
+                return await r.json()
 
-async def device_visit(request: web.Request) -> web.Response:
-    if request.headers.get("Authorization") != f"Bearer {DEVICE}":
-        return web.json_response({"error": "unknown device"}, status=401)
-    return web.json_response(VISIT)
+    def close(self) -> None:
+        self.call(self.server.stop())
+        self.loop.call_soon_threadsafe(self.loop.stop)
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    """The page and the join API over TLS, on their own event loop thread -> (base URL, app)."""
-    if not (MEDIAPIPE / "hands.js").is_file():
-        pytest.skip("@mediapipe/hands is not installed: run `npm ci`")
-    cert, key = ensure_self_signed(tmp_path_factory.mktemp("tls"))
-    app = web.Application()
-    app[JOINS] = []
-    app.add_routes([web.get("/join", page), web.get("/web/{path:.+}", static(WEB)),
-                    web.get("/mediapipe/{path:[^/]+}", static(MEDIAPIPE)),
-                    web.post("/api/join", join), web.get("/api/device/visit", device_visit)])
-    loop = asyncio.new_event_loop()
-    runner = web.AppRunner(app, access_log=None)
-    threading.Thread(target=loop.run_forever, daemon=True).start()
-
-    async def start() -> int:
-        await runner.setup()
-        site = web.TCPSite(runner, "127.0.0.1", 0, ssl_context=server_context(cert, key))
-        await site.start()
-        return site._server.sockets[0].getsockname()[1]  # type: ignore[union-attr]
-
-    port = asyncio.run_coroutine_threadsafe(start(), loop).result(10)
-    yield f"https://127.0.0.1:{port}", app
-    asyncio.run_coroutine_threadsafe(runner.cleanup(), loop).result(10)
-    loop.call_soon_threadsafe(loop.stop)
+def clinic(tmp_path_factory):
+    for need in (MEDIAPIPE / "hands.js", TUS_JS):
+        if not need.is_file():
+            pytest.skip(f"{need} is not installed: run `npm ci`")
+    c = Clinic(tmp_path_factory.mktemp("clinic"))
+    yield c
+    c.close()
 
 
 @pytest.fixture(scope="module")
 def videos(tmp_path_factory) -> dict[str, Path]:
     """Fake cameras (.y4m, looped by Chromium) from the real hand video: the open hand
-    (2.5 to 5.5 s), the same made dark, and a corner of it with no hand (the shirt)."""
+    (2.5 to 5.5 s) at 1280x720 (MediaPipe on SwiftShader starves the recorder of
+    frames: larger ones keep the video several TLS records long, so a cut can fall inside
+    it), the same made dark, and a corner of it with no hand (the shirt)."""
     if not VIDEO.is_file():
         pytest.skip(f"{VIDEO} is missing")
     out = tmp_path_factory.mktemp("camera")
-    filters = {"hand": "fps=10", "dark": "fps=10,lutyuv=y=val*0.12",
+    filters = {"hd": "fps=10,scale=1280:720", "dark": "fps=10,lutyuv=y=val*0.12",
                "nohand": "fps=10,crop=280:158:360:0,scale=640:360"}
     paths = {}
     for name, vf in filters.items():
@@ -123,12 +114,44 @@ def videos(tmp_path_factory) -> dict[str, Path]:
     return paths
 
 
-def drive(plan: dict) -> dict:
-    r = subprocess.run(["node", str(DRIVER), json.dumps(plan)], capture_output=True, text=True, timeout=170)
-    out = json.loads(r.stdout) if r.stdout.strip() else {}
-    assert r.returncode == 0, f"{out.get('error')}\n{r.stderr}"
+def drive(plan: dict, on_signal=None, timeout_s: float = 170) -> dict:
+    """Run the driver over plan; a {signal: NAME} step calls on_signal(NAME, stats) before it
+    goes on."""
+    proc = subprocess.Popen(["node", str(DRIVER), json.dumps(plan)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    timer = threading.Timer(timeout_s, proc.kill)
+    timer.start()
+    out: dict = {}
+    try:
+        assert proc.stdout is not None and proc.stdin is not None
+        for line in proc.stdout:
+            message = json.loads(line)
+            if "signal" not in message:
+                out = message
+                continue
+            assert on_signal is not None, message
+            on_signal(message["signal"], message["s"])
+            proc.stdin.write("go\n")
+            proc.stdin.flush()
+        stderr = proc.stderr.read() if proc.stderr else ""
+        proc.wait()
+    finally:
+        timer.cancel()
+        proc.kill()
+    assert proc.returncode == 0, f"{out.get('error')}\n{stderr}"
     assert out["pageErrors"] == [], out["pageErrors"]
     return out
+
+
+def until_true(test, timeout_s: float = 60) -> None:
+    end = time.monotonic() + timeout_s
+    while not test():
+        assert time.monotonic() < end, "timed out"
+        time.sleep(0.05)
+
+
+def shot(tmp_path: Path, name: str) -> str:
+    return str((SHOTS or tmp_path) / f"{name}.png")
 
 
 def test_page_modules_in_node():
@@ -137,58 +160,126 @@ def test_page_modules_in_node():
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-def test_phone_consent_then_the_camera_and_the_hand_drawn(server, videos, tmp_path):
-    base, app = server
-    shots = tmp_path
-    out = drive({"video": str(videos["hand"]), "phone": True, "allowCamera": True, "steps": [
-        {"goto": f"{base}/join#invite=good&fp=AB:CD"},
-        {"until": "s.screen === 'consent'", "shot": str(shots / "consent.png")},
-        {"tap": "#consent-yes"},
-        {"until": "s.screen === 'capture' && s.detections >= 2 && s.hand", "timeout_ms": 90_000,
-         "shot": str(shots / "capture.png")},
-    ]})
-    consent, capture = out["stats"][1], out["stats"][3]
-    assert consent["visit"] == "v-7" and consent["detections"] == 0  # no camera before consent
-    assert app[JOINS][-1] == {"invite": "good"}
-    assert capture["hand"] and capture["advice"] != "guideNoHand"
-    # The open palm, still and sharp, may already have given the palm's photo.
-    assert (capture["step"], capture["photos"]) in (("palm", []), ("back", ["palm"]))
-    print("detect ms", capture["detectMs"])
-
-
 @pytest.mark.parametrize(("video", "advice"), [("dark", "guideDark"), ("nohand", "guideNoHand")])
-def test_guidance_follows_the_picture(server, videos, tmp_path, video, advice):
-    base, _ = server
+def test_guidance_follows_the_picture(clinic, videos, tmp_path, video, advice):
+    _, secret = clinic.invite()
     out = drive({"video": str(videos[video]), "phone": False, "allowCamera": True, "steps": [
-        {"goto": f"{base}/join#invite=good"},
+        {"goto": f"{clinic.base}/join#invite={secret}"},
         {"until": "s.screen === 'consent'"},
         {"tap": "#consent-yes"},
         {"until": "s.screen === 'capture' && s.detections >= 2", "timeout_ms": 90_000,
-         "shot": str(tmp_path / f"{video}.png")},
+         "shot": shot(tmp_path, video)},
     ]})
     assert out["stats"][-1]["advice"] == advice
 
 
-def test_refusals_a_reload_and_a_blocked_camera(server, videos, tmp_path):
-    """A spent invitation: a clear page, nothing of the visit; a reload after joining uses the
-    stored device credential (no second join); the camera refused: a page saying what to do."""
-    base, app = server
-    before = len(app[JOINS])
-    out = drive({"video": str(videos["hand"]), "phone": True, "allowCamera": False, "steps": [
-        {"goto": f"{base}/join#invite=used&fp=AB:CD"},
-        {"until": "s.screen === 'error'", "shot": str(tmp_path / "used.png")},
-        {"goto": f"{base}/join#invite=good"},
+def test_refusals_a_reload_and_a_blocked_camera(clinic, videos, tmp_path):
+    """An invitation another device redeemed: 409 and a clear page, nothing of the visit; a
+    reload after joining uses the stored device credential (no second join); the camera
+    refused: a page saying what to do."""
+    _, spent = clinic.invite()
+    with clinic.server.clinic.db.session() as s:
+        invitations.redeem(s, spent, "127.0.0.1")  # another device, first
+    visit_id, secret = clinic.invite()
+    before = clinic.joins()
+    out = drive({"video": str(videos["dark"]), "phone": True, "allowCamera": False, "steps": [
+        {"goto": f"{clinic.base}/join#invite={spent}&fp=AB:CD"},
+        {"until": "s.screen === 'error'", "shot": shot(tmp_path, "used")},
+        {"goto": f"{clinic.base}/join#invite={secret}"},
         {"until": "s.screen === 'consent'"},
-        {"goto": f"{base}/join#invite=good"},  # the link again, after joining
+        {"goto": f"{clinic.base}/join#invite={secret}"},  # the link again, after joining
         {"until": "s.screen === 'consent'"},
         {"reload": True},
         {"until": "s.screen === 'consent'"},
         {"tap": "#consent-yes"},
-        {"until": "s.screen === 'camera'", "shot": str(tmp_path / "denied.png")},
+        {"until": "s.screen === 'camera'", "shot": shot(tmp_path, "denied")},
     ]})
     used, denied = out["stats"][1], out["stats"][-1]
     assert used["errorKey"] == "errorUsed" and used["visit"] is None
-    # The link again and the reload found the visit with the stored credential: no second join.
-    assert app[JOINS][before:] == [{"invite": "used"}, {"invite": "good"}]
-    assert out["stats"][6]["visit"] == "v-7"
+    # The link again and the reload found the visit with the stored credential: one join.
+    assert clinic.joins() == before + 1
+    assert out["stats"][3]["visit"] == out["stats"][6]["visit"] == visit_id
     assert denied["cameraProblem"] == "Denied" and denied["detections"] == 0
+
+
+def test_phone_capture_recorded_and_sent_through_a_cut_and_a_reload(clinic, videos, tmp_path):
+    """On a phone: consent before the camera, the hand drawn, the palm step (the visit's
+    protocol) recorded; the video and the palm photo go with tus through a TCP proxy that the
+    test cuts once a third is sent; the page is reloaded, finds what is left to send and
+    resumes from the server's offset; the clinician's API shows the video, its size and
+    SHA-256 those the page recorded."""
+    visit_id, secret = clinic.invite("palm")
+    outage = Outage(clinic.loop, clinic.port)
+    base = f"https://127.0.0.1:{outage.url_port}"
+    received: dict[str, int] = {}
+
+    def on_signal(name: str, s: dict) -> None:
+        if name == "slow":  # what is left to send takes ~16 s, whatever its size
+            send = s["send"] if s else {"total": 0, "doneBytes": 0}
+            left = send["total"] - send["doneBytes"]
+            outage.up_rate = max(2048, left / 16) if left else 8192
+        elif name == "cut":  # once the server has two fifths of the video (the last item)
+            video = next(i for i in s["send"]["items"] if i["kind"] == "video")
+            until_true(lambda: clinic.server.tus.received >= s["send"]["doneBytes"] + 0.4 * video["size"])
+            outage.cut()
+            assert clinic.server.tus.received < s["send"]["doneBytes"] + video["size"], "sent before the cut"
+        else:
+            outage.restore()
+        received[name] = clinic.server.tus.received
+
+    try:
+        out = drive({"video": str(videos["hd"]), "phone": True, "allowCamera": True, "steps": [
+            # The client's uplink slowed so that the test cuts it halfway: 8 KB/s until the
+            # sizes are known (MediaPipe on SwiftShader starves the recorder here: the video
+            # is tens of kB; a phone's is MBs), then what is left in ~16 s.
+            {"signal": "slow"},
+            {"goto": f"{base}/join#invite={secret}&fp=AB:CD"},
+            {"until": "s.screen === 'consent'", "shot": shot(tmp_path, "consent")},
+            {"tap": "#consent-yes"},
+            {"until": "s.screen === 'capture' && s.hand", "timeout_ms": 90_000,
+             "shot": shot(tmp_path, "capture")},
+            {"until": "s.screen === 'length' && s.send.phase === 'sending' && s.send.total > 0",
+             "timeout_ms": 120_000},
+            {"signal": "slow", "shot": shot(tmp_path, "sending")},
+            {"tap": "#length-average"},
+            {"until": "s.send.doneBytes > 0", "timeout_ms": 60_000},  # the photo sent, the video next
+            {"signal": "cut"},
+            {"until": "s.send.phase === 'waiting'", "timeout_ms": 20_000, "shot": shot(tmp_path, "waiting")},
+            {"signal": "restore"},
+            {"reload": True},
+            {"until": "s.screen === 'done' && ['sending', 'done'].includes(s.send.phase)",
+             "timeout_ms": 30_000, "shot": shot(tmp_path, "resumed")},
+            {"until": "s.send.phase === 'done'", "timeout_ms": 120_000, "shot": shot(tmp_path, "received")},
+        ]}, on_signal, timeout_s=400)
+    finally:
+        outage.close()
+    consent, capture, done = out["stats"][2], out["stats"][4], out["stats"][-1]
+    assert out["stats"][10]["send"]["phase"] == "waiting"  # told the connection was lost
+    assert consent["visit"] == visit_id and consent["detections"] == 0  # no camera before consent
+    assert capture["hand"] and capture["advice"] != "guideNoHand"
+    sent = {i["kind"]: i for i in out["stats"][5]["send"]["items"]}
+    assert set(sent) == {"palm_photo", "video"}, sent
+    video = sent["video"]
+    after = clinic.server.tus.received - received["restore"]
+    print(f"recorder {capture['recorderType']}, video {video['size']} bytes; sent after the "
+          f"reload {after}; upload_resume_ok {0 < after < video['size']}")
+    assert 0 < after < video["size"]  # resumed from the server's offset, not from the start
+    view = clinic.call(clinic.clinician_view(visit_id))
+    recs = {r["kind"]: r for r in view["recordings"]}
+    assert set(recs) == {"palm_photo", "video"}
+    for kind, item in sent.items():
+        assert (recs[kind]["size"], recs[kind]["sha256"]) == (item["size"], item["sha256"]), kind
+    with clinic.server.clinic.db.session() as s:  # one upload each: resumed, never begun again
+        kinds = s.scalars(sa.select(schema.Upload.kind).where(schema.Upload.visit_id == visit_id))
+        assert sorted(kinds) == ["palm_photo", "video"]
+    assert done["screen"] == "done" and done["send"]["percent"] == 100
+    data = clinic.call(clinic.server.read_object(
+        clinic_object(clinic, recs["video"]["id"])))
+    assert hashlib.sha256(data).hexdigest() == video["sha256"]
+    if SHOTS:
+        (SHOTS / "capture.webm").write_bytes(data)
+
+
+def clinic_object(clinic: Clinic, recording_id: str) -> str:
+    with clinic.server.clinic.db.session() as s:
+        return s.get_one(schema.Recording, recording_id).object_key

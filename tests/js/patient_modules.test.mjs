@@ -9,6 +9,8 @@ import { advise, LIMITS, observe } from '../../src/vrmi/web/patient/guidance.js'
 import { grey, laplacianVariance, meanLuma } from '../../src/vrmi/web/patient/image.js';
 import { facing, handSide, toPixels } from '../../src/vrmi/web/patient/landmarks.js';
 import { DEFAULT_PROTOCOL, next, startRun } from '../../src/vrmi/web/patient/protocol.js';
+import { pickRecorderType, RECORDER_TYPES } from '../../src/vrmi/web/patient/recording.js';
+import { percentOf, retryable } from '../../src/vrmi/web/patient/send.js';
 import { pickLanguage, TABLES, translate } from '../../src/vrmi/web/patient/strings.js';
 import { errorKey, parseFragment } from '../../src/vrmi/web/patient/visit.js';
 
@@ -179,4 +181,21 @@ test('the invitation link and the server\'s refusals', () => {
   assert.equal(errorKey(404), 'errorUnknown');
   assert.equal(errorKey(0), 'errorOffline');
   assert.equal(errorKey(500), 'errorServer');
+});
+
+test('the recorder takes the first codec the browser offers; Safari gets MP4', () => {
+  assert.equal(pickRecorderType(() => true), 'video/webm;codecs=vp9');
+  assert.equal(pickRecorderType((t) => t !== 'video/webm;codecs=vp9'), 'video/webm;codecs=vp8');
+  assert.equal(pickRecorderType((t) => t === 'video/mp4'), 'video/mp4');
+  assert.equal(pickRecorderType(() => false), null);
+  assert.equal(RECORDER_TYPES.length, 4);
+});
+
+test('sending: the percentage over every item, and what is tried again', () => {
+  assert.equal(percentOf({ total: 0, doneBytes: 0, current: 0 }), 0);
+  assert.equal(percentOf({ total: 1000, doneBytes: 200, current: 253 }), 45);
+  assert.equal(percentOf({ total: 1000, doneBytes: 1000, current: 0 }), 100);
+  for (const status of [0, 409, 423, 500, 503]) assert.equal(retryable(status), true, status);
+  for (const status of [401, 403, 404, 413, 415]) assert.equal(retryable(status), false, status);
+  assert.match(translate('en', 'sendProgress', { percent: 45 }), /Sending to the clinic… 45 %/);
 });

@@ -9,10 +9,15 @@
 //   {tap: SELECTOR}              tap (phone) or click it
 //   {fill: SELECTOR, text}       type text into it
 //   {shot: FILE.png}             a screenshot
+//   {throttle: BYTES_PER_S}      the browser's uploads slowed to this (DevTools' network emulation);
+//                                a string: an expression over s, as until's
+//   {signal: NAME}               print {"signal": NAME, "s": stats} and wait for a line on stdin
+//                                (the test acts meanwhile)
 // phone: a 390x844 touch viewport (is_mobile, has_touch); else a 1280x800 desktop one.
 // allowCamera: the camera permission granted (Chromium's fake UI accepts); else refused.
 // Prints one JSON line: {stats: [stats after each step], pageErrors}; exit 2 when a step failed.
 import { createRequire } from 'node:module';
+import { createInterface } from 'node:readline';
 
 const require = createRequire(import.meta.url);
 const plan = JSON.parse(process.argv[2] || 'null');
@@ -37,7 +42,8 @@ page.on('pageerror', (e) => pageErrors.push(String(e && e.message ? e.message : 
 // refusals are answers the page shows, not errors.
 page.on('console', (m) => { if (m.type() === 'error' && !m.text().startsWith('Failed to load resource')) pageErrors.push(m.text()); });
 page.on('response', (r) => { if (r.status() >= 400 && !new URL(r.url()).pathname.startsWith('/api/')) pageErrors.push(`${r.status()} ${r.url().split('#')[0]}`); });
-page.on('requestfailed', (r) => pageErrors.push(`request failed: ${r.url().split('#')[0]}`));
+// A request to the API cut by the network (the upload test's outage) is the page's to survive.
+page.on('requestfailed', (r) => { if (!new URL(r.url()).pathname.startsWith('/api/')) pageErrors.push(`request failed: ${r.url().split('#')[0]}`); });
 const stats = () => page.evaluate(() => (window.vrmiPatient ? window.vrmiPatient.stats() : null));
 
 async function until(expr, timeoutMs) {
@@ -51,7 +57,24 @@ async function until(expr, timeoutMs) {
   }
 }
 
+let stdin = null;
+async function signal(name) {
+  stdin ??= createInterface({ input: process.stdin })[Symbol.asyncIterator]();
+  process.stdout.write(JSON.stringify({ signal: name, s: await stats() }) + '\n');
+  await stdin.next();
+}
+
+async function throttle(rate) {
+  const bytesPerS = typeof rate === 'string' ? new Function('s', `return (${rate});`)(await stats()) : rate;
+  const cdp = await context.newCDPSession(page);
+  await cdp.send('Network.enable');
+  await cdp.send('Network.emulateNetworkConditions', { offline: false, latency: 0, downloadThroughput: -1,
+    uploadThroughput: bytesPerS });
+}
+
 async function run(step) {
+  if (step.throttle) await throttle(step.throttle);
+  if (step.signal) await signal(step.signal);
   if (step.goto) await page.goto(step.goto);
   if (step.reload) await page.reload();
   if (step.until) await until(step.until, step.timeout_ms ?? 60_000);

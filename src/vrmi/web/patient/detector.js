@@ -3,7 +3,8 @@
 // nothing fetched from elsewhere. Loaded only after consent (about 20 MB).
 const BASE = '/mediapipe/';
 
-function loadScript(src) {
+/** Load a classic script (one that defines a global) from the server. */
+export function loadScript(src) {
   return new Promise((resolve, reject) => {
     const script = document.createElement('script');
     script.src = src;

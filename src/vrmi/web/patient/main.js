@@ -1,12 +1,16 @@
 // The patient's page, served at /join: the invitation in the link's fragment is redeemed for
 // this device (visit.js), consent is asked before the camera starts, then the guided capture
-// (capture.js) runs the visit's protocol and takes the two photos, then the hand's length.
+// (capture.js) runs the visit's protocol and takes the two photos while the video records,
+// then the hand's length while the video and photos are sent to the clinic (send.js); a
+// reload with something still to send goes straight to the sending.
 // window.vrmiPatient.stats() is what the browser tests read.
 import { cameraProblem, countCameras, openCamera, stopCamera } from './camera.js';
 import { captureFrame } from './capture.js';
 import { loadDetector } from './detector.js';
 import { stepPicture } from './pictures.js';
 import { currentStep, startRun } from './protocol.js';
+import { blobSha256, keepItem, keptItems, startRecording, stopRecording } from './recording.js';
+import { deleteAll, percentOf, retryable, sendAll, statusOf } from './send.js';
 import { createState } from './state.js';
 import { pickLanguage } from './strings.js';
 import { applyStrings, say, show, text } from './ui.js';
@@ -25,6 +29,9 @@ function stats(s) {
     cameraProblem: s.camera.problem, facing: s.camera.facing, detections: c.detections, advice: c.advice,
     hand: Boolean(c.last && c.last.hand), step: c.run ? c.run.steps[c.run.index] ?? null : null,
     photos: Object.keys(c.photos), detectMs: c.detectMs.slice(-20), finished: c.finished, length: s.length,
+    recorderType: c.record ? c.record.type : null,
+    send: { phase: s.send.phase, percent: percentOf(s.send), total: s.send.total, doneBytes: s.send.doneBytes,
+      current: s.send.current, items: s.send.items },
   };
 }
 
@@ -55,6 +62,8 @@ async function join(fragment) {
   applyStrings(state);
   $('clinic').textContent = state.visit.clinic ?? '';
   state.capture.run = startRun(state.visit.protocol);
+  const kept = await keptItems(state.visit.id).catch(() => []);
+  if (kept.length) { showDone(); sendKept(); return; }
   show(state, 'consent');
 }
 
@@ -76,6 +85,10 @@ async function startCamera() {
   video.srcObject = state.camera.stream;
   $('stage').classList.toggle('mirrored', state.camera.facing === 'user');
   await video.play().catch(() => {});
+  // Recording starts with the camera (the detector still loading); a new stream (the other
+  // camera) starts a new recording: one video, one camera.
+  const rec = state.capture.record;
+  if (!rec || rec.recorder.state === 'inactive') state.capture.record = startRecording(state.camera.stream);
   state.camera.count = await countCameras();
   $('switch').hidden = state.camera.count < 2;
   await loadDetector(state.detector);
@@ -118,28 +131,86 @@ function renderStep() {
   }));
 }
 
-function finishCapture() {
+async function finishCapture() {
   state.capture.running = false;
   state.capture.finished = true;
+  const video = await stopRecording(state.capture.record);
   stopCamera(state.camera.stream);
   state.camera.stream = null;
   show(state, 'length');
+  await keepCapture(video);
+  sendKept();
 }
 
-function stopAndDelete() {
+/** The video and photos into IndexedDB, each with what the tests compare (size, SHA-256). */
+async function keepCapture(video) {
+  const photos = Object.entries(state.capture.photos).map(([side, blob]) => ({ kind: `${side}_photo`, blob,
+    type: 'image/jpeg', name: `${side}.jpg` }));
+  const ext = video && video.type.startsWith('video/mp4') ? 'mp4' : 'webm';
+  const all = [...photos, ...(video && video.size ? [{ kind: 'video', blob: video, type: video.type, name: `capture.${ext}` }] : [])];
+  for (const [order, item] of all.entries()) {
+    const sha256 = await blobSha256(item.blob);
+    await keepItem({ ...item, id: `${state.visit.id}.${item.kind}.${sha256.slice(0, 16)}`, visit: state.visit.id,
+      size: item.blob.size, sha256, order });
+  }
+}
+
+async function sendKept() {
+  const send = state.send;
+  const items = await keptItems(state.visit.id);
+  send.items = items.map(({ kind, size, sha256 }) => ({ kind, size, sha256 }));
+  send.onChange = renderSend;
+  send.phase = 'sending';
+  renderSend();
+  try {
+    await sendAll(send, items, state.device);
+    $('stop').hidden = true;
+  } catch (e) {
+    if (send.phase === 'deleted') return;
+    const status = statusOf(e);
+    send.phase = 'failed';
+    send.error = retryable(status) ? 'sendOffline' : 'sendRefused';
+  }
+  renderSend();
+}
+
+function renderSend() {
+  const send = state.send;
+  const key = { sending: 'sendProgress', waiting: 'sendWaiting', done: 'sendDone', failed: send.error }[send.phase];
+  $('send').hidden = !key;
+  say(state, $('send-text'), key || null, { percent: percentOf(send) });
+  $('send-bar').value = send.phase === 'done' ? 100 : percentOf(send);
+  $('send-bar').hidden = send.phase === 'failed';
+  $('send-retry').hidden = send.phase !== 'failed' || send.error !== 'sendOffline';
+  $('send').dataset.phase = send.phase;
+}
+
+async function stopAndDelete() {
   state.capture.running = false;
+  if (state.capture.record && state.capture.record.recorder.state !== 'inactive') state.capture.record.recorder.stop();
+  state.capture.record = null;
   stopCamera(state.camera.stream);
   state.camera.stream = null;
   state.capture.photos = {};
   for (const url of state.capture.photoUrls) URL.revokeObjectURL(url);
-  if (state.visit) forgetVisit(localStorage, state.visit.id);
   $('stop').hidden = true;
+  $('send').hidden = true;
+  if (state.visit) {
+    state.send.phase = 'deleted';
+    await deleteAll(state.send, await keptItems(state.visit.id).catch(() => []), state.device);
+    forgetVisit(localStorage, state.visit.id);
+  }
   show(state, 'deleted');
 }
 
 function setLength(mm, source) {
   state.length = { mm, source };
-  $('stop').hidden = true;
+  showDone();
+}
+
+function showDone() {
+  // Stop and delete stays while the clinic has not everything yet.
+  $('stop').hidden = state.send.phase === 'done';
   const urls = Object.values(state.capture.photos).map((blob) => URL.createObjectURL(blob));
   state.capture.photoUrls = urls;
   $('photos').replaceChildren(...urls.map((url) => Object.assign(document.createElement('img'), { src: url, alt: '' })));
@@ -171,6 +242,7 @@ function wire() {
     setLength(mm, 'user-hand-length');
   });
   $('length-average').addEventListener('click', () => setLength(null, 'model-average'));
+  $('send-retry').addEventListener('click', () => sendKept());
 }
 
 wire();

@@ -2,7 +2,7 @@
 // reaches the server's logs, or the short code) for a device credential kept in this
 // browser's storage, one per visit, and the visit itself with that credential after a reload.
 //   POST /api/join {"invite": SECRET} | {"code": "ABCD-EFGH"} -> {"device", "visit"}
-//   GET  /api/device/visit (Authorization: Bearer DEVICE)    -> the visit
+//   GET  /api/device/visit (Authorization: Bearer DEVICE)    -> {"visit"}
 // The visit: {id, clinic, clinician, protocol: [step ids], language?}.
 
 const PREFIX = 'vrmi.patient.';
@@ -53,7 +53,7 @@ export async function openVisit(fragment, storage, fetchFn) {
   const known = fragment.visit ?? (hash && storage.getItem(`${PREFIX}invite.${hash}`));
   const device = known ? storage.getItem(`${PREFIX}device.${known}`) : null;
   if (device) {
-    const visit = await call(fetchFn, '/api/device/visit', { headers: { Authorization: `Bearer ${device}` } });
+    const { visit } = await call(fetchFn, '/api/device/visit', { headers: { Authorization: `Bearer ${device}` } });
     return { device, visit };
   }
   if (!fragment.invite && !fragment.code) throw new VisitError(404, 'no invitation in the link');

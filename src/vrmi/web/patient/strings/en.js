@@ -72,6 +72,12 @@ export default {
   // The end
   doneTitle: 'Thank you, you are done',
   doneText: 'Your hand was filmed and both photos were taken. {clinic} will look at them.',
+  // Sending to the clinic
+  sendProgress: 'Sending to the clinic… {percent} %',
+  sendWaiting: 'The connection was lost. Sending goes on by itself when it is back.',
+  sendDone: 'The clinic has received your recording.',
+  sendOffline: 'Your recording could not be sent yet. It is kept on this device: check your internet connection and try again.',
+  sendRefused: 'The clinic did not accept this recording. Please contact your clinic.',
   deletedTitle: 'Stopped and deleted',
-  deletedText: 'The camera is off and what was recorded on this device has been deleted.',
+  deletedText: 'The camera is off. What was recorded is deleted from this device, and what was still being sent to the clinic is deleted too.',
 };

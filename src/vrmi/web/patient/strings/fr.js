@@ -36,4 +36,7 @@ export default {
   stepThumb: 'Touchez chaque bout de doigt avec le pouce, l\'un après l\'autre.',
   stepTurn: 'Tournez lentement la main de la paume vers le dos.',
   doneTitle: 'Merci, c\'est terminé',
+  sendProgress: 'Envoi à la clinique… {percent} %',
+  sendWaiting: 'La connexion a été perdue. L\'envoi reprendra tout seul dès son retour.',
+  sendDone: 'La clinique a bien reçu votre enregistrement.',
 };
