@@ -80,7 +80,8 @@ async function run(step) {
   if (step.until) await until(step.until, step.timeout_ms ?? 60_000);
   if (step.tap) await (plan.phone ? page.tap(step.tap) : page.click(step.tap));
   if (step.fill) await page.fill(step.fill, step.text);
-  if (step.shot) await page.screenshot({ path: step.shot });
+  // A frame of a page busy detecting (MediaPipe on SwiftShader: seconds a frame) comes late.
+  if (step.shot) await page.screenshot({ path: step.shot, timeout: 90_000 });
 }
 
 const out = { stats: [], pageErrors };

@@ -199,9 +199,19 @@ class TusApi:
     async def head(self, request: web.Request) -> web.Response:
         _, u = await in_session(self.server, lambda s: self._upload(s, request))
         async with self._lock(u.id):  # a PATCH still reading finishes (or times out) first
-            offset = u.size if u.sha256 else await self._offset(u.id)
+            offset = u.size if await self._whole(u.id) else await self._offset(u.id)
         return web.Response(status=200, headers={"Upload-Offset": str(offset),
                                                  "Upload-Length": str(u.size)})
+
+    async def _whole(self, upload_id: str) -> bool:
+        """Whether the upload is whole (its receipt), read again under its lock: it may have
+        become whole, or been deleted (404), while this request waited."""
+        def work(s):
+            row = s.execute(sa.select(schema.Upload.sha256).where(schema.Upload.id == upload_id)).first()
+            if row is None:
+                raise fail(404, "no such upload")
+            return row.sha256 is not None
+        return await in_session(self.server, work)
 
     async def _offset(self, upload_id: str) -> int:
         try:
@@ -215,18 +225,20 @@ class TusApi:
             raise fail(415, f"Content-Type: send {PATCH_TYPE}")
         offset = _number(request, "Upload-Offset")
         device, u = await in_session(self.server, lambda s: self._upload(s, request))
-        if u.sha256:
-            raise fail(409, "this upload is already whole")
         length = request.content_length
         if length is not None and offset + length > u.size:
             raise fail(413, f"{offset} + {length} bytes runs past the upload's {u.size}")
         async with self._lock(u.id):
+            if await self._whole(u.id):
+                raise fail(409, "this upload is already whole")
             held = await self._offset(u.id)
             if offset != held:
                 raise fail(409, f"Upload-Offset {offset}, but the clinic holds {held} bytes of it")
             end = await self._receive(request, u, offset)
+            if end == u.size:  # under the lock: no HEAD reads chunks that assemble() removes
+                await self._complete(request, device, u)
         if end == u.size:
-            await self._complete(request, device, u)
+            self._locks.pop(u.id, None)  # whole: what comes next reads only its receipt
         return web.Response(status=204, headers={"Upload-Offset": str(end)})
 
     async def _receive(self, request: web.Request, u: schema.Upload, offset: int) -> int:
@@ -296,7 +308,6 @@ class TusApi:
         except BaseException:
             await asyncio.to_thread(self.server.clinic.objects.delete, key)
             raise
-        self._locks.pop(u.id, None)
         event("upload_whole", upload=u.id, kind=u.kind, bytes=info.size, recording=recording_id)
         hook = getattr(self.server, "video_uploaded", None)
         if u.kind == "video" and hook is not None:
@@ -310,18 +321,18 @@ class TusApi:
 
     async def terminate(self, request: web.Request) -> web.Response:
         where = address(self.server, request)
+        _, u = await in_session(self.server, lambda s: self._upload(s, request))
 
         def work(s):
-            d, u = self._upload(s, request)
+            d, u = self._upload(s, request)  # again, under the lock: it may be whole by now
             if u.sha256:
                 raise fail(409, "the clinic has already received this; ask your clinic to delete it")
             audit.record(s, f"device:{d.id}", "upload_deleted", visit_id=u.visit_id, address=where,
                          patient_id=s.scalar(sa.select(schema.Visit.patient_id)
                                              .where(schema.Visit.id == u.visit_id)),
                          detail={"upload": u.id, "kind": u.kind})
-            return u
 
-        u = await in_session(self.server, work)
         async with self._lock(u.id):
+            await in_session(self.server, work)
             await self._forget(u.id)
         return web.Response(status=204)
