@@ -10,6 +10,7 @@ import base64
 import hashlib
 import os
 import time
+import tracemalloc
 
 import aiohttp
 import pytest
@@ -148,6 +149,11 @@ def test_refusals(tmp_path, database_url):
         assert await dev.offset(url) == 0
         with server.clinic.db.session() as s:
             assert s.get(schema.Upload, url.rsplit("/", 1)[1]).visit_id == visit_id
+        # Unfinished uploads a visit may hold at once: one so far, seven more, then no.
+        for _ in range(tus.MAX_OPEN - 1):
+            await dev.create(1000)
+        status, _, text = await dev.call("POST", tus.PREFIX, **{"Upload-Length": "1000"})
+        assert status == 409 and "8 unfinished uploads" in text
 
     run(tmp_path, database_url, body)
 
@@ -192,16 +198,28 @@ def test_a_cut_body_keeps_what_came_and_a_restart_answers_it(tmp_path, database_
     run(tmp_path, database_url, first, again)
 
 
-def test_upload_rate(tmp_path, database_url):
-    """The tus wire's bytes per second here (TLS, sealing, one PATCH of 32 MiB)."""
-    video = WEBM + os.urandom(32 * MIB)
+def test_upload_rate_and_memory(tmp_path, database_url):
+    """The tus wire's bytes per second here (TLS, sealing, one PATCH of 64 MiB), and what the
+    process allocates meanwhile (the client sends 1 MiB at a time): pieces, not the whole."""
+    video = WEBM + os.urandom(64 * MIB)
+
+    async def slices():
+        for i in range(0, len(video), MIB):
+            yield video[i:i + MIB]
 
     async def body(server, b):
         _, dev = await visit_and_device(server, b, b.http)
         url = await dev.create(len(video))
+        tracemalloc.start()
         began = time.perf_counter()
-        assert await dev.patch(url, 0, video) == (204, str(len(video)))
+        status, _, _ = await dev.call("PATCH", url, slices(), **{
+            "Upload-Offset": "0", "Content-Length": str(len(video))})
         seconds = time.perf_counter() - began
+        assert status == 204
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        print(f"peak allocated during the upload {peak / MIB:.1f} MiB")
+        assert peak < 6 * tus.PIECE  # a piece, its sealing, the client's slices and TLS
         print(f"tus_upload_bytes_per_s {len(video) / seconds:.0f} ({database_url.split(':')[0]})")
         assert server.tus.received == len(video)
 
