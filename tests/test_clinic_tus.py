@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import hashlib
 import os
 import time
@@ -186,10 +187,24 @@ def test_a_cut_body_keeps_what_came_and_a_restart_answers_it(tmp_path, database_
         began = time.perf_counter()
         assert await dev.patch(url, 6 * MIB, video[6 * MIB:]) == (204, str(len(video)))
         print(f"resumed {len(video) - 6 * MIB} bytes in {time.perf_counter() - began:.3f} s")
-        # Termination: an unfinished upload is forgotten; a whole one is the clinic's.
+        # Termination: an unfinished upload is forgotten, at once even while a PATCH of it is
+        # still arriving (slowly); a whole one is the clinic's.
         url2 = await dev.create(len(video))
         assert await dev.patch(url2, 0, video[:MIB]) == (204, str(MIB))
+
+        async def trickle():
+            for i in range(MIB, 2 * MIB, 64 << 10):
+                yield video[i:i + (64 << 10)]
+                await asyncio.sleep(0.5)
+
+        sending = asyncio.create_task(dev.call("PATCH", url2, trickle(), **{
+            "Upload-Offset": str(MIB), "Content-Length": str(MIB)}))
+        await asyncio.sleep(1)
+        began = time.perf_counter()
         assert (await dev.call("DELETE", url2))[0] == 204
+        assert time.perf_counter() - began < 3  # not the 8 s the trickle would take
+        with contextlib.suppress(aiohttp.ClientError):
+            assert (await sending)[0] == 410
         assert await dev.offset(url2) is None
         assert not (server.clinic.uploads.root / url2.rsplit("/", 1)[1]).exists()
         status, _, text = await dev.call("DELETE", url)

@@ -3,7 +3,8 @@ camera, against a real clinic's server (ClinicServer on SQLite, its own TLS): th
 redeemed at /api/join (a second device is refused), consent comes before the camera, the
 detected hand is drawn over the preview, the guidance follows the picture (a dark video, a
 video without a hand), and the guided capture's video and photo are sent with tus through a
-connection the test cuts halfway, then resumed after a reload. Also the pure modules' node tests."""
+connection the test cuts halfway, then resumed after a reload; stopped and deleted while sending,
+the server forgets the upload under way. Also the pure modules' node tests."""
 
 from __future__ import annotations
 
@@ -283,3 +284,36 @@ def test_phone_capture_recorded_and_sent_through_a_cut_and_a_reload(clinic, vide
 def clinic_object(clinic: Clinic, recording_id: str) -> str:
     with clinic.server.clinic.db.session() as s:
         return s.get_one(schema.Recording, recording_id).object_key
+
+
+def test_stop_and_delete_while_sending(clinic, videos, tmp_path):
+    """Stop and delete while the capture is being sent: the page deletes its copy and tells the
+    server to delete what it has of the upload under way (tus termination), at once."""
+    visit_id, secret = clinic.invite("palm")
+    outage = Outage(clinic.loop, clinic.port)
+    outage.up_rate = 8192  # slow enough that the sending is still under way when stopped
+
+    def on_signal(name: str, s: dict) -> None:
+        outage.up_rate = 1024
+
+    try:
+        out = drive({"video": str(videos["hd"]), "phone": False, "allowCamera": True, "steps": [
+            {"goto": f"https://127.0.0.1:{outage.url_port}/join#invite={secret}"},
+            {"until": "s.screen === 'consent'"},
+            {"tap": "#consent-yes"},
+            {"until": "s.screen === 'length' && s.send.phase === 'sending' && s.send.total > 0",
+             "timeout_ms": 150_000},
+            {"signal": "slower"},
+            {"tap": "#stop"},
+            {"until": "s.screen === 'deleted'", "timeout_ms": 30_000, "shot": shot(tmp_path, "deleted")},
+        ]}, on_signal, timeout_s=300)
+    finally:
+        outage.close()
+    assert out["stats"][-1]["send"]["phase"] == "deleted"
+    with clinic.server.clinic.db.session() as s:
+        unfinished = s.scalars(sa.select(schema.Upload.id).where(
+            schema.Upload.visit_id == visit_id, schema.Upload.sha256.is_(None))).all()
+        kinds = s.scalars(sa.select(schema.Recording.kind).where(schema.Recording.visit_id == visit_id)).all()
+        deleted = s.scalars(sa.select(schema.AuditEvent.detail).where(
+            schema.AuditEvent.visit_id == visit_id, schema.AuditEvent.action == "upload_deleted")).all()
+    assert unfinished == [] and "video" not in kinds and len(deleted) >= 1, (unfinished, kinds, deleted)

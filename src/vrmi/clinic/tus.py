@@ -119,6 +119,7 @@ class TusApi:
         self.server = server
         self.received = 0
         self._locks: dict[str, asyncio.Lock] = {}
+        self._stopping: set[str] = set()  # uploads being deleted: a PATCH under way stops
         self.tus_js = find_node_package("tus-js-client", "dist/tus.min.js")
 
     def routes(self) -> list[web.AbstractRouteDef]:
@@ -251,6 +252,8 @@ class TusApi:
                     data = await request.content.read(PIECE - len(piece))
                 if not data:
                     break
+                if u.id in self._stopping:
+                    raise fail(410, "this upload was deleted")
                 if end + len(piece) + len(data) > u.size:
                     raise fail(413, f"more bytes than the upload's {u.size}")
                 self.received += len(data)
@@ -332,7 +335,11 @@ class TusApi:
                                              .where(schema.Visit.id == u.visit_id)),
                          detail={"upload": u.id, "kind": u.kind})
 
-        async with self._lock(u.id):
-            await in_session(self.server, work)
-            await self._forget(u.id)
+        self._stopping.add(u.id)  # "stop and delete" now, not once a PATCH under way ends
+        try:
+            async with self._lock(u.id):
+                await in_session(self.server, work)
+                await self._forget(u.id)
+        finally:
+            self._stopping.discard(u.id)
         return web.Response(status=204)
