@@ -199,7 +199,7 @@ def test_refusals_a_reload_and_a_blocked_camera(clinic, videos, tmp_path):
     assert used["errorKey"] == "errorUsed" and used["visit"] is None
     # The link again and the reload found the visit with the stored credential: one join.
     assert clinic.joins() == before + 1
-    assert out["stats"][3]["visit"] == out["stats"][6]["visit"] == visit_id
+    assert out["stats"][3]["visit"] == out["stats"][7]["visit"] == visit_id
     assert denied["cameraProblem"] == "Denied" and denied["detections"] == 0
 
 

@@ -138,7 +138,13 @@ async function finishCapture() {
   stopCamera(state.camera.stream);
   state.camera.stream = null;
   show(state, 'length');
-  await keepCapture(video);
+  try {
+    await keepCapture(video);
+  } catch {
+    Object.assign(state.send, { phase: 'failed', error: 'sendNoRoom' });
+    renderSend();
+    return;
+  }
   sendKept();
 }
 
@@ -157,12 +163,12 @@ async function keepCapture(video) {
 
 async function sendKept() {
   const send = state.send;
-  const items = await keptItems(state.visit.id);
-  send.items = items.map(({ kind, size, sha256 }) => ({ kind, size, sha256 }));
   send.onChange = renderSend;
   send.phase = 'sending';
   renderSend();
   try {
+    const items = await keptItems(state.visit.id);
+    send.items = items.map(({ kind, size, sha256 }) => ({ kind, size, sha256 }));
     await sendAll(send, items, state.device);
     $('stop').hidden = true;
   } catch (e) {

@@ -9,6 +9,8 @@ import { dropItem } from './recording.js';
 const ENDPOINT = '/api/device/uploads/';
 // After a dropped connection: again at once, then sooner or later, then every 10 s for ~10 min.
 const RETRY_MS = [0, 1000, 3000, 5000, ...Array(60).fill(10_000)];
+// Stopped while the server is making the upload: wait this long for its address, to delete it.
+const CREATE_WAIT_MS = 10_000;
 
 async function tusLibrary() {
   if (!window.tus) await loadScript('/tus-js/tus.min.js');
@@ -57,8 +59,12 @@ export async function sendAll(send, items, device) {
   send.doneBytes = 0;
   send.current = 0;
   for (const item of items) {
+    if (send.phase === 'deleted') return; // stopped between two items: begin no other
     await new Promise((resolve, reject) => {
-      const upload = uploadOf(tus, item, device, send, { onSuccess: resolve, onError: reject });
+      let known;
+      send.urlKnown = new Promise((r) => { known = r; });
+      const upload = uploadOf(tus, item, device, send,
+        { onSuccess: resolve, onError: reject, onUploadUrlAvailable: () => known() });
       send.live = upload;
       upload.findPreviousUploads().then((previous) => {
         if (previous.length) upload.resumeFromPreviousUpload(previous[0]);
@@ -79,6 +85,10 @@ export async function sendAll(send, items, device) {
  * here all the same; its unfinished upload stays on the server until the clinic clears it. */
 export async function deleteAll(send, items, device) {
   const tus = await tusLibrary().catch(() => null);
+  // An upload still being made has no address yet: aborting now would leave it on the server.
+  if (send.live && !send.live.url) {
+    await Promise.race([send.urlKnown, new Promise((r) => { setTimeout(r, CREATE_WAIT_MS); })]);
+  }
   if (send.live) await send.live.abort(true).catch(() => {});
   send.live = null;
   for (const item of items) {

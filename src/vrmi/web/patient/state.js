@@ -20,8 +20,9 @@ export function createState(language) {
     // Sending to the clinic (send.js): phase 'idle', 'sending', 'waiting' (the connection was
     // lost, it retries), 'done', 'failed' or 'deleted'; bytes of the items before this one
     // and of this one; what was sent (kind, size, SHA-256) for the tests.
-    send: { phase: 'idle', total: 0, doneBytes: 0, current: 0, live: null, items: [], error: null,
-      onChange: () => {} },
+    // live: the tus upload under way; urlKnown: resolves once the server has made it.
+    send: { phase: 'idle', total: 0, doneBytes: 0, current: 0, live: null, urlKnown: null, items: [],
+      error: null, onChange: () => {} },
     // The hand's length: mm, and where the scale comes from (records.py's scale_source).
     length: { mm: null, source: null },
   };
