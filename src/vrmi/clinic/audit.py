@@ -8,6 +8,7 @@ notes): ids, the action, the outcome and the address.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import threading
@@ -26,7 +27,9 @@ if TYPE_CHECKING:
     from vrmi.clinic.vault import Sealer
 
 GENESIS = "0" * 64
-# PostgreSQL: one writer of the chain's head at a time, across server instances.
+# PostgreSQL: one writer of the chain's head at a time, across server instances, held to the
+# transaction's end (a transaction may take it again). SQLite: its write lock, which every
+# transaction takes at its start (database.py), does the same; the thread lock is its backup.
 _PG_LOCK = 0x7672_6D69
 _local = threading.Lock()
 
@@ -51,8 +54,11 @@ def record(s: Session, actor: str, action: str, *, outcome: str = "ok",
            detail: dict[str, Any] | None = None) -> AuditEvent:
     """Append one event in the caller's transaction: it commits with what it records.
     actor: "clinician:ID", "device:ID", "system" or "anonymous"."""
-    with _local:
-        if s.get_bind().dialect.name == "postgresql":
+    postgresql = s.get_bind().dialect.name == "postgresql"
+    # Not the thread lock on PostgreSQL: a transaction appending its second event would wait
+    # for it while its holder waits for the first event's advisory lock.
+    with contextlib.nullcontext() if postgresql else _local:
+        if postgresql:
             s.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_LOCK})
         head = s.execute(sa.select(AuditEvent.seq, AuditEvent.hash)
                          .order_by(AuditEvent.seq.desc()).limit(1)).first()

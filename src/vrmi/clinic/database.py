@@ -68,6 +68,11 @@ class Database:
     def session(self) -> Iterator[Session]:
         """A transaction: committed when the block ends, rolled back if it raises."""
         with self._sessions() as s, s.begin():
+            if self.sqlite:
+                # The write lock from the start (the driver would begin at the first write):
+                # else two transactions read the audit chain's head at once, both append the
+                # same seq, and the second to commit fails.
+                s.execute(sa.text("BEGIN IMMEDIATE"))
             yield s
 
     def dispose(self) -> None:
