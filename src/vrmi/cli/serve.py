@@ -44,6 +44,29 @@ def add_parser(sub) -> None:
                    help=f"connections from one address (default {Limits.max_connections_per_address})")
     p.add_argument("--trusted-proxy", action="append", default=[], metavar="ADDR",
                    help="a reverse proxy whose forwarded client address is believed; repeatable")
+    p.add_argument("--job-workers", type=int, default=1,
+                   help="processes that turn uploaded videos into sessions (default 1)")
+    p.add_argument("--scheduler", metavar="ADDR",
+                   help="tls://HOST:PORT of a Dask scheduler: the jobs run on its `vrmi worker`s "
+                        "instead (tcp:// on loopback only)")
+    add_dask_tls(p)
+
+
+def add_dask_tls(p) -> None:
+    """The Dask wire's mutual TLS, the same flags for `vrmi serve` and `vrmi worker`."""
+    p.add_argument("--dask-ca", type=Path, help="PEM: the CA that signs the cluster's certificates")
+    p.add_argument("--dask-cert", type=Path, help="PEM: this party's certificate, signed by --dask-ca")
+    p.add_argument("--dask-key", type=Path, help="PEM: the private key of --dask-cert")
+
+
+def dask_tls(args):
+    from vrmi.clinic.pools import DaskTls
+    from vrmi.errors import VrmiError
+
+    given = [args.dask_ca, args.dask_cert, args.dask_key]
+    if any(given) and not all(given):
+        raise VrmiError("--dask-ca, --dask-cert and --dask-key go together")
+    return DaskTls(*given) if all(given) else None
 
 
 def config(args):
@@ -56,9 +79,13 @@ def config(args):
     if not 0 <= args.port <= 65535:
         raise VrmiError(f"--port {args.port}: not a port")
     for flag in ("idle_minutes", "invite_days", "upload_memory_mib", "max_connections",
-                 "max_connections_per_address"):
+                 "max_connections_per_address", "job_workers"):
         if not getattr(args, flag) > 0:
             raise VrmiError(f"--{flag.replace('_', '-')} {getattr(args, flag)}: more than 0")
+    if args.scheduler:
+        from vrmi.clinic.pools import check_scheduler
+
+        check_scheduler(args.scheduler, dask_tls(args))
     try:
         TrustedProxies(args.trusted_proxy)
     except ValueError as e:
@@ -70,7 +97,8 @@ def config(args):
         broker=args.broker, upload_memory=args.upload_memory_mib << 20,
         limits=Limits(max_connections=args.max_connections,
                       max_connections_per_address=args.max_connections_per_address),
-        trusted_proxies=tuple(args.trusted_proxy))
+        trusted_proxies=tuple(args.trusted_proxy), job_workers=args.job_workers,
+        scheduler=args.scheduler, scheduler_tls=dask_tls(args))
 
 
 def run(args) -> int:

@@ -12,7 +12,7 @@ the cookie. What a clinician may not see answers 404, as what does not exist doe
     DELETE /api/patients/ID              the patient, their visits and every stored object
     GET    /api/patients/ID/visits       -> {visits: [...]}
     POST   /api/patients/ID/visits       {protocol?, invite_hours?} -> 201 {visit, invite, code, expires_at}
-    GET    /api/visits/ID                -> {visit, recordings, notices}
+    GET    /api/visits/ID                -> {visit, recordings, notices, jobs}
     POST   /api/visits/ID/invite         a new link and code; the old ones stop working
     POST   /api/visits/ID/close
     POST   /api/visits/ID/watch          -> {token}: the relay's doctor token, ends with the session
@@ -27,7 +27,7 @@ from typing import Any
 from aiohttp import web
 
 from vrmi.clinic import access as acl
-from vrmi.clinic import accounts, audit, invitations, schema, visits
+from vrmi.clinic import accounts, audit, invitations, jobs, schema, visits
 from vrmi.clinic.http import address, fail, field, in_session, json_body
 from vrmi.streaming.rooms import DOCTOR
 
@@ -195,7 +195,7 @@ class ClinicianApi:
             v = acl.require_visit(s, clinician, vid, address=where)
             recs = visits.list_recordings(s, v, actor=acl.actor(clinician), address=where)
             return {"visit": _visit_json(v, len(recs)), "recordings": [_recording_json(r) for r in recs],
-                    "notices": self._notices(s, v.id)}
+                    "notices": self._notices(s, v.id), "jobs": jobs.jobs_json(s, v.id)}
 
         return web.json_response(await in_session(self.server, work))
 

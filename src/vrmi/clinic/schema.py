@@ -229,7 +229,12 @@ class Job(Base):
                                               nullable=False, index=True)
     state: Mapped[str] = mapped_column(String(16), nullable=False, default="queued")
     progress: Mapped[float] = mapped_column(Float, nullable=False, default=0.0)
-    error: Mapped[str | None] = mapped_column(Text)
+    error: Mapped[str | None] = mapped_column(Text)  # the reason in plain words, for both sides
+    reason: Mapped[str | None] = mapped_column(String(32))  # its code (jobwork.REASONS)
+    # What the run needs besides the video (the hand's length, the hand asked for): plain JSON.
+    options: Mapped[dict] = mapped_column(JSON, nullable=False, default=dict)
+    attempts: Mapped[int] = mapped_column(Integer, nullable=False, default=0)  # runs started
+    worker: Mapped[str | None] = mapped_column(String(128))  # where it runs or ran
     result_id: Mapped[str | None] = mapped_column(ForeignKey("recordings.id", ondelete="SET NULL"))
     created_at: Mapped[datetime] = _now_column()
     updated_at: Mapped[datetime] = _now_column()

@@ -11,6 +11,7 @@ import asyncio
 import logging
 import os
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import sqlalchemy as sa
@@ -20,8 +21,10 @@ from vrmi.clinic.broker import NatsBroker
 from vrmi.clinic.database import Database, default_url, safe_url
 from vrmi.clinic.fanout import Fanout
 from vrmi.clinic.grants import DbGrants
+from vrmi.clinic.jobs import JobRunner
 from vrmi.clinic.keeper import VisitKeeper
 from vrmi.clinic.objects import ObjectStore, UploadStore
+from vrmi.clinic.pools import DaskTls, make_pool
 from vrmi.clinic.vault import Sealer, check_master_key, load_master_key
 from vrmi.streaming.limits import Limits
 from vrmi.streaming.log import event
@@ -50,6 +53,9 @@ class ClinicConfig:
     upload_memory: int = 2048 << 20
     limits: Limits = field(default_factory=Limits)
     trusted_proxies: tuple[str, ...] = ()
+    job_workers: int = 1  # processes running uploaded videos' jobs (without a scheduler)
+    scheduler: str | None = None  # tls://HOST:PORT of a Dask scheduler: the jobs run there
+    scheduler_tls: DaskTls | None = None
 
 
 class Clinic:
@@ -100,6 +106,8 @@ class ClinicServer:
                                  routes=ClinicianApi(self).routes() + DeviceApi(self).routes())
         self.quic: QuicRelay | None = None
         self.fanout: Fanout | None = None  # with a broker: rooms shared by the instances
+        self.jobs = JobRunner(self.clinic, partial(make_pool, config.scheduler,
+                                                   config.scheduler_tls, config.job_workers))
 
     def _opened(self, room: Room) -> None:
         if self.fanout is not None:
@@ -109,6 +117,7 @@ class ClinicServer:
         if self.config.broker:
             self.fanout = Fanout(await NatsBroker.connect(self.config.broker))
             await self.fanout.start()
+        await self.jobs.start()
         port = await self.relay.start()
         if self.config.quic:
             self.quic = QuicRelay(self.relay)
@@ -124,7 +133,22 @@ class ClinicServer:
         if self.fanout is not None:
             await self.fanout.stop()
             await self.fanout.broker.close()
+        await self.jobs.stop()
         self.clinic.close()
+
+    async def video_uploaded(self, recording_id: str, options: dict | None = None, *,
+                             actor: str = "system") -> dict:
+        """An uploaded video (a recording of kind "video") is whole: its processing job,
+        queued (jobs.enqueue; options: jobwork.JobOptions as a dict) -> the job as JSON."""
+        from vrmi.clinic import access, jobs
+
+        def work() -> dict:
+            with access.session(self.clinic.db) as s:
+                return jobs.job_json(jobs.enqueue(s, recording_id, options, actor=actor))
+
+        job = await asyncio.to_thread(work)
+        self.jobs.wake()
+        return job
 
     async def read_object(self, key: str) -> bytes:
         """A stored object, opened; one that fails its authentication tag is never served."""
