@@ -81,8 +81,11 @@ def test_a_video_in_parts_becomes_the_visits_recording(tmp_path, database_url):
     video = WEBM + os.urandom(9 * MIB)
     started: list[str] = []
 
+    async def queued(recording_id: str) -> None:  # in place of the job: what was asked of it
+        started.append(recording_id)
+
     async def body(server, b):
-        server.video_uploaded = started.append  # the processing's hook
+        server.video_uploaded = queued
         visit_id, dev = await visit_and_device(server, b, b.http)
         status, headers, _ = await dev.call("OPTIONS", tus.PREFIX)
         assert status == 204 and headers["Tus-Version"] == "1.0.0"

@@ -26,7 +26,6 @@ from __future__ import annotations
 import asyncio
 import base64
 import binascii
-import inspect
 import logging
 import re
 from dataclasses import dataclass
@@ -312,12 +311,9 @@ class TusApi:
             await asyncio.to_thread(self.server.clinic.objects.delete, key)
             raise
         event("upload_whole", upload=u.id, kind=u.kind, bytes=info.size, recording=recording_id)
-        hook = getattr(self.server, "video_uploaded", None)
-        if u.kind == "video" and hook is not None:
+        if u.kind == "video":
             try:
-                started = hook(recording_id)
-                if inspect.isawaitable(started):
-                    await started
+                await self.server.video_uploaded(recording_id)
             except Exception as e:  # the recording is kept: a job not started is not a lost upload
                 event("processing_not_started", logging.ERROR, recording=recording_id,
                       error=type(e).__name__)
