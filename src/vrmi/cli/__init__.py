@@ -16,7 +16,7 @@ from vrmi import __version__
 from vrmi.errors import VrmiError
 
 COMMANDS = ["synth", "process", "evaluate", "export", "overlay", "texture", "reconstruct", "serve", "relay",
-            "patient", "upload", "clinician", "audit"]
+            "patient", "upload", "clinician", "audit", "measure"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,168 @@
+"""Joint angles in the clinical convention, per frame, from a fitted hand.
+
+The fit solves for anatomical angles within limits (hand/articulation.py) and a session keeps
+the joint rotations they make; this module reads the angles back out of those rotations, so
+any pose (fitted or true) is measured the same way:
+
+1. Chain the session's local rotations (quaternions) through the hand model's forward
+   kinematics: each joint's rotation and position in camera space.
+2. Decompose each finger joint's local rotation on the articulation's own axes (flexion
+   first, then abduction, then the thumb's axial turn, the order the articulation composes
+   them in): the angle per degree of freedom, 0 at the model's rest (straight) pose.
+3. Turn the articulation's signs into the clinical ones: flexion positive and
+   hyperextension negative; MCP abduction positive away from the middle finger (the middle
+   finger's own: radial deviation positive); thumb CMC abduction positive away from the
+   index; opposition positive when the first metacarpal turns its pad towards the fingers.
+4. Confidence per value in [0, 1]: the detector's hand score, times how squarely the joint's
+   motion faces the camera (foreshortening), 0 for a lost frame. A joint turns about its
+   axis, so its motion lies in the plane normal to that axis: the plane is seen face-on
+   when the axis lies along the camera ray to the joint and edge-on (the motion all in
+   depth, which one camera cannot see) when the axis is across the ray. The factor is
+   |cos| of the angle between the camera ray and the rotation axis (for flexion: the normal
+   of the plane the two bones span). A session does not record occlusion, so it is not in
+   the confidence (docs/measures.md says so).
+
+The wrist: a session holds the hand's rotation relative to the camera, not to the forearm,
+and the 21 keypoints have no forearm point, so no wrist flexion or deviation is defined.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from vrmi.hand import HandModel, HandShape, lbs
+from vrmi.hand.articulation import Articulation
+
+# Index of each finger DoF in the articulation's 22 (its parameter vector less the root's 6).
+_FINGER_NAMES = ("index", "middle", "ring", "little")
+# Articulation abduction is positive towards the thumb: flip the ring and little fingers so
+# abduction is away from the middle finger, as a goniometer reads it.
+_ABDUCTION_SIGN = {"index": 1.0, "middle": 1.0, "ring": -1.0, "little": -1.0}
+
+
+@dataclass(frozen=True)
+class AngleSpec:
+    """One measured angle: its name, the finger, the articulation DoF and the clinical sign."""
+
+    name: str  # e.g. "index_pip_flexion"
+    finger: str  # thumb, index, middle, ring, little
+    joint: str  # cmc, mcp, pip, dip, ip
+    motion: str  # flexion, abduction, opposition
+    dof: int  # 0..21, the articulation's finger DoF
+    sign: float  # clinical = sign * articulation angle
+
+
+def _specs() -> tuple[AngleSpec, ...]:
+    specs = [
+        AngleSpec("thumb_cmc_flexion", "thumb", "cmc", "flexion", 0, 1.0),
+        AngleSpec("thumb_cmc_abduction", "thumb", "cmc", "abduction", 1, 1.0),
+        # The articulation's positive twist turns the pad away from the fingers.
+        AngleSpec("thumb_cmc_opposition", "thumb", "cmc", "opposition", 2, -1.0),
+        AngleSpec("thumb_mcp_flexion", "thumb", "mcp", "flexion", 3, 1.0),
+        AngleSpec("thumb_mcp_abduction", "thumb", "mcp", "abduction", 4, 1.0),
+        AngleSpec("thumb_ip_flexion", "thumb", "ip", "flexion", 5, 1.0),
+    ]
+    for f, name in enumerate(_FINGER_NAMES):
+        o = 6 + 4 * f
+        specs += [
+            AngleSpec(f"{name}_mcp_flexion", name, "mcp", "flexion", o, 1.0),
+            AngleSpec(f"{name}_mcp_abduction", name, "mcp", "abduction", o + 1, _ABDUCTION_SIGN[name]),
+            AngleSpec(f"{name}_pip_flexion", name, "pip", "flexion", o + 2, 1.0),
+            AngleSpec(f"{name}_dip_flexion", name, "dip", "flexion", o + 3, 1.0),
+        ]
+    return tuple(specs)
+
+
+ANGLES: tuple[AngleSpec, ...] = _specs()
+ANGLE_NAMES: tuple[str, ...] = tuple(s.name for s in ANGLES)
+_SIGNS = np.array([s.sign for s in ANGLES])
+_DOFS = np.array([s.dof for s in ANGLES])
+
+
+@dataclass(frozen=True)
+class PosedHand:
+    """A recording's hand posed in camera space (N frames, J joints); NaN where lost."""
+
+    local: np.ndarray  # (N, J, 3, 3) local joint rotations (identity where lost)
+    rotations: np.ndarray  # (N, J, 3, 3) joint rotations, model frame -> camera
+    joints: np.ndarray  # (N, J, 3) joint positions, camera space, metres
+    keypoints: np.ndarray  # (N, 21, 3) the 21 keypoints, camera space, metres
+    tracked: np.ndarray  # (N,) bool: a pose for the frame
+
+
+def pose_hand(model: HandModel, shape: HandShape, quats: np.ndarray, translations: np.ndarray) -> PosedHand:
+    """Step 1. quats: (N, J, 4) local rotations (x, y, z, w), NaN rows for lost frames;
+    translations: (N, 3) wrist positions, camera space, metres."""
+    tracked = np.isfinite(quats).all(axis=(1, 2)) & np.isfinite(translations).all(axis=1)
+    q = np.where(tracked[:, None, None], quats, np.array([0.0, 0.0, 0.0, 1.0]))
+    local = lbs.quat_to_rotmat(q)
+    rest = model.rest(shape)
+    rots, pos = lbs.forward_kinematics(local, rest.joints, model.parents)
+    kp = lbs.transform_attached(rots, pos, rest.joints, rest.keypoints, model.keypoint_joints)
+    t = np.where(tracked[:, None], translations, 0.0)[:, None, :]
+    lost = ~tracked[:, None, None]
+    return PosedHand(local, rots, np.where(lost, np.nan, pos + t), np.where(lost, np.nan, kp + t), tracked)
+
+
+def _joint_bases(art: Articulation) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Per articulated joint: (joint, its DoFs in order, a right-handed basis whose first
+    columns are those DoFs' axes)."""
+    out = []
+    for joint in dict.fromkeys(art.dof_joint.tolist()):
+        dofs = np.flatnonzero(art.dof_joint == joint)
+        axes = list(art.dof_axis[dofs])
+        if len(axes) == 1:  # complete a single axis with any perpendicular pair
+            helper = np.eye(3)[np.argmin(np.abs(axes[0]))]
+            axes.append(np.cross(axes[0], helper) / np.linalg.norm(np.cross(axes[0], helper)))
+        if len(axes) == 2:
+            axes.append(np.cross(axes[0], axes[1]))
+        out.append((joint, dofs, np.stack(axes, axis=1)))
+    return out
+
+
+def articulation_angles(art: Articulation, local: np.ndarray) -> np.ndarray:
+    """Step 2. local: (N, J, 3, 3) local joint rotations -> (N, 22) articulation angles, radians.
+
+    The articulation composes a joint's DoFs as R = R_3 R_2 R_1 about axes fixed in the
+    parent's frame; in a basis of those axes that is scipy's extrinsic "xyz" Euler order.
+    A basis that comes out left-handed gets its third axis flipped, and that angle's sign.
+    """
+    n = local.shape[0]
+    out = np.zeros((n, len(art.dof_joint)))
+    for joint, dofs, basis in _joint_bases(art):
+        flip = np.linalg.det(basis) < 0
+        b = basis * np.array([1.0, 1.0, -1.0 if flip else 1.0])
+        in_basis = np.einsum("ab,nbc,cd->nad", b.T, local[:, joint], b)
+        euler = Rotation.from_matrix(in_basis).as_euler("xyz")
+        if flip:
+            euler[:, 2] *= -1
+        out[:, dofs] = euler[:, : len(dofs)]
+    return out
+
+
+def clinical_angles(art: Articulation, hand: PosedHand) -> np.ndarray:
+    """Steps 2-3: (N, 22) clinical angles in degrees, in ANGLES' order; NaN where lost."""
+    deg = np.degrees(articulation_angles(art, hand.local))[:, _DOFS] * _SIGNS
+    return np.where(hand.tracked[:, None], deg, np.nan)
+
+
+def view_factors(art: Articulation, model: HandModel, hand: PosedHand) -> np.ndarray:
+    """Step 4's foreshortening: (N, 22) |cos| of the angle between the camera ray to each
+    joint and its rotation axis in camera space (1: motion face-on, 0: all in depth); 0 where lost."""
+    joint = art.dof_joint[_DOFS]
+    parent = model.parents[joint]
+    # The axes are fixed in the parent joint's frame (the DoFs compose extrinsically).
+    axes = np.einsum("nkab,kb->nka", hand.rotations[:, parent], art.dof_axis[_DOFS])
+    rays = hand.joints[:, joint]
+    rays = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+    cos = np.abs(np.einsum("nka,nka->nk", axes, rays))
+    return np.where(hand.tracked[:, None], np.nan_to_num(cos), 0.0)
+
+
+def confidences(scores: np.ndarray, view: np.ndarray) -> np.ndarray:
+    """Step 4. scores: (N,) the detector's hand score per frame (0 when lost); view: (N, 22)
+    from view_factors -> (N, 22) confidence in [0, 1]."""
+    return np.clip(np.nan_to_num(scores)[:, None] * view, 0.0, 1.0)

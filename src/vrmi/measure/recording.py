@@ -1,0 +1,95 @@
+"""Every measure of one recording, from its poses: the stage's one entry point."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vrmi.hand import HandModel, HandShape
+from vrmi.hand.articulation import build_articulation
+from vrmi.hand.model import FINGERS
+from vrmi.measure import angles as am
+from vrmi.measure.dimensions import finger_span, hand_dimensions, opposition_score
+from vrmi.measure.motion import LOW_CONFIDENCE, active_rom, total_active_motion
+from vrmi.measure.normals import NORMAL_ROM, ROM_SOURCE, TAM_SOURCE
+from vrmi.measure.tapping import finger_tapping
+from vrmi.measure.tremor import tremor
+
+WRIST = {"status": "not defined",
+         "reason": "the 21 keypoints have no forearm point and a session keeps the hand's rotation "
+                   "relative to the camera, not to the forearm: no wrist flexion or deviation"}
+_TIPS = {name: 4 + 4 * f for f, name in enumerate(FINGERS)}
+
+
+@dataclass(frozen=True)
+class Measured:
+    """One recording measured: per-frame series (N frames) and the per-recording measures."""
+
+    times: np.ndarray  # (N,) seconds
+    frames: np.ndarray  # (N,) input frame numbers
+    angles: np.ndarray  # (N, 22) degrees in angles.ANGLES' order, NaN where lost
+    confidence: np.ndarray  # (N, 22) in [0, 1]
+    keypoints: np.ndarray  # (N, 21, 3) camera space, metres, NaN where lost
+    measures: dict  # plain JSON (docs/measures.md)
+
+
+def _tam(rom: dict) -> dict:
+    out = {f: total_active_motion([rom[f"{f}_{j}_flexion"] for j in ("mcp", "pip", "dip")])
+           for f in FINGERS[1:]}
+    out["thumb"] = total_active_motion([rom["thumb_mcp_flexion"], rom["thumb_ip_flexion"]], graded=False)
+    return out
+
+
+def _caveats(scale_source: str, intrinsics_source: str, rom: dict) -> list[str]:
+    out = ["Occlusion is not recorded in a session: a hidden joint's confidence falls only with "
+           "the view and the detection, not with what covers it.",
+           "Angles are those of the fitted hand, bounded by its joint limits (e.g. MCP "
+           "hyperextension at most 30 degrees): a joint beyond them reads at the limit.",
+           WRIST["reason"][0].upper() + WRIST["reason"][1:] + "."]
+    if scale_source != "user-hand-length":
+        out.append("Scale: the model's average hand (no measured hand length given): lengths, "
+                   "span and tremor and tapping amplitudes are relative.")
+    if intrinsics_source != "file":
+        out.append("Camera: default intrinsics (a 60 degree field of view assumed), not calibrated.")
+    low = [k for k, r in rom.items() if r.get("low_confidence")]
+    if low:
+        out.append(f"Low confidence (fewer than 3 frames at confidence >= {LOW_CONFIDENCE}: seen "
+                   f"edge-on or weakly detected): {', '.join(low)}.")
+    return out
+
+
+def measure_recording(model: HandModel, shape: HandShape, scale_source: str, intrinsics_source: str,
+                      quats: np.ndarray, translations: np.ndarray, scores: np.ndarray,
+                      times: np.ndarray, frames: np.ndarray) -> Measured:
+    """quats: (N, J, 4) local rotations, NaN rows where lost; translations: (N, 3) metres;
+    scores: (N,) the detector's hand score, 0 where lost; times: (N,) s; frames: (N,) int.
+    scale_source and intrinsics_source: the session header's.
+
+    1. Angles and their confidence per frame (angles.py).
+    2. Range per angle, TAM per finger, opposition, span, dimensions, tremor, tapping.
+    """
+    art = build_articulation(model)
+    hand = am.pose_hand(model, shape, quats, translations)
+    angles = am.clinical_angles(art, hand)
+    conf = am.confidences(np.where(hand.tracked, scores, 0.0), am.view_factors(art, model, hand))
+    rom = {s.name: active_rom(angles[:, k], conf[:, k], times, frames) | {"normal_deg": NORMAL_ROM[s.name]}
+           for k, s in enumerate(am.ANGLES)}
+    rest = model.rest(shape)
+    dims = hand_dimensions(rest.keypoints, scale_source)
+    kp = hand.keypoints
+    measures = {
+        "frames": {"total": len(times), "tracked": int(hand.tracked.sum())},
+        "rom": rom, "rom_normal_source": ROM_SOURCE,
+        "tam": _tam(rom), "tam_source": TAM_SOURCE,
+        "opposition": opposition_score(times, frames, kp, dims["hand_length_mm"] / 1000),
+        "span": finger_span(times, frames, kp, dims["relative"]),
+        "dimensions": dims,
+        "tremor": {f: tremor(times, kp[:, tip]) for f, tip in _TIPS.items()},
+        "tapping": finger_tapping(times, np.linalg.norm(kp[:, 4] - kp[:, 8], axis=-1)),
+        "wrist": WRIST,
+        "low_confidence_share": {s.name: float((conf[hand.tracked, k] < LOW_CONFIDENCE).mean())
+                                 if hand.tracked.any() else 1.0 for k, s in enumerate(am.ANGLES)},
+        "caveats": _caveats(scale_source, intrinsics_source, rom),
+    }
+    return Measured(times, frames, angles, conf, kp, measures)

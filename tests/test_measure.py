@@ -1,0 +1,197 @@
+"""Clinical measurements (vrmi.measure, vrmi measure): angles of known poses read back,
+range/TAM/tremor/tapping on signals with known answers, the command's files and bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.writer import Writer
+
+from vrmi.hand import load_hand_model
+from vrmi.hand.articulation import build_articulation
+from vrmi.measure import ANGLE_NAMES, angles
+from vrmi.measure.motion import active_rom, total_active_motion
+from vrmi.measure.normals import tam_grade
+from vrmi.measure.tapping import finger_tapping
+from vrmi.measure.tremor import tremor
+from vrmi.recording import SessionWriter, codec
+from vrmi.records import Intrinsics, MeshSessionHeader, PoseFrame, SessionHeader
+
+MODEL = load_hand_model("right")
+ART = build_articulation(MODEL)
+PALM_TO_CAMERA = np.array([np.pi, 0.0, 0.0])  # the hand's back away from the camera
+
+
+def params(n: int, **degrees: float) -> np.ndarray:
+    """(n, 28) poses at 0.4 m in front of the camera, the named finger DoFs set in degrees
+    (articulation signs; names as in ANGLE_NAMES, with the articulation's order)."""
+    p = np.zeros((n, 28))
+    p[:, 0:3] = PALM_TO_CAMERA
+    p[:, 5] = 0.4
+    for name, value in degrees.items():
+        spec = next(s for s in angles.ANGLES if s.name == name)
+        p[:, 6 + spec.dof] = np.radians(value) * spec.sign
+    return p
+
+
+def measured(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    hand = angles.pose_hand(MODEL, MODEL.mean_shape(), ART.quats(p), p[:, 3:6])
+    return angles.clinical_angles(ART, hand), angles.view_factors(ART, MODEL, hand)
+
+
+def test_a_straight_hand_is_zero_and_a_known_flexion_reads_back() -> None:
+    straight, _ = measured(params(1))
+    assert np.abs(straight).max() < 1e-6
+    bent, _ = measured(params(1, index_pip_flexion=40.0, ring_mcp_abduction=10.0,
+                              thumb_cmc_opposition=20.0, little_mcp_flexion=-20.0))
+    got = dict(zip(ANGLE_NAMES, bent[0]))
+    assert got["index_pip_flexion"] == pytest.approx(40.0, abs=0.01)
+    assert got["ring_mcp_abduction"] == pytest.approx(10.0, abs=0.01)
+    assert got["thumb_cmc_opposition"] == pytest.approx(20.0, abs=0.01)
+    assert got["little_mcp_flexion"] == pytest.approx(-20.0, abs=0.01)  # hyperextension
+    assert abs(got["middle_pip_flexion"]) < 1e-6
+
+
+def test_any_pose_within_limits_reads_back_its_angles() -> None:
+    rng = np.random.default_rng(3)
+    p = params(40)
+    p[:, 6:] = rng.uniform(ART.lower[6:], ART.upper[6:], (40, 22))
+    got = np.radians(measured(p)[0]) * np.array([s.sign for s in angles.ANGLES])
+    want = p[:, 6 + np.array([s.dof for s in angles.ANGLES])]
+    assert np.abs(got - want).max() < 1e-6
+
+
+def test_flexion_seen_from_the_side_is_confident_and_face_on_is_not() -> None:
+    k = ANGLE_NAMES.index("index_pip_flexion")
+    _, front = measured(params(1, index_pip_flexion=30.0))
+    side = params(1, index_pip_flexion=30.0)
+    side[:, 0:3] = [0.0, np.pi / 2, 0.0]  # the hand turned a quarter about the camera's y
+    _, view = measured(side)
+    assert front[0, k] < 0.2 < 0.8 < view[0, k]
+    conf = angles.confidences(np.array([0.5]), view)
+    assert conf[0, k] == pytest.approx(0.5 * view[0, k])
+
+
+def test_rom_takes_confident_frames_and_says_when_it_could_not() -> None:
+    t = np.arange(10) / 30
+    frames = np.arange(10) + 100
+    a = np.array([5, 10, 80, 20, 0, -10, 30, np.nan, 40, 50.0])
+    c = np.array([1, 1, 0.1, 1, 1, 1, 1, 0, 1, 1.0])
+    r = active_rom(a, c, t, frames)
+    assert (r["min_deg"], r["max_deg"], r["arc_deg"]) == (-10, 50, 60)  # the 80 was not seen
+    assert (r["min_frame"], r["max_frame"], r["low_confidence"]) == (105, 109, False)
+    low = active_rom(a, np.full(10, 0.1), t, frames)
+    assert low["max_deg"] == 80 and low["low_confidence"]
+    assert active_rom(np.full(10, np.nan), c, t, frames)["status"] == "not enough data"
+
+
+def test_tam_sums_flexion_less_extension_deficits_and_grades_it() -> None:
+    def rom(lo: float, hi: float) -> dict:
+        return {"status": "ok", "min_deg": lo, "max_deg": hi, "low_confidence": False}
+
+    tam = total_active_motion([rom(-20, 85), rom(10, 100), rom(5, 70)])
+    assert tam["tam_deg"] == 85 + 100 + 70 - 15 and tam["grade"] == "good"  # 240 of 260
+    assert [tam_grade(x) for x in (260, 195, 194, 130, 129)] == ["excellent", "good", "fair", "fair", "poor"]
+    assert total_active_motion([rom(0, 1), {"status": "not enough data"}])["status"] == "not enough data"
+
+
+def test_tremor_frequency_and_amplitude_of_a_known_oscillation() -> None:
+    rng = np.random.default_rng(1)
+    t = np.arange(int(8 * 30)) / 30
+    pos = np.stack([0.002 * np.sin(2 * np.pi * 6.2 * t) + 0.03 * t, 0.01 * np.sin(0.5 * t),
+                    0.4 + rng.normal(0, 1e-4, len(t))], axis=1)
+    pos[50:52] = np.nan  # a short loss is bridged
+    r = tremor(t, pos)
+    assert r["frequency_hz"] == pytest.approx(6.2, abs=0.15)
+    assert r["amplitude_mm"] == pytest.approx(2.0, rel=0.1)
+    assert tremor(t[:90], pos[:90])["status"] == "not measurable"  # 3 s
+    assert "frame rate" in tremor(t[::2], pos[::2])["reason"]  # 15 Hz
+
+
+def test_tapping_counts_taps_rate_amplitude_and_decrement() -> None:
+    t = np.arange(int(5 * 30)) / 30
+    phase = 2 * np.pi * 2.0 * t  # 2 taps a second
+    amp = np.interp(t, [0, 5], [0.06, 0.03])  # the opening halves over the taps
+    d = 0.01 + amp * 0.5 * (1 - np.cos(phase))
+    r = finger_tapping(t, d)
+    # Closings at 0.5, 1.0, ... 4.5 s (the one at 0 s is the recording's edge): 8 taps between.
+    assert r["taps"] == 8 and r["rate_hz"] == pytest.approx(2.0, rel=0.02)
+    # The openings at 0.75 s and 4.25 s: 55.5 and 34.5 mm.
+    assert r["amplitude_mm_per_tap"][0] == pytest.approx(55.5, abs=1.0)
+    assert r["amplitude_decrement"]["change_first_to_last"] == pytest.approx(34.5 / 55.5 - 1, abs=0.02)
+    assert r["rate_decrement"]["change_first_to_last"] == pytest.approx(0, abs=0.02)
+    assert finger_tapping(t[:20], d[:20])["status"] == "not enough data"
+
+
+def write_session(path: Path, side: str = "right", n: int = 150) -> None:
+    """A fitted-looking session: the index flexing and relaxing twice, the hand seen from the side."""
+    model = load_hand_model(side)
+    art = build_articulation(model)
+    p = params(n)
+    p[:, 0:3] = [0.0, np.pi / 2, 0.0]
+    p[:, 6 + 8] = np.radians(45) * (1 - np.cos(2 * np.pi * np.arange(n) / 75))
+    quats = art.quats(p)
+    header = SessionHeader("anny", side, np.zeros(model.num_betas), 1.0, "model-average",
+                           model.joint_names, model.parents,
+                           Intrinsics(500, 500, 320, 240, 640, 480, "default-fov"), 30.0)
+    with SessionWriter(path, header) as w:
+        for i in range(n):
+            ok = i != 20
+            w.write_pose(PoseFrame(i, i / 30, ok, 0.95 if ok else 0.0, quats[i] if ok else None,
+                                   p[i, 3:6] if ok else None))
+
+
+def vrmi(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "vrmi.cli", "measure", *map(str, args)],
+                          capture_output=True, text=True)
+
+
+def test_vrmi_measure_writes_three_files_and_compares(tmp_path: Path) -> None:
+    write_session(tmp_path / "now.mcap")
+    write_session(tmp_path / "left.mcap", side="left")
+    out = tmp_path / "out"
+    r = vrmi(tmp_path / "now.mcap", "-o", out, "--compare", tmp_path / "left.mcap")
+    assert r.returncode == 0, r.stderr
+    assert "not compared" in r.stdout and "left hand" in r.stdout
+    doc = json.loads((out / "measures.json").read_text())
+    pip = doc["rom"]["index_pip_flexion"]
+    assert pip["max_deg"] == pytest.approx(90, abs=0.5) and pip["min_deg"] == pytest.approx(0, abs=0.5)
+    assert doc["tam"]["middle"]["tam_deg"] == pytest.approx(0, abs=0.5)
+    assert any("default intrinsics" in c for c in doc["caveats"])
+    assert doc["dimensions"]["relative"] and doc["comparison"]["status"] == "not compared"
+    rows = (out / "angles.csv").read_text().splitlines()
+    assert len(rows) == 151 and rows[21].split(",")[3] == ""  # frame 20 lost
+    assert (out / "report.pdf").read_bytes().startswith(b"%PDF")
+    again = vrmi(tmp_path / "now.mcap", "-o", tmp_path / "same", "--compare", tmp_path / "now.mcap")
+    same = json.loads((tmp_path / "same" / "measures.json").read_text())["comparison"]
+    assert same["status"] == "ok" and same["rom"]["index_pip_flexion"]["arc_deg_change_deg"] == 0
+    assert again.returncode == 0
+
+
+def test_bad_sessions_end_in_one_line_and_leave_nothing(tmp_path: Path) -> None:
+    mesh = tmp_path / "mesh.mcap"
+    with SessionWriter(mesh, MeshSessionHeader(Intrinsics(500, 500, 320, 240, 640, 480), 30.0)):
+        pass
+    corrupt = tmp_path / "corrupt.mcap"
+    corrupt.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 64)
+    newer = tmp_path / "newer.mcap"
+    message = {"format": "vrmi.session/2", "kind": "hand"}
+    with open(newer, "wb") as f:
+        w = Writer(f)
+        w.start()
+        schema = w.register_schema("vrmi.SessionHeader", "jsonschema",
+                                   json.dumps(codec.HEADER_SCHEMA).encode())
+        w.add_message(w.register_channel("/vrmi/header", "json", schema), log_time=0,
+                      data=json.dumps(message).encode(), publish_time=0)
+        w.finish()
+    for path, why in ((mesh, "mesh-only"), (corrupt, "not a vrmi session"), (newer, "vrmi.session/2")):
+        out = tmp_path / f"out-{path.stem}"
+        r = vrmi(path, "-o", out)
+        assert r.returncode == 2 and why in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
+        assert not out.exists()
