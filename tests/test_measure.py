@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import sqlalchemy as sa
 from mcap.writer import Writer
 
 from vrmi.hand import load_hand_model
@@ -73,8 +74,13 @@ def test_flexion_seen_from_the_side_is_confident_and_face_on_is_not() -> None:
     side[:, 0:3] = [0.0, np.pi / 2, 0.0]  # the hand turned a quarter about the camera's y
     _, view = measured(side)
     assert front[0, k] < 0.2 < 0.8 < view[0, k]
-    conf = angles.confidences(np.array([0.5]), view)
+    conf = angles.confidences(np.array([0.5]), view, np.zeros_like(view, dtype=bool))
     assert conf[0, k] == pytest.approx(0.5 * view[0, k])
+    limits = angles.clinical_limits(ART)
+    assert tuple(limits[k]) == pytest.approx((-5, 115))  # the articulation's PIP range
+    pinned = angles.at_limit(np.full((1, 22), 115.0), limits)
+    assert pinned[0, k] and angles.confidences(np.array([0.5]), view, pinned)[0, k] == pytest.approx(
+        0.5 * view[0, k] * angles.AT_LIMIT_FACTOR)
 
 
 def test_rom_takes_confident_frames_and_says_when_it_could_not() -> None:
@@ -195,3 +201,33 @@ def test_bad_sessions_end_in_one_line_and_leave_nothing(tmp_path: Path) -> None:
         assert r.returncode == 2 and why in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1
         assert not out.exists()
+
+
+def test_measures_are_kept_with_the_visit_audited_and_trended(database, tmp_path: Path) -> None:
+    import secrets
+
+    from vrmi.clinic import audit, visits
+    from vrmi.clinic.access import Refusal
+    from vrmi.clinic.measurements import measure_trend, store_measures
+    from vrmi.clinic.schema import AuditEvent, Clinician
+    from vrmi.clinic.vault import Sealer
+    from vrmi.pipeline.measure import run_measure
+
+    write_session(tmp_path / "s.mcap")
+    doc = run_measure(tmp_path / "s.mcap", tmp_path / "out")
+    with database.session() as s:
+        doctor = Clinician(username=f"d-{secrets.token_hex(4)}", display_name="d", password_hash="-")
+        s.add(doctor)
+        s.flush()
+        p = visits.create_patient(s, Sealer(secrets.token_bytes(32)), doctor, reference="MRN-1")
+        v = visits.create_visit(s, doctor, p.id, protocol="rom")
+        r = visits.add_recording(s, v, "recording", "upload", "k1", "0" * 64, 10, actor="system")
+        rows = store_measures(s, v, r.id, doc, "system")
+        assert len(rows) == 22 + 5 + 5 + 4
+        with pytest.raises(Refusal, match="no such recording"):
+            store_measures(s, v, "nope", doc, "system")
+        trend = measure_trend(s, p.id, "rom:index_pip_flexion")
+        assert len(trend) == 1 and trend[0][2]["max_deg"] == pytest.approx(90, abs=0.5)
+        events = s.scalars(sa.select(AuditEvent).where(AuditEvent.action == "store_measures")).all()
+        assert [e.detail["measures"] for e in events] == [36]
+        assert audit.verify(s).broken_at is None

@@ -21,6 +21,9 @@ any pose (fitted or true) is measured the same way:
    |cos| of the angle between the camera ray and the rotation axis (for flexion: the normal
    of the plane the two bones span). A session does not record occlusion, so it is not in
    the confidence (docs/measures.md says so).
+5. A value at the fit's joint limit (within AT_LIMIT_DEG) is the solver's bound, not a
+   measurement: the fit wanted to go further (or the joint really does, beyond the model's
+   range), so its confidence is cut to AT_LIMIT_FACTOR of itself.
 
 The wrist: a session holds the hand's rotation relative to the camera, not to the forearm,
 and the 21 keypoints have no forearm point, so no wrist flexion or deviation is defined.
@@ -78,6 +81,8 @@ def _specs() -> tuple[AngleSpec, ...]:
 
 ANGLES: tuple[AngleSpec, ...] = _specs()
 ANGLE_NAMES: tuple[str, ...] = tuple(s.name for s in ANGLES)
+AT_LIMIT_DEG = 1.0
+AT_LIMIT_FACTOR = 0.25
 _SIGNS = np.array([s.sign for s in ANGLES])
 _DOFS = np.array([s.dof for s in ANGLES])
 
@@ -162,7 +167,20 @@ def view_factors(art: Articulation, model: HandModel, hand: PosedHand) -> np.nda
     return np.where(hand.tracked[:, None], np.nan_to_num(cos), 0.0)
 
 
-def confidences(scores: np.ndarray, view: np.ndarray) -> np.ndarray:
-    """Step 4. scores: (N,) the detector's hand score per frame (0 when lost); view: (N, 22)
-    from view_factors -> (N, 22) confidence in [0, 1]."""
-    return np.clip(np.nan_to_num(scores)[:, None] * view, 0.0, 1.0)
+def clinical_limits(art: Articulation) -> np.ndarray:
+    """(22, 2) the fit's (lowest, highest) value of each angle, clinical degrees."""
+    lims = np.degrees(np.stack([art.lower[6:][_DOFS], art.upper[6:][_DOFS]], axis=1)) * _SIGNS[:, None]
+    return np.sort(lims, axis=1)
+
+
+def at_limit(angles: np.ndarray, limits: np.ndarray) -> np.ndarray:
+    """(N, 22) clinical degrees, (22, 2) from clinical_limits -> (N, 22) bool: at a limit."""
+    with np.errstate(invalid="ignore"):
+        return (np.abs(angles - limits[:, 0]) < AT_LIMIT_DEG) | (np.abs(angles - limits[:, 1]) < AT_LIMIT_DEG)
+
+
+def confidences(scores: np.ndarray, view: np.ndarray, pinned: np.ndarray) -> np.ndarray:
+    """Steps 4-5. scores: (N,) the detector's hand score per frame (0 when lost); view: (N, 22)
+    from view_factors; pinned: (N, 22) from at_limit -> (N, 22) confidence in [0, 1]."""
+    conf = np.nan_to_num(scores)[:, None] * view * np.where(pinned, AT_LIMIT_FACTOR, 1.0)
+    return np.clip(conf, 0.0, 1.0)

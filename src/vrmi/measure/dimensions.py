@@ -74,3 +74,25 @@ def opposition_score(times: np.ndarray, frames: np.ndarray, keypoints: np.ndarra
     if reached is None:
         return {"status": "ok", "score": 0, "place": "none reached", "scale": "Kapandji (0-10), approximated"}
     return {"status": "ok", "score": reached["level"], **reached, "scale": "Kapandji (0-10), approximated"}
+
+
+def composite_flexion(times: np.ndarray, frames: np.ndarray, keypoints: np.ndarray, relative: bool) -> dict:
+    """Per finger, the closest its tip came to the distal palmar crease (full composite
+    flexion reads near 0). keypoints: (N, 21, 3) metres, NaN where lost.
+
+    The crease is placed on the palm a quarter of the way from the finger's MCP keypoint to
+    the wrist's; keypoints are joint centres, so a tip touching the crease reads about a
+    finger's thickness (1-2 cm) rather than 0.
+    """
+    ok = np.isfinite(keypoints).all(axis=(1, 2))
+    if not ok.any():
+        return {f: not_enough("no tracked frame") for f in FINGERS[1:]}
+    kp = keypoints[ok]
+    out = {}
+    for f, name in enumerate(FINGERS[1:], start=1):
+        mcp, tip = kp[:, 4 * f + 1], kp[:, 4 * f + 4]
+        d = np.linalg.norm(tip - (mcp + 0.25 * (kp[:, 0] - mcp)), axis=-1)
+        i = int(np.argmin(d))
+        out[name] = {"status": "ok", "distance_mm": 1000 * float(d[i]), "frame": int(frames[ok][i]),
+                     "time_s": float(times[ok][i]), "relative": relative}
+    return out

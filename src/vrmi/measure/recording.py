@@ -10,7 +10,7 @@ from vrmi.hand import HandModel, HandShape
 from vrmi.hand.articulation import build_articulation
 from vrmi.hand.model import FINGERS
 from vrmi.measure import angles as am
-from vrmi.measure.dimensions import finger_span, hand_dimensions, opposition_score
+from vrmi.measure.dimensions import composite_flexion, finger_span, hand_dimensions, opposition_score
 from vrmi.measure.motion import LOW_CONFIDENCE, active_rom, total_active_motion
 from vrmi.measure.normals import NORMAL_ROM, ROM_SOURCE, TAM_SOURCE
 from vrmi.measure.tapping import finger_tapping
@@ -34,6 +34,15 @@ class Measured:
     measures: dict  # plain JSON (docs/measures.md)
 
 
+def across_image(points: np.ndarray) -> np.ndarray:
+    """(N, 3) camera-space points -> (N, 2) their motion across the image, in metres at their
+    median depth. One camera places a point across the image to a pixel but in depth only
+    loosely (the fit's depth jitters by millimetres from frame to frame), so tremor is read
+    from the motion the camera sees: a tremor wholly along the line of sight is not measured."""
+    depth = np.nanmedian(points[:, 2]) if np.isfinite(points[:, 2]).any() else 1.0
+    return points[:, :2] / points[:, 2:3] * depth
+
+
 def _tam(rom: dict) -> dict:
     out = {f: total_active_motion([rom[f"{f}_{j}_flexion"] for j in ("mcp", "pip", "dip")])
            for f in FINGERS[1:]}
@@ -41,7 +50,7 @@ def _tam(rom: dict) -> dict:
     return out
 
 
-def _caveats(scale_source: str, intrinsics_source: str, rom: dict) -> list[str]:
+def _caveats(scale_source: str, intrinsics_source: str, rom: dict, at_limit_share: dict) -> list[str]:
     out = ["Occlusion is not recorded in a session: a hidden joint's confidence falls only with "
            "the view and the detection, not with what covers it.",
            "Angles are those of the fitted hand, bounded by its joint limits (e.g. MCP "
@@ -52,6 +61,10 @@ def _caveats(scale_source: str, intrinsics_source: str, rom: dict) -> list[str]:
                    "span and tremor and tapping amplitudes are relative.")
     if intrinsics_source != "file":
         out.append("Camera: default intrinsics (a 60 degree field of view assumed), not calibrated.")
+    pinned = [k for k, share in at_limit_share.items() if share > 0.05]
+    if pinned:
+        out.append("More than 5 % of the frames at the fit's joint limit (the solver's bound, not a "
+                   f"measurement; their confidence is cut to a quarter): {', '.join(pinned)}.")
     low = [k for k, r in rom.items() if r.get("low_confidence")]
     if low:
         out.append(f"Low confidence (fewer than 3 frames at confidence >= {LOW_CONFIDENCE}: seen "
@@ -67,14 +80,18 @@ def measure_recording(model: HandModel, shape: HandShape, scale_source: str, int
     scale_source and intrinsics_source: the session header's.
 
     1. Angles and their confidence per frame (angles.py).
-    2. Range per angle, TAM per finger, opposition, span, dimensions, tremor, tapping.
+    2. Range per angle, TAM per finger, opposition, span, composite flexion, dimensions,
+       tremor, tapping.
     """
     art = build_articulation(model)
     hand = am.pose_hand(model, shape, quats, translations)
     angles = am.clinical_angles(art, hand)
-    conf = am.confidences(np.where(hand.tracked, scores, 0.0), am.view_factors(art, model, hand))
+    pinned = am.at_limit(angles, am.clinical_limits(art))
+    conf = am.confidences(np.where(hand.tracked, scores, 0.0), am.view_factors(art, model, hand), pinned)
     rom = {s.name: active_rom(angles[:, k], conf[:, k], times, frames) | {"normal_deg": NORMAL_ROM[s.name]}
            for k, s in enumerate(am.ANGLES)}
+    limit_share = {s.name: float(pinned[hand.tracked, k].mean()) if hand.tracked.any() else 0.0
+                   for k, s in enumerate(am.ANGLES)}
     rest = model.rest(shape)
     dims = hand_dimensions(rest.keypoints, scale_source)
     kp = hand.keypoints
@@ -84,12 +101,14 @@ def measure_recording(model: HandModel, shape: HandShape, scale_source: str, int
         "tam": _tam(rom), "tam_source": TAM_SOURCE,
         "opposition": opposition_score(times, frames, kp, dims["hand_length_mm"] / 1000),
         "span": finger_span(times, frames, kp, dims["relative"]),
+        "composite_flexion": composite_flexion(times, frames, kp, dims["relative"]),
         "dimensions": dims,
-        "tremor": {f: tremor(times, kp[:, tip]) for f, tip in _TIPS.items()},
+        "tremor": {f: tremor(times, across_image(kp[:, tip])) for f, tip in _TIPS.items()},
         "tapping": finger_tapping(times, np.linalg.norm(kp[:, 4] - kp[:, 8], axis=-1)),
         "wrist": WRIST,
         "low_confidence_share": {s.name: float((conf[hand.tracked, k] < LOW_CONFIDENCE).mean())
                                  if hand.tracked.any() else 1.0 for k, s in enumerate(am.ANGLES)},
-        "caveats": _caveats(scale_source, intrinsics_source, rom),
+        "at_limit_share": limit_share,
+        "caveats": _caveats(scale_source, intrinsics_source, rom, limit_share),
     }
     return Measured(times, frames, angles, conf, kp, measures)

@@ -4,7 +4,7 @@ the way movement-disorder clinics score it (taps, rate, amplitude, and their dec
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import find_peaks
+from scipy.signal import find_peaks, savgol_filter
 
 from vrmi.measure.motion import not_enough
 from vrmi.measure.signals import evenly_sampled
@@ -12,6 +12,9 @@ from vrmi.measure.signals import evenly_sampled
 MIN_TAPS = 3
 MAX_RATE_HZ = 8.0  # faster than anyone taps: closings nearer than this are one
 PROMINENCE = 0.3  # of the distance's 5-95 % spread: smaller dips are not taps
+# The fit's fingertips jitter from frame to frame; a quadratic Savitzky-Golay fit over this
+# long a window (5 frames at 30 Hz) calms it and keeps a 4 Hz cycle's extremes within 4 %.
+SMOOTH_S = 0.17
 
 
 def _trend(values: np.ndarray) -> tuple[float, float]:
@@ -24,7 +27,7 @@ def _trend(values: np.ndarray) -> tuple[float, float]:
 def finger_tapping(times: np.ndarray, distance: np.ndarray) -> dict:
     """times: (N,) seconds; distance: (N,) thumb tip to index tip, metres, NaN where lost.
 
-    1. The longest tracked stretch, evenly resampled.
+    1. The longest tracked stretch, evenly resampled, smoothed over SMOOTH_S.
     2. Closings: the distance's minima that stand out by PROMINENCE of its spread.
     3. Each tap (closing to closing): its amplitude, the widest opening less the closing
        before it, and its rate, 1 / the time between the closings.
@@ -34,7 +37,8 @@ def finger_tapping(times: np.ndarray, distance: np.ndarray) -> dict:
     t, d, rate = evenly_sampled(times, distance[:, None])
     if len(t) < 4:
         return not_enough("too few tracked frames")
-    d = d[:, 0]
+    window = max(int(SMOOTH_S * rate) // 2 * 2 + 1, 3)
+    d = savgol_filter(d[:, 0], window, 2) if len(d) > window else d[:, 0]
     spread = float(np.percentile(d, 95) - np.percentile(d, 5))
     closings, _ = find_peaks(-d, prominence=max(PROMINENCE * spread, 1e-6),
                              distance=max(int(rate / MAX_RATE_HZ), 1))

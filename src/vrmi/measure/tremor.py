@@ -27,11 +27,12 @@ def not_measurable(reason: str) -> dict:
 
 
 def tremor(times: np.ndarray, positions: np.ndarray) -> dict:
-    """times: (N,) seconds; positions: (N, 3) one fingertip, camera space, metres, NaN where lost.
+    """times: (N,) seconds; positions: (N, C) one fingertip, metres (C axes: 3 in space, 2
+    across the image), NaN where lost.
 
     1. The longest tracked stretch, evenly resampled (signals.evenly_sampled).
     2. Welch's power spectral density per axis (linear detrend per segment, which removes
-       the slow voluntary motion), summed over the three axes.
+       the slow voluntary motion), summed over the axes.
     3. The highest bin in the band; its frequency the power-weighted centre of its main
        lobe, its amplitude that of the sinusoid with the lobe's power: sqrt(2 P).
     """

@@ -3,7 +3,8 @@
 1. The header, the ROM table with the normal values beside it, TAM grades.
 2. Each finger's angles over time: confident values solid, low-confidence ones faint, the
    frames of the extremes marked.
-3. Tremor spectra, tapping, opposition, span, hand size.
+3. Tremor spectra, tapping, opposition, span, composite flexion, hand size, and the hand
+   (its fitted skeleton as the camera saw it) at its most flexed, most extended and widest.
 4. Every caveat, and the comparison with an earlier session when there is one.
 """
 
@@ -14,6 +15,7 @@ import textwrap
 
 import numpy as np
 
+from vrmi.hand.model import KEYPOINT_BONES
 from vrmi.measure import ANGLES, Measured
 from vrmi.measure.motion import LOW_CONFIDENCE
 
@@ -108,6 +110,10 @@ def _summary_lines(doc: dict) -> list[str]:
              "Finger lengths (mm): " + ", ".join(f"{k} {v:.0f}" for k, v in dims["finger_length_mm"].items()),
              f"Span (thumb to little tip): {span['span_mm']:.0f} mm{rel} at frame {span['frame']}"
              if span["status"] == "ok" else f"Span: {span['status']} ({span['reason']})"]
+    for f, c in doc["composite_flexion"].items():
+        lines.append(f"Composite flexion, {f} tip to distal palmar crease: {c['distance_mm']:.0f} mm{rel} "
+                     f"at frame {c['frame']} (between keypoints: touching reads 1-2 cm)"
+                     if c["status"] == "ok" else f"Composite flexion, {f}: {c['status']} ({c['reason']})")
     lines.append(f"Opposition ({opp['scale']}): {opp['score']}, {opp['place']}" if opp["status"] == "ok"
                  else f"Opposition: {opp['status']} ({opp['reason']})")
     if tap["status"] == "ok":
@@ -125,7 +131,31 @@ def _summary_lines(doc: dict) -> list[str]:
     return lines
 
 
-def _page_summary(pdf, plt, doc: dict) -> None:
+def _snapshots(fig, doc: dict, m: Measured) -> None:
+    """The fitted skeleton, projected as the camera saw it, at three chosen frames."""
+    flexion = [k for k, s in enumerate(ANGLES) if s.motion == "flexion" and s.finger != "thumb"]
+    total = np.nansum(m.angles[:, flexion], axis=1)
+    tracked = np.flatnonzero(np.isfinite(m.angles).all(axis=1))
+    if len(tracked) == 0:
+        return
+    picks = [("most flexed", tracked[np.argmax(total[tracked])]),
+             ("most extended", tracked[np.argmin(total[tracked])])]
+    if doc["span"]["status"] == "ok":
+        picks.append(("widest span", int(np.flatnonzero(m.frames == doc["span"]["frame"])[0])))
+    for n, (title, i) in enumerate(picks):
+        ax = fig.add_axes((0.07 + 0.3 * n, 0.05, 0.26, 0.2))
+        uv = m.keypoints[i, :, :2] / m.keypoints[i, :, 2:3]
+        for a, b in KEYPOINT_BONES:
+            ax.plot(uv[[a, b], 0], uv[[a, b], 1], "-", color="tab:brown", lw=1.5)
+        ax.plot(uv[:, 0], uv[:, 1], "o", ms=2.5, color="black")
+        ax.set_aspect("equal")
+        ax.invert_yaxis()  # image y runs down
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f"{title}: frame {int(m.frames[i])}, {m.times[i]:.2f} s", fontsize=7)
+
+
+def _page_summary(pdf, plt, doc: dict, m: Measured) -> None:
     fig = plt.figure(figsize=_PAGE)
     ax = fig.add_axes((0.1, 0.62, 0.85, 0.3))
     for f in _FINGERS:
@@ -144,6 +174,7 @@ def _page_summary(pdf, plt, doc: dict) -> None:
                 transform=ax.transAxes, fontsize=8, wrap=True)
     text = "\n".join(textwrap.fill(s, 100, subsequent_indent="    ") for s in _summary_lines(doc))
     fig.text(0.07, 0.55, text, fontsize=8, va="top")
+    _snapshots(fig, doc, m)
     pdf.savefig(fig)
     plt.close(fig)
 
@@ -183,6 +214,6 @@ def report_pdf(doc: dict, m: Measured) -> bytes:
     with PdfPages(buf, metadata={"Title": "vrmi hand measurements", "Creator": "vrmi measure"}) as pdf:
         _page_table(pdf, plt, doc)
         _page_angles(pdf, plt, doc, m)
-        _page_summary(pdf, plt, doc)
+        _page_summary(pdf, plt, doc, m)
         _page_caveats(pdf, plt, doc)
     return buf.getvalue()
