@@ -205,15 +205,19 @@ def all_frames_mae(clips: list[dict]) -> float:
 
 def rom_tam_errors(clip: dict) -> dict:
     got, truth = clip["got"].measures, clip["truth"].measures
-    rom = {}
+    rom, extremes = {}, {}
     for s in ANGLES:
         g, t = got["rom"][s.name], truth["rom"][s.name]
         if g["status"] == t["status"] == "ok" and t["arc_deg"] > 10:
             rom[s.name] = max(abs(g["min_deg"] - t["min_deg"]), abs(g["max_deg"] - t["max_deg"]))
+            extremes[s.name] = {"measured": [round(g["min_deg"], 1), round(g["max_deg"], 1)],
+                                "true": [round(t["min_deg"], 1), round(t["max_deg"], 1)],
+                                "confidence": [round(g["min_confidence"], 2), round(g["max_confidence"], 2)],
+                                "low_confidence": g["low_confidence"]}
     tam = {f: abs(got["tam"][f]["tam_deg"] - truth["tam"][f]["tam_deg"])
            for f in ("index", "middle", "ring", "little")
            if got["tam"][f]["status"] == truth["tam"][f]["status"] == "ok"}
-    return {"rom_extreme_error_deg": rom, "tam_error_deg": tam}
+    return {"rom_extreme_error_deg": rom, "rom_extremes": extremes, "tam_error_deg": tam}
 
 
 def _mean(values: list[float]) -> float | None:

@@ -78,6 +78,7 @@ def test_flexion_seen_from_the_side_is_confident_and_face_on_is_not() -> None:
     assert conf[0, k] == pytest.approx(0.5 * view[0, k])
     limits = angles.clinical_limits(ART)
     assert tuple(limits[k]) == pytest.approx((-5, 115))  # the articulation's PIP range
+    assert not angles.at_limit(np.full((1, 22), -5.0), limits)[0, k]  # straight rests at -5
     pinned = angles.at_limit(np.full((1, 22), 115.0), limits)
     assert pinned[0, k] and angles.confidences(np.array([0.5]), view, pinned)[0, k] == pytest.approx(
         0.5 * view[0, k] * angles.AT_LIMIT_FACTOR)

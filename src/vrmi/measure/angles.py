@@ -23,7 +23,8 @@ any pose (fitted or true) is measured the same way:
    the confidence (docs/measures.md says so).
 5. A value at the fit's joint limit (within AT_LIMIT_DEG) is the solver's bound, not a
    measurement: the fit wanted to go further (or the joint really does, beyond the model's
-   range), so its confidence is cut to AT_LIMIT_FACTOR of itself.
+   range), so its confidence is cut to AT_LIMIT_FACTOR of itself. Limits within
+   STRAIGHT_DEG of 0 (PIP -5, DIP -10) are left alone: a straight finger rests there.
 
 The wrist: a session holds the hand's rotation relative to the camera, not to the forearm,
 and the 21 keypoints have no forearm point, so no wrist flexion or deviation is defined.
@@ -81,8 +82,9 @@ def _specs() -> tuple[AngleSpec, ...]:
 
 ANGLES: tuple[AngleSpec, ...] = _specs()
 ANGLE_NAMES: tuple[str, ...] = tuple(s.name for s in ANGLES)
-AT_LIMIT_DEG = 1.0
+AT_LIMIT_DEG = 1.5
 AT_LIMIT_FACTOR = 0.25
+STRAIGHT_DEG = 15.0
 _SIGNS = np.array([s.sign for s in ANGLES])
 _DOFS = np.array([s.dof for s in ANGLES])
 
@@ -174,9 +176,11 @@ def clinical_limits(art: Articulation) -> np.ndarray:
 
 
 def at_limit(angles: np.ndarray, limits: np.ndarray) -> np.ndarray:
-    """(N, 22) clinical degrees, (22, 2) from clinical_limits -> (N, 22) bool: at a limit."""
+    """(N, 22) clinical degrees, (22, 2) from clinical_limits -> (N, 22) bool: at a limit
+    that is not near straight."""
+    far = np.where(np.abs(limits) >= STRAIGHT_DEG, limits, np.nan)
     with np.errstate(invalid="ignore"):
-        return (np.abs(angles - limits[:, 0]) < AT_LIMIT_DEG) | (np.abs(angles - limits[:, 1]) < AT_LIMIT_DEG)
+        return (np.abs(angles - far[:, 0]) < AT_LIMIT_DEG) | (np.abs(angles - far[:, 1]) < AT_LIMIT_DEG)
 
 
 def confidences(scores: np.ndarray, view: np.ndarray, pinned: np.ndarray) -> np.ndarray:
