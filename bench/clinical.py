@@ -4,9 +4,10 @@ functions applied to the true poses, so the convention is the same and the error
 
     .venv/bin/python bench/clinical.py [--seconds 6]
 
-Three recordings of a hand other than the demo's (another shape, length, skin, light and
+Four recordings of a hand other than the demo's (another shape, length, skin, light and
 background), each from its own view: "rom" from 60 degrees to the side (fist,
-hyperextension, spread, opposition), "tapping" from 30 degrees (thumb to index at 2.5 Hz, the
+hyperextension, spread, opposition) and "rom-front" the same motion palm to the camera (the
+two views' disagreement is the multi-view check), "tapping" from 30 degrees (thumb to index at 2.5 Hz, the
 opening shrinking to half), "tremor" palm to the camera (held up, swaying slowly, a 6 Hz,
 2 mm tremor), the last processed twice: as vrmi process does by default and with
 --no-smoothing (the One Euro filter's effect on tremor). Writes out/bench/clinical.json; the
@@ -54,11 +55,11 @@ def _root(n: int, yaw_deg: float) -> np.ndarray:
     return np.tile((Rotation.from_euler("y", yaw_deg * _D) * palm_to_camera).as_rotvec(), (n, 1))
 
 
-def rom_motion(t: np.ndarray) -> np.ndarray:
-    """(N, 28): fist, hyperextension, spread, opposition."""
+def rom_motion(t: np.ndarray, yaw_deg: float = 60) -> np.ndarray:
+    """(N, 28): fist, hyperextension, spread, opposition, seen yaw_deg from the palm's front."""
     u = t / t[-1]
     p = np.zeros((len(t), 28))
-    p[:, 0:3] = _root(len(t), 60)
+    p[:, 0:3] = _root(len(t), yaw_deg)
     p[:, 3:6] = [0.0, 0.06, 0.42]
     fist, hyper, spread, opp = _bump(u, 0, 0.3), _bump(u, 0.3, 0.5), _bump(u, 0.5, 0.7), _bump(u, 0.7, 1)
     for f in range(4):
@@ -203,6 +204,16 @@ def all_frames_mae(clips: list[dict]) -> float:
                                             for c in clips])))
 
 
+def two_views(a: dict, b: dict) -> dict:
+    """The same motion seen from two views: how far the two measurements of each flexion
+    angle disagree (every tracked frame of both), as two real cameras on one hand would show."""
+    flexion = [k for k, s in enumerate(ANGLES) if s.motion == "flexion"]
+    d = np.abs(a["got"].angles[:, flexion] - b["got"].angles[:, flexion])
+    d = d[np.isfinite(d)]
+    return {"flexion_disagreement_deg_mean": float(d.mean()),
+            "flexion_disagreement_deg_median": float(np.median(d))}
+
+
 def rom_tam_errors(clip: dict) -> dict:
     got, truth = clip["got"].measures, clip["truth"].measures
     rom, extremes = {}, {}
@@ -236,16 +247,17 @@ def main() -> int:
     t = np.arange(int(args.seconds * FPS)) / FPS
     work = ROOT / "out" / "bench" / "clinical"
     rom = run_clip("rom", rom_motion(t), t, model, shape, work, args.reuse, 7)
+    front = run_clip("rom-front", rom_motion(t, 0), t, model, shape, work, args.reuse, 10)
     tap = run_clip("tapping", tapping_motion(t), t, model, shape, work, args.reuse, 8)
     shaky = run_clip("tremor", tremor_motion(t), t, model, shape, work, args.reuse, 9)
     raw = run_clip("tremor", tremor_motion(t), t, model, shape, work, args.reuse, 9, "-raw",
                    ("--no-smoothing",))
-    angles = angle_errors([rom, tap, shaky])
+    angles = angle_errors([rom, front, tap, shaky])
     rt = rom_tam_errors(rom)
     tremor = {f: v for f, v in shaky["got"].measures["tremor"].items() if v["status"] == "ok"}
     tremor_raw = {f: v for f, v in raw["got"].measures["tremor"].items() if v["status"] == "ok"}
     got_tap, true_tap = tap["got"].measures["tapping"], tap["truth"].measures["tapping"]
-    minutes = sum(c["duration_s"] for c in (rom, tap, shaky)) / 60
+    minutes = sum(c["duration_s"] for c in (rom, front, tap, shaky)) / 60
     result = {
         "angle_mae_deg": angles["angle_mae_deg"],
         "angle_mae_deg_worst_group": angles["angle_mae_deg_worst_group"],
@@ -260,11 +272,12 @@ def main() -> int:
         "tapping_amplitude_error_ratio": abs(got_tap["amplitude_mm"] / true_tap["amplitude_mm"] - 1)
         if got_tap["status"] == "ok" else None,
         "low_confidence_flagged_ratio": angles["low_confidence_flagged_ratio"],
-        "measure_seconds_per_minute": (rom["seconds"] + tap["seconds"] + shaky["seconds"]) / minutes,
+        "measure_seconds_per_minute": sum(c["seconds"] for c in (rom, front, tap, shaky)) / minutes,
         "detail": {"mae_deg_per_clip": {c: angle_errors([x])["angle_mae_deg"]
-                                        for c, x in (("rom, 60 deg", rom), ("tapping, 30 deg", tap),
-                                                     ("tremor, front", shaky))},
-                   "mae_deg_all_tracked_frames": all_frames_mae([rom, tap, shaky]),
+                                        for c, x in (("rom, 60 deg", rom), ("rom, front", front),
+                                                     ("tapping, 30 deg", tap), ("tremor, front", shaky))},
+                   "mae_deg_all_tracked_frames": all_frames_mae([rom, front, tap, shaky]),
+                   "two_views": two_views(rom, front),
                    "groups_mae_deg": angles["groups"], "per_joint": angles["per_joint"],
                    "frames_error_over_10": angles["frames_error_over_10"], **rt,
                    "tremor": {f: {k: v[k] for k in ("frequency_hz", "amplitude_mm")}
@@ -278,7 +291,8 @@ def main() -> int:
                                                             "amplitude_decrement", "reason")},
                    "tapping_truth": {k: true_tap.get(k) for k in ("taps", "rate_hz", "amplitude_mm",
                                                                    "amplitude_decrement")},
-                   "tracked": {"rom": rom["doc"]["frames"], "tapping": tap["doc"]["frames"],
+                   "tracked": {"rom": rom["doc"]["frames"], "rom-front": front["doc"]["frames"],
+                               "tapping": tap["doc"]["frames"],
                                "tremor": shaky["doc"]["frames"]},
                    "seconds_per_clip": args.seconds, "fps": FPS}}
     out = ROOT / "out" / "bench" / "clinical.json"

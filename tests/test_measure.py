@@ -153,6 +153,15 @@ def write_session(path: Path, side: str = "right", n: int = 150) -> None:
                                    p[i, 3:6] if ok else None))
 
 
+def test_no_joint_with_a_range_in_both_sessions_is_not_compared(tmp_path: Path) -> None:
+    from vrmi.pipeline.measure import compare, measure_session
+
+    write_session(tmp_path / "now.mcap")
+    write_session(tmp_path / "short.mcap", n=2)  # two frames: no range anywhere
+    c = compare(measure_session(tmp_path / "now.mcap"), measure_session(tmp_path / "short.mcap"))
+    assert c["status"] == "not compared" and "no joint has a range in both" in c["reason"]
+
+
 def vrmi(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "vrmi.cli", "measure", *map(str, args)],
                           capture_output=True, text=True)
