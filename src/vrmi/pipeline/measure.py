@@ -40,6 +40,8 @@ def measure_session(path: str | Path, mano_path: str | None = None) -> SessionMe
     header = session.hand_header()
     if not session.tracked.any():
         raise VrmiError(f"{path}: no tracked frame to measure")
+    if header.hand_model == "mano" and mano_path is None:
+        raise VrmiError(f"{path}: fitted with the MANO hand: give its pickle with --mano")
     model = load_hand_model(header.side, mano_path)
     if model.num_joints != len(header.joint_names):
         raise VrmiError(f"{path}: {len(header.joint_names)} joints, the {header.hand_model} hand "
