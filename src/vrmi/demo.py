@@ -32,6 +32,7 @@ def run(out: Path) -> int:
         ["export", session, "--format", "json", "-o", str(out / "frames.json")],
         ["overlay", session, "--input", video, "--video", str(out / "overlay.mp4"),
          "--sheet", str(out / "contact_sheet.png")],
+        ["measure", session, "-o", str(out / "measures")],  # measures.json, angles.csv, report.pdf
     ]:
         print(f"$ vrmi {' '.join(step)}", flush=True)
         if vrmi(step):
