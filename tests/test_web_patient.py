@@ -317,3 +317,34 @@ def test_stop_and_delete_while_sending(clinic, videos, tmp_path):
         deleted = s.scalars(sa.select(schema.AuditEvent.detail).where(
             schema.AuditEvent.visit_id == visit_id, schema.AuditEvent.action == "upload_deleted")).all()
     assert unfinished == [] and "video" not in kinds and len(deleted) >= 1, (unfinished, kinds, deleted)
+
+
+def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path):
+    """The page sends its landmarks while the patient follows the steps; the server fits the
+    hand to them and a doctor watching the visit's room gets tracked pose frames."""
+    from test_streaming_server import until as doctor_until
+
+    visit_id, secret = clinic.invite()
+    token = clinic.server.clinic.grants.issue(visit_id, "doctor", 600)
+    seen: dict = {}
+
+    async def watch() -> None:
+        pin = aiohttp.Fingerprint(bytes.fromhex(clinic.server.relay.fingerprint))
+        async with aiohttp.ClientSession() as http:
+            ws = await http.ws_connect(f"wss://127.0.0.1:{clinic.port}/ws/doctor", ssl=pin,
+                                       protocols=("vrmi.1", f"bearer.{token}"))
+            seen["state"] = await doctor_until(ws, lambda k, m: k == "state" and m["stream"], 90)
+            seen["pose"] = await doctor_until(ws, lambda k, p: k == "pose" and p.tracked, 90)
+            await ws.close()
+
+    out = drive({"video": str(videos["hd"]), "phone": False, "allowCamera": True, "steps": [
+        {"goto": f"{clinic.base}/join#invite={secret}"},
+        {"until": "s.screen === 'consent'"},
+        {"tap": "#consent-yes"},
+        {"until": "s.liveSent >= 6", "timeout_ms": 120_000},
+        {"signal": "live"},
+    ]}, on_signal=lambda name, s: clinic.call(watch(), 180), timeout_s=300)
+    assert out["stats"][-1]["liveSent"] >= 6
+    assert seen["state"]["stream"]["side"] in ("right", "left")
+    assert len(seen["pose"].quats) == len(seen["state"]["stream"]["moving"])
+    assert clinic.server.fits.step_ms, "the server fitted nothing"

@@ -1,6 +1,7 @@
 // The guided capture: each frame of the camera goes to the detector, is measured (light in the
 // frame, sharpness in the hand's box), observed and advised on (guidance.js), moves the
 // protocol on (protocol.js), and the hand is drawn over the preview.
+import { sendHand } from './live.js';
 import { advise, observe } from './guidance.js';
 import { grey, cropRect, laplacianVariance, LUMA_WIDTH, meanLuma, SHARPNESS_SIDE } from './image.js';
 import { CONNECTIONS } from './landmarks.js';
@@ -67,6 +68,7 @@ export async function captureFrame(state, video, overlay) {
   const c = state.capture;
   const t0 = performance.now();
   const hand = await detect(state.detector, video);
+  sendHand(state.link, hand, video.videoWidth, video.videoHeight);
   c.detectMs.push(performance.now() - t0);
   c.detections += 1;
   const obs = observe(hand, measure(video, hand), t0, c.last);

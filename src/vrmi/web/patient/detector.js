@@ -27,7 +27,7 @@ export function loadDetector(detector) {
   return detector.loading;
 }
 
-/** The first hand in the frame of source (a video element): {landmarks, world, label} as
+/** The first hand in the frame of source (a video element): {landmarks, world, label, score} as
  * plain [x, y, z] arrays, or null. */
 export async function detect(detector, source) {
   detector.latest = null;
@@ -39,5 +39,6 @@ export async function detect(detector, source) {
     landmarks: plain(r.multiHandLandmarks[0]),
     world: plain(r.multiHandWorldLandmarks && r.multiHandWorldLandmarks[0]),
     label: r.multiHandedness && r.multiHandedness[0] ? r.multiHandedness[0].label : 'Right',
+    score: r.multiHandedness && r.multiHandedness[0] ? r.multiHandedness[0].score : 0,
   };
 }

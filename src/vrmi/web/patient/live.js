@@ -6,7 +6,7 @@ import { CONTROL, decodeControl, encodeControl, encodeLandmarks, messageType } f
 
 const PING_MS = 2000;
 
-/** live: {ws, offsetUs, seq, rttUs} (state.live) -> connected; false when the server refuses. */
+/** live: {ws, offsetUs, seq, rttUs} (state.link) -> connected; false when the server refuses. */
 export async function startLive(live, device) {
   const r = await fetch('/api/device/connect', { method: 'POST', cache: 'no-store', credentials: 'omit',
     headers: { Authorization: `Bearer ${device}`, 'Content-Type': 'application/json' }, body: '{}' });
@@ -43,7 +43,7 @@ export function sendHand(live, hand, width, height) {
   if (!live.ws || live.ws.readyState !== WebSocket.OPEN) return;
   const captureUs = (performance.timeOrigin + performance.now()) * 1000 + live.offsetUs;
   const found = hand && hand.world && hand.world.length === 21;
-  live.ws.send(encodeLandmarks({ seq: live.seq++, captureUs, score: found ? 1 : 0, width, height,
+  live.ws.send(encodeLandmarks({ seq: live.seq++, captureUs, score: found ? hand.score : 0, width, height,
     side: found && hand.label === 'Right' ? 'left' : 'right',
     image: found ? hand.landmarks.map(([x, y]) => [x, y]) : null, world: found ? hand.world : null }));
 }

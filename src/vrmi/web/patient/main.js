@@ -4,6 +4,7 @@
 // then the hand's length while the video and photos are sent to the clinic (send.js); a
 // reload with something still to send goes straight to the sending.
 // window.vrmiPatient.stats() is what the browser tests read.
+import { startLive, stopLive } from './live.js';
 import { cameraProblem, countCameras, openCamera, stopCamera } from './camera.js';
 import { captureFrame } from './capture.js';
 import { loadDetector } from './detector.js';
@@ -29,7 +30,7 @@ function stats(s) {
     cameraProblem: s.camera.problem, facing: s.camera.facing, detections: c.detections, advice: c.advice,
     hand: Boolean(c.last && c.last.hand), step: c.run ? c.run.steps[c.run.index] ?? null : null,
     photos: Object.keys(c.photos), detectMs: c.detectMs.slice(-20), finished: c.finished, length: s.length,
-    recorderType: c.record ? c.record.type : null,
+    recorderType: c.record ? c.record.type : null, liveSent: s.link.seq,
     send: { phase: s.send.phase, percent: percentOf(s.send), total: s.send.total, doneBytes: s.send.doneBytes,
       current: s.send.current, items: s.send.items },
   };
@@ -80,6 +81,8 @@ async function startCamera() {
     return;
   }
   state.camera.problem = null;
+  // The doctor watches live while the patient follows the steps; the recording is sent after.
+  startLive(state.link, state.device).catch(() => {});
   $('stop').hidden = false;
   const video = $('video');
   video.srcObject = state.camera.stream;
@@ -135,6 +138,7 @@ async function finishCapture() {
   state.capture.running = false;
   state.capture.finished = true;
   const video = await stopRecording(state.capture.record);
+  stopLive(state.link);
   stopCamera(state.camera.stream);
   state.camera.stream = null;
   show(state, 'length');
@@ -195,6 +199,7 @@ async function stopAndDelete() {
   state.capture.running = false;
   if (state.capture.record && state.capture.record.recorder.state !== 'inactive') state.capture.record.recorder.stop();
   state.capture.record = null;
+  stopLive(state.link);
   stopCamera(state.camera.stream);
   state.camera.stream = null;
   state.capture.photos = {};
