@@ -104,7 +104,10 @@ def videos(tmp_path_factory) -> dict[str, Path]:
     it), the same made dark, and a corner of it with no hand (the shirt)."""
     if not VIDEO.is_file():
         pytest.skip(f"{VIDEO} is missing")
-    out = tmp_path_factory.mktemp("camera")
+    return make_cameras(tmp_path_factory.mktemp("camera"))
+
+
+def make_cameras(out: Path) -> dict[str, Path]:
     filters = {"hd": "fps=10,scale=1280:720", "dark": "fps=10,lutyuv=y=val*0.12",
                "nohand": "fps=10,crop=280:158:360:0,scale=640:360"}
     paths = {}
