@@ -10,10 +10,11 @@ the cookie. What a clinician may not see answers 404, as what does not exist doe
     GET    /api/patients?q=              -> {patients: [...]}, most recent visit first
     POST   /api/patients                 {reference?, name?, birth_date?} -> 201 {patient}
     DELETE /api/patients/ID              the patient, their visits and every stored object
-    GET    /api/patients/ID/visits       -> {visits: [...]}
-    POST   /api/patients/ID/visits       {protocol?, invite_hours?} -> 201 {visit, invite, code, expires_at}
+    GET    /api/patients/ID/visits       -> {visits: [... each with recording_list]}
+    POST   /api/patients/ID/visits       {protocol?, invite_hours?} -> 201 {visit, invite, code, qr,
+                                                                  expires_at}
     GET    /api/visits/ID                -> {visit, recordings, notices}
-    POST   /api/visits/ID/invite         a new link and code; the old ones stop working
+    POST   /api/visits/ID/invite         a new link, code and qr; the old ones stop working
     POST   /api/visits/ID/close
     POST   /api/visits/ID/watch          -> {token}: the relay's doctor token, ends with the session
     GET    /api/recordings/ID            the stored bytes (audited)
@@ -24,6 +25,7 @@ from __future__ import annotations
 from datetime import date, timedelta
 from typing import Any
 
+import qrcode
 from aiohttp import web
 
 from vrmi.clinic import access as acl
@@ -55,6 +57,15 @@ def _recording_json(r: schema.Recording) -> dict[str, Any]:
             "duration_s": r.duration_s, "parent_id": r.parent_id, "created_at": _iso(r.created_at)}
 
 
+def qr_rows(text: str) -> list[str]:
+    """text as a QR code's modules, a string of 0 and 1 a row, no margin: the page draws it
+    (made here, so the page loads no QR library and the link goes nowhere else)."""
+    qr = qrcode.QRCode(error_correction=qrcode.constants.ERROR_CORRECT_M, border=0)
+    qr.add_data(text)
+    qr.make(fit=True)
+    return ["".join("1" if m else "0" for m in row) for row in qr.get_matrix()]
+
+
 class ClinicianApi:
     def __init__(self, server) -> None:
         self.server = server
@@ -75,7 +86,7 @@ class ClinicianApi:
 
     # --- who is asking --------------------------------------------------------------------
 
-    async def _who(self, request: web.Request) -> tuple[schema.Clinician, str | None]:
+    async def who(self, request: web.Request) -> tuple[schema.Clinician, str | None]:
         """The signed-in clinician (401 otherwise) and the client's address; a request that
         changes something must carry the session's CSRF value."""
         secret = request.cookies.get(accounts.COOKIE_NAME)
@@ -107,7 +118,7 @@ class ClinicianApi:
         return response
 
     async def signout(self, request: web.Request) -> web.Response:
-        await self._who(request)
+        await self.who(request)
         secret = request.cookies.get(accounts.COOKIE_NAME)
         await in_session(self.server, lambda s: accounts.sign_out(s, secret))
         response = web.json_response({"signed_out": True})
@@ -115,20 +126,20 @@ class ClinicianApi:
         return response
 
     async def me(self, request: web.Request) -> web.Response:
-        clinician, _ = await self._who(request)
+        clinician, _ = await self.who(request)
         return web.json_response(self._me_json(clinician, request.cookies[accounts.COOKIE_NAME]))
 
     # --- patients --------------------------------------------------------------------------
 
     async def patients(self, request: web.Request) -> web.Response:
-        clinician, where = await self._who(request)
+        clinician, where = await self.who(request)
         q = request.query.get("q", "").strip()[:64] or None
         found = await in_session(self.server, lambda s: visits.list_patients(
             s, self.server.clinic.sealer, clinician, search=q, address=where))
         return web.json_response({"patients": [_patient_json(p) for p in found]})
 
     async def new_patient(self, request: web.Request) -> web.Response:
-        clinician, where = await self._who(request)
+        clinician, where = await self.who(request)
         body = await json_body(request, self.server.relay.limits)
         born = field(body, "birth_date", required=False, max_len=10)
         try:
@@ -143,7 +154,7 @@ class ClinicianApi:
         return web.json_response({"patient": _patient_json(p)}, status=201)
 
     async def delete_patient(self, request: web.Request) -> web.Response:
-        clinician, where = await self._who(request)
+        clinician, where = await self.who(request)
         pid = request.match_info["id"]
         keys = await in_session(self.server,
                                 lambda s: visits.delete_patient(s, clinician, pid, address=where))
@@ -154,18 +165,19 @@ class ClinicianApi:
     # --- visits ----------------------------------------------------------------------------
 
     async def visits(self, request: web.Request) -> web.Response:
-        clinician, where = await self._who(request)
+        clinician, where = await self.who(request)
         pid = request.match_info["id"]
 
         def work(s):
             vs = visits.list_visits(s, clinician, pid, address=where)
-            return [_visit_json(v, len(visits.list_recordings(s, v, actor=acl.actor(clinician))))
-                    for v in vs]
+            recs = [visits.list_recordings(s, v, actor=acl.actor(clinician)) for v in vs]
+            return [{**_visit_json(v, len(rs)), "recording_list": [_recording_json(r) for r in rs]}
+                    for v, rs in zip(vs, recs, strict=True)]
 
         return web.json_response({"visits": await in_session(self.server, work)})
 
     async def new_visit(self, request: web.Request) -> web.Response:
-        clinician, where = await self._who(request)
+        clinician, where = await self.who(request)
         body = await json_body(request, self.server.relay.limits)
         hours = field(body, "invite_hours", (int, float), required=False)
         ttl = self.server.config.invite_ttl_s if hours is None else float(hours) * 3600
@@ -184,11 +196,12 @@ class ClinicianApi:
                                  status=201)
 
     def _invitation(self, secret: str, code: str, ttl_s: float) -> dict[str, Any]:
-        return {"invite": self.server.invite_link(secret), "code": code,
+        link = self.server.invite_link(secret)
+        return {"invite": link, "code": code, "qr": qr_rows(link),
                 "expires_at": _iso(schema.utcnow() + timedelta(seconds=ttl_s))}
 
     async def visit(self, request: web.Request) -> web.Response:
-        clinician, where = await self._who(request)
+        clinician, where = await self.who(request)
         vid = request.match_info["id"]
 
         def work(s):
@@ -205,7 +218,7 @@ class ClinicianApi:
                 for n in invitations.notices(s, visit_id)]
 
     async def reinvite(self, request: web.Request) -> web.Response:
-        clinician, where = await self._who(request)
+        clinician, where = await self.who(request)
         vid, ttl = request.match_info["id"], self.server.config.invite_ttl_s
 
         def work(s):
@@ -216,7 +229,7 @@ class ClinicianApi:
         return web.json_response(self._invitation(secret, code, ttl))
 
     async def close(self, request: web.Request) -> web.Response:
-        clinician, where = await self._who(request)
+        clinician, where = await self.who(request)
         vid = request.match_info["id"]
 
         def work(s):
@@ -229,7 +242,7 @@ class ClinicianApi:
 
     async def watch(self, request: web.Request) -> web.Response:
         """A doctor token for the visit's live room, bound to this web session."""
-        clinician, where = await self._who(request)
+        clinician, where = await self.who(request)
         vid, secret = request.match_info["id"], request.cookies[accounts.COOKIE_NAME]
 
         def work(s):
@@ -244,7 +257,7 @@ class ClinicianApi:
         return web.json_response({"token": token, "visit": visit, "notices": notices})
 
     async def recording(self, request: web.Request) -> web.Response:
-        clinician, where = await self._who(request)
+        clinician, where = await self.who(request)
         rid = request.match_info["id"]
 
         def work(s):

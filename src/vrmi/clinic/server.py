@@ -86,6 +86,7 @@ class Clinic:
 
 class ClinicServer:
     def __init__(self, config: ClinicConfig) -> None:
+        from vrmi.clinic.annotations import AnnotationApi
         from vrmi.clinic.api import ClinicianApi
         from vrmi.clinic.device_api import DeviceApi
 
@@ -100,7 +101,8 @@ class ClinicServer:
         self.relay = RelayServer(cert, key, config.host, config.port, self.registry,
                                  public_host=config.public_host, limits=config.limits,
                                  trusted_proxies=config.trusted_proxies, room_api=False,
-                                 routes=ClinicianApi(self).routes() + DeviceApi(self).routes())
+                                 routes=ClinicianApi(self).routes() + DeviceApi(self).routes()
+                                 + AnnotationApi(self).routes())
         self.quic: QuicRelay | None = None
         self.fanout: Fanout | None = None  # with a broker: rooms shared by the instances
         self.recorder = LiveRecorder(self.clinic)
