@@ -34,6 +34,14 @@ def _sqlite_pragmas(dbapi_connection, _record) -> None:
     cur.execute("PRAGMA busy_timeout=10000")
     cur.execute("PRAGMA synchronous=FULL")  # acknowledged is on disk, even after a power cut
     cur.close()
+    # sqlite3 would open a transaction only at the first write, after the reads before it:
+    # two threads appending to the audit chain read the same head. BEGIN IMMEDIATE (below)
+    # takes the write lock first, so transactions do not interleave.
+    dbapi_connection.isolation_level = None
+
+
+def _sqlite_begin(connection) -> None:
+    connection.exec_driver_sql("BEGIN IMMEDIATE")
 
 
 class Database:
@@ -50,6 +58,7 @@ class Database:
             raise VrmiError(f"--database {safe_url(url)}: {e}") from None
         if self.sqlite:
             sa.event.listen(self.engine, "connect", _sqlite_pragmas)
+            sa.event.listen(self.engine, "begin", _sqlite_begin)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
 
     def migrate(self) -> None:
