@@ -10,6 +10,11 @@
 //   {"click": "SELECTOR"}               clicks an element (it must be visible)
 //   {"text": "SELECTOR"}                answers the element's text as "text"; with "expect":
 //                                       "WORDS", waits until the text holds them
+//   {"viewport": [W, H]}                resizes the page's window
+//   {"press": "KEY"}                    presses a key (Playwright's names: "Space", "ArrowLeft", "]")
+//   {"clickAt": [X, Y]}                 clicks the page at CSS pixel (X, Y), as a mouse would
+//   {"download": "SELECTOR", "to": F}   clicks an element that downloads a file, saved as F
+//   {"reload": true}                    reloads the page
 // and answers each with one JSON line: {stats, pageErrors} or {error, stats, pageErrors}.
 // The browser closes at the end of stdin. Exit status 0, or 2 when the page could not be opened.
 import { createInterface } from 'node:readline';
@@ -34,8 +39,16 @@ async function until(expr, timeoutMs) {
 }
 
 async function act(request) {
+  if (request.viewport) await page.setViewportSize({ width: request.viewport[0], height: request.viewport[1] });
+  if (request.reload) await page.reload();
   for (const [selector, value] of Object.entries(request.fill ?? {})) await page.fill(selector, value);
   if (request.click) await page.click(request.click, { timeout: 10_000 });
+  if (request.press) await page.keyboard.press(request.press);
+  if (request.clickAt) await page.mouse.click(request.clickAt[0], request.clickAt[1]);
+  if (request.download) {
+    const [download] = await Promise.all([page.waitForEvent('download', { timeout: 10_000 }), page.click(request.download)]);
+    await download.saveAs(request.to);
+  }
   if (!request.text) return undefined;
   const end = Date.now() + (request.timeout_ms ?? 20_000);
   for (;;) {

@@ -1,22 +1,13 @@
 // The clinic's side of the doctor's page (vrmi serve): sign in, the clinician's patients and
-// their visits, a new visit's invitation, and opening a visit to watch it. The session lives in
+// their visits (live state, recordings, re-invite, close), a new visit's invitation (link, code,
+// QR code), and opening a visit to watch it. The session lives in
 // an HttpOnly cookie the page never sees; state-changing calls carry the CSRF value the sign-in
 // answered. No token ever goes into the address bar.
 
-const $ = (id) => document.getElementById(id);
+import { startNotes } from './annotations.js';
+import { call } from './api.js';
 
-/** fetch() as JSON with the page's CSRF header -> [status, body]; a network error is status 0. */
-async function call(state, method, path, body) {
-  const headers = { 'X-Vrmi-CSRF': state.clinic.csrf || '' };
-  if (body !== undefined) headers['Content-Type'] = 'application/json';
-  try {
-    const r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
-    const json = r.headers.get('Content-Type')?.startsWith('application/json') ? await r.json() : {};
-    return [r.status, json];
-  } catch {
-    return [0, { error: 'the clinic cannot be reached; check the connection' }];
-  }
-}
+const $ = (id) => document.getElementById(id);
 
 function say(id, text) { $(id).textContent = text || ''; }
 
@@ -94,6 +85,11 @@ async function listPatients(state) {
   say('patients-error', body.patients.length ? '' : 'no patients yet');
 }
 
+const POLL_MS = 5000; // the visits' live state, while a patient is open
+// What each visit state means to the clinician.
+const STATES = { waiting: 'waiting for the patient', connected: 'patient connected', recording: 'recording',
+  processing: 'processing', ready: 'ready', closed: 'closed' };
+
 async function openPatient(state, patientId) {
   const [status, body] = await call(state, 'GET', `/api/patients/${patientId}/visits`);
   if (status !== 200) { expired(state, status, body, 'patients-error'); return; }
@@ -102,13 +98,59 @@ async function openPatient(state, patientId) {
   $('visits').replaceChildren(...body.visits.map((v) => visitRow(state, v)));
   $('patient').hidden = false;
   $('new-visit').onclick = () => newVisit(state, patientId);
+  clearTimeout(state.clinic.poll);
+  state.clinic.poll = setTimeout(() => { if (state.clinic.patient === patientId) openPatient(state, patientId); }, POLL_MS);
+}
+
+function element(tag, className, text) {
+  const e = document.createElement(tag);
+  if (className) e.className = className;
+  if (text !== undefined) e.textContent = text;
+  return e;
 }
 
 function visitRow(state, v) {
-  const b = document.createElement('button');
-  b.className = 'row';
-  b.textContent = `${new Date(v.created_at).toLocaleString()} · ${v.state} · ${v.recordings} recording(s)`;
-  b.addEventListener('click', () => openVisit(state, v.id));
+  const row = element('div', 'visit');
+  const open = element('button', 'row', `${new Date(v.created_at).toLocaleString()} · ${v.protocol}`);
+  open.type = 'button';
+  open.addEventListener('click', () => openVisit(state, v.id));
+  const shown = element('span', `state state-${v.state}`, STATES[v.state] || v.state);
+  row.append(open, ' ', shown);
+  if (v.state !== 'closed') row.append(' ', reinviteButton(state, v), ' ', closeButton(state, v));
+  const list = element('ul', 'recordings');
+  for (const r of v.recording_list || []) {
+    const secs = r.duration_s === null ? '' : ` · ${r.duration_s.toFixed(1)} s`;
+    list.append(element('li', '', `${r.kind} (${r.source}) · ${new Date(r.created_at).toLocaleTimeString()}${secs} · ${Math.ceil(r.size / 1024)} KiB`));
+  }
+  if (!list.childElementCount) list.append(element('li', '', 'no recordings yet'));
+  row.append(list);
+  return row;
+}
+
+function reinviteButton(state, v) {
+  const b = element('button', 'reinvite', 're-invite');
+  b.type = 'button';
+  b.title = 'a new link and code for the patient; the old ones stop working';
+  b.addEventListener('click', async () => {
+    const [status, body] = await call(state, 'POST', `/api/visits/${v.id}/invite`);
+    if (status !== 200) { expired(state, status, body, 'patients-error'); return; }
+    showInvitation(body);
+  });
+  return b;
+}
+
+// Closing ends the visit for good (its invitation and device revoked): a second click confirms.
+function closeButton(state, v) {
+  const b = element('button', 'close', 'close');
+  b.type = 'button';
+  b.addEventListener('click', async () => {
+    if (state.clinic.closing !== v.id) { state.clinic.closing = v.id; b.textContent = 'close for good?'; return; }
+    state.clinic.closing = null;
+    const [status, body] = await call(state, 'POST', `/api/visits/${v.id}/close`);
+    if (status !== 200) { expired(state, status, body, 'patients-error'); return; }
+    await openPatient(state, v.patient_id);
+  });
+  if (state.clinic.closing === v.id) b.textContent = 'close for good?';
   return b;
 }
 
@@ -124,6 +166,30 @@ function showInvitation(body) {
   $('invitation-link').value = body.invite;
   say('invitation-code', body.code);
   say('invitation-expires', new Date(body.expires_at).toLocaleString());
+  drawQr($('invitation-qr'), body.qr);
+  $('invitation-copy').onclick = async () => {
+    try {
+      await navigator.clipboard.writeText(body.invite);
+      $('invitation-copy').textContent = 'copied';
+    } catch { // no clipboard (not a secure context, or refused): selected, for Ctrl+C
+      $('invitation-link').select();
+      $('invitation-copy').textContent = 'press Ctrl+C';
+    }
+  };
+}
+
+/** rows: the QR code's modules, '1' dark, as the server made them; drawn with a 4-module margin. */
+function drawQr(canvas, rows) {
+  const n = rows.length + 8;
+  const scale = Math.max(1, Math.floor(Math.min(canvas.width, canvas.height) / n));
+  const g = canvas.getContext('2d');
+  canvas.width = canvas.height = n * scale;
+  g.fillStyle = '#fff';
+  g.fillRect(0, 0, canvas.width, canvas.height);
+  g.fillStyle = '#000';
+  rows.forEach((row, y) => {
+    for (let x = 0; x < row.length; x++) if (row[x] === '1') g.fillRect((x + 4) * scale, (y + 4) * scale, scale, scale);
+  });
 }
 
 /** One visit per page: opening another starts the page afresh on it. */
@@ -139,5 +205,13 @@ async function watchVisit(state, visitId, watch) {
   say('watching', `watching visit ${visitId} (patient ${body.visit.patient_id})`);
   say('notice', (body.notices || []).map((n) => n.message).join(' '));
   await openPatient(state, body.visit.patient_id);
+  await loadRecordings(state);
   watch(body.token);
+  await startNotes(state);
+}
+
+/** The open visit's recordings (their ids, for the annotations made on them). */
+export async function loadRecordings(state) {
+  const [status, body] = await call(state, 'GET', `/api/visits/${encodeURIComponent(state.clinic.visit)}`);
+  if (status === 200) state.clinic.recordings = body.recordings;
 }

@@ -2,15 +2,16 @@
 // its bones from the streamed rotations, interpolating between frames. This module makes the
 // page's one state object (state.js) and wires the others to it and to each other.
 // three.js comes from the server's /three/ (node_modules, no CDN).
-import { startClinic } from './clinic.js';
+import { updateNotes } from './annotations.js';
+import { loadRecordings, startClinic } from './clinic.js';
 import { connect, createRoom } from './connection.js';
 import { loadMeshes, loadModel, loadTexture } from './model.js';
 import { loadKeyframes, updateMoment } from './moment.js';
 import { choose, display, loadRecording, onPose, settleLatencies } from './playback.js';
 import { exposeForTests } from './probe.js';
-import { createScene, fitToWindow } from './scene.js';
+import { createScene, fitToWindow, frameHand } from './scene.js';
 import { createState } from './state.js';
-import { fail } from './stats.js';
+import { STATS_WINDOW, fail, push } from './stats.js';
 import * as ui from './ui.js';
 import { setupXR, startEmulator, updateXR } from './xr.js';
 
@@ -18,7 +19,11 @@ import { setupXR, startEmulator, updateXR } from './xr.js';
 const LOADS = {
   model: async (state) => { if (state.link.stream) await loadModel(state); },
   texture: (state, sha) => loadTexture(state, sha),
-  recording: async (state) => { if (await loadRecording(state)) ui.showRecording(state); },
+  recording: async (state) => {
+    if (!await loadRecording(state)) return;
+    ui.showRecording(state);
+    if (state.clinic.visit) await loadRecordings(state); // its id, for the annotations made on it
+  },
   meshes: async (state) => { await loadMeshes(state); ui.showMeshes(state); },
   keyframes: async (state, sha) => { if (await loadKeyframes(state, sha)) ui.showMomentOption(state); },
 };
@@ -46,9 +51,13 @@ function frame(state) {
   if (renderer.xr.isPresenting) updateXR(state);
   else controls.update();
   display(state, choose(state, nowMs, dt));
+  frameHand(state, dt);
+  updateNotes(state);
   updateMoment(state);
   ui.updateScrub(state);
   renderer.render(scene, camera);
+  // The page's own time: the wait for the GPU comes after, at the next frame's callback.
+  push(state.loop.scriptMs, performance.now() - nowMs, STATS_WINDOW);
   state.stats.rendered++;
   if (renderer.xr.isPresenting) state.stats.xrFrames++;
   if (state.stats.rendered % 10 === 0) ui.updateStatus(state);

@@ -82,12 +82,19 @@ function easeToNewest(view, list, nowMs) {
 function playOn(view, list, dtMs) {
   const [first, last] = ends(list);
   if (!view.paused) view.playUs += dtMs * 1000 * view.speed;
+  if (view.loop && !view.paused) loopOver(view, view.loop);
   if (view.playUs > last && view.source !== 'live') view.playUs = first; // loop a recording or a reconstruction
   view.playUs = Math.min(last, Math.max(first, view.playUs));
   const lo = bisect(list, view.playUs, 0, list.length - 1);
   const a = list[lo], b = list[Math.min(lo + 1, list.length - 1)];
   const span = b.captureUs - a.captureUs;
   return [a, b, span > 0 ? Math.min(1, Math.max(0, (view.playUs - a.captureUs) / span)) : 1];
+}
+
+// Past the loop's end: on from its start by as much (a slow frame may overshoot a short loop).
+function loopOver(view, [from, to]) {
+  if (view.playUs < from) view.playUs = from;
+  else if (view.playUs > to) view.playUs = from + ((view.playUs - from) % Math.max(1, to - from));
 }
 
 /** Shows choose()'s pick: the hand posed, or a reconstruction's mesh. */
@@ -122,6 +129,14 @@ export function goLive(view) {
   Object.assign(view, { source: 'live', paused: false, speed: 1, following: true });
 }
 
+export const SPEEDS = [0.1, 0.25, 0.5, 1, 2];
+
+/** The speed one step slower (by -1) or faster (+1) than now. */
+export function nextSpeed(view, by) {
+  const i = SPEEDS.findIndex((s) => s >= view.speed);
+  return SPEEDS[Math.min(SPEEDS.length - 1, Math.max(0, (i < 0 ? SPEEDS.length - 1 : i) + by))];
+}
+
 export function setSpeed(view, speed) {
   view.speed = speed;
   if (speed !== 1) view.following = false; // slow motion reviews what was received
@@ -138,12 +153,47 @@ export function setSource(state, source) {
 export function scrubTo(state, fraction) {
   const list = frames(state);
   if (!list.length) return false;
-  const { view } = state;
-  view.following = false;
-  view.paused = true;
   const [first, last] = ends(list);
-  view.playUs = first + (last - first) * fraction;
+  seek(state, first + (last - first) * fraction);
   return true;
+}
+
+/** Pauses on the next frame (by +1) or the previous one (-1) -> false when there is none. */
+export function stepFrame(state, by) {
+  const list = frames(state);
+  if (!list.length) return false;
+  const now = state.view.playUs;
+  const i = bisect(list, now, 0, list.length);
+  // i: the frame at or before the playback time; between two frames, -1 goes to i itself.
+  const at = list[i].captureUs >= now ? i : by < 0 ? i + 1 : i;
+  seek(state, list[Math.min(list.length - 1, Math.max(0, at + by))].captureUs);
+  return true;
+}
+
+/** Jumps to a capture time (µs) of the source played, paused there. */
+export function seek(state, us) {
+  Object.assign(state.view, { playUs: us, paused: true, following: false });
+}
+
+/** A mark for the loop: the first one is remembered, the second makes the loop (either order);
+ * a third clears it. -> the loop [fromUs, toUs], or null. */
+export function markLoop(view) {
+  if (view.loop) { view.loop = null; view.mark = null; }
+  else if (view.mark === null) view.mark = view.playUs;
+  else {
+    view.loop = [Math.min(view.mark, view.playUs), Math.max(view.mark, view.playUs)];
+    view.mark = null;
+    if (view.loop[1] - view.loop[0] < 1000) view.loop = null; // one moment is no span
+  }
+  return view.loop;
+}
+
+/** The played time and the source's length, µs from its first frame: [elapsed, total], or null. */
+export function playedTimes(state) {
+  const list = frames(state);
+  if (!list.length) return null;
+  const [first, last] = ends(list);
+  return [Math.min(last, Math.max(first, state.view.playUs)) - first, last - first];
 }
 
 /** Where the playback time is in the source's frames (0..1); null with fewer than two. */

@@ -1,6 +1,7 @@
 // For tests and the benchmark: window.vrmi, a read-only view of what the page has.
 import * as THREE from 'three';
 import { momentShownUs, ofRecording } from './moment.js';
+import { playedTimes } from './playback.js';
 import { fps, lossPercent, median } from './stats.js';
 import { statusShown } from './ui.js';
 
@@ -18,8 +19,68 @@ function snapshot(state) {
     arrivalMedianMs: median(stats.arrivals),
     fps: fps(stats), lastSeq: live.length ? live[live.length - 1].seq : null, lastDisplayed: stats.lastDisplayed,
     ...playbackSnapshot(state), error: stats.error, status: statusShown(), bones: hand.driven.length,
-    ...xrSnapshot(state),
+    ...xrSnapshot(state), ...workspaceSnapshot(state),
   };
+}
+
+function workspaceSnapshot(state) {
+  const { view, loop } = state;
+  const times = playedTimes(state);
+  const sorted = [...loop.scriptMs].sort((a, b) => a - b);
+  return {
+    source: view.source, paused: view.paused, speed: view.speed, playUs: view.playUs,
+    elapsedUs: times ? times[0] : null, totalUs: times ? times[1] : null, loop: view.loop, framing: view.framing,
+    mirrored: state.scene.mirror.scale.x < 0, timeText: document.getElementById('time').textContent,
+    scriptMsP95: sorted.length ? sorted[Math.floor(0.95 * (sorted.length - 1))] : null,
+    handScreen: state.hand.mesh ? toScreen(state, handMiddle(state)) : null,
+    notes: state.notes.list.map((n) => noteSnapshot(state, n)),
+  };
+}
+
+// The hand's middle: the mean of its bones, world space.
+function handMiddle(state) {
+  const { bones } = state.hand.mesh.skeleton;
+  const sum = new THREE.Vector3();
+  for (const b of bones) sum.add(b.getWorldPosition(new THREE.Vector3()));
+  return sum.divideScalar(bones.length);
+}
+
+/** A world point as CSS pixels of the canvas: [x, y, depth (NDC z)]. */
+function toScreen(state, p) {
+  const { camera, renderer } = state.scene;
+  const v = p.clone().project(camera);
+  const c = renderer.domElement;
+  return [(v.x + 1) / 2 * c.clientWidth, (1 - v.y) / 2 * c.clientHeight, v.z];
+}
+
+// A marker where it is drawn, and, for comparison, its anchor skinned a second way: as the GPU
+// does, from the bone matrices the last draw used (anchorPoint goes through the bones' own).
+function noteSnapshot(state, n) {
+  const { mesh } = state.hand;
+  const out = { id: n.id, colour: n.colour, body: n.body, t_us: n.t_us, visible: n.marker.visible,
+    opacity: n.marker.material.opacity, anchor: { triangle: n.anchor.triangle, bary: n.anchor.bary } };
+  if (!n.marker.visible || !mesh) return out;
+  const skinned = new THREE.Vector3();
+  const bary = n.anchor.bary;
+  const { index } = mesh.geometry;
+  for (let k = 0; k < 3; k++) {
+    const i = 3 * n.anchor.triangle + k;
+    skinned.addScaledVector(skinnedByBoneMatrices(mesh, index ? index.getX(i) : i), bary[k]);
+  }
+  return { ...out, screen: toScreen(state, n.marker.getWorldPosition(new THREE.Vector3())),
+    skinnedScreen: toScreen(state, skinned.applyMatrix4(mesh.matrixWorld)), world: n.marker.position.toArray() };
+}
+
+function skinnedByBoneMatrices(mesh, vi) {
+  const { position, skinIndex, skinWeight } = mesh.geometry.attributes;
+  const bound = new THREE.Vector3().fromBufferAttribute(position, vi).applyMatrix4(mesh.bindMatrix);
+  const out = new THREE.Vector3();
+  const m = new THREE.Matrix4();
+  for (let k = 0; k < 4; k++) {
+    const w = skinWeight.getComponent(vi, k);
+    if (w) out.addScaledVector(bound.clone().applyMatrix4(m.fromArray(mesh.skeleton.boneMatrices, 16 * skinIndex.getComponent(vi, k))), w);
+  }
+  return out.applyMatrix4(mesh.bindMatrixInverse);
 }
 
 function playbackSnapshot(state) {

@@ -12,7 +12,8 @@ const LIGHTING = {
   raking: ({ hemi, key, fill }) => { hemi.intensity = 0.25; key.intensity = 3.5; key.position.set(1, 0.08, 0.1); fill.intensity = 0; },
 };
 
-/** The scene drawn into container: {renderer, scene, camera, controls, lights, handRoot, recenter, scanMesh}. */
+/** The scene drawn into container: {renderer, scene, camera, controls, lights, handRoot, mirror,
+ * recenter, scanMesh}. */
 export function createScene(container) {
   const renderer = new THREE.WebGLRenderer({ antialias: true });
   renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
@@ -37,10 +38,13 @@ function addLights(scene) {
 }
 
 function addGroups(scene) {
-  // handRoot is what the doctor grabs in VR; recenter puts the hand's middle at its origin.
+  // handRoot is what the doctor grabs in VR; mirror flips it left-right about the hand's
+  // middle (three turns the faces of a mirrored mesh); recenter puts that middle at the origin.
   const handRoot = new THREE.Group();
+  const mirror = new THREE.Group();
   const recenter = new THREE.Group();
-  handRoot.add(recenter);
+  mirror.add(recenter);
+  handRoot.add(mirror);
   scene.add(handRoot);
   // Per-frame meshes of a reconstruction session (vrmi reconstruct), in camera space
   // (x right, y down, z forward): turned 180° about X into three's y-up, as the GLB's
@@ -52,7 +56,7 @@ function addGroups(scene) {
   scanMesh.frustumCulled = false;
   scanRoot.add(scanMesh);
   handRoot.add(scanRoot);
-  return { handRoot, recenter, scanMesh };
+  return { handRoot, mirror, recenter, scanMesh };
 }
 
 export function fitToWindow({ renderer, camera }) {
@@ -98,13 +102,52 @@ export function applyPose(state, a, b, alpha) {
   return true;
 }
 
+const _bone = new THREE.Vector3();
+
+// The mean of the bones' positions, in recenter's frame (which moves by position only).
+function boneMean(state, out) {
+  const { recenter } = state.scene;
+  const { bones } = state.hand.mesh.skeleton;
+  out.set(0, 0, 0);
+  for (const b of bones) out.add(recenter.worldToLocal(b.getWorldPosition(_bone)));
+  return out.divideScalar(bones.length);
+}
+
+// Centred once on the posed mesh's box; framing then keeps that point of the hand where it is.
 function centre(state) {
-  const { handRoot, recenter } = state.scene;
-  handRoot.updateMatrixWorld(true);
+  const { recenter } = state.scene;
+  state.scene.handRoot.updateMatrixWorld(true);
   const box = new THREE.Box3().setFromObject(state.hand.mesh, true);
-  const mid = box.getCenter(new THREE.Vector3());
-  recenter.position.sub(handRoot.worldToLocal(mid));
+  const mid = recenter.worldToLocal(box.getCenter(new THREE.Vector3()));
+  recenter.position.copy(mid).negate();
+  state.hand.firstCentre = recenter.position.clone();
+  state.hand.midFromBones = mid.sub(boneMean(state, new THREE.Vector3()));
   state.hand.centred = true;
+}
+
+const FOLLOW_S = 0.3; // how fast the view catches up with the hand (time constant)
+const _target = new THREE.Vector3();
+
+/** Keeps the hand framed: eases recenter so the hand's middle comes back to the origin as it
+ * moves through the patient's room ('follow'); 'space' leaves it where the first frame put it. */
+export function frameHand(state, dtMs) {
+  const { hand, view } = state;
+  if (!hand.mesh || !hand.centred || view.framing !== 'follow') return;
+  state.scene.handRoot.updateMatrixWorld(true);
+  _target.copy(boneMean(state, _target)).add(hand.midFromBones).negate();
+  const k = 1 - Math.exp(-Math.max(0, dtMs) / 1000 / FOLLOW_S);
+  state.scene.recenter.position.lerp(_target, Math.min(1, k));
+}
+
+/** 'follow' the hand, or show its motion through the room ('space') from where it began. */
+export function setFraming(state, framing) {
+  state.view.framing = framing;
+  if (framing === 'space' && state.hand.firstCentre) state.scene.recenter.position.copy(state.hand.firstCentre);
+}
+
+/** Left-right mirror view on or off. */
+export function setMirror(state, on) {
+  state.scene.mirror.scale.x = on ? -1 : 1;
 }
 
 /** Shows one of a reconstruction's meshes (s: {captureUs, geometry}). */

@@ -14,7 +14,7 @@ export function createState(token, scene) {
     // carries), the textures it can wear (the streamed one and its confidence map).
     hand: { scene: null, mesh: null, driven: [], rotations: 0, root: null, rootRest: new THREE.Vector3(), helper: null,
       base: null, texture: null, confidence: null, textureSha: null, textureInfo: null, textureLoads: 0,
-      centred: false },
+      centred: false, firstCentre: null, midFromBones: new THREE.Vector3() },
     // A reconstruction's meshes: [{captureUs, geometry}], and the one shown.
     scan: { list: [], shown: null, draco: new DRACOLoader().setDecoderPath('/three/examples/jsm/libs/draco/') },
     // Pose frames: live as received (newest last, each with arrivalMs), and a recording's.
@@ -23,16 +23,24 @@ export function createState(token, scene) {
     // and the shader's uniforms (map, mix).
     moment: { keyframes: [], sha: null, loads: 0, recording: null, index: -1, failed: -1, loading: false,
       texture: null, map: { value: null }, mix: { value: 0 } },
-    // The clinic's side (clinic.js): the CSRF value of the signed-in session, who, which visit.
-    clinic: { csrf: null, me: null, patient: null, visit: null },
-    view: { source: 'live', paused: false, speed: 1, playUs: 0, following: true },
+    // The clinic's side (clinic.js): the CSRF value of the signed-in session, who, which visit
+    // and its recordings (as GET /api/visits/ID lists them).
+    clinic: { csrf: null, me: null, patient: null, visit: null, recordings: [] },
+    // Annotations (annotations.js): the visit's, as the API gives them, each with its marker;
+    // pinning: the next click on the hand pins one; editing: the one whose form is open.
+    notes: { list: [], pinning: false, editing: null, draft: null, raycaster: new THREE.Raycaster() },
+    // loop: [fromUs, toUs] played over and over, or null; marks: the first mark of one.
+    // framing: 'follow' the hand or show its motion through the room ('space').
+    view: { source: 'live', paused: false, speed: 1, playUs: 0, following: true, loop: null, mark: null,
+      framing: 'follow', mirror: false },
     // The panel's view choices, read from the page by ui.js.
     display: { surface: null, wireframe: false, skeleton: false, lighting: null },
     stats: { received: 0, rejected: 0, rendered: 0, latencies: [], arrivals: [], frameTimes: [], seqs: [],
       patient: 'connecting', server: 'connecting', offsetUs: 0, rttUs: null, samples: [],
       modelLoads: 0, lastDisplayed: null, lastBytes: 0, error: null, xrFrames: 0 },
     // pendingLatency: live frames drawn in this callback, whose latency the next one takes.
-    loop: { lastMs: 0, pendingLatency: [] },
+    // scriptMs: the page's own time per frame (scene update, skinning, draw submission).
+    loop: { lastMs: 0, pendingLatency: [], scriptMs: [] },
     xr: { emulator: null, inputs: [],
       grab: { placePending: false, saved: null, pending: [], holders: [], startDist: 0, startScale: 1 } },
   };

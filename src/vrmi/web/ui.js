@@ -1,7 +1,8 @@
 // The page's controls and status line: the panel's view choices and playback buttons, the
 // new-room setup, the source and surface menus as blobs arrive, the scrub bar, the status text.
-import { goLive, playedFraction, scrubTo, setSource, setSpeed, togglePause } from './playback.js';
-import { applyViews } from './scene.js';
+import { goLive, markLoop, nextSpeed, playedFraction, playedTimes, scrubTo, setSource, setSpeed, stepFrame,
+  togglePause } from './playback.js';
+import { applyViews, setFraming, setMirror } from './scene.js';
 import { fps, lossPercent, median } from './stats.js';
 import { ofRecording } from './moment.js';
 
@@ -14,6 +15,8 @@ export function bindControls(state) {
     $(id).addEventListener('change', () => { readDisplay(state.display); applyViews(state); });
   }
   bindPlayback(state);
+  bindFrames(state);
+  bindKeys(state);
 }
 
 function readDisplay(display) {
@@ -21,20 +24,86 @@ function readDisplay(display) {
     skeleton: $('skeleton').checked, lighting: $('lighting').value });
 }
 
+const showPaused = (view) => { $('pause').textContent = view.paused ? 'play' : 'pause'; };
+
 function bindPlayback(state) {
   const { view } = state;
-  const showPaused = () => { $('pause').textContent = view.paused ? 'play' : 'pause'; };
-  $('pause').addEventListener('click', () => { togglePause(view); showPaused(); });
+  $('pause').addEventListener('click', () => { togglePause(view); showPaused(view); });
   $('live').addEventListener('click', () => {
     goLive(view);
     $('speed').value = '1'; $('source').value = 'live';
-    showPaused();
+    showPaused(view);
   });
   $('speed').addEventListener('change', () => setSpeed(view, Number($('speed').value)));
   $('source').addEventListener('change', () => setSource(state, $('source').value));
   $('scrub').addEventListener('input', () => {
-    if (scrubTo(state, Number($('scrub').value) / 1000)) showPaused();
+    if (scrubTo(state, Number($('scrub').value) / 1000)) showPaused(view);
   });
+  $('step-back').addEventListener('click', () => step(state, -1));
+  $('step-fwd').addEventListener('click', () => step(state, 1));
+  $('mark').addEventListener('click', () => {
+    const loop = markLoop(view);
+    $('loop').textContent = loop ? `loop ${clock(loop[0] - startUs(state))}–${clock(loop[1] - startUs(state))}`
+      : view.mark !== null ? `from ${clock(view.mark - startUs(state))}…` : '';
+    $('mark').textContent = loop ? 'clear loop' : view.mark !== null ? 'mark loop end' : 'mark loop';
+  });
+}
+
+function step(state, by) {
+  if (stepFrame(state, by)) showPaused(state.view);
+}
+
+const startUs = (state) => state.view.playUs - (playedTimes(state)?.[0] ?? 0);
+
+// Mirror, framing and screenshots.
+function bindFrames(state) {
+  $('mirror').addEventListener('change', () => setMirror(state, $('mirror').checked));
+  $('framing').addEventListener('change', () => setFraming(state, $('framing').value));
+  $('screenshot').addEventListener('click', () => screenshot(state));
+}
+
+/** The view as drawn now, as a PNG download (the canvas keeps no drawing buffer: drawn again). */
+export function screenshot(state) {
+  const { renderer, scene, camera } = state.scene;
+  renderer.render(scene, camera);
+  const a = document.createElement('a');
+  a.href = renderer.domElement.toDataURL('image/png');
+  const at = playedTimes(state);
+  a.download = `vrmi-${state.clinic.visit || 'hand'}-${at ? clock(at[0]).replace(':', 'm') : 'live'}.png`;
+  a.click();
+}
+
+const KEYS = {
+  ' ': (state) => { togglePause(state.view); showPaused(state.view); },
+  ArrowLeft: (state) => step(state, -1),
+  ArrowRight: (state) => step(state, 1),
+  '[': (state) => speedBy(state, -1),
+  ']': (state) => speedBy(state, 1),
+};
+
+function speedBy(state, by) {
+  const speed = nextSpeed(state.view, by);
+  setSpeed(state.view, speed);
+  $('speed').value = String(speed);
+}
+
+// Keys work anywhere but in a field being typed in; space is kept from also pressing the
+// button that has the focus.
+function bindKeys(state) {
+  const typing = (e) => e.target.closest?.('input:not([type=checkbox]):not([type=range]), textarea, select');
+  document.addEventListener('keydown', (e) => {
+    if (!KEYS[e.key] || typing(e) || e.ctrlKey || e.metaKey || e.altKey) return;
+    e.preventDefault();
+    KEYS[e.key](state);
+  });
+  document.addEventListener('keyup', (e) => { if (e.key === ' ' && !typing(e)) e.preventDefault(); });
+}
+
+/** µs as mm:ss.s. */
+export function clock(us) {
+  const tenths = Math.round(Math.max(0, us) / 1e5);
+  const m = Math.floor(tenths / 600);
+  return `${String(m).padStart(2, '0')}:${((tenths - 600 * m) / 10).toFixed(1).padStart(4, '0')}`;
 }
 
 /** The doctor key's page: a button that makes a room (create() -> the API's answer or null). */
@@ -57,6 +126,11 @@ export function showRecording(state) {
   const opt = $('source').querySelector('option[value=recording]');
   opt.disabled = false;
   opt.textContent = `recording (${state.frames.recording.length} frames)`;
+  // The patient is gone (an upload): the page opens on what they sent, not on a frozen stream.
+  if (state.stats.patient !== 'live' && state.view.source === 'live') {
+    $('source').value = 'recording';
+    $('source').dispatchEvent(new Event('change'));
+  }
 }
 
 export function showMeshes(state) {
@@ -79,8 +153,12 @@ export function showMomentOption(state) {
     : 'skin at this moment (key frames of another recording)';
 }
 
-// The scrub bar follows the playback time, but not while the doctor drags it.
+// The scrub bar follows the playback time, but not while the doctor drags it; the time
+// beside it says where (elapsed / total).
 export function updateScrub(state) {
+  const times = playedTimes(state);
+  const text = times ? `${clock(times[0])} / ${clock(times[1])}` : '–';
+  if ($('time').textContent !== text) $('time').textContent = text;
   const fraction = playedFraction(state);
   if (!state.view.following && fraction !== null && document.activeElement !== $('scrub')) {
     $('scrub').value = String(Math.round(1000 * fraction));
