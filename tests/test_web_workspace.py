@@ -22,7 +22,7 @@ from PIL import Image
 from test_hardening_page import Page, only_reported
 from test_web_clinic import PASSWORD, clinic  # noqa: F401 (fixture)
 from test_web_doctor import BACKGROUND, pytestmark  # noqa: F401 (skip mark)
-from vrmi.clinic import invitations, schema, visits
+from vrmi.clinic import annotations, invitations, schema, visits
 from vrmi.hand.articulation import build_articulation
 from vrmi.hand.model import HandShape
 from vrmi.pipeline.handmodel import model_glb, stream_info
@@ -113,7 +113,7 @@ def test_workspace_visit_player_and_annotations(clinic, tmp_path, right_hand, mo
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "patient-home"))
     shots = Path(os.environ.get("VRMI_SHOTS", tmp_path))
     shots.mkdir(parents=True, exist_ok=True)
-    _, vid = stored_visit(clinic, tmp_path, right_hand)
+    stored_visit(clinic, tmp_path, right_hand)
     page = Page(clinic.base_url + "/")
     try:
         page.ask(viewport=list(VIEW))
@@ -138,11 +138,11 @@ def test_workspace_visit_player_and_annotations(clinic, tmp_path, right_hand, mo
         assert abs(x - VIEW[0] / 2) < 0.1 * VIEW[0] and abs(y - VIEW[1] / 2) < 0.15 * VIEW[1], s["handScreen"]
 
         check_player(page, shots)
-        check_annotation(page, shots, vid)
+        check_annotation(page, shots, clinic)
         errors = page.errors()
     finally:
         page.close()
-    assert only_reported(errors, "status of 401") == []
+    assert only_reported(errors, "status of 401", "status of 409") == []  # the sign-in's, the stale save's
 
 
 def check_player(page, shots):
@@ -197,7 +197,8 @@ def check_player(page, shots):
     assert foreground(shots / "w4-download.png").sum() > 2000
 
 
-def check_annotation(page, shots, vid):
+def check_annotation(page, shots, server):
+    assert page.ask(press="End")["stats"]["elapsedUs"] == pytest.approx(59e6 / 30, abs=1)  # the most curled
     page.ask(click="#panel summary")
     s = page.ask(shot=str(shots / "w5-before-pin.png"))["stats"]
     page.ask(click="#panel summary")
@@ -215,14 +216,14 @@ def check_annotation(page, shots, vid):
     page.ask(click="#panel summary")
     at = s["playUs"]
 
-    for _ in range(24):  # 0.8 s back: the fingers less curled, the marker with them
+    for _ in range(30):  # 1 s back: the fingers less curled, the marker with them
         page.ask(press="ArrowLeft")
     s = page.ask(click="#panel summary")["stats"]
     page.until(f"s.rendered > {s['rendered'] + 60}")  # the view has followed the hand
     s = page.ask(shot=str(shots / "w7-moved.png"))["stats"]
     later = s["notes"][0]
     page.ask(click="#panel summary")
-    assert math.dist(later["screen"][:2], first[:2]) > 5, (later["screen"], first)
+    assert math.dist(later["screen"][:2], first[:2]) > 8, (later["screen"], first)
     assert math.dist(later["screen"][:2], later["skinnedScreen"][:2]) < 0.5
     # Out of its moment the marker is faint: still magenta over the skin (skin has less blue than green).
     assert later["opacity"] < 1
@@ -239,7 +240,25 @@ def check_annotation(page, shots, vid):
     s = page.until(f"s.rendered > {s['rendered'] + 120}")  # the view has followed the hand there
     again = s["notes"][0]
     assert math.dist(again["screen"][:2], first[:2]) < 1.5, (again["screen"], first)
-    figures(page, s)
+    stale_edit(page, shots, server, again["id"])
+    figures(page, page.until("s.rendered > 0"))
+
+
+def stale_edit(page, shots, server, note_id: int):
+    """Someone else saves the note while this page has it open: the page's save is refused,
+    theirs is listed, what was typed stays in the form, and saving again keeps it."""
+    page.ask(click="#note-list .note button:nth-of-type(2)")  # edit
+    with server.clinic.db.session() as s:
+        moreau = s.scalar(sa.select(schema.Clinician).where(schema.Clinician.username == "moreau"))
+        visit = annotations.require_annotation(s, moreau, str(note_id))[1]
+        (stored,) = annotations.list_annotations(s, server.clinic.sealer, visit, actor="system")
+        annotations.edit_annotation(s, server.clinic.sealer, moreau, str(note_id), stored.updated_at,
+                                    {"body": "theirs: a small cut"})
+    page.ask(fill={"#note-body": "mine: swollen, red"}, click="#note-save")
+    page.ask(text="#note-error", expect="changed by someone else")
+    page.ask(text="#note-list", expect="theirs: a small cut", shot=str(shots / "w8-stale.png"))
+    page.ask(click="#note-save")
+    page.ask(text="#note-list", expect="mine: swollen, red")
 
 
 def figures(page, s):

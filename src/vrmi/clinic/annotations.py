@@ -59,9 +59,10 @@ class Stale(acl.Refusal):
     """A save on a copy older than the one stored; `current` is the stored one."""
 
     def __init__(self, annotation_id: int, current: AnnotationView) -> None:
-        super().__init__(f"annotation {annotation_id} was changed by someone else at "
-                         f"{current.updated_at} since you opened it: your text is kept in the page; "
-                         "read theirs, then save again", 409)
+        at = current.updated_at[11:19]  # HH:MM:SS of the ISO time
+        super().__init__(f"annotation {annotation_id} was changed by someone else at {at} UTC "
+                         "since you opened it: your text is kept in the page; read theirs, then "
+                         "save again", 409)
         self.current = current
 
 

@@ -77,9 +77,15 @@ const KEYS = {
   ' ': (state) => { togglePause(state.view); showPaused(state.view); },
   ArrowLeft: (state) => step(state, -1),
   ArrowRight: (state) => step(state, 1),
+  Home: (state) => ends(state, 0),
+  End: (state) => ends(state, 1),
   '[': (state) => speedBy(state, -1),
   ']': (state) => speedBy(state, 1),
 };
+
+function ends(state, fraction) {
+  if (scrubTo(state, fraction)) showPaused(state.view);
+}
 
 function speedBy(state, by) {
   const speed = nextSpeed(state.view, by);
