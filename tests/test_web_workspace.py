@@ -137,6 +137,12 @@ def test_workspace_visit_player_and_annotations(clinic, tmp_path, right_hand, mo
         x, y, _ = s["handScreen"]
         assert abs(x - VIEW[0] / 2) < 0.1 * VIEW[0] and abs(y - VIEW[1] / 2) < 0.15 * VIEW[1], s["handScreen"]
 
+        # Its motion through the room, as an option: the hand drifts out of the middle.
+        s = page.ask(select={"#framing": "space"})["stats"]
+        x, y, _ = page.until(f"s.framing === 'space' && s.rendered > {s['rendered'] + 5} "
+                             "&& s.elapsedUs > 1500000")["handScreen"]
+        assert math.hypot(x - VIEW[0] / 2, y - VIEW[1] / 2) > 0.2 * VIEW[1], (x, y)
+        page.ask(select={"#framing": "follow"})
         check_player(page, shots)
         check_annotation(page, shots, clinic)
         errors = page.errors()

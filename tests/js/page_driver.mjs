@@ -10,6 +10,7 @@
 //   {"click": "SELECTOR"}               clicks an element (it must be visible)
 //   {"text": "SELECTOR"}                answers the element's text as "text"; with "expect":
 //                                       "WORDS", waits until the text holds them
+//   {"select": {"#id": "value", ...}}   picks an option of a <select>, as a user would
 //   {"viewport": [W, H]}                resizes the page's window
 //   {"press": "KEY"}                    presses a key (Playwright's names: "Space", "ArrowLeft", "]")
 //   {"clickAt": [X, Y]}                 clicks the page at CSS pixel (X, Y), as a mouse would
@@ -42,6 +43,7 @@ async function act(request) {
   if (request.viewport) await page.setViewportSize({ width: request.viewport[0], height: request.viewport[1] });
   if (request.reload) await page.reload();
   for (const [selector, value] of Object.entries(request.fill ?? {})) await page.fill(selector, value);
+  for (const [selector, value] of Object.entries(request.select ?? {})) await page.selectOption(selector, value);
   if (request.click) await page.click(request.click, { timeout: 10_000 });
   if (request.press) await page.keyboard.press(request.press);
   if (request.clickAt) await page.mouse.click(request.clickAt[0], request.clickAt[1]);
