@@ -34,14 +34,6 @@ def _sqlite_pragmas(dbapi_connection, _record) -> None:
     cur.execute("PRAGMA busy_timeout=10000")
     cur.execute("PRAGMA synchronous=FULL")  # acknowledged is on disk, even after a power cut
     cur.close()
-    # sqlite3 would open a transaction only at the first write, after the reads before it:
-    # two threads appending to the audit chain read the same head. BEGIN IMMEDIATE (below)
-    # takes the write lock first, so transactions do not interleave.
-    dbapi_connection.isolation_level = None
-
-
-def _sqlite_begin(connection) -> None:
-    connection.exec_driver_sql("BEGIN IMMEDIATE")
 
 
 class Database:
@@ -58,7 +50,6 @@ class Database:
             raise VrmiError(f"--database {safe_url(url)}: {e}") from None
         if self.sqlite:
             sa.event.listen(self.engine, "connect", _sqlite_pragmas)
-            sa.event.listen(self.engine, "begin", _sqlite_begin)
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
 
     def migrate(self) -> None:
@@ -77,6 +68,13 @@ class Database:
     def session(self) -> Iterator[Session]:
         """A transaction: committed when the block ends, rolled back if it raises."""
         with self._sessions() as s, s.begin():
+            if self.sqlite:
+                # sqlite3 opens a transaction only at the first write, after the reads before
+                # it: two threads appending to the audit chain would read the same head. The
+                # write lock first, so sessions do not interleave (raw connections unchanged).
+                raw = s.connection().connection.dbapi_connection
+                if raw is not None and not raw.in_transaction:
+                    raw.execute("BEGIN IMMEDIATE")
             yield s
 
     def dispose(self) -> None:
