@@ -11,7 +11,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 # hardening runs bench/fuzz.py, bench/soak.py and bench/crash.py itself.
-BENCHMARKS = ["pose", "texture", "texture_budget", "live", "rgbd", "hardening"]
+BENCHMARKS = ["pose", "texture", "texture_budget", "live", "rgbd", "hardening", "doctor"]
 
 
 def main(names: list[str]) -> int:

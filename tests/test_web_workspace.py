@@ -109,6 +109,17 @@ def a_finger(mask: np.ndarray, left: int) -> tuple[int, int]:
     return int(x), int(y)
 
 
+def to_the_visits(page) -> None:
+    """Signs in as the fixture's clinician and opens stored_visit's patient: its visits listed."""
+    page.ask(viewport=list(VIEW))
+    page.until("s.server === 'sign in, then open a visit'")
+    page.ask(fill={"#signin-user": "moreau", "#signin-password": PASSWORD},
+             click="#signin button[type=submit]")
+    page.ask(text="#patients", expect="MRN-7")
+    page.ask(click="#patients .row")
+    page.ask(text="#visits", expect="recording (upload)")
+
+
 def test_workspace_visit_player_and_annotations(clinic, tmp_path, right_hand, monkeypatch):  # noqa: F811
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "patient-home"))
     shots = Path(os.environ.get("VRMI_SHOTS", tmp_path))
@@ -116,13 +127,7 @@ def test_workspace_visit_player_and_annotations(clinic, tmp_path, right_hand, mo
     stored_visit(clinic, tmp_path, right_hand)
     page = Page(clinic.base_url + "/")
     try:
-        page.ask(viewport=list(VIEW))
-        page.until("s.server === 'sign in, then open a visit'")
-        page.ask(fill={"#signin-user": "moreau", "#signin-password": PASSWORD},
-                 click="#signin button[type=submit]")
-        page.ask(text="#patients", expect="MRN-7")
-        page.ask(click="#patients .row")
-        page.ask(text="#visits", expect="recording (upload)")
+        to_the_visits(page)
         page.ask(click="#visits .reinvite")
         page.ask(text="#invitation-code", expect="-", shot=str(shots / "w1-visits.png"))
         black = (np.asarray(Image.open(shots / "w1-visits.png").convert("L")) < 10).sum()

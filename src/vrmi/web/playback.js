@@ -106,6 +106,7 @@ export function display(state, pick) {
     if (pick) showScan(state, pick[2] < 0.5 ? pick[0] : pick[1]); // whole frames: meshes do not blend
   } else if (pick && applyPose(state, ...pick)) {
     state.stats.lastDisplayed = pick[1].seq;
+    state.stats.firstPoseMs ??= performance.now(); // since the page's navigation began
     if (view.source === 'live' && view.following && !pick[1].shown) {
       pick[1].shown = true;
       state.loop.pendingLatency.push(pick[1]);

@@ -31,7 +31,7 @@ function workspaceSnapshot(state) {
     source: view.source, paused: view.paused, speed: view.speed, playUs: view.playUs,
     elapsedUs: times ? times[0] : null, totalUs: times ? times[1] : null, loop: view.loop, framing: view.framing,
     mirrored: state.scene.mirror.scale.x < 0, timeText: document.getElementById('time').textContent,
-    scriptMsP95: sorted.length ? sorted[Math.floor(0.95 * (sorted.length - 1))] : null,
+    firstPoseMs: state.stats.firstPoseMs, scriptMsP95: sorted.length ? sorted[Math.floor(0.95 * (sorted.length - 1))] : null,
     handScreen: state.hand.mesh ? toScreen(state, handMiddle(state)) : null,
     notes: state.notes.list.map((n) => noteSnapshot(state, n)),
   };

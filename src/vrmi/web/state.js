@@ -37,7 +37,7 @@ export function createState(token, scene) {
     display: { surface: null, wireframe: false, skeleton: false, lighting: null },
     stats: { received: 0, rejected: 0, rendered: 0, latencies: [], arrivals: [], frameTimes: [], seqs: [],
       patient: 'connecting', server: 'connecting', offsetUs: 0, rttUs: null, samples: [],
-      modelLoads: 0, lastDisplayed: null, lastBytes: 0, error: null, xrFrames: 0 },
+      modelLoads: 0, lastDisplayed: null, lastBytes: 0, error: null, xrFrames: 0, firstPoseMs: null },
     // pendingLatency: live frames drawn in this callback, whose latency the next one takes.
     // scriptMs: the page's own time per frame (scene update, skinning, draw submission).
     loop: { lastMs: 0, pendingLatency: [], scriptMs: [] },
