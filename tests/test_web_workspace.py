@@ -150,10 +150,17 @@ def test_workspace_visit_player_and_annotations(clinic, tmp_path, right_hand, mo
         page.ask(select={"#framing": "follow"})
         check_player(page, shots)
         check_annotation(page, shots, clinic)
+        # Close: a second click confirms; the visit is closed for good, its room ended.
+        page.ask(click="#visits .close")
+        page.ask(text="#visits .close", expect="close for good?")
+        page.ask(click="#visits .close")
+        page.ask(text="#visits .state", expect="closed", shot=str(shots / "w9-closed.png"))
+        page.until("s.patient === 'room closed' || s.server !== 'connected'", 20)
         errors = page.errors()
     finally:
         page.close()
-    assert only_reported(errors, "status of 401", "status of 409") == []  # the sign-in's, the stale save's
+    # The sign-in's 401, the stale save's 409, the closed room's 403 (its grants revoked).
+    assert only_reported(errors, "status of 401", "status of 409", "status of 403") == []
 
 
 def check_player(page, shots):
@@ -209,9 +216,11 @@ def check_player(page, shots):
 
 
 def check_annotation(page, shots, server):
-    assert page.ask(press="End")["stats"]["elapsedUs"] == pytest.approx(59e6 / 30, abs=1)  # the most curled
+    s = page.ask(press="End")["stats"]
+    assert s["elapsedUs"] == pytest.approx(59e6 / 30, abs=1)  # the fingers curled most
     page.ask(click="#panel summary")
-    s = page.ask(shot=str(shots / "w5-before-pin.png"))["stats"]
+    page.until(f"s.rendered > {s['rendered'] + 60}")  # the view has followed the hand there
+    page.ask(shot=str(shots / "w5-before-pin.png"))
     page.ask(click="#panel summary")
     tip = a_finger(foreground(shots / "w5-before-pin.png")[:-60], left=330)
     page.ask(click="#pin")
