@@ -51,6 +51,7 @@ function bindForms(state) {
     else say('signin-error', body.error || `sign-in refused (${status})`);
   });
   $('signout').addEventListener('click', async () => {
+    clearTimeout(state.clinic.poll);
     await call(state, 'POST', '/api/signout');
     location.reload();
   });
@@ -194,6 +195,7 @@ function drawQr(canvas, rows) {
 
 /** One visit per page: opening another starts the page afresh on it. */
 function openVisit(state, visitId) {
+  clearTimeout(state.clinic.poll); // no list fetch cut short by the reload
   location.hash = `visit=${visitId}`;
   location.reload();
 }
