@@ -69,10 +69,12 @@ class Database:
         """A transaction: committed when the block ends, rolled back if it raises."""
         with self._sessions() as s, s.begin():
             if self.sqlite:
-                # The write lock from the start (the driver would begin at the first write):
-                # else two transactions read the audit chain's head at once, both append the
-                # same seq, and the second to commit fails.
-                s.execute(sa.text("BEGIN IMMEDIATE"))
+                # sqlite3 opens a transaction only at the first write, after the reads before
+                # it: two threads appending to the audit chain would read the same head. The
+                # write lock first, so sessions do not interleave (raw connections unchanged).
+                raw = s.connection().connection.dbapi_connection
+                if raw is not None and not raw.in_transaction:
+                    raw.execute("BEGIN IMMEDIATE")
             yield s
 
     def dispose(self) -> None:

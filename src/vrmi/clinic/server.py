@@ -93,6 +93,7 @@ class Clinic:
 
 class ClinicServer:
     def __init__(self, config: ClinicConfig) -> None:
+        from vrmi.clinic.annotations import AnnotationApi
         from vrmi.clinic.api import ClinicianApi
         from vrmi.clinic.device_api import DeviceApi
         from vrmi.clinic.tus import TusApi
@@ -110,7 +111,7 @@ class ClinicServer:
                                  public_host=config.public_host, limits=config.limits,
                                  trusted_proxies=config.trusted_proxies, room_api=False,
                                  routes=ClinicianApi(self).routes() + DeviceApi(self).routes()
-                                 + self.tus.routes())
+                                 + self.tus.routes() + AnnotationApi(self).routes())
         self.quic: QuicRelay | None = None
         self.fanout: Fanout | None = None  # with a broker: rooms shared by the instances
         self.recorder = LiveRecorder(self.clinic)
