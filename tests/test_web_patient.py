@@ -208,8 +208,8 @@ def test_refusals_a_reload_and_a_blocked_camera(clinic, videos, tmp_path):
 
 def test_phone_capture_recorded_and_sent_through_a_cut_and_a_reload(clinic, videos, tmp_path):
     """On a phone: consent before the camera, the hand drawn, the palm step (the visit's
-    protocol) recorded; the video and the palm photo go with tus through a TCP proxy that the
-    test cuts once a third is sent; the page is reloaded, finds what is left to send and
+    protocol) recorded; the palm photo and the video go with tus through a TCP proxy that the
+    test cuts while the photo is on its way; the page is reloaded, finds what is left to send and
     resumes from the server's offset; the clinician's API shows the video, its size and
     SHA-256 those the page recorded."""
     visit_id, secret = clinic.invite("palm")
@@ -222,11 +222,12 @@ def test_phone_capture_recorded_and_sent_through_a_cut_and_a_reload(clinic, vide
             send = s["send"] if s else {"total": 0, "doneBytes": 0}
             left = send["total"] - send["doneBytes"]
             outage.up_rate = max(2048, left / 16) if left else 8192
-        elif name == "cut":  # once the server has two fifths of the video (the last item)
-            video = next(i for i in s["send"]["items"] if i["kind"] == "video")
-            until_true(lambda: clinic.server.tus.received >= s["send"]["doneBytes"] + 0.4 * video["size"])
+        elif name == "cut":  # once the server has two fifths of the first item, the photo: the
+            # video may be one TLS record here (the recorder starved by MediaPipe on SwiftShader)
+            first = s["send"]["items"][0]
+            until_true(lambda: clinic.server.tus.received >= 0.4 * first["size"])
             outage.cut()
-            assert clinic.server.tus.received < s["send"]["doneBytes"] + video["size"], "sent before the cut"
+            assert clinic.server.tus.received < first["size"], "sent before the cut"
         else:
             outage.restore()
         received[name] = clinic.server.tus.received
@@ -246,7 +247,7 @@ def test_phone_capture_recorded_and_sent_through_a_cut_and_a_reload(clinic, vide
              "timeout_ms": 120_000},
             {"signal": "slow", "shot": shot(tmp_path, "sending")},
             {"tap": "#length-average"},
-            {"until": "s.send.doneBytes > 0", "timeout_ms": 60_000},  # the photo sent, the video next
+            {"until": "s.send.phase === 'sending'", "timeout_ms": 60_000},  # the photo goes first
             {"signal": "cut"},
             {"until": "s.send.phase === 'waiting'", "timeout_ms": 20_000, "shot": shot(tmp_path, "waiting")},
             {"signal": "restore"},
@@ -263,18 +264,19 @@ def test_phone_capture_recorded_and_sent_through_a_cut_and_a_reload(clinic, vide
     assert capture["hand"] and capture["advice"] != "guideNoHand"
     sent = {i["kind"]: i for i in out["stats"][5]["send"]["items"]}
     assert set(sent) == {"palm_photo", "video"}, sent
-    video = sent["video"]
+    video, total = sent["video"], sum(i["size"] for i in sent.values())
     after = clinic.server.tus.received - received["restore"]
     print(f"recorder {capture['recorderType']}, video {video['size']} bytes; sent after the "
-          f"reload {after}; upload_resume_ok {0 < after < video['size']}")
-    assert 0 < after < video["size"]  # resumed from the server's offset, not from the start
+          f"reload {after} of {total}; upload_resume_ok {0 < after < total}")
+    assert 0 < after < total  # resumed from the server's offset, not from the start
     view = clinic.call(clinic.clinician_view(visit_id))
     recs = {r["kind"]: r for r in view["recordings"]}
-    assert set(recs) == {"palm_photo", "video"}
+    assert set(recs) - {"live"} == {"palm_photo", "video"}  # live: the doctor's live view, kept
     for kind, item in sent.items():
         assert (recs[kind]["size"], recs[kind]["sha256"]) == (item["size"], item["sha256"]), kind
     with clinic.server.clinic.db.session() as s:  # one upload each: resumed, never begun again
-        kinds = s.scalars(sa.select(schema.Upload.kind).where(schema.Upload.visit_id == visit_id))
+        kinds = s.scalars(sa.select(schema.Upload.kind).where(schema.Upload.visit_id == visit_id,
+                                                              schema.Upload.kind != "live"))
         assert sorted(kinds) == ["palm_photo", "video"]
     assert done["screen"] == "done" and done["send"]["percent"] == 100
     data = clinic.call(clinic.server.read_object(
@@ -323,8 +325,9 @@ def test_stop_and_delete_while_sending(clinic, videos, tmp_path):
 
 
 def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path):
-    """The page sends its landmarks while the patient follows the steps; the server fits the
-    hand to them and a doctor watching the visit's room gets tracked pose frames."""
+    """The page sends its landmarks while the patient follows the steps and a doctor watches
+    (the server's pongs say so); the server fits the hand to them and the doctor gets tracked
+    pose frames."""
     from test_streaming_server import until as doctor_until
 
     visit_id, secret = clinic.invite()
@@ -340,13 +343,14 @@ def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path
             seen["pose"] = await doctor_until(ws, lambda k, p: k == "pose" and p.tracked, 90)
             await ws.close()
 
+    watching = asyncio.run_coroutine_threadsafe(watch(), clinic.loop)  # the doctor first
     out = drive({"video": str(videos["hd"]), "phone": False, "allowCamera": True, "steps": [
         {"goto": f"{clinic.base}/join#invite={secret}"},
         {"until": "s.screen === 'consent'"},
         {"tap": "#consent-yes"},
         {"until": "s.liveSent >= 6", "timeout_ms": 120_000},
-        {"signal": "live"},
-    ]}, on_signal=lambda name, s: clinic.call(watch(), 180), timeout_s=300)
+    ]}, timeout_s=300)
+    watching.result(180)
     assert out["stats"][-1]["liveSent"] >= 6
     assert seen["state"]["stream"]["side"] in ("right", "left")
     assert len(seen["pose"].quats) == len(seen["state"]["stream"]["moving"])

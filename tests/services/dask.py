@@ -1,5 +1,5 @@
 """A throwaway Dask cluster on loopback: `dask scheduler` and `vrmi worker` processes, every
-connection mutual TLS under one self-signed certificate (CA:TRUE, so it is its own CA).
+connection mutual TLS under one certificate a throwaway CA issued (services/certificates.py).
 
 Used by tests/test_clinic_jobs.py and bench/clinic_jobs.py. kill(name) is SIGKILL: the
 worker gone at once, as in a crash.
@@ -17,8 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from services.certificates import issue
 from vrmi.clinic.pools import DaskTls
-from vrmi.streaming.tls import ensure_self_signed
 
 SRC = Path(__file__).resolve().parents[2] / "src"
 
@@ -32,15 +32,17 @@ def _free_port() -> int:
 class DaskCluster:
     def __init__(self) -> None:
         self.folder = Path(tempfile.mkdtemp(prefix="vrmi-dask-"))
-        cert, key = ensure_self_signed(self.folder / "tls")
-        self.tls = DaskTls(cert, cert, key)
+        # A throwaway CA and one certificate it issued, for the scheduler and every worker
+        # alike (no extended key usage: both ends of mutual TLS may present it).
+        ca, cert, key = issue(self.folder, ("127.0.0.1", "localhost"))
+        self.tls = DaskTls(ca, cert, key)
         self.address = f"tls://127.0.0.1:{_free_port()}"
         self.workers: dict[str, subprocess.Popen] = {}
         self.env = {**os.environ, "PYTHONPATH": f"{SRC}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
         port = self.address.rsplit(":", 1)[1]
         self.scheduler = self._spawn("scheduler", [
             str(Path(sys.executable).with_name("dask")), "scheduler", "--host", "127.0.0.1",
-            "--port", port, "--protocol", "tls", "--no-dashboard", "--tls-ca-file", str(cert),
+            "--port", port, "--protocol", "tls", "--no-dashboard", "--tls-ca-file", str(ca),
             "--tls-cert", str(cert), "--tls-key", str(key)])
         self._wait_port(int(port), self.scheduler, "scheduler")
 

@@ -274,8 +274,8 @@ class Room:
 
     def _control(self, msg: dict[str, Any]) -> list[bytes]:
         kind = msg["kind"]
-        if kind == "ping":
-            return [pong(msg)]
+        if kind == "ping":  # the patient's pong says how many doctors watch here
+            return [pong(msg, viewers=len(self.viewers))]
         if kind == "hello":
             self.stream = _check_stream(msg.get("stream"))
             self._last_seq = None
@@ -350,10 +350,10 @@ class Room:
         self._partial.clear()
 
 
-def pong(ping: dict[str, Any]) -> bytes:
+def pong(ping: dict[str, Any], **more: Any) -> bytes:
     t = ping.get("t")
     return wire.encode_control({"kind": "pong", "t": t if isinstance(t, (int, float)) else None,
-                                "server_us": now_us()})
+                                "server_us": now_us(), **more})
 
 
 def _is_name(value: object) -> bool:

@@ -14,7 +14,7 @@ export async function startLive(live, device) {
   const { token } = await r.json();
   const ws = new WebSocket(`wss://${location.host}/ws/patient`, ['vrmi.1', `bearer.${token}`]);
   ws.binaryType = 'arraybuffer';
-  Object.assign(live, { ws, offsetUs: 0, seq: 0, rttUs: null });
+  Object.assign(live, { ws, offsetUs: 0, seq: 0, rttUs: null, viewers: 0 });
   ws.addEventListener('message', (e) => onMessage(live, e.data));
   ws.addEventListener('open', () => { ping(live); live.timer = setInterval(() => ping(live), PING_MS); });
   ws.addEventListener('close', () => clearInterval(live.timer));
@@ -29,6 +29,7 @@ function onMessage(live, data) {
   if (messageType(data) !== CONTROL) return;
   const msg = decodeControl(data);
   if (msg.kind !== 'pong' || typeof msg.t !== 'number') return;
+  live.viewers = Number.isInteger(msg.viewers) ? msg.viewers : 0;
   const now = performance.now();
   const rttUs = (now - msg.t) * 1000;
   if (live.rttUs === null || rttUs <= live.rttUs * 1.5) { // the quickest answers tell the offset best
@@ -37,10 +38,12 @@ function onMessage(live, data) {
   }
 }
 
-/** One frame's detection (detector.js's {landmarks, world, label}, or null) of a width x height
- * frame, sent if the link is open. MediaPipe labels an unmirrored frame as if mirrored. */
+/** One frame's detection (detector.js's {landmarks, world, label, score}, or null) of a width x
+ * height frame, sent if the link is open and a doctor watches. MediaPipe labels an unmirrored
+ * frame as if mirrored. */
 export function sendHand(live, hand, width, height) {
-  if (!live.ws || live.ws.readyState !== WebSocket.OPEN) return;
+  // Only while a doctor watches (the server's pongs say): the server fits what it is sent.
+  if (!live.ws || live.ws.readyState !== WebSocket.OPEN || !live.viewers) return;
   const captureUs = (performance.timeOrigin + performance.now()) * 1000 + live.offsetUs;
   const found = hand && hand.world && hand.world.length === 21;
   live.ws.send(encodeLandmarks({ seq: live.seq++, captureUs, score: found ? hand.score : 0, width, height,

@@ -24,8 +24,8 @@ export function createState(language) {
     send: { phase: 'idle', total: 0, doneBytes: 0, current: 0, live: null, urlKnown: null, items: [],
       error: null, onChange: () => {} },
     // Live to the doctor (live.js): the socket the landmarks go over, the server clock's
-    // offset from ours (us) by pings, the next frame's number.
-    link: { ws: null, offsetUs: 0, seq: 0, rttUs: null, timer: null },
+    // offset from ours (us) by pings, the next frame's number, the doctors watching.
+    link: { ws: null, offsetUs: 0, seq: 0, rttUs: null, timer: null, viewers: 0 },
     // The hand's length: mm, and where the scale comes from (records.py's scale_source).
     length: { mm: null, source: null },
   };
