@@ -166,7 +166,12 @@ def test_workspace_visit_player_and_annotations(clinic, tmp_path, right_hand, mo
 def check_player(page, shots):
     s = page.ask(press="Space")["stats"]
     assert s["paused"]
+    # A known frame, the middle: paused wherever the loop was, the steps below could clamp.
+    page.ask(press="Home")
+    for _ in range(30):
+        s = page.ask(press="ArrowRight")["stats"]
     at = s["playUs"]
+    assert at == pytest.approx(30e6 / 30, abs=2)
     s = page.ask(press="ArrowRight")["stats"]
     step = s["playUs"] - at
     frame_us = 1e6 / 30
