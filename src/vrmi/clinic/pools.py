@@ -138,9 +138,14 @@ class LocalPool:
         if pool is not None:
             # A job may run for minutes: its process is ended, the job stays "processing"
             # and runs again at the next start. (No public way to end them in 3.11.)
-            for process in list(getattr(pool, "_processes", {}).values()):
+            processes = list(getattr(pool, "_processes", {}).values())
+            for process in processes:
                 process.kill()
-            await asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True)
+            # Not shutdown(wait=True): with its processes killed, the executor's manager thread
+            # can wait for ever on results none will send (a stop hung so in the test suite).
+            # The killed processes are reaped instead, each within a bound.
+            pool.shutdown(wait=False, cancel_futures=True)
+            await asyncio.to_thread(lambda: [p.join(5) for p in processes])
         if self._queue is not None:
             self._queue.put(None)
             if self._drain is not None:
