@@ -40,6 +40,7 @@ SYSTEM = "system"
 MAX_ATTEMPTS = 3  # runs started; a job whose runs keep dying fails ("crashed") after these
 ACTIVE = ("queued", "processing")
 _FLUSH_S = 0.5  # progress is written to the database at most this often
+STOP_S = 10.0  # how long a stop waits for the runs it cancelled
 _POLL_S = 5.0  # queued jobs looked for this often besides when woken (another server's)
 
 
@@ -242,7 +243,12 @@ class JobRunner:
         tasks = [t for t in (self._loop_task, *self._running) if t is not None]
         for t in tasks:
             t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+        # Bounded: a run waiting on a pool process that will never answer must not keep the
+        # server from stopping (seen twice in the test suite); the pool's stop ends them all.
+        if tasks:
+            _, stuck = await asyncio.wait(tasks, timeout=STOP_S)
+            if stuck:
+                event("jobs_not_stopped", logging.WARNING, tasks=len(stuck))
         await self.pool.stop()
         await asyncio.to_thread(self._flush)
 
