@@ -22,8 +22,7 @@ def test_no_source_file_is_longer_than_500_lines():
 
 def test_no_python_function_is_longer_than_80_lines():
     long = {}
-    # Alembic's migrations are generated table declarations, one statement per table.
-    for p in (p for p in _sources("*.py") if "migrations" not in p.parts):
+    for p in _sources("*.py"):
         for node in ast.walk(ast.parse(p.read_text())):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 n = node.end_lineno - node.lineno + 1

@@ -14,6 +14,14 @@ depends_on = None
 
 
 def upgrade() -> None:
+    # In the order the foreign keys need; in parts, each a screen long.
+    _part1()
+    _part2()
+    _part3()
+    _part4()
+
+
+def _part1() -> None:
     op.create_table('audit_events',
     sa.Column('seq', sa.Integer(), nullable=False),
     sa.Column('at', sa.DateTime(timezone=True), nullable=False),
@@ -76,6 +84,9 @@ def upgrade() -> None:
     with op.batch_alter_table('patients', schema=None) as batch_op:
         batch_op.create_index(batch_op.f('ix_patients_owner_id'), ['owner_id'], unique=False)
 
+
+
+def _part2() -> None:
     op.create_table('web_sessions',
     sa.Column('id_hash', sa.String(length=64), nullable=False),
     sa.Column('clinician_id', sa.Integer(), nullable=False),
@@ -146,6 +157,9 @@ def upgrade() -> None:
         batch_op.create_index('ix_recordings_visit_created', ['visit_id', 'created_at'], unique=False)
         batch_op.create_index(batch_op.f('ix_recordings_visit_id'), ['visit_id'], unique=False)
 
+
+
+def _part3() -> None:
     op.create_table('uploads',
     sa.Column('id', sa.String(length=32), nullable=False),
     sa.Column('visit_id', sa.String(length=32), nullable=False),
@@ -216,6 +230,9 @@ def upgrade() -> None:
     with op.batch_alter_table('invitations', schema=None) as batch_op:
         batch_op.create_index(batch_op.f('ix_invitations_visit_id'), ['visit_id'], unique=False)
 
+
+
+def _part4() -> None:
     op.create_table('jobs',
     sa.Column('id', sa.String(length=32), nullable=False),
     sa.Column('recording_id', sa.String(length=32), nullable=False),
@@ -268,8 +285,6 @@ def upgrade() -> None:
     )
     with op.batch_alter_table('notes', schema=None) as batch_op:
         batch_op.create_index(batch_op.f('ix_notes_visit_id'), ['visit_id'], unique=False)
-
-
 
 def downgrade() -> None:
     with op.batch_alter_table('notes', schema=None) as batch_op:
