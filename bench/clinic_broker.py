@@ -208,28 +208,32 @@ async def measure(nats_url: str, tls: tuple[Path, Path], frames: int = 200,
             "dropped": sum(b.dropped for b in brokers)}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def latency_main(description: str, measure_for: Callable[[int, float], dict[str, Any]]) -> None:
+    """The command line both latency benches share: --frames, --fps, -o; prints the figures."""
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--fps", type=float, default=30.0)
     parser.add_argument("-o", "--output", type=Path)
     args = parser.parse_args()
-    binary = find_nats_server()
-    if binary is None:
-        sys.exit("nats-server is not installed (Debian's nats-server package)")
-    nats = NatsServer(binary)
-    try:
-        with tempfile.TemporaryDirectory() as folder:
-            figures = asyncio.run(measure(nats.url, ensure_self_signed(Path(folder)),
-                                          args.frames, args.fps))
-    finally:
-        nats.stop()
-    text = json.dumps(figures, indent=2)
+    text = json.dumps(measure_for(args.frames, args.fps), indent=2)
     if args.output:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         args.output.write_text(text + "\n")
     print(text)
 
 
+def measure_in_process(frames: int, fps: float) -> dict[str, Any]:
+    """Both relays in this process, against a nats-server of their own."""
+    binary = find_nats_server()
+    if binary is None:
+        sys.exit("nats-server is not installed (Debian's nats-server package)")
+    nats = NatsServer(binary)
+    try:
+        with tempfile.TemporaryDirectory() as folder:
+            return asyncio.run(measure(nats.url, ensure_self_signed(Path(folder)), frames, fps))
+    finally:
+        nats.stop()
+
+
 if __name__ == "__main__":
-    main()
+    latency_main(__doc__.split("\n\n")[0], measure_in_process)

@@ -12,9 +12,7 @@ with the relays in one process). tests/test_clinic_instances.py drives the same 
 
 from __future__ import annotations
 
-import argparse
 import asyncio
-import json
 import secrets
 import statistics
 import sys
@@ -24,7 +22,7 @@ from typing import Any
 
 import aiohttp
 
-from clinic_broker import STREAM, Doctor, Patient
+from clinic_broker import STREAM, Doctor, Patient, latency_main
 from clinic_proc import Clinician, ClinicProcess, add_clinician, browser
 from soak import rehost
 from vrmi.streaming import wire
@@ -136,18 +134,5 @@ def measure_processes(frames: int = 200, fps: float = 30.0) -> dict[str, Any]:
         nats.stop()
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--frames", type=int, default=200)
-    parser.add_argument("--fps", type=float, default=30.0)
-    parser.add_argument("-o", "--output", type=Path)
-    args = parser.parse_args()
-    text = json.dumps(measure_processes(args.frames, args.fps), indent=2)
-    if args.output:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(text + "\n")
-    print(text)
-
-
 if __name__ == "__main__":
-    main()
+    latency_main(__doc__.split("\n\n")[0], measure_processes)
