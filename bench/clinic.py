@@ -133,18 +133,9 @@ def restart(work: Path, runs: int) -> dict:
 def latency(frames: int) -> dict:
     import clinic_broker
     import clinic_instances
-    from services.nats import NatsServer, find_nats_server
-    from vrmi.streaming.tls import ensure_self_signed
 
     processes = clinic_instances.measure_processes(frames)
-    nats = NatsServer(find_nats_server())
-    try:
-        with tempfile.TemporaryDirectory() as folder:
-            tls = ensure_self_signed(Path(folder))
-            in_process = asyncio.run(clinic_broker.measure(nats.url, tls, frames))
-    finally:
-        nats.stop()
-    return {**processes, "in_process": in_process}
+    return {**processes, "in_process": clinic_broker.measure_in_process(frames, 30.0)}
 
 
 def measure(args) -> dict:
