@@ -125,6 +125,14 @@ json_value = st.recursive(
     max_leaves=30)
 
 
+def _has_wide_integer(value) -> bool:
+    if isinstance(value, dict):
+        return any(_has_wide_integer(v) for v in value.values())
+    if isinstance(value, list):
+        return any(_has_wide_integer(v) for v in value)
+    return isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 2**63
+
+
 @PROPERTY
 @given(kind=st.text(), fields=st.dictionaries(st.text(max_size=8).filter(lambda k: k != "kind"), json_value,
                                               max_size=6))
@@ -132,8 +140,9 @@ def test_control_round_trip(kind, fields) -> None:
     message = {"kind": kind, **fields}
     try:
         data = wire.encode_control(message)
-    except WireError:  # refused only when too long for a control message
-        assert len(json.dumps(message, separators=(",", ":")).encode()) + 2 > wire.MAX_CONTROL
+    except WireError:  # refused only when too long for a control message or beyond 64 bits
+        assert len(json.dumps(message, separators=(",", ":")).encode()) + 2 > wire.MAX_CONTROL \
+            or _has_wide_integer(message)
         return
     assert wire.message_type(data) == wire.CONTROL
     assert wire.decode_control(data) == message

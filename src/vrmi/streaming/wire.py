@@ -28,10 +28,11 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 
+from vrmi.limits import load_json
 from vrmi.records import PoseFrame
 from vrmi.streaming.errors import WireError
 from vrmi.streaming.limits import CHUNK_SIZE as CHUNK_SIZE
@@ -182,22 +183,20 @@ def encode_control(message: dict) -> bytes:
     body = json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
     if len(body) + 2 > MAX_CONTROL:
         raise WireError(f"control: {len(body)} bytes, at most {MAX_CONTROL - 2}")
+    parse_json(body, "control")  # the writer refuses what the reader would (64-bit integers)
     return bytes([VERSION, CONTROL]) + body
 
 
-def _not_a_number(name: str) -> NoReturn:
-    raise ValueError(f"{name} is not a JSON number")
-
-
-def parse_json(data: bytes, what: str) -> Any:
-    """UTF-8 JSON from outside -> its value; WireError for anything else, deep nesting (the
-    decoder's RecursionError) and NaN or Infinity (which nothing could send back) included."""
-    import json
-
+def parse_json(data: bytes, what: str, max_bytes: int = MAX_MESSAGE) -> Any:
+    """UTF-8 JSON from outside -> its value; WireError naming `what` and the cause for anything
+    else: the same bounds as every file reader (vrmi.limits.load_json: depth, values, NaN and
+    infinity, integers beyond 64 bits)."""
     try:
-        return json.loads(bytes(data).decode("utf-8"), parse_constant=_not_a_number)
-    except (UnicodeDecodeError, ValueError, RecursionError) as e:
-        raise WireError(f"{what}: not UTF-8 JSON ({e.__class__.__name__})") from None
+        return load_json(bytes(data).decode("utf-8"), max_bytes)
+    except UnicodeDecodeError:
+        raise WireError(f"{what}: not UTF-8") from None
+    except ValueError as e:
+        raise WireError(f"{what}: not JSON within the limits ({e})") from None
 
 
 def decode_control(data: bytes) -> dict:
