@@ -28,10 +28,12 @@ import numpy as np
 from vrmi.capture import FrameSource, default_intrinsics, load_intrinsics, open_source
 from vrmi.capture.source import Frame
 from vrmi.evaluate import pa_mpjpe
-from vrmi.hand import lbs, load_hand_model
+from vrmi.hand import HandShape, lbs, load_hand_model
+from vrmi.hand.articulation import build_articulation
 from vrmi.pose import TrackOptions, track
 from vrmi.pose.detector import HandDetector
 from vrmi.pose.fit import make_fitter
+from vrmi.pose.temporal import TemporalWeights
 from vrmi.synth import synthesize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,12 +46,123 @@ def _source(images: list[np.ndarray], fps: float) -> FrameSource:
                        len(images))
 
 
-def speed_and_accuracy(sample: Path, runs: int) -> dict:
-    images = [f.image for f in open_source(sample / "video.mp4")]
+def second_sample(folder: Path, seconds: float) -> Path:
+    """The second synthetic sample (#19 item 6), rendered by bench/clinical.py's scene: its
+    other hand (shape, 172 mm, skin tone, dimmer light, background; the demo's camera and
+    its softness, noise and codec) at 0.6 m (the demo's 0.45 m), in clinical's range-of-motion
+    choreography seen from 30 degrees and drifting across the image (the demo: opening,
+    closing and turning over). Writes the demo's truth files beside its video."""
+    import clinical  # bench/clinical.py: its render and motions, not a copy
+
+    if (folder / "truth.json").exists():
+        return folder
+    model = load_hand_model("right")
+    shape = model.with_length(HandShape(np.random.default_rng(42).normal(0, 1.0, model.num_betas)),
+                              clinical.HAND_LENGTH_MM / 1000)
+    t = np.arange(int(seconds * clinical.FPS)) / clinical.FPS
+    p = clinical.rom_motion(t, yaw_deg=30)
+    u = t / t[-1]
+    p[:, 3:6] = np.stack([0.05 * np.sin(2 * np.pi * 0.6 * u), 0.05 + 0.02 * np.sin(2 * np.pi * 0.9 * u),
+                          0.60 + 0.05 * np.sin(2 * np.pi * 0.5 * u)], axis=1)
+    folder.mkdir(parents=True, exist_ok=True)
+    clinical.render(folder, p, model, shape, seed=11)
+    art = build_articulation(model)
+    quats = art.quats(p)
+    rest = model.rest(shape)
+    kp3d = np.stack([model.pose(rest, q, tr)[1] for q, tr in zip(quats, p[:, 3:6])])
+    K = load_intrinsics(folder / "intrinsics.json", 640, 480).K
+    np.savez(folder / "truth.npz", times=t, params=p, quats=quats, translations=p[:, 3:6],
+             keypoints3d=kp3d, keypoints2d=lbs.project(kp3d, K), betas=shape.betas, scale=shape.scale)
+    (folder / "truth.json").write_text(json.dumps(
+        {"side": "right", "hand_length_mm": clinical.HAND_LENGTH_MM, "frames": len(t),
+         "fps": clinical.FPS, "hand_model": model.name}, indent=2))
+    return folder
+
+
+def _keypoints(model, rest, frames) -> list[np.ndarray | None]:
+    return [model.pose(rest, f.quats, f.translation)[1] if f.tracked else None for f in frames]
+
+
+def jitter(points: list[np.ndarray | None]) -> float:
+    """Median over keypoints and frames of |second difference| (the units of points, per
+    frame^2), over runs of three frames that all have points."""
+    acc = [np.linalg.norm(a - 2 * b + c, axis=-1) for a, b, c in zip(points, points[1:], points[2:])
+           if a is not None and b is not None and c is not None]
+    return float(np.median(np.concatenate(acc)))
+
+
+def lag_ms(est: list[np.ndarray | None], truth: np.ndarray, fps: float) -> float:
+    """The delay of the estimated keypoints' motion behind the true motion, ms (a causal filter's
+    lag; about 0 for none): the time shift, to a tenth of a frame, that best matches their
+    frame-to-frame velocities (a steady offset between the two drops out of those)."""
+    kp = np.stack([k if k is not None else np.full(truth.shape[1:], np.nan) for k in est])
+    v_est, v_true = np.diff(kp, axis=0), np.diff(truth, axis=0)
+    frames = np.arange(len(v_true), dtype=float)
+    flat = v_true.reshape(len(v_true), -1)
+
+    def error(shift: float) -> float:
+        moved = np.stack([np.interp(frames - shift, frames, flat[:, c], np.nan, np.nan)
+                          for c in range(flat.shape[1])], axis=1).reshape(v_true.shape)
+        return float(np.nanmean(np.linalg.norm(v_est - moved, axis=-1)))
+
+    shifts = np.arange(-3.0, 6.01, 0.1)
+    return 1000 * float(shifts[np.argmin([error(s) for s in shifts])]) / fps
+
+
+def pose_figures(t, sample: Path, refine: bool) -> dict:
+    """The poses of a track against the sample's truth: mesh error in the image (px, median
+    of per-frame means over the vertices; also after the silhouette refinement of vrmi
+    process when refine), keypoint jitter (mm per frame^2) and its ratio to the truth's,
+    PA-MPJPE (mm), the causal filter's lag (ms), frames filled by the motion prior."""
     truth = np.load(sample / "truth.npz")
     meta = json.loads((sample / "truth.json").read_text())
+    K = t.header.intrinsics.K
+    true_model = load_hand_model(meta["side"])
+    true_rest = true_model.rest(HandShape(truth["betas"], float(truth["scale"])))
+    rest = t.model.rest(t.shape)
+
+    def mesh_px(frames) -> float:
+        errors = [np.linalg.norm(lbs.project(t.model.pose(rest, f.quats, f.translation)[0], K) - lbs.project(
+            true_model.pose(true_rest, truth["quats"][f.index], truth["translations"][f.index])[0], K),
+            axis=1).mean() for f in frames if f.tracked]
+        return float(np.median(errors))
+
+    kp = _keypoints(t.model, rest, t.frames)
+    ok = np.array([k is not None for k in kp])
+    true_jitter = jitter(list(truth["keypoints3d"]))
+    out = {"mesh_px_error": mesh_px(t.frames), "jitter_mm": 1000 * jitter(kp),
+           "jitter_mm_truth": 1000 * true_jitter, "jitter_ratio_to_truth": jitter(kp) / true_jitter,
+           "pa_mpjpe_mm": 1000 * pa_mpjpe(np.stack([k for k in kp if k is not None]),
+                                          truth["keypoints3d"][ok]),
+           "lag_ms": lag_ms(kp, truth["keypoints3d"], meta["fps"]),
+           "frames_filled": sum(f.filled for f in t.frames), "frames_tracked_ratio": float(ok.mean())}
+    if refine:
+        from vrmi.pipeline.offline import refine_frames
+
+        out["mesh_px_error_refined"] = mesh_px(refine_frames(t, str(sample / "video.mp4"))[0])
+    return out
+
+
+def track_sample(sample: Path, temporal: bool, images: list[np.ndarray] | None = None):
+    """vrmi process's pose pass on a sample (its decoded frames when given): with the joint fit
+    over time, or per frame with the causal One Euro filter."""
+    images = images or [f.image for f in open_source(sample / "video.mp4")]
+    meta = json.loads((sample / "truth.json").read_text())
     intr = load_intrinsics(sample / "intrinsics.json", images[0].shape[1], images[0].shape[0])
-    options = TrackOptions(hand_length_mm=meta["hand_length_mm"], intrinsics=intr)
+    options = TrackOptions(hand_length_mm=meta["hand_length_mm"], intrinsics=intr,
+                           temporal=TemporalWeights() if temporal else None)
+    return track(_source(images, meta["fps"]), options)
+
+
+def accuracy(sample: Path, refine: bool) -> dict:
+    """pose_figures of the joint fit and of the per-frame fit (same machine, same run)."""
+    images = [f.image for f in open_source(sample / "video.mp4")]
+    return {"joint": pose_figures(track_sample(sample, True, images), sample, refine),
+            "per_frame": pose_figures(track_sample(sample, False, images), sample, refine)}
+
+
+def speed(sample: Path, runs: int) -> dict:
+    images = [f.image for f in open_source(sample / "video.mp4")]
     fps_alone, fps_pipe, t = [], [], None
     for _ in range(runs):
         with HandDetector(video=True) as det:
@@ -57,11 +170,8 @@ def speed_and_accuracy(sample: Path, runs: int) -> dict:
             for im in images:
                 det.detect(im)
             fps_alone.append(len(images) / (time.perf_counter() - start))
-        t = track(_source(images, meta["fps"]), options)
+        t = track_sample(sample, True, images)
         fps_pipe.append(t.fps)
-    ok = np.array([f.tracked for f in t.frames])
-    rest = t.model.rest(t.shape)
-    kp = np.array([t.model.pose(rest, f.quats, f.translation)[1] for f in t.frames if f.tracked])
     from vrmi.pipeline.offline import pose_bytes_per_frame
 
     return {
@@ -73,9 +183,31 @@ def speed_and_accuracy(sample: Path, runs: int) -> dict:
         "fps_mediapipe_alone_runs": fps_alone,
         "pose_bytes_per_frame": pose_bytes_per_frame(t),
         "reprojection_px_mean": float(np.nanmean(t.reprojection_px)),
-        "pa_mpjpe_mm_synthetic": 1000 * pa_mpjpe(kp, truth["keypoints3d"][ok]),
-        "frames_tracked_ratio_synthetic": float(ok.mean()),
     }
+
+
+def real_video(seconds: float | None) -> dict:
+    """Jitter on a real video (no truth): the fitted keypoints' in the image (median |second
+    difference|, px per frame^2) against MediaPipe's raw landmarks', same video, same run;
+    the joint fit and the per-frame fit. seconds: only the first seconds."""
+    path = TESTDATA.parent / "video" / "mediapipe_samples" / "hand_landmarker_test_video.mp4"
+    if not path.exists():
+        return {"jitter_real_video_vs_mediapipe": "skipped: ../shared/testdata absent"}
+    frames = list(open_source(path))
+    fps = open_source(path).fps
+    images = [f.image for f in frames[:int(seconds * fps) if seconds else None]]
+    out: dict = {"real_video": path.name, "real_video_frames": len(images)}
+    for name, temporal in (("", TemporalWeights()), ("_per_frame", None)):
+        t = track(_source(images, fps), TrackOptions(temporal=temporal))
+        K = t.header.intrinsics.K
+        rest = t.model.rest(t.shape)
+        fitted = [lbs.project(k, K) if k is not None else None for k in _keypoints(t.model, rest, t.frames)]
+        raw = [f.keypoints2d for f in t.frames]
+        seen = [k if r is not None else None for k, r in zip(fitted, raw)]  # the same frames
+        out[f"jitter_real_video_px{name}"] = jitter(seen)
+        out["jitter_real_video_px_mediapipe"] = jitter(raw)
+        out[f"jitter_real_video_vs_mediapipe{name}"] = jitter(seen) / jitter(raw)
+    return out
 
 
 def _real_annotations():
@@ -123,14 +255,31 @@ def real_photos() -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--seconds", type=float, default=8.0)
+    ap.add_argument("--seconds", type=float, default=4.0, help="of each synthetic sample (the demo's: 4)")
+    ap.add_argument("--quick", action="store_true", help="one speed run, no silhouette refinement, "
+                    "3 s of the real video")
     ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench" / "pose.json"))
     args = ap.parse_args()
     sample = ROOT / "out" / "bench" / f"pose-sample-{args.seconds:g}s"
     if not (sample / "truth.json").exists():
         synthesize(sample, seconds=args.seconds)
-    result = speed_and_accuracy(sample, args.runs)
+    second = second_sample(ROOT / "out" / "bench" / f"pose-sample-second-{args.seconds:g}s", args.seconds)
+    result = speed(sample, 1 if args.quick else args.runs)
+    demo, other = accuracy(sample, not args.quick), accuracy(second, not args.quick)
+    stored = "mesh_px_error" if args.quick else "mesh_px_error_refined"  # what vrmi process stores
+    result.update({
+        "mesh_px_error_est": demo["joint"][stored], "mesh_px_error_est_second": other["joint"][stored],
+        "jitter_ratio_to_truth": demo["joint"]["jitter_ratio_to_truth"],
+        "jitter_ratio_to_truth_second": other["joint"]["jitter_ratio_to_truth"],
+        "pa_mpjpe_mm_synthetic": demo["joint"]["pa_mpjpe_mm"],
+        "pa_mpjpe_mm_synthetic_second": other["joint"]["pa_mpjpe_mm"],
+        "one_euro_lag_ms": demo["per_frame"]["lag_ms"],
+        "one_euro_lag_ms_second": other["per_frame"]["lag_ms"],
+        "frames_tracked_ratio_synthetic": demo["joint"]["frames_tracked_ratio"],
+    })
+    result.update(real_video(3.0 if args.quick else None))
     result.update(real_photos())
+    result["detail"] = {"demo_sample": demo, "second_sample": other, "quick": args.quick}
     result["baseline_original_system"] = {"seconds_per_frame": 0.15, "bytes_per_frame": 2000}
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
     Path(args.output).write_text(json.dumps(result, indent=2) + "\n")

@@ -67,7 +67,9 @@ class MeshSessionHeader:
 
 @dataclass(frozen=True)
 class PoseFrame:
-    """One input frame. When tracked is False the pose fields are None."""
+    """One input frame. When tracked is False the pose fields are None. filled: tracked but
+    not seen (the hand lost or occluded there): the pose is the offline fit's motion prior
+    between seen frames, confidence 0 and no keypoints2d."""
 
     index: int
     time_s: float  # capture time from the start of the recording
@@ -76,3 +78,4 @@ class PoseFrame:
     quats: np.ndarray | None = None  # (J, 4) local joint rotations (x, y, z, w)
     translation: np.ndarray | None = None  # (3,) wrist position, camera space, metres
     keypoints2d: np.ndarray | None = None  # (21, 2) detected keypoints, pixels
+    filled: bool = False

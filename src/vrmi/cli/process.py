@@ -30,6 +30,9 @@ def add_parser(sub) -> None:
                         "silhouette (key frames and every 6th frame, carried to the others) "
                         "before the texture is fused (faster, the skin less well registered; off "
                         "with --no-texture)")
+    p.add_argument("--no-temporal", action="store_true",
+                   help="fit each frame on its own (the live path's causal fit) instead of all "
+                        "frames jointly over time")
     p.add_argument("--report", help="write a JSON report of the run here")
 
 
@@ -42,7 +45,7 @@ def run(args) -> int:
         mano_path=args.mano, mirrored=args.mirrored, keep_video=args.keep_video,
         smoothing=None if args.no_smoothing else OneEuroSettings(args.min_cutoff, args.beta),
         texture=not args.no_texture, texture_size=args.texture_size, refine=not args.no_refine,
-        report=args.report)
+        temporal=not args.no_temporal, report=args.report)
     report = process_recording(args.input, options, Progress()).report
     if report["intrinsics_source"] == "default-fov":
         print("intrinsics: none given, assuming a 60 degree horizontal field of view")

@@ -22,6 +22,7 @@ from vrmi.hand.mano import load_mano
 from vrmi.pose import Track, TrackOptions, track
 from vrmi.pose.refine import refine_track
 from vrmi.pose.smoothing import OneEuroSettings
+from vrmi.pose.temporal import TemporalWeights
 from vrmi.recording import SessionWriter, check_writable, partial_path
 from vrmi.records import PoseFrame
 from vrmi.streaming.wire import encode_pose, wire_pose
@@ -47,6 +48,7 @@ class ProcessOptions:
     texture: bool = True  # fuse the skin texture from the video
     texture_size: int = 1024  # texels, square
     refine: bool = True  # refine the poses on the silhouette (for the texture: off without it)
+    temporal: bool = True  # fit the poses jointly over the whole recording (False: per frame)
     report: str | Path | None = None  # also write the report here as JSON
 
 
@@ -77,6 +79,7 @@ def process_recording(source: str, options: ProcessOptions,
     t = track(frames, TrackOptions(
         hand_length_mm=options.hand_length_mm, intrinsics=intr, mano_path=options.mano_path,
         mirrored=options.mirrored, keep_video=options.keep_video, smoothing=options.smoothing,
+        temporal=TemporalWeights() if options.temporal else None,
     ), progress)
     started = time.perf_counter()
     refined, keys = 0, None

@@ -137,6 +137,19 @@ class PoseFitter:
                 return fresh
         return p
 
+    def frame_terms(self, params: np.ndarray, kp2d: np.ndarray, world: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """fit()'s residuals for one frame (reprojection px, world agreement, rest prior) and
+        their exact Jacobian: (P,), (21, 2), (21, 3) or None -> r (R,), jacobian (P, R)."""
+        world_rel = self._world_rel(world) if world is not None else np.zeros((21, 3))
+        return solver.residuals(np.asarray(params, dtype=float), np.asarray(kp2d, dtype=float),
+                                 world_rel, world is not None, self.K, self.w.world, self.w.prior,
+                                 *self._kernel)
+
+    def keypoints_jacobian(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(P,) -> keypoints (21, 3) camera space and their Jacobian (P, 21, 3)."""
+        return solver.keypoints_jacobian(np.asarray(params, dtype=float), *self._kernel)
+
     def reprojection_px(self, params: np.ndarray, kp2d: np.ndarray) -> np.ndarray:
         """(P,), (21, 2) -> (21,) pixel distance of each fitted keypoint to the detection."""
         kp, _ = solver.keypoints_jacobian(np.asarray(params, dtype=float), *self._kernel)

@@ -23,6 +23,7 @@ from vrmi.hand.articulation import Articulation
 from vrmi.pose.detector import Detection, HandDetector
 from vrmi.pose.fit import FitWeights, fit_shape, make_fitter
 from vrmi.pose.smoothing import OneEuroSettings
+from vrmi.pose.temporal import TemporalWeights, fit_sequence
 from vrmi.pose.tracking import FrameTracker
 from vrmi.records import Intrinsics, PoseFrame, SessionHeader
 
@@ -38,6 +39,8 @@ class TrackOptions:
     smoothing: OneEuroSettings | None = field(default_factory=OneEuroSettings)
     keep_video: bool = False  # keep JPEG frames to store with the session
     weights: FitWeights = field(default_factory=FitWeights)
+    # The whole recording's poses fitted jointly over time (pose/temporal.py); None: per frame.
+    temporal: TemporalWeights | None = field(default_factory=TemporalWeights)
 
 
 @dataclass
@@ -82,6 +85,19 @@ def detect_all(source: FrameSource, detector: HandDetector, keep_video: bool,
     return np.array(times), detections, jpegs
 
 
+def _joint_fit(fitter, times: np.ndarray, detections: list[Detection | None], params: np.ndarray,
+               weights: TemporalWeights) -> tuple[np.ndarray, np.ndarray]:
+    """The per-frame fits (their start) refined jointly over time on the raw detections: the
+    One Euro filter's lag is not carried into the poses. -> (params, filled)."""
+    kp2d = np.full((len(detections), 21, 2), np.nan)
+    world = np.full((len(detections), 21, 3), np.nan)
+    for i, d in enumerate(detections):
+        if d is not None:
+            kp2d[i], world[i] = d.keypoints2d, d.world
+    fit = fit_sequence(fitter, times, kp2d, world, params, weights)
+    return fit.params, fit.filled
+
+
 def track(source: FrameSource, options: TrackOptions = TrackOptions(),
           progress: Callable[[str, int, int | None], None] | None = None) -> Track:
     """Run the whole pose pipeline over one source.
@@ -109,19 +125,27 @@ def track(source: FrameSource, options: TrackOptions = TrackOptions(),
     tracker = FrameTracker(fitter, options.smoothing)
     for i, (t, d) in enumerate(zip(times, detections)):
         if d is None:
-            # Lost: marked, never invented. (A detection whose handedness label flips
-            # for a frame is kept: the side is the recording's.)
+            # Lost: marked; the joint fit fills short gaps from the motion prior and marks
+            # them filled. (A detection whose handedness label flips for a frame is kept:
+            # the side is the recording's.)
             tracker.lost()
             continue
         params[i] = tracker.step(d, t)
         reproj[i] = fitter.reprojection_px(params[i], d.keypoints2d).mean()
         if progress:
             progress("fit", i + 1, n)
+    filled = np.zeros(n, dtype=bool)
+    if options.temporal is not None:
+        params, filled = _joint_fit(fitter, times, detections, params, options.temporal)
+        reproj = np.array([fitter.reprojection_px(p, d.keypoints2d).mean() if d is not None
+                           and not np.isnan(p[0]) else np.nan for p, d in zip(params, detections)])
     tracked = ~np.isnan(params[:, 0])
     quats = np.zeros((n, model.num_joints, 4))
     quats[tracked] = fitter.art.quats(params[tracked])  # one batched conversion
-    frames = [PoseFrame(i, float(t), True, d.score, quats[i], params[i, 3:6].copy(), d.keypoints2d)
-              if tracked[i] else PoseFrame(i, float(t), False, 0.0)
+    frames = [PoseFrame(i, float(t), False, 0.0) if not tracked[i] else
+              PoseFrame(i, float(t), True, 0.0, quats[i], params[i, 3:6].copy(), filled=True)
+              if filled[i] else
+              PoseFrame(i, float(t), True, d.score, quats[i], params[i, 3:6].copy(), d.keypoints2d)
               for i, (t, d) in enumerate(zip(times, detections))]
     header = SessionHeader(
         hand_model=model.name, side=side, betas=shape.betas, scale=shape.scale,

@@ -101,7 +101,7 @@ def keypoints_jacobian(params, parents, rest_joints, kp_local, attach, dof_joint
 
 
 @njit(cache=True)
-def _residuals(params, kp2d, world_rel, use_world, K, w_world, w_prior, parents, rest_joints,
+def residuals(params, kp2d, world_rel, use_world, K, w_world, w_prior, parents, rest_joints,
                kp_local, attach, dof_joint, dof_axis, carries, root):
     x, jx = keypoints_jacobian(params, parents, rest_joints, kp_local, attach, dof_joint,
                                dof_axis, carries, root)
@@ -140,7 +140,7 @@ def levenberg_marquardt(x0, lower, upper, iterations, tol, kp2d, world_rel, use_
                         dof_axis, carries, root):
     """Projected LM from x0 (P,) within [lower, upper] -> (x, cost)."""
     x = np.minimum(np.maximum(x0, lower), upper)
-    r, jr = _residuals(x, kp2d, world_rel, use_world, K, w_world, w_prior, parents, rest_joints,
+    r, jr = residuals(x, kp2d, world_rel, use_world, K, w_world, w_prior, parents, rest_joints,
                        kp_local, attach, dof_joint, dof_axis, carries, root)
     cost = r @ r
     lam = 1e-3
@@ -153,7 +153,7 @@ def levenberg_marquardt(x0, lower, upper, iterations, tol, kp2d, world_rel, use_
             a[i, i] += lam * (h[i, i] + 1e-9)
         step = np.linalg.solve(a, g)
         x_new = np.minimum(np.maximum(x - step, lower), upper)
-        r_new, jr_new = _residuals(x_new, kp2d, world_rel, use_world, K, w_world, w_prior,
+        r_new, jr_new = residuals(x_new, kp2d, world_rel, use_world, K, w_world, w_prior,
                                    parents, rest_joints, kp_local, attach, dof_joint, dof_axis,
                                    carries, root)
         c_new = r_new @ r_new

@@ -123,6 +123,8 @@ POSE_SCHEMA: dict = {
                                      nullable=True),
         "keypoints2d": _number_array("(21, 2) detected keypoints, pixels", N_KEYPOINTS, 2,
                                      nullable=True),
+        "filled": {"type": "boolean", "description": "not seen: the motion prior's pose "
+                                                     "(absent in older files: false)"},
     },
 }
 
@@ -316,6 +318,7 @@ def frame_to_json(frame: PoseFrame, n_joints: int) -> dict:
         "quats": _optional(frame.quats, (n_joints, 4), f"{name}.quats"),
         "translation": _optional(frame.translation, (3,), f"{name}.translation"),
         "keypoints2d": _optional(frame.keypoints2d, (N_KEYPOINTS, 2), f"{name}.keypoints2d"),
+        "filled": bool(frame.filled),
     }
     try:
         frame_from_json(message, n_joints)
@@ -339,10 +342,13 @@ def frame_from_json(message: dict, n_joints: int) -> PoseFrame:
         quats=_restore(message, "quats", (n_joints, 4)),
         translation=_restore(message, "translation", (3,)),
         keypoints2d=_restore(message, "keypoints2d", (N_KEYPOINTS, 2)),
+        filled=fields.boolean(message.get("filled", False), "filled"),
     )
     if not frame.tracked and any(v is not None for v in
                                  (frame.quats, frame.translation, frame.keypoints2d)):
         raise ValueError("tracked is False but pose fields are set")
+    if frame.filled and not frame.tracked:
+        raise ValueError("filled is True but tracked is False")
     return frame
 
 
