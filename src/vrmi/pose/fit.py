@@ -75,8 +75,9 @@ class PoseFitter:
         res.append(self.w.prior * params[:, 6:])
         return np.concatenate(res, axis=1)
 
-    def _world_rel(self, world: np.ndarray) -> np.ndarray:
-        """(21, 3) world landmarks -> relative to the wrist, at the model's palm size."""
+    def world_target(self, world: np.ndarray) -> np.ndarray:
+        """(21, 3) world landmarks -> relative to the wrist, at the model's palm size: what the
+        fitted keypoints relative to the wrist are drawn to."""
         rel = world - world[0]
         return rel * (self._palm_size / _palm_size(world))
 
@@ -86,7 +87,7 @@ class PoseFitter:
         p = np.zeros(NUM_PARAMS)
         src = self.rest.keypoints[PALM] - self.rest.keypoints[0]
         if world is not None:
-            rot, _ = Rotation.align_vectors(self._world_rel(world)[PALM], src)
+            rot, _ = Rotation.align_vectors(self.world_target(world)[PALM], src)
             p[:3] = rot.as_rotvec()
         # Depth from the palm's metric size against its size in pixels.
         palm3d = np.linalg.norm(src[1:], axis=1).mean()
@@ -107,7 +108,7 @@ class PoseFitter:
         cost wins, so tracking cannot drift away for good.
         """
         use_world = world is not None
-        world_rel = self._world_rel(world) if world is not None else np.zeros((21, 3))
+        world_rel = self.world_target(world) if world is not None else np.zeros((21, 3))
 
         def solve(start: np.ndarray, n: int, tol: float) -> tuple[np.ndarray, float]:
             return solver.levenberg_marquardt(
@@ -137,14 +138,17 @@ class PoseFitter:
                 return fresh
         return p
 
-    def frame_terms(self, params: np.ndarray, kp2d: np.ndarray, world: np.ndarray | None
-                    ) -> tuple[np.ndarray, np.ndarray]:
-        """fit()'s residuals for one frame (reprojection px, world agreement, rest prior) and
-        their exact Jacobian: (P,), (21, 2), (21, 3) or None -> r (R,), jacobian (P, R)."""
-        world_rel = self._world_rel(world) if world is not None else np.zeros((21, 3))
-        return solver.residuals(np.asarray(params, dtype=float), np.asarray(kp2d, dtype=float),
-                                 world_rel, world is not None, self.K, self.w.world, self.w.prior,
-                                 *self._kernel)
+    def frame_terms(self, params: np.ndarray, kp2d: np.ndarray, world_rel: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """fit()'s residuals for one frame (reprojection px, world agreement, rest prior), their
+        exact Jacobian, and the posed keypoints with theirs: (P,), (21, 2), world_target(world)
+        or None -> r (R,), jacobian (P, R), keypoints (21, 3), keypoint jacobian (P, 21, 3)."""
+        p = np.asarray(params, dtype=float)
+        x, jx = solver.keypoints_jacobian(p, *self._kernel)
+        r, jr = solver.terms(x, jx, p, np.asarray(kp2d, dtype=float),
+                             world_rel if world_rel is not None else np.zeros((21, 3)),
+                             world_rel is not None, self.K, self.w.world, self.w.prior)
+        return r, jr, x, jx
 
     def keypoints_jacobian(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(P,) -> keypoints (21, 3) camera space and their Jacobian (P, 21, 3)."""
@@ -188,7 +192,7 @@ def fit_shape(fitter: PoseFitter, detections: list[tuple[np.ndarray, np.ndarray]
 
     def residual(b: np.ndarray, frames: np.ndarray) -> np.ndarray:
         fitter.set_shape(model.with_length(HandShape(b), hand_length_m))
-        world_rel = np.stack([fitter._world_rel(w) for _, w in detections])
+        world_rel = np.stack([fitter.world_target(w) for _, w in detections])
         r = fitter._residuals(frames, kp2d, world_rel)[:, :-(NUM_PARAMS - 6)]
         return np.concatenate([r.ravel(), fitter.w.shape_prior * b])
 

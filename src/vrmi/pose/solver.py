@@ -102,9 +102,15 @@ def keypoints_jacobian(params, parents, rest_joints, kp_local, attach, dof_joint
 
 @njit(cache=True)
 def residuals(params, kp2d, world_rel, use_world, K, w_world, w_prior, parents, rest_joints,
-               kp_local, attach, dof_joint, dof_axis, carries, root):
+              kp_local, attach, dof_joint, dof_axis, carries, root):
     x, jx = keypoints_jacobian(params, parents, rest_joints, kp_local, attach, dof_joint,
                                dof_axis, carries, root)
+    return terms(x, jx, params, kp2d, world_rel, use_world, K, w_world, w_prior)
+
+
+@njit(cache=True)
+def terms(x, jx, params, kp2d, world_rel, use_world, K, w_world, w_prior):
+    """The residuals and their Jacobian (P, R) from the posed keypoints x (21, 3) and theirs."""
     n_p = params.shape[0]
     n_kp = x.shape[0]
     n_prior = n_p - 6

@@ -90,8 +90,9 @@ class _Problem:
     def __init__(self, fitter: PoseFitter, times, kp2d, world, seen, active, w: TemporalWeights):
         self.fitter, self.w = fitter, w
         self.kp2d = kp2d[active]
-        self.world = world[active]
         self.seen = seen[active]
+        self.world = [fitter.world_target(w) if s and np.isfinite(w).all() else None
+                      for w, s in zip(world[active], self.seen)]
         idx = np.flatnonzero(active)
         # A triple (j-1, j, j+1) of active frames that are neighbours in the recording too.
         centre = (np.diff(idx[:-1]) == 1) & (np.diff(idx[1:]) == 1)
@@ -104,13 +105,13 @@ class _Problem:
         jac = np.zeros((m, P, 63))
         data: list[tuple[np.ndarray, np.ndarray] | None] = []
         for j in range(m):
-            x, jx = self.fitter.keypoints_jacobian(params[j])
-            kp[j], jac[j] = x.ravel(), jx.reshape(P, 63)
             if self.seen[j]:
-                world = self.world[j] if np.isfinite(self.world[j]).all() else None
-                data.append(self.fitter.frame_terms(params[j], self.kp2d[j], world))
+                r, jr, x, jx = self.fitter.frame_terms(params[j], self.kp2d[j], self.world[j])
+                data.append((r, jr))
             else:
+                x, jx = self.fitter.keypoints_jacobian(params[j])
                 data.append(None)
+            kp[j], jac[j] = x.ravel(), jx.reshape(P, 63)
         return {"params": params, "kp": kp, "jac": jac, "data": data}
 
     def huber_scale(self, state: dict) -> list[np.ndarray | None]:
