@@ -34,9 +34,11 @@ DEFAULT_DT = 1 / 30  # seconds between frames whose times do not increase (an im
 
 @dataclass(frozen=True)
 class TemporalWeights:
-    # Chosen on both synthetic samples (bench/pose.py): 1 gave 2.8x / 5x the true jitter,
-    # 10 over-smoothed (mesh error up 0.7 px); 3: 1.7x / 2.7x, the lowest mesh error on both.
-    accel: float = 3.0  # px-equivalent per m/s^2 of a keypoint's acceleration
+    # bench/pose.py's two samples and bench/clinical.py (4 s clips): at 1, 2.8x / 5x the true
+    # jitter, clinical angle error 7.7 degrees (per frame 7.9), tapping amplitude 44 % short
+    # (33 %); at 3, 1.7x / 2.7x but 8.3 degrees and 64 % short: a Gaussian motion prior flattens
+    # fast taps, so the clinical figures chose 1; 10 over-smoothed the mesh too (+0.7 px).
+    accel: float = 1.0  # px-equivalent per m/s^2 of a keypoint's acceleration
     finger_accel: float = 0.02  # per rad/s^2 of a finger angle's acceleration
     huber_px: float = 4.0  # reprojection beyond this costs linearly
     max_gap_s: float = 0.5  # lost stretches up to this long between tracked frames are filled
