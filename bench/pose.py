@@ -1,6 +1,12 @@
 """Pose pipeline benchmark: speed against MediaPipe alone, accuracy, wire size.
 
-    .venv/bin/python bench/pose.py [--runs 3] [--seconds 8]
+    .venv/bin/python bench/pose.py [--runs 3] [--seconds 4] [--quick]
+
+Accuracy on two synthetic samples (the demo's, and a second one of another hand, skin, light,
+distance and motion: second_sample), each tracked with the offline joint fit over time and
+per frame (the live path's causal fit) in the same run: mesh error in the image, jitter
+against the truth's, PA-MPJPE, lag; and jitter on a real video against MediaPipe's raw
+landmarks.
 
 Writes out/bench/pose.json. Speed is measured on the same in-memory frames in
 the same run, alternating MediaPipe alone and the whole pipeline, and the
@@ -226,7 +232,7 @@ def _real_annotations():
 
 def real_photos() -> dict:
     models = {side: load_hand_model(side) for side in ("right", "left")}
-    fitted, mediapipe, missed, n = [], [], 0, 0
+    fitted, mediapipe, per_kp, missed, n = [], [], [], 0, 0
     with HandDetector(video=False) as det:
         for path, gt, visible, box in _real_annotations():
             n += 1
@@ -242,6 +248,9 @@ def real_photos() -> dict:
             proj = lbs.project(fitter.keypoints_camera(p), intr.K)
             fitted.append(np.linalg.norm(proj - gt, axis=1)[visible].mean() / box)
             mediapipe.append(np.linalg.norm(d.keypoints2d - gt, axis=1)[visible].mean() / box)
+            # Where the fit loses: per keypoint, its error less MediaPipe's (NaN where unseen).
+            per_kp.append(np.where(visible, np.linalg.norm(proj - gt, axis=1)
+                                   - np.linalg.norm(d.keypoints2d - gt, axis=1), np.nan) / box)
     if not n:
         return {"real_photos": "skipped: ../shared/testdata absent"}
     return {
@@ -249,6 +258,10 @@ def real_photos() -> dict:
         "real_photos_detected": n - missed,
         "real_2d_error_bbox_fitted": float(np.mean(fitted)),
         "real_2d_error_bbox_mediapipe": float(np.mean(mediapipe)),
+        "real_2d_error_bbox_fitted_less_mediapipe_per_keypoint":
+            np.round(np.nanmean(per_kp, axis=0), 4).tolist(),
+        "real_2d_error_bbox_fitted_less_mediapipe_per_photo":
+            np.round(np.subtract(fitted, mediapipe), 4).tolist(),
     }
 
 
