@@ -190,7 +190,7 @@ function poseHand([a, b, alpha]) {
     if (e instanceof wire.WireError) return bones; // not frames: nothing to pose
     throw e;
   }
-  applyPose({ hand }, ...frames, alpha);
+  applyPose(hand, ...frames, alpha);
   return bones;
 }
 

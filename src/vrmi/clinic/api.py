@@ -18,6 +18,7 @@ the cookie. What a clinician may not see answers 404, as what does not exist doe
     POST   /api/visits/ID/close
     POST   /api/visits/ID/watch          -> {token}: the relay's doctor token, ends with the session
     GET    /api/recordings/ID            the stored bytes (audited)
+    GET    /api/recordings/ID/measures   -> {recording_id, measures: [{kind, value, t_us}]} (audited)
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import qrcode
 from aiohttp import web
 
 from vrmi.clinic import access as acl
-from vrmi.clinic import accounts, audit, invitations, jobs, schema, visits
+from vrmi.clinic import accounts, audit, invitations, jobs, measurements, schema, visits
 from vrmi.clinic.http import address, fail, field, in_session, json_body
 from vrmi.streaming.rooms import DOCTOR
 
@@ -82,7 +83,8 @@ class ClinicianApi:
                 web.post("/api/visits/{id}/invite", self.reinvite),
                 web.post("/api/visits/{id}/close", self.close),
                 web.post("/api/visits/{id}/watch", self.watch),
-                web.get("/api/recordings/{id}", self.recording)]
+                web.get("/api/recordings/{id}", self.recording),
+                web.get("/api/recordings/{id}/measures", self.measures)]
 
     # --- who is asking --------------------------------------------------------------------
 
@@ -256,17 +258,28 @@ class ClinicianApi:
                                                 session_hash=accounts.session_hash(secret))
         return web.json_response({"token": token, "visit": visit, "notices": notices})
 
-    async def recording(self, request: web.Request) -> web.Response:
+    async def _open_recording(self, request: web.Request, purpose: str, then):
+        """then(session, recording) on the recording the request names, once the clinician is
+        known to see it and its opening audited (purpose: "view" or "download")."""
         clinician, where = await self.who(request)
         rid = request.match_info["id"]
 
         def work(s):
             r = acl.require_recording(s, clinician, rid, address=where)
-            visits.open_recording(s, r, "download", actor=acl.actor(clinician), address=where)
-            return r.object_key
+            visits.open_recording(s, r, purpose, actor=acl.actor(clinician), address=where)
+            return then(s, r)
 
-        key = await in_session(self.server, work)
+        return await in_session(self.server, work)
+
+    async def recording(self, request: web.Request) -> web.Response:
+        rid, key = await self._open_recording(request, "download", lambda s, r: (r.id, r.object_key))
         data = await self.server.read_object(key)
         return web.Response(body=data, content_type="application/octet-stream",
                             headers={"Content-Disposition": f'attachment; filename="{rid}"'})
 
+    async def measures(self, request: web.Request) -> web.Response:
+        """The clinical measures stored of one recording (#16), as the side-by-side view shows them."""
+        rid, rows = await self._open_recording(
+            request, "view", lambda s, r: (r.id, measurements.recording_measures(s, r.id)))
+        return web.json_response({"recording_id": rid, "measures": [
+            {"kind": kind, "value": value, "t_us": t} for kind, value, t in rows]})

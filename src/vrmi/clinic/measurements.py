@@ -63,3 +63,10 @@ def measure_trend(s: Session, patient_id: str, kind: str) -> list[tuple[str, str
          .where(Visit.patient_id == patient_id, Measurement.kind == kind)
          .order_by(Measurement.created_at, Measurement.id))
     return [(v, r, value) for v, r, value in s.execute(q)]
+
+
+def recording_measures(s: Session, recording_id: str) -> list[tuple[str, dict, int | None]]:
+    """(kind, value, t_us) of every measure stored of one recording, in the order stored."""
+    q = (sa.select(Measurement.kind, Measurement.value, Measurement.t_us)
+         .where(Measurement.recording_id == recording_id).order_by(Measurement.id))
+    return [(kind, value, t) for kind, value, t in s.execute(q)]

@@ -6,6 +6,7 @@
 
 import { startNotes } from './annotations.js';
 import { call } from './api.js';
+import { offerCompare } from './compare.js';
 
 const $ = (id) => document.getElementById(id);
 
@@ -121,7 +122,9 @@ function visitRow(state, v) {
   const list = element('ul', 'recordings');
   for (const r of v.recording_list || []) {
     const secs = r.duration_s === null ? '' : ` · ${r.duration_s.toFixed(1)} s`;
-    list.append(element('li', '', `${r.kind} (${r.source}) · ${new Date(r.created_at).toLocaleTimeString()}${secs} · ${Math.ceil(r.size / 1024)} KiB`));
+    const item = element('li', '', `${r.kind} (${r.source}) · ${new Date(r.created_at).toLocaleTimeString()}${secs} · ${Math.ceil(r.size / 1024)} KiB`);
+    offerCompare(state, item, r, v);
+    list.append(item);
   }
   if (!list.childElementCount) list.append(element('li', '', 'no recordings yet'));
   row.append(list);

@@ -4,6 +4,7 @@
 // three.js comes from the server's /three/ (node_modules, no CDN).
 import { updateNotes } from './annotations.js';
 import { loadRecordings, startClinic } from './clinic.js';
+import { startCompare, updateCompare } from './compare.js';
 import { connect, createRoom } from './connection.js';
 import { loadMeshes, loadModel, loadTexture } from './model.js';
 import { loadKeyframes, updateMoment } from './moment.js';
@@ -51,6 +52,7 @@ function frame(state) {
   if (renderer.xr.isPresenting) updateXR(state);
   else controls.update();
   display(state, choose(state, nowMs, dt));
+  updateCompare(state);
   frameHand(state, dt);
   updateNotes(state);
   updateMoment(state);
@@ -84,6 +86,7 @@ async function join(state, fragment) {
 async function start(fragment) {
   const state = createState(fragment.get('doctor'), createScene(document.getElementById('view')));
   ui.bindControls(state);
+  startCompare(state);
   if (fragment.get('xr') === 'emulate') await startEmulator(state);
   setupXR(state);
   state.loop.lastMs = performance.now();

@@ -1,5 +1,6 @@
 // What the room holds to draw: the patient's skinned hand (GLB), its texture as the patient's
-// camera fuses it, and a reconstruction's Draco meshes.
+// camera fuses it, and a reconstruction's Draco meshes; a GLB and texture put on either hand
+// the page draws (a comparison's second one comes from the clinic's stored recordings).
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 import * as wire from './wire.js';
@@ -9,33 +10,59 @@ import { withMoment } from './moment.js';
 import { applyViews } from './scene.js';
 import { fail } from './stats.js';
 
-/** The room's GLB in place of the hand drawn, its bones those the stream moves. */
+/** The room's GLB on the page's hand, its bones those the stream moves. */
 export async function loadModel(state) {
-  const { hand } = state;
-  const { scene, recenter } = state.scene;
-  const gltf = await new GLTFLoader().parseAsync(await fetchBlob(state, 'model'), '');
+  const model = await parseModel(await fetchBlob(state, 'model'), 'model'); // the hand drawn stays
+  withMoment(state, model.mesh.material);
+  placeModel(state, state.hand, model, state.link.stream, 'model');
+  state.stats.modelLoads++;
+}
+
+/** A GLB (ArrayBuffer) -> {gltf, mesh, root}; throws, naming it (what), without a skinned hand. */
+export async function parseModel(buffer, what) {
+  const gltf = await new GLTFLoader().parseAsync(buffer, '');
   let mesh = null;
   gltf.scene.traverse((o) => { if (o.isSkinnedMesh) mesh = o; });
   const root = mesh?.skeleton.bones.find((b) => !b.parent || !b.parent.isBone);
-  if (!root) throw new Error('model: the GLB has no skinned mesh with a root bone'); // the hand drawn stays
-  if (hand.scene) recenter.remove(hand.scene);
+  if (!root) throw new Error(`${what}: the GLB has no skinned mesh with a root bone`);
+  return { gltf, mesh, root };
+}
+
+/** parseModel's model drawn as hand (scene.js's createHand), in place of the one it drew, its
+ * bones bound to the stream's joints (stream: the hello's joint names and moving ones). */
+export function placeModel(state, hand, { gltf, mesh, root }, stream, what) {
+  const { scene } = state.scene;
+  if (hand.scene) hand.recenter.remove(hand.scene);
   if (hand.helper) scene.remove(hand.helper);
   hand.mesh = mesh;
   mesh.frustumCulled = false; // its bounds are the bind pose's
-  withMoment(state, mesh.material);
   hand.base = mesh.material.map;
   hand.scene = gltf.scene;
-  const { driven, ignored } = streamBones(mesh.skeleton.bones, state.link.stream);
-  Object.assign(hand, { driven, rotations: state.link.stream.moving.length, root });
+  hand.side = gltf.asset?.extras?.vrmi?.side ?? null;
+  const { driven, ignored } = streamBones(mesh.skeleton.bones, stream);
+  Object.assign(hand, { driven, rotations: stream.moving.length, root });
   hand.rootRest.copy(root.position);
-  if (ignored.length) fail(state, `model: ${ignored.length} joint names are not bones of the GLB, ignored: ${shortList(ignored)}`);
+  if (ignored.length) fail(state, `${what}: ${ignored.length} joint names are not bones of the GLB, ignored: ${shortList(ignored)}`);
   hand.helper = new THREE.SkeletonHelper(gltf.scene);
   hand.helper.material.depthTest = false;
-  recenter.add(gltf.scene);
+  hand.recenter.add(gltf.scene);
   scene.add(hand.helper);
   hand.centred = false;
-  state.stats.modelLoads++;
   applyViews(state);
+}
+
+/** Takes hand out of the scene and frees what it holds on the GPU. */
+export function disposeHand(state, hand) {
+  hand.slot.removeFromParent();
+  if (hand.helper) { state.scene.scene.remove(hand.helper); hand.helper.dispose(); }
+  if (hand.mesh) { hand.mesh.geometry.dispose(); hand.mesh.material.dispose(); hand.base?.dispose(); }
+  freeTextures(hand);
+}
+
+function freeTextures(hand) {
+  // The GPU copies and the decoded bitmap (a 1024² texture is 4 MB of each per update).
+  if (hand.texture) { hand.texture.dispose(); hand.texture.image?.close?.(); }
+  if (hand.confidence) hand.confidence.dispose();
 }
 
 /** The bones the stream's rotations drive -> {driven: [{rotation: k, bone}], ignored: the
@@ -66,11 +93,14 @@ export async function loadTexture(state, sha) {
   const bitmap = await decodeImage(buffer, 'none', 'texture');
   // A later load fetched the same texture or a newer one: an earlier one finishing last must not win.
   if (load !== hand.textureLoads) { bitmap.close(); return; }
-  const tex = bitmapTexture(bitmap);
-  // The GPU copies and the decoded bitmap (a 1024² texture is 4 MB of each per update).
-  if (hand.texture) { hand.texture.dispose(); hand.texture.image?.close?.(); }
-  if (hand.confidence) hand.confidence.dispose();
-  hand.texture = tex;
+  wearTexture(state, hand, buffer, bitmap, sha);
+}
+
+/** The texture (its encoded bytes buffer, decoded as bitmap, its SHA-256) on hand, in place of
+ * the one it wore. */
+export function wearTexture(state, hand, buffer, bitmap, sha) {
+  freeTextures(hand);
+  hand.texture = bitmapTexture(bitmap);
   hand.confidence = confidenceMap(bitmap);
   hand.textureSha = sha;
   hand.textureInfo = { bytes: buffer.byteLength, type: imageHeader(buffer).type, width: bitmap.width, height: bitmap.height };

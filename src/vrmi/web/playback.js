@@ -42,7 +42,7 @@ export async function loadRecording(state) {
   return true;
 }
 
-const ends = (list) => [list[0].captureUs, list[list.length - 1].captureUs];
+export const ends = (list) => [list[0].captureUs, list[list.length - 1].captureUs];
 
 /** The last index in (lo, hi) of list (ordered by captureUs) captured at or before us; else lo. */
 export function bisect(list, us, lo, hi) {
@@ -85,10 +85,16 @@ function playOn(view, list, dtMs) {
   if (view.loop && !view.paused) loopOver(view, view.loop);
   if (view.playUs > last && view.source !== 'live') view.playUs = first; // loop a recording or a reconstruction
   view.playUs = Math.min(last, Math.max(first, view.playUs));
-  const lo = bisect(list, view.playUs, 0, list.length - 1);
+  return pairAt(list, view.playUs);
+}
+
+/** The frames of list (ordered by captureUs) about capture time us and the blend between them:
+ * [a, b, alpha]; held at the first or last frame beyond the list's ends. */
+export function pairAt(list, us) {
+  const lo = bisect(list, us, 0, list.length - 1);
   const a = list[lo], b = list[Math.min(lo + 1, list.length - 1)];
   const span = b.captureUs - a.captureUs;
-  return [a, b, span > 0 ? Math.min(1, Math.max(0, (view.playUs - a.captureUs) / span)) : 1];
+  return [a, b, span > 0 ? Math.min(1, Math.max(0, (us - a.captureUs) / span)) : 1];
 }
 
 // Past the loop's end: on from its start by as much (a slow frame may overshoot a short loop).
@@ -104,7 +110,7 @@ export function display(state, pick) {
   showScanning(state, scanning);
   if (scanning) {
     if (pick) showScan(state, pick[2] < 0.5 ? pick[0] : pick[1]); // whole frames: meshes do not blend
-  } else if (pick && applyPose(state, ...pick)) {
+  } else if (pick && applyPose(state.hand, ...pick)) {
     state.stats.lastDisplayed = pick[1].seq;
     state.stats.firstPoseMs ??= performance.now(); // since the page's navigation began
     if (view.source === 'live' && view.following && !pick[1].shown) {

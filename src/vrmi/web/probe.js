@@ -30,16 +30,27 @@ function workspaceSnapshot(state) {
   return {
     source: view.source, paused: view.paused, speed: view.speed, playUs: view.playUs,
     elapsedUs: times ? times[0] : null, totalUs: times ? times[1] : null, loop: view.loop, framing: view.framing,
-    mirrored: state.scene.mirror.scale.x < 0, timeText: document.getElementById('time').textContent,
+    mirrored: state.view.mirror, timeText: document.getElementById('time').textContent,
     firstPoseMs: state.stats.firstPoseMs, scriptMsP95: sorted.length ? sorted[Math.floor(0.95 * (sorted.length - 1))] : null,
-    handScreen: state.hand.mesh ? toScreen(state, handMiddle(state)) : null,
+    handScreen: state.hand.mesh ? toScreen(state, handMiddle(state.hand)) : null,
     notes: state.notes.list.map((n) => noteSnapshot(state, n)),
+    compare: compareSnapshot(state), compareError: state.compare.error,
   };
 }
 
-// The hand's middle: the mean of its bones, world space.
-function handMiddle(state) {
-  const { bones } = state.hand.mesh.skeleton;
+// The second hand of a comparison: its time, where it is drawn, its pose and texture, the table.
+function compareSnapshot(state) {
+  const cmp = state.compare;
+  if (!cmp.hand?.mesh) return null;
+  return { playUs: cmp.playUs, firstUs: cmp.frames[0].captureUs, offsetUs: cmp.offsetUs, sync: cmp.sync,
+    frames: cmp.frames.length, recordingId: cmp.recording.id, flipped: cmp.hand.flipped, side: cmp.hand.side,
+    handScreen: toScreen(state, handMiddle(cmp.hand)), textureInfo: cmp.hand.textureInfo,
+    boneQuats: cmp.hand.driven.map(({ bone }) => bone.quaternion.toArray()), rows: cmp.rows };
+}
+
+// A hand's middle: the mean of its bones, world space.
+function handMiddle(hand) {
+  const { bones } = hand.mesh.skeleton;
   const sum = new THREE.Vector3();
   for (const b of bones) sum.add(b.getWorldPosition(new THREE.Vector3()));
   return sum.divideScalar(bones.length);

@@ -1,5 +1,6 @@
-// The three.js scene: renderer, camera, lights and the groups the hand and a reconstruction's
-// meshes hang from; what the hand wears (surface, wireframe, skeleton, light), its pose, a scan.
+// The three.js scene: renderer, camera, lights and the groups the hands and a reconstruction's
+// meshes hang from; one hand drawn (createHand), or two side by side; what they wear (surface,
+// wireframe, skeleton, light), their poses and framing, a scan.
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 
@@ -12,8 +13,7 @@ const LIGHTING = {
   raking: ({ hemi, key, fill }) => { hemi.intensity = 0.25; key.intensity = 3.5; key.position.set(1, 0.08, 0.1); fill.intensity = 0; },
 };
 
-/** The scene drawn into container: {renderer, scene, camera, controls, lights, handRoot, mirror,
- * recenter, scanMesh}. */
+/** The scene drawn into container: {renderer, scene, camera, controls, lights, handRoot, scanMesh}. */
 export function createScene(container) {
   const renderer = new THREE.WebGLRenderer({ antialias: true });
   renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
@@ -38,13 +38,8 @@ function addLights(scene) {
 }
 
 function addGroups(scene) {
-  // handRoot is what the doctor grabs in VR; mirror flips it left-right about the hand's
-  // middle (three turns the faces of a mirrored mesh); recenter puts that middle at the origin.
+  // handRoot is what the doctor grabs in VR: the hand, or both hands of a comparison.
   const handRoot = new THREE.Group();
-  const mirror = new THREE.Group();
-  const recenter = new THREE.Group();
-  mirror.add(recenter);
-  handRoot.add(mirror);
   scene.add(handRoot);
   // Per-frame meshes of a reconstruction session (vrmi reconstruct), in camera space
   // (x right, y down, z forward): turned 180° about X into three's y-up, as the GLB's
@@ -56,8 +51,31 @@ function addGroups(scene) {
   scanMesh.frustumCulled = false;
   scanRoot.add(scanMesh);
   handRoot.add(scanRoot);
-  return { handRoot, mirror, recenter, scanMesh };
+  return { handRoot, scanMesh };
 }
+
+/** One hand the page draws, not yet in the scene (add its slot to handRoot): slot is where it
+ * stands (the middle, or one side of a comparison); mirror flips it left-right about its middle
+ * (three turns the faces of a mirrored mesh); recenter puts that middle at the slot's origin.
+ * Then its GLB (model.js), the textures it can wear, and how it is framed. flipped: mirrored on
+ * its own (a left hand beside a right one), whatever the view's mirror. */
+export function createHand() {
+  const slot = new THREE.Group();
+  const mirror = new THREE.Group();
+  const recenter = new THREE.Group();
+  mirror.add(recenter);
+  slot.add(mirror);
+  return { slot, mirror, recenter, flipped: false, side: null,
+    // The GLB drawn (driven: the bones the stream's rotations pose, rotations: how many a frame
+    // carries), the textures it can wear (the streamed one and its confidence map).
+    scene: null, mesh: null, driven: [], rotations: 0, root: null, rootRest: new THREE.Vector3(), helper: null,
+    base: null, texture: null, confidence: null, textureSha: null, textureInfo: null, textureLoads: 0,
+    // radius: half the diagonal of its box when first centred, the room it takes whatever its pose.
+    centred: false, firstCentre: null, midFromBones: new THREE.Vector3(), radius: 0 };
+}
+
+/** The hands drawn: the page's, and a comparison's second one. */
+export const hands = (state) => (state.compare.hand ? [state.hand, state.compare.hand] : [state.hand]);
 
 export function fitToWindow({ renderer, camera }) {
   camera.aspect = window.innerWidth / window.innerHeight;
@@ -65,24 +83,25 @@ export function fitToWindow({ renderer, camera }) {
   renderer.setSize(window.innerWidth, window.innerHeight);
 }
 
-/** The panel's choices (state.display) on the hand: its surface, wireframe, skeleton, the light. */
+/** The panel's choices (state.display) on the hands: their surface, wireframe, skeleton, the light. */
 export function applyViews(state) {
-  const { hand, display } = state;
-  if (hand.mesh) {
-    const m = hand.mesh.material;
-    const surface = display.surface;
-    m.map = surface === 'plain' ? null : surface === 'confidence' ? (hand.confidence || null) : (hand.texture || hand.base);
-    m.color.set(surface === 'plain' ? SKIN : 0xffffff);
-    m.wireframe = display.wireframe;
-    m.needsUpdate = true;
+  const { display } = state;
+  for (const hand of hands(state)) {
+    if (hand.mesh) {
+      const m = hand.mesh.material;
+      const surface = display.surface;
+      m.map = surface === 'plain' ? null : surface === 'confidence' ? (hand.confidence || null) : (hand.texture || hand.base);
+      m.color.set(surface === 'plain' ? SKIN : 0xffffff);
+      m.wireframe = display.wireframe;
+      m.needsUpdate = true;
+    }
+    if (hand.helper) hand.helper.visible = display.skeleton;
   }
-  if (hand.helper) hand.helper.visible = display.skeleton;
   LIGHTING[display.lighting](state.scene.lights);
 }
 
 /** The hand between pose frames a and b (alpha 0..1); false when there is nothing to pose. */
-export function applyPose(state, a, b, alpha) {
-  const { hand } = state;
+export function applyPose(hand, a, b, alpha) {
   // A frame of another stream than the model's (its rotation count) would read past its rotations.
   const fits = (f) => f.tracked && f.quats.length === 4 * hand.rotations;
   if (!hand.mesh || !fits(b)) return false;
@@ -98,56 +117,91 @@ export function applyPose(state, a, b, alpha) {
   for (let i = 0; i < 3; i++) {
     hand.root.position.setComponent(i, hand.rootRest.getComponent(i) + a.translation[i] + (b.translation[i] - a.translation[i]) * alpha);
   }
-  if (!hand.centred) centre(state);
+  if (!hand.centred) centre(hand);
   return true;
 }
 
 const _bone = new THREE.Vector3();
 
 // The mean of the bones' positions, in recenter's frame (which moves by position only).
-function boneMean(state, out) {
-  const { recenter } = state.scene;
-  const { bones } = state.hand.mesh.skeleton;
+function boneMean(hand, out) {
+  const { bones } = hand.mesh.skeleton;
   out.set(0, 0, 0);
-  for (const b of bones) out.add(recenter.worldToLocal(b.getWorldPosition(_bone)));
+  for (const b of bones) out.add(hand.recenter.worldToLocal(b.getWorldPosition(_bone)));
   return out.divideScalar(bones.length);
 }
 
 // Centred once on the posed mesh's box; framing then keeps that point of the hand where it is.
-function centre(state) {
-  const { recenter } = state.scene;
-  state.scene.handRoot.updateMatrixWorld(true);
-  const box = new THREE.Box3().setFromObject(state.hand.mesh, true);
+function centre(hand) {
+  const { recenter } = hand;
+  hand.slot.updateMatrixWorld(true);
+  const box = new THREE.Box3().setFromObject(hand.mesh, true);
   const mid = recenter.worldToLocal(box.getCenter(new THREE.Vector3()));
   recenter.position.copy(mid).negate();
-  state.hand.firstCentre = recenter.position.clone();
-  state.hand.midFromBones = mid.sub(boneMean(state, new THREE.Vector3()));
-  state.hand.centred = true;
+  hand.firstCentre = recenter.position.clone();
+  hand.midFromBones = mid.sub(boneMean(hand, new THREE.Vector3()));
+  hand.radius = box.getSize(new THREE.Vector3()).length() / 2;
+  hand.centred = true;
 }
 
 const FOLLOW_S = 0.3; // how fast the view catches up with the hand (time constant)
 const _target = new THREE.Vector3();
 
-/** Keeps the hand framed: eases recenter so the hand's middle comes back to the origin as it
+/** Keeps the hands framed: eases each recenter so its hand's middle comes back to its slot as it
  * moves through the patient's room ('follow'); 'space' leaves it where the first frame put it. */
 export function frameHand(state, dtMs) {
-  const { hand, view } = state;
-  if (!hand.mesh || !hand.centred || view.framing !== 'follow') return;
-  state.scene.handRoot.updateMatrixWorld(true);
-  _target.copy(boneMean(state, _target)).add(hand.midFromBones).negate();
-  const k = 1 - Math.exp(-Math.max(0, dtMs) / 1000 / FOLLOW_S);
-  state.scene.recenter.position.lerp(_target, Math.min(1, k));
+  if (state.view.framing !== 'follow') return;
+  const k = Math.min(1, 1 - Math.exp(-Math.max(0, dtMs) / 1000 / FOLLOW_S));
+  for (const hand of hands(state)) {
+    if (!hand.mesh || !hand.centred) continue;
+    hand.slot.updateMatrixWorld(true);
+    _target.copy(boneMean(hand, _target)).add(hand.midFromBones).negate();
+    hand.recenter.position.lerp(_target, k);
+  }
 }
 
-/** 'follow' the hand, or show its motion through the room ('space') from where it began. */
+/** 'follow' the hands, or show their motion through the room ('space') from where they began. */
 export function setFraming(state, framing) {
   state.view.framing = framing;
-  if (framing === 'space' && state.hand.firstCentre) state.scene.recenter.position.copy(state.hand.firstCentre);
+  for (const hand of hands(state)) {
+    if (framing === 'space' && hand.firstCentre) hand.recenter.position.copy(hand.firstCentre);
+  }
 }
 
-/** Left-right mirror view on or off. */
+/** Left-right mirror view on or off (a hand flipped on its own is then shown unflipped). */
 export function setMirror(state, on) {
-  state.scene.mirror.scale.x = on ? -1 : 1;
+  state.view.mirror = on;
+  for (const hand of hands(state)) hand.mirror.scale.x = on !== hand.flipped ? -1 : 1;
+}
+
+const GAP_M = 0.02; // between the two hands of a comparison
+
+/** Each hand in its own room, side by side (the first on the left), the pair about the middle:
+ * none overlaps the other whatever its pose, each radius holding it. */
+export function placeHands(state) {
+  const [a, b] = hands(state);
+  const half = b ? (a.radius + b.radius + GAP_M) / 2 : 0;
+  a.slot.position.x = -half;
+  if (b) b.slot.position.x = half;
+}
+
+/** Moves the camera back along its line of sight until a box about the orbit's target fits the
+ * view (halfWidth across, radius up, down and in depth; metres) -> the distance it had. */
+export function fitView(state, halfWidth, radius) {
+  const { camera, controls } = state.scene;
+  const away = camera.position.clone().sub(controls.target);
+  const before = away.length();
+  const tan = Math.tan(THREE.MathUtils.degToRad(camera.fov) / 2);
+  const need = 1.1 * Math.max(halfWidth / (tan * camera.aspect), radius / tan) + radius;
+  if (need > before) camera.position.copy(controls.target).addScaledVector(away.normalize(), need);
+  return before;
+}
+
+/** The camera at distance from the orbit's target, along its line of sight. */
+export function setViewDistance(state, distance) {
+  const { camera, controls } = state.scene;
+  const away = camera.position.clone().sub(controls.target).setLength(distance);
+  camera.position.copy(controls.target).add(away);
 }
 
 /** Shows one of a reconstruction's meshes (s: {captureUs, geometry}). */
@@ -163,8 +217,8 @@ export function showScan(state, s) {
   state.scan.shown = s;
 }
 
-/** Shows the hand, or a reconstruction's meshes when the doctor plays those. */
+/** Shows the hands, or a reconstruction's meshes when the doctor plays those. */
 export function showScanning(state, scanning) {
   state.scene.scanMesh.visible = scanning;
-  if (state.hand.scene) state.hand.scene.visible = !scanning;
+  for (const hand of hands(state)) if (hand.scene) hand.scene.visible = !scanning;
 }

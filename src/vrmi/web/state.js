@@ -2,19 +2,19 @@
 // functions. The modules themselves hold constants only.
 import * as THREE from 'three';
 import { DRACOLoader } from 'three/addons/loaders/DRACOLoader.js';
+import { createHand } from './scene.js';
 
 /** token: the doctor's room token (null until a room is made); scene: scene.js's createScene(). */
 export function createState(token, scene) {
+  const hand = createHand();
+  scene?.handRoot.add(hand.slot); // no scene: the wire fuzzer's state, drawn nowhere
   return {
     scene,
     // stream: the patient's joints (names, the moving ones), from the room's state message;
     // wanted: the version (SHA-256) of each blob last asked for (main.js's loadBlob).
     link: { token, retryMs: 250, stream: null, wanted: new Map() },
-    // The GLB drawn (driven: the bones the stream's rotations pose, rotations: how many a frame
-    // carries), the textures it can wear (the streamed one and its confidence map).
-    hand: { scene: null, mesh: null, driven: [], rotations: 0, root: null, rootRest: new THREE.Vector3(), helper: null,
-      base: null, texture: null, confidence: null, textureSha: null, textureInfo: null, textureLoads: 0,
-      centred: false, firstCentre: null, midFromBones: new THREE.Vector3() },
+    // The hand drawn (scene.js's createHand); a comparison (compare.js) holds a second one.
+    hand,
     // A reconstruction's meshes: [{captureUs, geometry}], and the one shown.
     scan: { list: [], shown: null, draco: new DRACOLoader().setDecoderPath('/three/examples/jsm/libs/draco/') },
     // Pose frames: live as received (newest last, each with arrivalMs), and a recording's.
@@ -26,6 +26,13 @@ export function createState(token, scene) {
     // The clinic's side (clinic.js): the CSRF value of the signed-in session, who, which visit
     // and its recordings (as GET /api/visits/ID lists them).
     clinic: { csrf: null, me: null, patient: null, visit: null, recordings: [] },
+    // Side by side (compare.js): the second hand (null: one hand shown), its stored recording
+    // ({id, visit_id, ...}) and frames, how its time follows the first's (sync 'time' or
+    // 'moment', offsetUs: its time from its start less the first's), playUs: its time shown;
+    // rows: the measures' difference table; viewDistance: the camera's before it opened;
+    // shifted: the view offset that keeps the pair beside the panel (null: none).
+    compare: { hand: null, recording: null, frames: [], sync: 'time', offsetUs: 0, playUs: null, rows: [],
+      viewDistance: null, shifted: null, error: null, loads: 0 },
     // Annotations (annotations.js): the visit's, as the API gives them, each with its marker;
     // pinning: the next click on the hand pins one; editing: the one whose form is open.
     notes: { list: [], pinning: false, editing: null, draft: null, raycaster: new THREE.Raycaster() },
