@@ -3,6 +3,7 @@ range/TAM/tremor/tapping on signals with known answers, the command's files and 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -241,3 +242,116 @@ def test_measures_are_kept_with_the_visit_audited_and_trended(database, tmp_path
         events = s.scalars(sa.select(AuditEvent).where(AuditEvent.action == "store_measures")).all()
         assert [e.detail["measures"] for e in events] == [36]
         assert audit.verify(s).broken_at is None
+
+
+def test_the_angles_channel_round_trips_and_vrmi_measure_reads_it(tmp_path: Path) -> None:
+    """A 1.2 session keeps each frame's angles (/vrmi/angles); measure reads them, and an old
+    session without them is measured the same, from its poses."""
+    from vrmi.pipeline.measure import measure_session
+    from vrmi.recording import SessionError, open_session
+
+    old = tmp_path / "old.mcap"
+    write_session(old)
+    s = open_session(old)
+    assert s.angles is None
+    frames = angles.angle_frames(MODEL, ART, MODEL.mean_shape(), s.frames)
+    assert frames[20].degrees is None and not frames[20].confidence.any()  # the lost frame
+    frames[40] = dataclasses.replace(frames[40], degrees=frames[40].degrees + 7.0)  # marks the stored
+    new = tmp_path / "new.mcap"
+    with SessionWriter(new, s.hand_header()) as w:
+        for f, a in zip(s.frames, frames):
+            w.write_pose(f)
+            w.write_angles(a)
+    back = open_session(new).angles
+    assert back is not None and back.names == ANGLE_NAMES and back.stored.all()
+    want = np.array([a.degrees if a.degrees is not None else np.full(22, np.nan) for a in frames])
+    assert np.allclose(back.degrees, want, equal_nan=True)
+    assert np.allclose(back.confidence, [a.confidence for a in frames])
+    before, after = measure_session(old), measure_session(new)
+    assert (before.angles_source, after.angles_source) == ("computed", "session")
+    assert np.allclose(after.measured.angles[40], before.measured.angles[40] + 7.0)
+    keep = np.arange(len(frames)) != 40
+    assert np.allclose(after.measured.angles[keep], before.measured.angles[keep], atol=1e-9, equal_nan=True)
+    assert np.allclose(after.measured.confidence, before.measured.confidence)
+    # Angles of a frame with no pose: damaged, said so.
+    bad = tmp_path / "bad.mcap"
+    with SessionWriter(bad, s.hand_header()) as w:
+        w.write_pose(s.frame(0))
+        w.write_angles(dataclasses.replace(frames[1], index=99))
+    with pytest.raises(SessionError, match="angles of frame 99, which has no pose"):
+        open_session(bad)
+    with SessionWriter(tmp_path / "x.mcap", s.hand_header()) as w, \
+            pytest.raises(SessionError, match="indices must increase"):
+        w.write_angles(frames[3])
+        w.write_angles(frames[2])
+
+
+def wire_angles(stream: dict, frames: list[bytes]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """The angles of wire pose frames ({seq: (degrees, confidence)}), the same function over the
+    rotations as the wire carries them (the stream's moving joints; the others at rest)."""
+    from vrmi.streaming import wire
+
+    model = load_hand_model(stream["side"])
+    poses = [wire.decode_pose(f) for f in frames]
+    quats = np.tile([0.0, 0.0, 0.0, 1.0], (len(poses), model.num_joints, 1))
+    for i, p in enumerate(poses):
+        quats[i, stream["moving"]] = p.quats if p.tracked else np.nan
+    trans = np.array([p.translation if p.tracked else np.full(3, np.nan) for p in poses])
+    a = angles.hand_angles(model, build_articulation(model), model.mean_shape(), quats, trans,
+                           np.array([p.confidence for p in poses]))
+    return {p.seq: (a.degrees[i], a.confidence[i]) for i, p in enumerate(poses)}
+
+
+def test_the_clinics_live_fit_keeps_each_poses_angles_in_the_take(tmp_path: Path, database_url: str,
+                                                                   monkeypatch) -> None:
+    """A browser's landmarks fitted by the server: the visit's live take holds, after each pose
+    it fitted, that pose's angles, as vrmi.measure computes them from the pose."""
+    import asyncio
+
+    from test_clinic_live import live_recordings
+    from test_clinic_live_fit import landmark_frames
+    from test_clinic_server import add_clinician, new_visit, run
+    from vrmi.clinic import live
+    from vrmi.streaming.invitation import parse_invitation, redeem, tls_for
+    from vrmi.streaming.landmarks import encode_landmarks
+
+    monkeypatch.setattr(live, "FLUSH_S", 0.2)
+
+    async def body(server, b) -> dict:
+        import aiohttp
+
+        add_clinician(server, "ada")
+        assert await b.sign_in("ada") == 200
+        v = await new_visit(b)
+        inv = parse_invitation(v["invite"])
+        joined = await redeem(inv, tls_for(inv), devices=tmp_path / "phone")
+        async with aiohttp.ClientSession() as phone:
+            patient = await phone.ws_connect(f"wss://127.0.0.1:{server.relay.port}/ws/patient", ssl=b.pin,
+                                             protocols=("vrmi.1",),
+                                             headers={"Authorization": f"Bearer {joined.token}"})
+            for m in landmark_frames(45):
+                await patient.send_bytes(encode_landmarks(m))
+                await asyncio.sleep(1 / 30)
+            for _ in range(200):  # the fit's first frames (a cold start) can take seconds
+                if len(server.fits.step_ms) >= 20 and not server.fits.busy:
+                    break
+                await asyncio.sleep(0.1)
+            await patient.close()
+        found = []
+        for _ in range(4):
+            found = found or await live_recordings(b, v["visit"]["id"])
+        (rec,) = found
+        status, data = await b.call("GET", f"/api/recordings/{rec['id']}")
+        assert status == 200
+        header, frames = live.read_live(data)
+        stored = live.read_live_angles(data)
+        assert header["format"] == "vrmi.live/1.1" and len(stored) >= 10
+        want = wire_angles(header["stream"], [f for _, f in frames])
+        tracked = [a for _, a in stored if a.degrees is not None]
+        assert tracked and all(a.names == ANGLE_NAMES for _, a in stored)
+        for a in tracked:  # the wire's rotations are within 0.23 degrees of the fit's
+            deg, conf = want[a.index]
+            assert np.abs(a.degrees - deg).max() < 1.0 and np.abs(a.confidence - conf).max() < 0.05
+        return {}
+
+    run(tmp_path, database_url, body)

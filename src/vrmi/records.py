@@ -1,5 +1,5 @@
 """The shared records every stage imports: a camera, a session's header (a hand's, or a mesh
-recording's), one pose per frame."""
+recording's), one pose per frame, one frame's joint angles."""
 
 from __future__ import annotations
 
@@ -76,3 +76,19 @@ class PoseFrame:
     quats: np.ndarray | None = None  # (J, 4) local joint rotations (x, y, z, w)
     translation: np.ndarray | None = None  # (3,) wrist position, camera space, metres
     keypoints2d: np.ndarray | None = None  # (21, 2) detected keypoints, pixels
+
+
+@dataclass(frozen=True)
+class AngleFrame:
+    """One frame's joint angles in the clinical convention (vrmi.measure.angles), as a session's
+    /vrmi/angles channel and a live take hold them. When tracked is False degrees is None."""
+
+    index: int  # the PoseFrame.index (a live take: the pose frame's sequence number)
+    time_s: float  # its capture time
+    names: tuple[str, ...]  # (A,) the angles, e.g. "index_pip_flexion"
+    degrees: np.ndarray | None  # (A,) clinical degrees
+    confidence: np.ndarray  # (A,) in [0, 1], 0 when lost
+
+    @property
+    def tracked(self) -> bool:
+        return self.degrees is not None

@@ -6,8 +6,12 @@ encrypted on disk as they come (every FLUSH_S, as chunks of an upload), and at i
 become one recording of the visit (kind "live"). A take cut by a crash is kept too: at the
 next start, what reached the disk becomes its recording.
 
-The format, `vrmi.live/1`: one JSON line {"format", "stream", "started_us"}, then per frame
-u32 length, u64 server time (microseconds), the frame as the patient sent it (docs/protocol.md).
+The format, `vrmi.live/1.1`: one JSON line {"format", "stream", "started_us"}, then per record
+u32 length, u64 server time (microseconds), and either a pose frame as the patient sent it
+(docs/protocol.md) or, where the server fitted the pose (live_fit.py), after it that pose's
+joint angles: a JSON object as a session's /vrmi/angles message (docs/session.md), `index` the
+pose's sequence number (a pose frame begins with the wire version byte 1, an angles record
+with "{"). `vrmi.live/1` (no angles) reads the same.
 """
 
 from __future__ import annotations
@@ -25,11 +29,14 @@ from vrmi.clinic import schema, visits
 from vrmi.clinic.keeper import device_actor
 from vrmi.clinic.objects import new_key
 from vrmi.errors import VrmiError
+from vrmi.recording import codec
+from vrmi.records import AngleFrame
 from vrmi.streaming import wire
 from vrmi.streaming.errors import WireError
 from vrmi.streaming.log import event
 
-FORMAT = "vrmi.live/1"
+FORMAT = "vrmi.live/1.1"
+_READS = (FORMAT, "vrmi.live/1")
 FLUSH_S = 2.0  # at most this much of a take is lost to a crash
 _RECORD = struct.Struct("<IQ")
 
@@ -50,22 +57,36 @@ def encode_header(stream: dict[str, Any], started_us: int) -> bytes:
                       separators=(",", ":")).encode() + b"\n"
 
 
-def read_live(data: bytes) -> tuple[dict[str, Any], list[tuple[int, bytes]]]:
-    """A live recording -> (its header, [(server time us, pose frame bytes)])."""
+def _records(data: bytes) -> tuple[dict[str, Any], list[tuple[int, bytes]]]:
     end = data.find(b"\n")
     try:
         header = json.loads(data[:end])
     except ValueError:
         header = None
-    if end < 0 or not isinstance(header, dict) or header.get("format") != FORMAT:
+    if end < 0 or not isinstance(header, dict) or header.get("format") not in _READS:
         raise VrmiError(f"live recording: not {FORMAT}")
-    frames, at = [], end + 1
+    records, at = [], end + 1
     while at + _RECORD.size <= len(data):
         size, t_us = _RECORD.unpack_from(data, at)
         at += _RECORD.size
-        frames.append((t_us, bytes(data[at:at + size])))
+        records.append((t_us, bytes(data[at:at + size])))
         at += size
-    return header, frames
+    return header, records
+
+
+def read_live(data: bytes) -> tuple[dict[str, Any], list[tuple[int, bytes]]]:
+    """A live recording -> (its header, [(server time us, pose frame bytes)])."""
+    header, records = _records(data)
+    return header, [(t, r) for t, r in records if not r.startswith(b"{")]
+
+
+def read_live_angles(data: bytes) -> list[tuple[int, AngleFrame]]:
+    """A live recording's joint angles -> [(server time us, the angles of the pose before)]."""
+    try:
+        return [(t, codec.angles_from_json(json.loads(r))) for t, r in _records(data)[1]
+                if r.startswith(b"{")]
+    except (KeyError, TypeError, ValueError) as e:
+        raise VrmiError(f"live recording: damaged angles ({e})") from None
 
 
 class LiveRecorder:
@@ -76,13 +97,21 @@ class LiveRecorder:
         self.takes: dict[str, _Take] = {}
 
     def pose(self, room_id: str, frame: bytes) -> None:
+        if self._record(room_id, frame):
+            self.takes[room_id].frames += 1
+
+    def angles(self, room_id: str, angles: AngleFrame) -> None:
+        """The joint angles of the pose the server fitted and just sent (live_fit.py)."""
+        self._record(room_id, codec.dumps(codec.angles_to_json(angles)))
+
+    def _record(self, room_id: str, record: bytes) -> bool:
         take = self.takes.get(room_id)
         if take is None:
-            return
-        take.pending += _RECORD.pack(len(frame), time.time_ns() // 1000) + frame
-        take.frames += 1
+            return False
+        take.pending += _RECORD.pack(len(record), time.time_ns() // 1000) + record
         if time.monotonic() - take.flushed >= FLUSH_S:
             self._flush(take)
+        return True
 
     def state(self, room_id: str, message: bytes) -> None:
         try:

@@ -21,8 +21,9 @@ from vrmi.streaming.log import event
 class LiveFits:
     """streaming.landmarks.LandmarkFitter for a Registry's rooms."""
 
-    def __init__(self, registry, workers: int | None = None) -> None:
+    def __init__(self, registry, workers: int | None = None, recorder=None) -> None:
         self.registry = registry
+        self.recorder = recorder  # a live.LiveRecorder: each pose's angles go into the take
         self.pool = ThreadPoolExecutor(workers or os.cpu_count() or 1, thread_name_prefix="vrmi-fit")
         self.fits: dict[str, RemoteFit] = {}
         self.waiting: dict[str, WireLandmarks] = {}
@@ -62,6 +63,8 @@ class LiveFits:
                     room.server_blob("model", out.model)
             if out.pose is not None:
                 room.server_pose(out.pose)
+            if out.angles is not None and self.recorder is not None:
+                self.recorder.angles(room_id, out.angles)
         if room is None or room.closed:
             self.forget(room_id)
         elif room_id in self.waiting:

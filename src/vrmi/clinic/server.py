@@ -115,7 +115,7 @@ class ClinicServer:
         self.quic: QuicRelay | None = None
         self.fanout: Fanout | None = None  # with a broker: rooms shared by the instances
         self.recorder = LiveRecorder(self.clinic)
-        self.fits = LiveFits(self.registry)  # the browser's landmarks, fitted here
+        self.fits = LiveFits(self.registry, recorder=self.recorder)  # the browser's landmarks, fitted here
         self._sweeper: asyncio.Task | None = None
         self.jobs = JobRunner(self.clinic, partial(make_pool, config.scheduler,
                                                    config.scheduler_tls, config.job_workers))

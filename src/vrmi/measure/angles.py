@@ -32,6 +32,7 @@ and the 21 keypoints have no forearm point, so no wrist flexion or deviation is 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +40,7 @@ from scipy.spatial.transform import Rotation
 
 from vrmi.hand import HandModel, HandShape, lbs
 from vrmi.hand.articulation import Articulation
+from vrmi.records import AngleFrame, PoseFrame
 
 # Index of each finger DoF in the articulation's 22 (its parameter vector less the root's 6).
 _FINGER_NAMES = ("index", "middle", "ring", "little")
@@ -188,3 +190,38 @@ def confidences(scores: np.ndarray, view: np.ndarray, pinned: np.ndarray) -> np.
     from view_factors; pinned: (N, 22) from at_limit -> (N, 22) confidence in [0, 1]."""
     conf = np.nan_to_num(scores)[:, None] * view * np.where(pinned, AT_LIMIT_FACTOR, 1.0)
     return np.clip(conf, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class HandAngles:
+    """A recording's angles and their confidence (N frames, 22 angles in ANGLES' order)."""
+
+    hand: PosedHand
+    degrees: np.ndarray  # (N, 22) clinical degrees, NaN where lost
+    confidence: np.ndarray  # (N, 22) in [0, 1]
+    pinned: np.ndarray  # (N, 22) bool: at the fit's joint limit
+
+
+def hand_angles(model: HandModel, art: Articulation, shape: HandShape, quats: np.ndarray,
+                translations: np.ndarray, scores: np.ndarray) -> HandAngles:
+    """Steps 1-5, the one computation of the angles (vrmi measure, vrmi process's /vrmi/angles
+    channel, the clinic's live fit). quats: (N, J, 4), NaN rows where lost; translations: (N, 3)
+    metres; scores: (N,) the detector's hand score; art: build_articulation(model)."""
+    hand = pose_hand(model, shape, quats, translations)
+    degrees = clinical_angles(art, hand)
+    pinned = at_limit(degrees, clinical_limits(art))
+    conf = confidences(np.where(hand.tracked, scores, 0.0), view_factors(art, model, hand), pinned)
+    return HandAngles(hand, degrees, conf, pinned)
+
+
+def angle_frames(model: HandModel, art: Articulation, shape: HandShape,
+                 frames: Sequence[PoseFrame]) -> list[AngleFrame]:
+    """Each frame's angles as a session's /vrmi/angles channel (and a live take) stores them."""
+    if not frames:
+        return []
+    n = model.num_joints
+    quats = np.stack([f.quats if f.quats is not None else np.full((n, 4), np.nan) for f in frames])
+    trans = np.stack([f.translation if f.translation is not None else np.full(3, np.nan) for f in frames])
+    a = hand_angles(model, art, shape, quats, trans, np.array([f.confidence for f in frames]))
+    return [AngleFrame(f.index, f.time_s, ANGLE_NAMES, a.degrees[i] if a.hand.tracked[i] else None,
+                       a.confidence[i]) for i, f in enumerate(frames)]

@@ -74,20 +74,26 @@ def _caveats(scale_source: str, intrinsics_source: str, rom: dict, at_limit_shar
 
 def measure_recording(model: HandModel, shape: HandShape, scale_source: str, intrinsics_source: str,
                       quats: np.ndarray, translations: np.ndarray, scores: np.ndarray,
-                      times: np.ndarray, frames: np.ndarray) -> Measured:
+                      times: np.ndarray, frames: np.ndarray,
+                      stored: tuple[np.ndarray, np.ndarray] | None = None) -> Measured:
     """quats: (N, J, 4) local rotations, NaN rows where lost; translations: (N, 3) metres;
     scores: (N,) the detector's hand score, 0 where lost; times: (N,) s; frames: (N,) int.
-    scale_source and intrinsics_source: the session header's.
+    scale_source and intrinsics_source: the session header's. stored: the session's own
+    angles and confidence ((N, 22) each, ANGLES' order, its /vrmi/angles channel), used in
+    place of computing them; None: computed from the poses.
 
     1. Angles and their confidence per frame (angles.py).
     2. Range per angle, TAM per finger, opposition, span, composite flexion, dimensions,
        tremor, tapping.
     """
     art = build_articulation(model)
-    hand = am.pose_hand(model, shape, quats, translations)
-    angles = am.clinical_angles(art, hand)
-    pinned = am.at_limit(angles, am.clinical_limits(art))
-    conf = am.confidences(np.where(hand.tracked, scores, 0.0), am.view_factors(art, model, hand), pinned)
+    if stored is None:
+        c = am.hand_angles(model, art, shape, quats, translations, scores)
+        hand, angles, conf, pinned = c.hand, c.degrees, c.confidence, c.pinned
+    else:
+        hand = am.pose_hand(model, shape, quats, translations)
+        angles, conf = stored
+        pinned = am.at_limit(angles, am.clinical_limits(art))
     rom = {s.name: active_rom(angles[:, k], conf[:, k], times, frames) | {"normal_deg": NORMAL_ROM[s.name]}
            for k, s in enumerate(am.ANGLES)}
     limit_share = {s.name: float(pinned[hand.tracked, k].mean()) if hand.tracked.any() else 0.0

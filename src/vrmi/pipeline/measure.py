@@ -32,6 +32,7 @@ class SessionMeasures:
     path: Path
     header: SessionHeader
     measured: Measured
+    angles_source: str  # "session": its /vrmi/angles channel; "computed": from its poses
 
 
 def measure_session(path: str | Path, mano_path: str | None = None) -> SessionMeasures:
@@ -47,11 +48,15 @@ def measure_session(path: str | Path, mano_path: str | None = None) -> SessionMe
         raise VrmiError(f"{path}: {len(header.joint_names)} joints, the {header.hand_model} hand "
                         f"model has {model.num_joints}")
     frames = session.frames
+    stored = session.angles
+    # Sessions before 1.2 (or of other angles than these) have none: they are computed.
+    use = stored is not None and stored.names == ANGLE_NAMES and bool(stored.stored[session.tracked].all())
     measured = measure_recording(
         model, HandShape(header.betas, header.scale), header.scale_source, header.intrinsics.source,
         session.quats, session.translations, np.array([f.confidence for f in frames]),
-        session.times, np.array([f.index for f in frames]))
-    return SessionMeasures(Path(path), header, measured)
+        session.times, np.array([f.index for f in frames]),
+        (stored.degrees, stored.confidence) if use and stored is not None else None)
+    return SessionMeasures(Path(path), header, measured, "session" if use else "computed")
 
 
 def _rom_change(now: dict, before: dict) -> dict:
@@ -86,6 +91,7 @@ def measures_document(m: SessionMeasures, comparison: dict | None) -> dict:
     h = m.header
     return {"format": FORMAT, "session": str(m.path), "side": h.side, "hand_model": h.hand_model,
             "scale_source": h.scale_source, "intrinsics_source": h.intrinsics.source,
+            "angles_source": m.angles_source,
             "source_fps": h.source_fps, "duration_s": float(m.measured.times[-1] - m.measured.times[0]),
             **m.measured.measures, "comparison": comparison}
 

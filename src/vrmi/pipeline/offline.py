@@ -8,7 +8,7 @@ import contextlib
 import dataclasses
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,11 +19,12 @@ from vrmi.errors import VrmiError
 from vrmi.files import write_atomic
 from vrmi.hand import check_hand_length_mm
 from vrmi.hand.mano import load_mano
+from vrmi.measure.angles import angle_frames
 from vrmi.pose import Track, TrackOptions, track
 from vrmi.pose.refine import refine_track
 from vrmi.pose.smoothing import OneEuroSettings
 from vrmi.recording import SessionWriter, check_writable, partial_path
-from vrmi.records import PoseFrame
+from vrmi.records import AngleFrame, PoseFrame
 from vrmi.streaming.wire import encode_pose, wire_pose
 from vrmi.texture import FusionOptions, KeyFrameChooser, TextureFuser
 from vrmi.texture.formats import compact_jpeg, write_session_blobs
@@ -95,7 +96,8 @@ def process_recording(source: str, options: ProcessOptions,
         "texture_seconds": seconds_texture if texture else None,
         "texture_coverage": texture[2]["coverage"] if texture else None,
     }
-    write_session(options.output, t, texture, report)
+    angles = angle_frames(t.model, t.articulation, t.shape, t.frames)
+    write_session(options.output, t, texture, report, angles)
     if options.report:
         write_atomic(options.report, (json.dumps(report, indent=2) + "\n").encode())
     return ProcessResult(Path(options.output), t, report)
@@ -117,14 +119,19 @@ def track_report(t: Track) -> dict:
     }
 
 
-def write_session(path: str | Path, t: Track, texture: Texture | None, report: dict) -> None:
-    """The track's poses, video frames (when kept), texture channels and report as a
-    session at path; on any failure it raises, nothing is left there, not even the .partial
-    (killed, the process leaves the .partial, readable as far as it got: docs/session.md)."""
+def write_session(path: str | Path, t: Track, texture: Texture | None, report: dict,
+                  angles: Sequence[AngleFrame] = ()) -> None:
+    """The track's poses (each with its angles, docs/measures.md), video frames (when kept),
+    texture channels and report as a session at path; on any failure it raises, nothing is
+    left there, not even the .partial (killed, the process leaves the .partial, readable as
+    far as it got: docs/session.md)."""
     try:
         with SessionWriter(path, t.header) as w:
+            by_index = {a.index: a for a in angles}
             for f in t.frames:
                 w.write_pose(f)
+                if f.index in by_index:
+                    w.write_angles(by_index[f.index])
             for f, jpeg in zip(t.frames, t.video_jpegs):
                 w.write_blob("/vrmi/video", f.time_s, jpeg, {"index": f.index, "format": "jpeg"})
             if texture:

@@ -7,13 +7,16 @@ before it (One Euro smoothing), as the live path does.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
 from vrmi.capture.intrinsics import default_intrinsics
+from vrmi.measure.angles import angle_frames
 from vrmi.pipeline.handmodel import model_glb, stream_info
 from vrmi.pipeline.tracker import LiveTracker
 from vrmi.pose.detector import Detection
+from vrmi.records import AngleFrame
 from vrmi.streaming import wire
 from vrmi.streaming.landmarks import WireLandmarks
 
@@ -25,6 +28,9 @@ class Fitted:
     pose: bytes | None  # a wire pose frame; None until the hand's side is known
     stream: dict | None = None  # a new hello, when the hand's model changed
     model: bytes | None = None  # its GLB, with the hello
+    # The pose's joint angles (vrmi.measure.angles, as vrmi process stores them): index the
+    # pose's sequence number, time_s from the fit's start.
+    angles: AngleFrame | None = None
 
 
 class RemoteFit:
@@ -35,6 +41,7 @@ class RemoteFit:
         self.tracker: LiveTracker | None = None
         self.size: tuple[int, int] | None = None
         self.seq = 0
+        self.started = time.monotonic()
 
     def close(self) -> None:
         if self.tracker is not None:
@@ -53,8 +60,11 @@ class RemoteFit:
         if tracker.art is None:
             return Fitted(None)
         pose = wire.encode_pose(wire.wire_pose(frame, tracker.art.moving_joints, self.seq, m.capture_us))
+        fitter = tracker.fitter
+        at = dataclasses.replace(frame, index=self.seq, time_s=max(0.0, frame.time_s - self.started))
+        angles = angle_frames(fitter.model, fitter.art, fitter.shape, [at])[0]
         self.seq += 1
         if not new_shape:
-            return Fitted(pose)
-        fitter = tracker.fitter
-        return Fitted(pose, stream_info(fitter.model, fitter.art, FPS), model_glb(fitter.model, fitter.shape))
+            return Fitted(pose, angles=angles)
+        return Fitted(pose, stream_info(fitter.model, fitter.art, FPS), model_glb(fitter.model, fitter.shape),
+                      angles)

@@ -17,9 +17,9 @@ import numpy as np
 
 from vrmi import json_fields as fields
 from vrmi import limits
-from vrmi.records import Intrinsics, MeshSessionHeader, PoseFrame, SessionHeader
+from vrmi.records import AngleFrame, Intrinsics, MeshSessionHeader, PoseFrame, SessionHeader
 
-FORMAT = "vrmi.session/1.1"
+FORMAT = "vrmi.session/1.2"
 FORMAT_PREFIX = "vrmi.session/"
 FORMAT_MAJOR = 1
 # The header's "kind" (since 1.1): a hand's poses, or per-frame meshes with no hand model.
@@ -30,7 +30,9 @@ KIND_MESH = "mesh"
 HEADER_TOPIC = "/vrmi/header"
 POSE_TOPIC = "/vrmi/pose"
 SUMMARY_TOPIC = "/vrmi/summary"
-RESERVED_TOPICS = frozenset({HEADER_TOPIC, POSE_TOPIC, SUMMARY_TOPIC})
+ANGLES_TOPIC = "/vrmi/angles"  # since 1.2
+RESERVED_TOPICS = frozenset({HEADER_TOPIC, POSE_TOPIC, SUMMARY_TOPIC, ANGLES_TOPIC})
+MAX_ANGLES = 64  # angles in one /vrmi/angles message (vrmi.measure has 22)
 N_KEYPOINTS = 21
 # Blob channels whose first blob has one of these formats are named foxglove.CompressedImage,
 # so Foxglove's Image panel shows them as they are.
@@ -127,6 +129,24 @@ POSE_SCHEMA: dict = {
 }
 
 
+ANGLES_SCHEMA: dict = {
+    "$schema": _DRAFT,
+    "title": "vrmi.JointAngles",
+    "type": "object",
+    "required": ["index", "time_s", "tracked", "degrees", "confidence"],
+    "properties": {
+        "index": {"type": "integer", "minimum": 0, "description": "the pose frame's index"},
+        "time_s": {"type": "number", "description": "capture time from the start, seconds"},
+        "tracked": {"type": "boolean"},
+        # Objects keyed by angle name, not arrays: Foxglove plots them by name.
+        "degrees": {"type": ["object", "null"], "properties": {}, "additionalProperties": {"type": "number"},
+                    "description": "clinical degrees per angle (docs/measures.md); null when lost"},
+        "confidence": {"type": "object", "properties": {}, "additionalProperties": {"type": "number"},
+                       "description": "per angle, in [0, 1], 0 when lost"},
+    },
+}
+
+
 def blob_schema(title: str) -> dict:
     """Schema of a blob message; the field names match foxglove.CompressedImage."""
     return {
@@ -191,6 +211,7 @@ def _array(value: Any, shape: tuple[int | None, ...], name: str) -> np.ndarray:
 def max_message_bytes(topic: str) -> int:
     """The largest message a reader takes on topic (and the writer writes)."""
     return {HEADER_TOPIC: limits.MAX_HEADER_MESSAGE_BYTES, POSE_TOPIC: limits.MAX_POSE_MESSAGE_BYTES,
+            ANGLES_TOPIC: limits.MAX_POSE_MESSAGE_BYTES,
             SUMMARY_TOPIC: limits.MAX_SUMMARY_BYTES}.get(topic, limits.MAX_BLOB_MESSAGE_BYTES)
 
 
@@ -344,6 +365,47 @@ def frame_from_json(message: dict, n_joints: int) -> PoseFrame:
                                  (frame.quats, frame.translation, frame.keypoints2d)):
         raise ValueError("tracked is False but pose fields are set")
     return frame
+
+
+def angles_to_json(frame: AngleFrame) -> dict:
+    """The /vrmi/angles message of one frame's angles (also a live take's angle record)."""
+    names = [str(n) for n in frame.names]
+    conf = _array(frame.confidence, (len(names),), f"angles {frame.index}.confidence")
+    message = {
+        "index": int(frame.index),
+        "time_s": float(frame.time_s),
+        "tracked": frame.degrees is not None,
+        "degrees": None if frame.degrees is None else dict(zip(names, _array(
+            frame.degrees, (len(names),), f"angles {frame.index}.degrees").tolist())),
+        "confidence": dict(zip(names, conf.tolist())),
+    }
+    try:
+        angles_from_json(message)
+    except ValueError as exc:
+        raise ValueError(f"angles {frame.index}: {exc}") from None
+    return message
+
+
+def angles_from_json(message: dict) -> AngleFrame:
+    """The AngleFrame of a /vrmi/angles message."""
+    conf = fields.obj(message["confidence"], "confidence")
+    if not 1 <= len(conf) <= MAX_ANGLES:
+        raise ValueError(f"confidence: expected 1 to {MAX_ANGLES} angles, got {len(conf)}")
+    names = tuple(fields.text(n, "angle name", limits.MAX_NAME_CHARS) for n in conf)
+    tracked = fields.boolean(message["tracked"], "tracked")
+    degrees = message["degrees"]
+    if tracked != (degrees is not None):
+        raise ValueError("tracked and degrees disagree (degrees is null exactly when lost)")
+    if degrees is not None and tuple(fields.obj(degrees, "degrees")) != names:
+        raise ValueError("degrees: not the angles of confidence, in their order")
+    return AngleFrame(
+        index=fields.integer(message["index"], "index", 0, limits.MAX_FRAME_INDEX),
+        time_s=fields.number(message["time_s"], "time_s", 0, limits.MAX_TIME_S),
+        names=names,
+        degrees=None if degrees is None else np.array(
+            [fields.number(v, f"degrees.{k}", -360, 360) for k, v in degrees.items()]),
+        confidence=np.array([fields.number(v, f"confidence.{k}", 0, 1) for k, v in conf.items()]),
+    )
 
 
 def blob_to_json(time_s: float, data: bytes, meta: dict) -> dict:

@@ -9,6 +9,7 @@ still yields every chunk that reached the disk.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
@@ -20,9 +21,9 @@ from vrmi import limits
 from vrmi.recording import codec
 from vrmi.recording.container import MCAP_MAGIC, Scan, messages
 from vrmi.recording.errors import SessionError
-from vrmi.records import MeshSessionHeader, PoseFrame, SessionHeader
+from vrmi.records import AngleFrame, MeshSessionHeader, PoseFrame, SessionHeader
 
-__all__ = ["Session", "SessionError", "open_session"]
+__all__ = ["AngleSeries", "Session", "SessionError", "open_session"]
 
 
 def _not_session(path: Path, why: str) -> SessionError:
@@ -69,6 +70,39 @@ def _damaged(path: Path, channel: Channel, message: Message, exc: Exception) -> 
                         f"{message.log_time / 1e9:.3f} s ({_why(exc)})")
 
 
+@dataclass(frozen=True)
+class AngleSeries:
+    """A session's /vrmi/angles channel, frame by frame beside its poses (N frames, A angles)."""
+
+    names: tuple[str, ...]  # (A,)
+    degrees: np.ndarray  # (N, A) clinical degrees; NaN where lost or where no angles were stored
+    confidence: np.ndarray  # (N, A) in [0, 1]; 0 there
+    stored: np.ndarray  # (N,) bool: the frame has an angles message
+
+
+def _angle_series(path: Path, frames: list[PoseFrame], angles: list[AngleFrame]) -> AngleSeries | None:
+    """The angles aligned with the frames by index; SessionError for angles of no frame or of
+    other names than the first's."""
+    if not angles:
+        return None
+    names = angles[0].names
+    at = {f.index: i for i, f in enumerate(frames)}
+    degrees = np.full((len(frames), len(names)), np.nan)
+    conf = np.zeros((len(frames), len(names)))
+    stored = np.zeros(len(frames), dtype=bool)
+    for a in angles:
+        if a.names != names:
+            raise SessionError(f"{path}: damaged session (the angles of frame {a.index} are not "
+                               f"those of frame {angles[0].index})")
+        i = at.get(a.index)
+        if i is None:
+            raise SessionError(f"{path}: damaged session (angles of frame {a.index}, which has no pose)")
+        if a.degrees is not None:
+            degrees[i] = a.degrees
+        conf[i], stored[i] = a.confidence, True
+    return AngleSeries(names, _frozen(degrees), _frozen(conf), _frozen(stored))
+
+
 class Session:
     """A session read from disk: header, frames and summary in memory, blobs read on demand.
 
@@ -77,8 +111,11 @@ class Session:
     """
 
     def __init__(self, path: Path, header: SessionHeader | MeshSessionHeader, frames: list[PoseFrame],
-                 summary: dict | None, blob_channels: tuple[str, ...], complete: bool) -> None:
+                 summary: dict | None, blob_channels: tuple[str, ...], complete: bool,
+                 angles: AngleSeries | None = None) -> None:
         self.path = path
+        # The joint angles stored with the poses (since 1.2), or None: recompute them from the poses.
+        self.angles = angles
         self.header = header
         self._frames = frames
         self.summary = summary
@@ -190,6 +227,7 @@ def open_session(path: str | Path, *, allow_incomplete: bool = False) -> Session
     frames: list[PoseFrame] = []
     summary: dict | None = None
     blob_channels: dict[str, None] = {}
+    angles: list[AngleFrame] = []
     for channel, message in messages(path, scan):
         topic = channel.topic
         if header is None:
@@ -200,12 +238,15 @@ def open_session(path: str | Path, *, allow_incomplete: bool = False) -> Session
             continue
         if topic == codec.HEADER_TOPIC:
             raise SessionError(f"{path}: damaged session (a second {topic} message)")
-        if topic not in (codec.POSE_TOPIC, codec.SUMMARY_TOPIC):
+        if topic not in codec.RESERVED_TOPICS:
             blob_channels[topic] = None
             continue
         value = _json(path, channel, message)
         if topic == codec.SUMMARY_TOPIC:
             summary = value
+            continue
+        if topic == codec.ANGLES_TOPIC:
+            angles.append(_angles(path, channel, message, value, len(angles)))
             continue
         n_joints = codec.n_joints(header)
         if not n_joints:
@@ -223,7 +264,20 @@ def open_session(path: str | Path, *, allow_incomplete: bool = False) -> Session
         raise SessionError(f"{path}: incomplete session ({scan.damage}, as when the writer "
                            f"stopped before close(); {len(frames)} frames are readable with "
                            f"open_session(path, allow_incomplete=True))")
-    return Session(path, header, frames, summary, tuple(blob_channels), scan.complete)
+    if not scan.complete:  # the poses of the last angles may not have reached the disk
+        known = {f.index for f in frames}
+        angles = [a for a in angles if a.index in known]
+    return Session(path, header, frames, summary, tuple(blob_channels), scan.complete,
+                   _angle_series(path, frames, angles))
+
+
+def _angles(path: Path, channel: Channel, message: Message, value: dict, count: int) -> AngleFrame:
+    if count == limits.MAX_FRAMES:
+        raise SessionError(f"{path}: damaged session (more than {limits.MAX_FRAMES} angle frames)")
+    try:
+        return codec.angles_from_json(value)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise _damaged(path, channel, message, exc) from exc
 
 
 def _read_header(path: Path, channel: Channel, message: Message) -> SessionHeader | MeshSessionHeader:

@@ -18,7 +18,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from vrmi import __version__, limits
 from vrmi.recording import codec
 from vrmi.recording.errors import SessionError
-from vrmi.records import MeshSessionHeader, PoseFrame, SessionHeader
+from vrmi.records import AngleFrame, MeshSessionHeader, PoseFrame, SessionHeader
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
 _BINARY = getattr(os, "O_BINARY", 0)  # Windows: no newline translation
@@ -86,6 +86,8 @@ class SessionWriter:
         self._sequence: dict[int, int] = {}
         self._blob_channels: dict[str, int] = {}
         self._summary_written = False
+        self._angles_channel: int | None = None  # registered with the first angles
+        self._last_angles = -1
         self._mcap = Writer(self._file, compression=_COMPRESSION[compression])
         try:
             self._guard(lambda: self._start(header_message, codec.header_schema(header)))
@@ -167,6 +169,25 @@ class SessionWriter:
         self._frames += 1
         if self._frames % self._flush_every == 0:
             self._guard(self._mcap.flush)
+
+    def write_angles(self, frame: AngleFrame) -> None:
+        """Append one frame's joint angles (/vrmi/angles, since 1.2): frame.index a pose's
+        index, increasing; a session without angles has no such channel."""
+        self._check_open()
+        if not self._n_joints:
+            raise SessionError(f"{self.path}: a mesh-only session holds no joint angles")
+        if frame.index <= self._last_angles:
+            raise SessionError(f"{self.path}: angles of frame {frame.index} come after those of "
+                               f"{self._last_angles}; indices must increase")
+        ns = self._ns(frame.time_s, f"angles of frame {frame.index}")
+        data = self._encode(f"the angles of frame {frame.index}", codec.ANGLES_TOPIC,
+                            lambda: codec.angles_to_json(frame))
+        if self._angles_channel is None:
+            self._guard(lambda: setattr(self, "_angles_channel",
+                                        self._channel(codec.ANGLES_TOPIC, codec.ANGLES_SCHEMA)))
+        assert self._angles_channel is not None
+        self._add(self._angles_channel, ns, data)
+        self._last_angles = frame.index
 
     def write_blob(self, channel: str, time_s: float, data: bytes, meta: dict) -> None:
         """Append one binary payload (JPEG frame, PNG texture, Draco mesh...) to a channel.
