@@ -355,3 +355,29 @@ def test_the_clinics_live_fit_keeps_each_poses_angles_in_the_take(tmp_path: Path
         return {}
 
     run(tmp_path, database_url, body)
+
+
+def test_tremor_is_read_from_the_detections_whatever_smoothed_the_fit() -> None:
+    """A 6 Hz, 2 mm tremor that the fit's smoothing took most of: the detector's keypoints
+    (a session's keypoints2d) still hold it all, and tremor is read from them."""
+    from vrmi.measure import Detected, measure_recording
+
+    n = 180
+    t = np.arange(n) / 30
+    shake = 0.002 * np.sin(2 * np.pi * 6 * t)
+    true, smoothed = params(n), params(n)
+    true[:, 3] += shake
+    smoothed[:, 3] += 0.25 * shake  # a filter that kept a quarter of it
+    shape = MODEL.mean_shape()
+    kp = angles.pose_hand(MODEL, shape, ART.quats(true), true[:, 3:6]).keypoints
+    fx = fy = 600.0
+    seen = np.stack([kp[..., 0] / kp[..., 2] * fx + 320, kp[..., 1] / kp[..., 2] * fy + 240], axis=-1)
+    args = (MODEL, shape, "user-hand-length", "file", ART.quats(smoothed), smoothed[:, 3:6], np.ones(n), t,
+            np.arange(n))
+    got = measure_recording(*args, detected=Detected(seen, fx, fy)).measures["tremor"]["index"]
+    fitted = measure_recording(*args).measures["tremor"]["index"]
+    assert got["source"] == "detections" and got["amplitude_mm"] == pytest.approx(2.0, rel=0.05)
+    assert fitted["source"] == "fitted hand" and fitted["amplitude_mm"] == pytest.approx(0.5, rel=0.1)
+    seen[40, 8] = np.nan  # a tracked frame without its detection: the fitted hand's, said so
+    assert measure_recording(*args, detected=Detected(seen, fx, fy)).measures["tremor"]["index"]["source"] \
+        == "fitted hand"

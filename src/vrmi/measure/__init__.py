@@ -4,6 +4,6 @@ finger tapping (docs/measures.md). Pure functions over arrays; `measure_recordin
 entry point."""
 
 from vrmi.measure.angles import ANGLE_NAMES, ANGLES
-from vrmi.measure.recording import Measured, measure_recording
+from vrmi.measure.recording import Detected, Measured, measure_recording
 
-__all__ = ["ANGLES", "ANGLE_NAMES", "Measured", "measure_recording"]
+__all__ = ["ANGLES", "ANGLE_NAMES", "Detected", "Measured", "measure_recording"]

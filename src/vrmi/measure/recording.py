@@ -23,6 +23,16 @@ _TIPS = {name: 4 + 4 * f for f, name in enumerate(FINGERS)}
 
 
 @dataclass(frozen=True)
+class Detected:
+    """The detector's own keypoints of a recording (a session's keypoints2d): no smoothing or
+    fit has touched them, whichever ran."""
+
+    keypoints2d: np.ndarray  # (N, 21, 2) pixels, NaN where none
+    fx: float  # focal lengths, pixels
+    fy: float
+
+
+@dataclass(frozen=True)
 class Measured:
     """One recording measured: per-frame series (N frames) and the per-recording measures."""
 
@@ -41,6 +51,28 @@ def across_image(points: np.ndarray) -> np.ndarray:
     from the motion the camera sees: a tremor wholly along the line of sight is not measured."""
     depth = np.nanmedian(points[:, 2]) if np.isfinite(points[:, 2]).any() else 1.0
     return points[:, :2] / points[:, 2:3] * depth
+
+
+def tremor_track(keypoints: np.ndarray, tracked: np.ndarray, tip: int,
+                 detected: Detected | None) -> tuple[np.ndarray, str]:
+    """(N, 2) a fingertip's motion across the image, metres at its median depth, and its source.
+
+    From the detector's keypoints when every tracked frame has them: smoothing (a One Euro
+    filter, a whole-sequence fit) damps a 6 Hz tremor, the detections are as the camera saw
+    them. The fitted hand's depth only sets the scale (its median, which smoothing leaves
+    alone). Else from the fitted hand (true poses, sessions without detections)."""
+    if detected is not None and tracked.any() and np.isfinite(detected.keypoints2d[tracked, tip]).all():
+        depth = np.nanmedian(keypoints[:, tip, 2])
+        return detected.keypoints2d[:, tip] / np.array([detected.fx, detected.fy]) * depth, "detections"
+    return across_image(keypoints[:, tip]), "fitted hand"
+
+
+def _tremor(times: np.ndarray, keypoints: np.ndarray, tracked: np.ndarray, detected: Detected | None) -> dict:
+    out = {}
+    for f, tip in _TIPS.items():
+        track, source = tremor_track(keypoints, tracked, tip, detected)
+        out[f] = tremor(times, track) | {"source": source}
+    return out
 
 
 def _tam(rom: dict) -> dict:
@@ -75,12 +107,14 @@ def _caveats(scale_source: str, intrinsics_source: str, rom: dict, at_limit_shar
 def measure_recording(model: HandModel, shape: HandShape, scale_source: str, intrinsics_source: str,
                       quats: np.ndarray, translations: np.ndarray, scores: np.ndarray,
                       times: np.ndarray, frames: np.ndarray,
-                      stored: tuple[np.ndarray, np.ndarray] | None = None) -> Measured:
+                      stored: tuple[np.ndarray, np.ndarray] | None = None,
+                      detected: Detected | None = None) -> Measured:
     """quats: (N, J, 4) local rotations, NaN rows where lost; translations: (N, 3) metres;
     scores: (N,) the detector's hand score, 0 where lost; times: (N,) s; frames: (N,) int.
     scale_source and intrinsics_source: the session header's. stored: the session's own
     angles and confidence ((N, 22) each, ANGLES' order, its /vrmi/angles channel), used in
-    place of computing them; None: computed from the poses.
+    place of computing them; None: computed from the poses. detected: the detector's keypoints,
+    for tremor (tremor_track); None: tremor from the fitted hand.
 
     1. Angles and their confidence per frame (angles.py).
     2. Range per angle, TAM per finger, opposition, span, composite flexion, dimensions,
@@ -109,7 +143,7 @@ def measure_recording(model: HandModel, shape: HandShape, scale_source: str, int
         "span": finger_span(times, frames, kp, dims["relative"]),
         "composite_flexion": composite_flexion(times, frames, kp, dims["relative"]),
         "dimensions": dims,
-        "tremor": {f: tremor(times, across_image(kp[:, tip])) for f, tip in _TIPS.items()},
+        "tremor": _tremor(times, kp, hand.tracked, detected),
         "tapping": finger_tapping(times, np.linalg.norm(kp[:, 4] - kp[:, 8], axis=-1)),
         "wrist": WRIST,
         "low_confidence_share": {s.name: float((conf[hand.tracked, k] < LOW_CONFIDENCE).mean())

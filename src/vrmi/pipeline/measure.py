@@ -17,7 +17,7 @@ import numpy as np
 from vrmi.errors import VrmiError
 from vrmi.files import write_atomic
 from vrmi.hand import HandShape, load_hand_model
-from vrmi.measure import ANGLE_NAMES, Measured, measure_recording
+from vrmi.measure import ANGLE_NAMES, Detected, Measured, measure_recording
 from vrmi.recording import open_session
 from vrmi.records import SessionHeader
 
@@ -55,7 +55,8 @@ def measure_session(path: str | Path, mano_path: str | None = None) -> SessionMe
         model, HandShape(header.betas, header.scale), header.scale_source, header.intrinsics.source,
         session.quats, session.translations, np.array([f.confidence for f in frames]),
         session.times, np.array([f.index for f in frames]),
-        (stored.degrees, stored.confidence) if use and stored is not None else None)
+        (stored.degrees, stored.confidence) if use and stored is not None else None,
+        Detected(session.keypoints2d, header.intrinsics.fx, header.intrinsics.fy))
     return SessionMeasures(Path(path), header, measured, "session" if use else "computed")
 
 

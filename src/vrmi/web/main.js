@@ -5,6 +5,7 @@
 import { updateNotes } from './annotations.js';
 import { loadRecordings, startClinic } from './clinic.js';
 import { connect, createRoom } from './connection.js';
+import { bindMeasures, updateMeasures } from './measures.js';
 import { loadMeshes, loadModel, loadTexture } from './model.js';
 import { loadKeyframes, updateMoment } from './moment.js';
 import { choose, display, loadRecording, onPose, settleLatencies } from './playback.js';
@@ -54,6 +55,7 @@ function frame(state) {
   frameHand(state, dt);
   updateNotes(state);
   updateMoment(state);
+  updateMeasures(state);
   ui.updateScrub(state);
   renderer.render(scene, camera);
   // The page's own time: the wait for the GPU comes after, at the next frame's callback.
@@ -84,6 +86,7 @@ async function join(state, fragment) {
 async function start(fragment) {
   const state = createState(fragment.get('doctor'), createScene(document.getElementById('view')));
   ui.bindControls(state);
+  bindMeasures(state);
   if (fragment.get('xr') === 'emulate') await startEmulator(state);
   setupXR(state);
   state.loop.lastMs = performance.now();
