@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from test_web_clinic import clinic  # noqa: F401 (fixture)
+from test_web_doctor import server  # noqa: F401 (fixture)
 from vrmi.hand import HandShape, load_hand_model
 from vrmi.hand.articulation import build_articulation
 from vrmi.measure import ANGLE_NAMES
@@ -127,7 +128,7 @@ def demo_session(path: Path):
     return open_session(path), model, shape
 
 
-def upload(server, tmp_path: Path, session, model, shape) -> None:
+def upload(clinic_server, tmp_path: Path, session, model, shape) -> None:
     """The fixture clinician's patient and visit, and the patient's device uploading the
     session's hand model and its recording, as vrmi upload sends them."""
     import asyncio
@@ -139,15 +140,15 @@ def upload(server, tmp_path: Path, session, model, shape) -> None:
     from vrmi.streaming.invitation import parse_invitation, redeem, tls_for
     from vrmi.streaming.publisher import Publisher
 
-    with server.clinic.db.session() as s:
+    with clinic_server.clinic.db.session() as s:
         moreau = s.scalar(sa.select(schema.Clinician).where(schema.Clinician.username == "moreau"))
-        p = visits.create_patient(s, server.clinic.sealer, moreau, reference="MRN-7", name="Ada L")
+        p = visits.create_patient(s, clinic_server.clinic.sealer, moreau, reference="MRN-7", name="Ada L")
         v = visits.create_visit(s, moreau, p.id)
         secret, _ = invitations.issue_invitation(s, v, 3600, actor="system")
     art = build_articulation(model)
 
     async def device():
-        inv = parse_invitation(server.invite_link(secret))
+        inv = parse_invitation(clinic_server.invite_link(secret))
         tls = tls_for(inv)
         pub = Publisher(await redeem(inv, tls, devices=tmp_path / "phone"), tls)
         pub.set_stream(stream_info(model, art, 30.0))
@@ -232,3 +233,36 @@ def test_the_doctors_page_reads_out_plots_and_jumps_to_the_extremes(clinic, tmp_
     finally:
         page.close()
     assert only_reported(errors, "status of 401") == []
+
+
+def test_the_live_streams_angles_are_read_out_as_they_come(server, right_hand, tmp_path):  # noqa: F811
+    """Live: the readout follows the stream's poses, and a click on the live plot's maximum
+    stops on that frame, the readout its value."""
+    from test_hardening_page import Page, Patient, only_reported
+    from test_web_doctor import create_room
+    from vrmi.pipeline.handmodel import model_glb, stream_info
+
+    shots = Path(os.environ.get("VRMI_SHOTS", tmp_path))
+    shots.mkdir(parents=True, exist_ok=True)
+    stream = stream_info(right_hand, build_articulation(right_hand), 30.0)
+    room = create_room(server)
+    patient = Patient(room, stream)
+    page = Page(room["doctor_link"])
+    try:
+        patient.blob("model", model_glb(right_hand, HandShape(np.zeros(right_hand.num_betas))))
+        patient.start_poses()
+        page.until("s.modelLoads > 0 && s.received > 30 && s.lastDisplayed !== null")
+        page.ask(viewport=list(VIEW), click="#panel summary")  # the relay's page opens with its panel folded
+        seen = {readout(page, "index_pip_flexion") for _ in range(6)}
+        assert len(seen) >= 3, seen  # it moves with the hand
+        page.ask(shot=str(shots / "m3-live.png"))
+        most = page.ask(text="#measure-max", expect="max ")["text"]
+        s = page.ask(click="#measure-max")["stats"]  # (its mark on the plot slides with the window)
+        assert s["paused"] and s["source"] == "live"
+        value = float(page.ask(text="#measure-max")["text"].split()[1].rstrip("°"))
+        assert degrees_of(readout(page, "index_pip_flexion")) == pytest.approx(value, abs=0.5), most
+        errors = page.errors()
+    finally:
+        page.close()
+        patient.stop()
+    assert only_reported(errors) == []
