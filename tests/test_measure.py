@@ -382,6 +382,10 @@ def test_tremor_is_read_from_the_detections_whatever_smoothed_the_fit() -> None:
     fitted = measure_recording(*args).measures["tremor"]["index"]
     assert got["source"] == "detections" and got["amplitude_mm"] == pytest.approx(2.0, rel=0.05)
     assert fitted["source"] == "fitted hand" and fitted["amplitude_mm"] == pytest.approx(0.5, rel=0.1)
-    seen[40, 8] = np.nan  # a tracked frame without its detection: the fitted hand's, said so
+    seen[30, 8] = np.nan  # a tracked frame not seen (filled by the fit): bridged, as a loss is
+    cut = measure_recording(*args, detected=Detected(seen, fx, fy)).measures["tremor"]["index"]
+    assert cut["source"] == "detections"
+    assert cut["amplitude_mm"] == pytest.approx(2.0, rel=0.05)
+    seen[:, 8] = np.nan  # none at all: the fitted hand's, said so
     assert measure_recording(*args, detected=Detected(seen, fx, fy)).measures["tremor"]["index"]["source"] \
         == "fitted hand"
