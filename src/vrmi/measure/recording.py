@@ -61,8 +61,8 @@ def tremor_track(keypoints: np.ndarray, tracked: np.ndarray, tip: int,
     whole-sequence fit) damps a 6 Hz tremor, the detections are as the camera saw them. A
     tracked frame without its detection (the offline fit's "filled" frames, not seen) counts
     as a lost one (tremor bridges a short loss, and reads the longest stretch). The fitted
-    hand's depth only sets the scale (its median, which smoothing leaves alone). With no detections at all (true poses,
-    sessions without them): from the fitted hand."""
+    hand's depth only sets the scale (its median, which smoothing leaves alone). With no
+    detections at all (true poses, sessions without them): from the fitted hand."""
     if detected is not None and np.isfinite(detected.keypoints2d[tracked, tip]).any():
         depth = np.nanmedian(keypoints[:, tip, 2])
         return detected.keypoints2d[:, tip] / np.array([detected.fx, detected.fy]) * depth, "detections"
