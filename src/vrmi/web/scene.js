@@ -71,7 +71,7 @@ export function createHand() {
     scene: null, mesh: null, driven: [], rotations: 0, root: null, rootRest: new THREE.Vector3(), helper: null,
     base: null, texture: null, confidence: null, textureSha: null, textureInfo: null, textureLoads: 0,
     // radius: half the diagonal of its box when first centred, the room it takes whatever its pose.
-    centred: false, firstCentre: null, midFromBones: new THREE.Vector3(), radius: 0 };
+    centred: false, firstCentre: null, radius: 0 };
 }
 
 /** The hands drawn: the page's, and a comparison's second one. */
@@ -131,15 +131,14 @@ function boneMean(hand, out) {
   return out.divideScalar(bones.length);
 }
 
-// Centred once on the posed mesh's box; framing then keeps that point of the hand where it is.
+// Centred on the bones' mean, the point framing then keeps in place: it depends on the pose
+// shown, not on which frame happened to be drawn first, so a visit opens on the same view.
 function centre(hand) {
   const { recenter } = hand;
   hand.slot.updateMatrixWorld(true);
   const box = new THREE.Box3().setFromObject(hand.mesh, true);
-  const mid = recenter.worldToLocal(box.getCenter(new THREE.Vector3()));
-  recenter.position.copy(mid).negate();
+  recenter.position.copy(boneMean(hand, new THREE.Vector3())).negate();
   hand.firstCentre = recenter.position.clone();
-  hand.midFromBones = mid.sub(boneMean(hand, new THREE.Vector3()));
   hand.radius = box.getSize(new THREE.Vector3()).length() / 2;
   hand.centred = true;
 }
@@ -155,7 +154,7 @@ export function frameHand(state, dtMs) {
   for (const hand of hands(state)) {
     if (!hand.mesh || !hand.centred) continue;
     hand.slot.updateMatrixWorld(true);
-    _target.copy(boneMean(hand, _target)).add(hand.midFromBones).negate();
+    _target.copy(boneMean(hand, _target)).negate();
     hand.recenter.position.lerp(_target, k);
   }
 }
