@@ -11,8 +11,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 # hardening runs bench/fuzz.py, bench/soak.py and bench/crash.py itself.
-BENCHMARKS = ["pose", "texture", "texture_budget", "live", "rgbd", "hardening", "clinic", "clinical",
-              "patient_web", "doctor"]
+BENCHMARKS = ["pose", "process", "texture", "texture_budget", "live", "rgbd", "hardening", "clinic",
+              "clinical", "patient_web", "doctor"]
 
 
 def main(names: list[str]) -> int:

@@ -44,6 +44,11 @@ def test_process_writes_a_session_and_report(processed, sample):
     # The texture's key frames are refined themselves, besides every 6th frame (10 of 60).
     keys = [m["index"] for _, m, _ in s.blobs("/vrmi/texture_keyframe")]
     assert len(keys) >= 5 and report["frames_refined"] > 10
+    # Each stage's seconds (bench/process.py reads them); the frames refined by two processes.
+    stages = ("pose_seconds", "detect_seconds", "refine_seconds", "texture_seconds", "write_seconds")
+    assert all(0 < report[k] < report["seconds"] for k in stages), report
+    assert report["detect_seconds"] <= report["pose_seconds"] and report["refine_workers"] == 2
+    assert sum(report[k] for k in stages) - report["detect_seconds"] <= report["seconds"]
 
 
 def test_evaluate_against_ground_truth(processed, sample):

@@ -694,6 +694,33 @@ def test_track_refinement_carries_corrections_to_the_frames_between(sample):
     assert before > 3.0 and after < 0.6 * before, (before, after)
 
 
+def test_track_refinement_in_worker_processes_gives_the_same_poses(sample):
+    """Frames refined side by side by a pool of spawned processes come out exactly as refined
+    one after another here: GrabCut is seeded per frame, so no refinement depends on which
+    process ran it, nor on what ran before."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from vrmi.hand.articulation import build_articulation
+    from vrmi.pose.refine import refine_track
+    from vrmi.records import PoseFrame
+
+    s, tr = sample, sample["truth"]
+    n = 12
+    off = np.array([0.004, -0.003, 0.0])
+    frames = [PoseFrame(i, float(tr["times"][i]), True, 1.0, tr["quats"][i], tr["translations"][i] + off)
+              for i in range(n)]
+    joints = build_articulation(s["model"]).moving_joints
+    here, count = refine_track(s["model"], s["rest"], K, s["frames"][:n], frames, joints, every=2)
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        pooled, count_pooled = refine_track(s["model"], s["rest"], K, s["frames"][:n], frames,
+                                            joints, every=2, pool=pool)
+    assert count == count_pooled >= 4
+    for a, b in zip(here, pooled):
+        assert np.array_equal(a.quats, b.quats) and np.array_equal(a.translation, b.translation)
+    assert not np.array_equal(here[4].translation, frames[4].translation), "refined at all"
+
+
 def test_track_refinement_also_refines_the_frames_it_is_asked_to(sample):
     """The texture's key frames are refined themselves, not only given carried corrections:
     `also` is asked of every tracked frame in order, and the frames it picks are refined."""

@@ -1,14 +1,21 @@
 """The offline job: a recording in, a session out. The pose pass (vrmi.pose.track), the
 poses refined on the hand's silhouette, the skin texture fused from the video's key
-frames, the session written with a report of the run."""
+frames, the session written with a report of the run.
+
+The refinement is Python and per frame: `workers` processes (started with the job, so that
+their imports overlap the pose pass) refine the frames side by side. The key frames'
+partial textures are encoded on threads (OpenCV lets go of the interpreter's lock) while
+the fused texture is computed."""
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
 import json
+import multiprocessing
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,13 +33,13 @@ from vrmi.recording import SessionWriter, check_writable, partial_path
 from vrmi.records import PoseFrame
 from vrmi.streaming.wire import encode_pose, wire_pose
 from vrmi.texture import FusionOptions, KeyFrameChooser, TextureFuser
-from vrmi.texture.formats import compact_jpeg, write_session_blobs
+from vrmi.texture.formats import compact_jpeg, keyframe_blob, write_session_blobs
 
 ProgressCallback = Callable[[str, int, int | None], None]  # (stage, done, total or None)
 
 # The session's texture channels: texture, confidence, meta, and the key frames'
-# partials as (time s, T x T image, meta), made one at a time as they are written.
-Texture = tuple[np.ndarray, np.ndarray, dict, Iterator[tuple[float, np.ndarray, dict]]]
+# partials as session blobs (formats.keyframe_blob).
+Texture = tuple[np.ndarray, np.ndarray, dict, list[tuple[float, bytes, dict]]]
 
 
 @dataclass(frozen=True)
@@ -48,6 +55,7 @@ class ProcessOptions:
     texture_size: int = 1024  # texels, square
     refine: bool = True  # refine the poses on the silhouette (for the texture: off without it)
     report: str | Path | None = None  # also write the report here as JSON
+    workers: int = 2  # processes refining frames side by side; 0: all in this process
 
 
 @dataclass(frozen=True)
@@ -71,18 +79,23 @@ def process_recording(source: str, options: ProcessOptions,
         # A bad model file should fail now, not after the whole video is tracked.
         load_mano(options.mano_path, "left" if "LEFT" in str(options.mano_path).upper() else "right")
     check_hand_length_mm(options.hand_length_mm)
+    if options.workers < 0:
+        raise VrmiError(f"workers: {options.workers} (0 or more processes)")
+    start = time.perf_counter()
     frames = open_source(source)
     intr = (load_intrinsics(options.intrinsics, frames.width, frames.height)
             if options.intrinsics else None)
-    t = track(frames, TrackOptions(
-        hand_length_mm=options.hand_length_mm, intrinsics=intr, mano_path=options.mano_path,
-        mirrored=options.mirrored, keep_video=options.keep_video, smoothing=options.smoothing,
-    ), progress)
-    started = time.perf_counter()
-    refined, keys = 0, None
-    if options.refine and options.texture:  # it is there for the texture to agree with
-        poses, refined, keys = refine_frames(t, source, progress)
-        t = dataclasses.replace(t, frames=poses)
+    refining = options.refine and options.texture and not str(source).isdigit()
+    with _refiners(options.workers if refining else 0) as pool:
+        t = track(frames, TrackOptions(
+            hand_length_mm=options.hand_length_mm, intrinsics=intr, mano_path=options.mano_path,
+            mirrored=options.mirrored, keep_video=options.keep_video, smoothing=options.smoothing,
+        ), progress)
+        started = time.perf_counter()
+        refined, keys = 0, None
+        if refining:  # it is there for the texture to agree with
+            poses, refined, keys = refine_frames(t, source, progress, pool)
+            t = dataclasses.replace(t, frames=poses)
     seconds_refine = time.perf_counter() - started
     started = time.perf_counter()
     texture = fuse_texture(t, source, options.texture_size, progress, keys) if options.texture else None
@@ -92,13 +105,45 @@ def process_recording(source: str, options: ProcessOptions,
         # The refinement and texture passes run after the pose pass: their costs on their own.
         "frames_refined": refined,  # refinements kept (they raised the silhouette overlap)
         "refine_seconds": seconds_refine,
-        "texture_seconds": seconds_texture if texture else None,
+        "refine_workers": options.workers if refining else 0,
+        "texture_seconds": seconds_texture if texture else None,  # partials encoded included
         "texture_coverage": texture[2]["coverage"] if texture else None,
     }
+    started = time.perf_counter()
+    # The figures of the writing itself are known only after it: the report file has them.
     write_session(options.output, t, texture, report)
+    report = {**report, "write_seconds": time.perf_counter() - started,
+              "seconds": time.perf_counter() - start}
     if options.report:
         write_atomic(options.report, (json.dumps(report, indent=2) + "\n").encode())
     return ProcessResult(Path(options.output), t, report)
+
+
+@contextlib.contextmanager
+def _refiners(workers: int) -> Iterator[Executor | None]:
+    """A pool of `workers` refining processes (None for 0), started now: a spawned process
+    takes a second or two to import what it needs, which then overlaps the pose pass."""
+    if workers == 0:
+        yield None
+        return
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_refiner_ready)
+    try:
+        for _ in range(workers):
+            pool.submit(_refiner_ready)  # each starts a worker, which imports the refinement
+        yield pool
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _refiner_ready() -> None:
+    """A refining process's start: the refinement imported, OpenCV on one thread (the
+    processes are the parallelism)."""
+    import cv2
+
+    import vrmi.pose.refine  # noqa: F401
+
+    cv2.setNumThreads(1)
 
 
 def track_report(t: Track) -> dict:
@@ -107,6 +152,8 @@ def track_report(t: Track) -> dict:
         "frames": len(t.frames),
         "frames_tracked": sum(f.tracked for f in t.frames),
         "fps": t.fps,
+        "pose_seconds": t.seconds,
+        "detect_seconds": t.seconds_detect,
         "fps_detector_only": len(t.frames) / t.seconds_detect,
         "pose_bytes_per_frame": pose_bytes_per_frame(t),
         "reprojection_px_mean": float(np.nanmean(t.reprojection_px)),
@@ -145,12 +192,14 @@ def pose_bytes_per_frame(t: Track) -> int:
                                      int(frame.time_s * 1e6))))
 
 
-def refine_frames(t: Track, source: str, progress: ProgressCallback = _silent
+def refine_frames(t: Track, source: str, progress: ProgressCallback = _silent,
+                  pool: Executor | None = None
                   ) -> tuple[list[PoseFrame], int, dict[int, float] | None]:
     """The track's poses refined on the hand's silhouette (the video re-read), how many
     frames were refined, and the texture's key frames ({frame index: relative sharpness},
     for fuse_texture); as they are, 0 and None for a live source that cannot be re-read.
-    Besides every 6th frame, the key frames are refined."""
+    Besides every 6th frame, the key frames are refined; by pool's processes when given
+    (refine_track), with the same result."""
     # The skin is registered on the key frames (on the sample: +0.6 dB of texture PSNR).
     if str(source).isdigit():
         return t.frames, 0, None
@@ -161,7 +210,8 @@ def refine_frames(t: Track, source: str, progress: ProgressCallback = _silent
     try:
         frames, refined = refine_track(
             t.model, rest, intr.K, images, t.frames, t.articulation.moving_joints,
-            progress=lambda done, total: progress("refine", done, total), also=chooser.pick)
+            progress=lambda done, total: progress("refine", done, total), also=chooser.pick,
+            pool=pool)
         return frames, refined, chooser.chosen
     except VrmiError as e:
         raise VrmiError(f"{source}: {e}") from None
@@ -186,9 +236,14 @@ def fuse_texture(t: Track, source: str, size: int, progress: ProgressCallback = 
                 fuser.add_key(frame.image, f.quats, f.translation, f.time_s, keys[f.index])
         progress("texture", frame.index + 1, len(t.frames))
     fuser.close()
-    tex = fuser.texture()
-    # One T x T partial at a time (4 MiB at 1024^2), made as the session is written.
-    partials = ((k.time_s, k.image(fuser.atlas), {"index": i, "source": "video", "sharpness": k.sharpness})
-                for i, k in enumerate(fuser.keyframes()))
-    meta = {"method": "video", "coverage": fuser.coverage(), "jpeg_bytes": len(compact_jpeg(tex)[0])}
-    return tex, fuser.confidence(), meta, partials
+    # The partials (each T x T image made in its task: 4 MiB at 1024^2, two at a time) are
+    # encoded on two threads while the fused texture is computed here; the encoder lets go of
+    # the interpreter's lock, and the light they are delit with is the same (Lighting.refit).
+    with ThreadPoolExecutor(2, thread_name_prefix="vrmi-partials") as pool:
+        partials = [pool.submit(lambda i, k: keyframe_blob(k.time_s, k.image(fuser.atlas), {
+            "index": i, "source": "video", "sharpness": k.sharpness}), i, k)
+            for i, k in enumerate(fuser.keyframes())]
+        tex = fuser.texture()
+        meta = {"method": "video", "coverage": fuser.coverage(),
+                "jpeg_bytes": len(compact_jpeg(tex)[0])}
+        return tex, fuser.confidence(), meta, [p.result() for p in partials]

@@ -79,7 +79,7 @@ def check_model(path: Path, session_model: str, model: str) -> None:
 def write_photo_session(path: Path, result: PhotoTexture, meta: dict) -> None:
     """A new session holding the two photos' poses and the texture channels, or an existing
     session rewritten with them added (SessionWriter renames into place: never half-done)."""
-    keys = [(float(i), img, {"index": i, "source": name})
+    keys = [formats.keyframe_blob(float(i), img, {"index": i, "source": name})
             for i, (img, name) in enumerate(zip(result.keyframes, meta["photos"]))]
     if path.exists():
         _add_to_session(path, result, meta, keys)
@@ -112,7 +112,7 @@ def _add_to_session(path: Path, result: PhotoTexture, meta: dict, keys: list) ->
                 w.write_blob(c, t, data, m)
         # Photos are not frames of this recording: their partials sit at its end.
         formats.write_session_blobs(w, result.texture, result.confidence, meta,
-                                    [(t_end, img, m) for _, img, m in keys], t_end)
+                                    [(t_end, data, m) for _, data, m in keys], t_end)
         if s.summary is not None:
             w.write_summary({**s.summary, "texture": meta})
 

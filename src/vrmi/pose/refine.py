@@ -19,7 +19,9 @@ in time, so the session's poses and a texture fused on them agree
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Iterable
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, replace
 from functools import partial
 
@@ -38,6 +40,7 @@ MAX_RESIDUAL_PX = 15.0  # a wrong patch of segmentation must not pull far
 KEYPOINT_WEIGHT = 2.0  # a keypoint moved 1 px off the fit costs as much as 2 px of outline misfit
 MIN_OUTLINE = 20  # fewer outline vertices in the image than this: the refinement stops
 MIN_STEP = 1e-5  # 10 micro-rad / micrometres: far below a pixel
+IN_FLIGHT = 4  # refinements handed to a pool and not yet back: the frames they hold stay few
 
 
 def segment(image: np.ndarray, prior: np.ndarray, iterations: int = 3,
@@ -62,6 +65,9 @@ def segment(image: np.ndarray, prior: np.ndarray, iterations: int = 3,
     gc[near] = cv2.GC_PR_BGD
     gc[pri > 0] = cv2.GC_PR_FGD
     bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    # GrabCut's colour models start from OpenCV's random generator: seeded here, a frame's mask
+    # is the same whatever ran before it, in this process or a worker's.
+    cv2.setRNGSeed(0)
     try:
         # No rectangle with GC_INIT_WITH_MASK; the stubs require one.
         cv2.grabCut(crop, gc, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)  # type: ignore[call-overload]
@@ -112,30 +118,34 @@ def _subtree(parents: np.ndarray) -> np.ndarray:
 
 def skinned_jacobian(local: np.ndarray, translation: np.ndarray, rest_joints: np.ndarray,
                      parents: np.ndarray, points: np.ndarray, weights: np.ndarray,
-                     subtree: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                     subtree: np.ndarray, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rest points posed by blend weights, and their derivatives w.r.t. (translation,
-    per-joint corrections).
+    corrections of the given joints).
 
     local: (J, 3, 3) local rotations; translation: (3,); rest_joints: (J, 3); parents: (J,);
-    points: (M, 3) rest positions; weights: (M, J); subtree: (J, J) as _subtree gives.
-    Returns (v (M, 3) camera space, dv (M, 3, 3 + 3J)). A correction d at joint j (local
-    frame, R_j <- R_j exp([d]x)) turns everything that joint j's subtree carries about
-    joint j's position, about the axis G_j d (G_j: j's world rotation).
+    points: (M, 3) rest positions; weights: (M, J); subtree: (J, J) as _subtree gives;
+    joints: (K,) the corrected joints. Returns (v (M, 3) camera space, dv (M, 3, 3 + 3K),
+    column 3 + 3k + i for axis i of joints[k]). A correction d at joint j (local frame,
+    R_j <- R_j exp([d]x)) turns everything that joint j's subtree carries about joint j's
+    position, about the axis G_j d (G_j: j's world rotation).
     """
     # 1. Each point as each joint alone would carry it: (M, J, 3), and its blend.
     rots, pos = lbs.forward_kinematics(local, rest_joints, parents)
-    per_joint = np.einsum("jab,mjb->mja", rots, points[:, None] - rest_joints) + pos
-    v = np.einsum("mj,mja->ma", weights, per_joint)
-    # 2. The moment of each subtree's weighted points about its joint, as one matmul.
-    wsub = weights @ subtree.T  # (M, J): weight of each point on j's subtree
-    summed = (np.transpose(weights[:, :, None] * per_joint, (0, 2, 1)) @ subtree.T.astype(weights.dtype))
-    moment = np.transpose(summed, (0, 2, 1)) - wsub[..., None] * pos  # (M, J, 3)
-    # 3. d v / d d_{j,i} = G_j[:, i] x moment_j; the translation's derivative is the identity.
-    axes = np.transpose(rots, (0, 2, 1))  # (J, 3 axes, 3)
-    dv_joint = np.cross(axes[None], moment[:, :, None, :])  # (M, J, 3 axes, 3)
-    dv = np.empty((len(points), 3, 3 + 3 * len(rots)))
+    per_joint = (rots @ (points[:, None] - rest_joints)[..., None])[..., 0] + pos  # matmul: ~2x einsum
+    v = (weights[:, None, :] @ per_joint)[:, 0]
+    # 2. The moment of each corrected subtree's weighted points about its joint: (M, K, 3).
+    sub = subtree[joints].T.astype(weights.dtype)  # (J, K): joint k's subtree
+    weighted = np.transpose(weights[:, :, None] * per_joint, (0, 2, 1))  # (M, 3, J)
+    moment = np.transpose(weighted @ sub, (0, 2, 1)) - (weights @ sub)[..., None] * pos[joints]
+    # 3. d v / d d_{k,i} = G_k[:, i] x moment_k, component by component (np.cross is slower on
+    #    these small axes); the translation's derivative is the identity.
+    g = rots[joints][None]  # (1, K, 3 components, 3 axes)
+    mo = moment[..., None]  # (M, K, 3 components, 1)
+    m, k = len(points), len(joints)
+    dv = np.empty((m, 3, 3 + 3 * k))
     dv[:, :, :3] = np.eye(3)
-    dv[:, :, 3:] = dv_joint.reshape(len(points), -1, 3).transpose(0, 2, 1)
+    for c, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
+        dv[:, c, 3:] = (g[:, :, a] * mo[:, :, b] - g[:, :, b] * mo[:, :, a]).reshape(m, 3 * k)
     return v + translation, dv
 
 
@@ -163,8 +173,6 @@ class _OutlineFit:
         self.gy, self.gx = np.gradient(self.sdf)
         self.subtree = _subtree(np.asarray(model.parents))
         self.n = 3 + 3 * len(joints)
-        # Columns of skinned_jacobian's derivative for the translation and the corrected joints.
-        self.columns = np.concatenate([np.arange(3), (3 + 3 * joints[:, None] + np.arange(3)).ravel()])
         # The keypoints are anchored where the fit put them (within ~2 px of the detections): a
         # segmentation that bleeds into a sleeve must not drag the hand off its landmarks.
         self.kp_weights = np.eye(model.num_joints)[model.keypoint_joints]
@@ -216,11 +224,11 @@ class _OutlineFit:
         local, t = self.posed(x)
         points, weights = self._points(idx)
         v, dv = skinned_jacobian(local, t, self.rest.joints, self.model.parents, points, weights,
-                                 self.subtree)
+                                 self.subtree, self.joints)
         q = lbs.project(v, self.K)
         m = len(idx)
         d = _sample(self.sdf, q[:m])
-        dpix = np.einsum("mcv,mvp->mcp", projection_jacobian(v, self.K), dv[:, :, self.columns])
+        dpix = projection_jacobian(v, self.K) @ dv  # (M, 2, n)
         # The outline's rows: the pixel's derivative along the distance field's gradient.
         grad = np.column_stack([_sample(self.gx, q[:m]), _sample(self.gy, q[:m])])
         grad *= (np.abs(d) < MAX_RESIDUAL_PX)[:, None]
@@ -312,13 +320,21 @@ def tracked_pose(frame: PoseFrame) -> tuple[np.ndarray, np.ndarray]:
     return frame.quats, frame.translation
 
 
-def _correction(frame: PoseFrame, refined: Refinement) -> np.ndarray:
-    """(3J + 3,): each joint's rotation from the frame's to the refined one (a rotation vector,
-    R <- R exp([d]x)), then the translation's shift."""
-    quats, translation = tracked_pose(frame)
-    rel = np.transpose(lbs.quat_to_rotmat(quats), (0, 2, 1)) @ lbs.quat_to_rotmat(refined.quats)
-    return np.concatenate([Rotation.from_matrix(rel).as_rotvec().ravel(),
-                           refined.translation - translation])
+def refined_pose(model: HandModel, rest: RestHand, K: np.ndarray, joints: np.ndarray,
+                 image: np.ndarray, quats: np.ndarray, translation: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray] | None:
+    """refine_pose's (quats (J, 4), translation (3,)) where it improved the fit, else None: all
+    that a pool's worker sends back (module-level, so that it pickles)."""
+    r = refine_pose(model, rest, quats, translation, K, image, joints)
+    return (r.quats, r.translation) if r.improved else None
+
+
+def _correction(frame: PoseFrame, quats: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """(3J + 3,): each joint's rotation from the frame's to the refined one (quats, translation)
+    as a rotation vector (R <- R exp([d]x)), then the translation's shift."""
+    quats0, translation0 = tracked_pose(frame)
+    rel = np.transpose(lbs.quat_to_rotmat(quats0), (0, 2, 1)) @ lbs.quat_to_rotmat(quats)
+    return np.concatenate([Rotation.from_matrix(rel).as_rotvec().ravel(), translation - translation0])
 
 
 def _carried(frames: list[PoseFrame], samples: dict[int, np.ndarray], every: int) -> list[PoseFrame]:
@@ -353,7 +369,7 @@ def refine_track(model: HandModel, rest: RestHand, K: np.ndarray, images: Iterab
                  frames: list[PoseFrame], joints: np.ndarray, every: int = 6,
                  progress: Callable[[int, int], None] | None = None,
                  also: Callable[[PoseFrame, np.ndarray], bool] | None = None,
-                 ) -> tuple[list[PoseFrame], int]:
+                 pool: Executor | None = None) -> tuple[list[PoseFrame], int]:
     """Recording-long refinement: (frames with corrected poses, refinements kept).
 
     images: the recording's frames in order, (H, W, 3) uint8 BGR, one per PoseFrame of frames;
@@ -364,9 +380,21 @@ def refine_track(model: HandModel, rest: RestHand, K: np.ndarray, images: Iterab
     interpolated in time over the frames between two of them, and held for up to `every`
     frames before the first and after the last of a tracked stretch. Frames farther from a kept
     refinement, and lost frames, stay as they are. progress(done, total) is called after each
-    frame read.
+    frame read. pool: an executor (processes: the refinement is Python) that refines the
+    frames side by side, at most IN_FLIGHT at a time; None: one after another, here. Either
+    way the result is the same (segment seeds GrabCut per frame).
     """
     samples: dict[int, np.ndarray] = {}  # position in frames -> correction (3J + 3,)
+    pending: deque[tuple[int, PoseFrame, Future]] = deque()
+
+    def settle(limit: int) -> None:
+        """Wait for the oldest refinements until at most limit are out."""
+        while len(pending) > limit:
+            i, f, done = pending.popleft()
+            got = done.result()
+            if got is not None:
+                samples[i] = _correction(f, *got)
+
     count = 0
     for i, (f, image) in enumerate(zip(frames, images)):
         count += 1
@@ -377,9 +405,15 @@ def refine_track(model: HandModel, rest: RestHand, K: np.ndarray, images: Iterab
         picked = also is not None and also(f, image)  # asked of every tracked frame
         if f.index % every and not picked:
             continue
-        r = refine_pose(model, rest, *tracked_pose(f), K, image, joints)
-        if r.improved:
-            samples[i] = _correction(f, r)
+        task = (model, rest, K, joints, image, *tracked_pose(f))
+        if pool is None:
+            got = refined_pose(*task)
+            if got is not None:
+                samples[i] = _correction(f, *got)
+        else:
+            pending.append((i, f, pool.submit(refined_pose, *task)))
+            settle(IN_FLIGHT)
+    settle(0)
     if count != len(frames):
         raise VrmiError(f"the recording gave {count} frames on a second read, {len(frames)} on the first")
     if not samples:

@@ -75,15 +75,24 @@ def decode(data: bytes, what: str = "texture") -> np.ndarray:
     return img
 
 
+KEYFRAME_QUALITY = 90  # the partials' WebP quality
+
+
+def keyframe_blob(time_s: float, image: np.ndarray, meta: dict) -> tuple[float, bytes, dict]:
+    """One key frame's partial, (T, T, 4) BGRA, as its session blob: (time_s, WebP, meta
+    with the format and size)."""
+    return (time_s, encode(image, "webp", KEYFRAME_QUALITY),
+            {"format": "webp", "size": image.shape[0], **meta})
+
+
 def write_session_blobs(writer, texture: np.ndarray, confidence: np.ndarray, meta: dict,
-                        keyframes: Iterable[tuple[float, np.ndarray, dict]], time_s: float) -> None:
+                        keyframes: Iterable[tuple[float, bytes, dict]], time_s: float) -> None:
     """Write the texture channels to an open SessionWriter.
 
-    keyframes: [(time_s, (T, T, 4) BGRA partial texture, meta)].
+    keyframes: the partials as keyframe_blob gives them.
     """
-    for t, img, m in keyframes:
-        writer.write_blob(KEYFRAME, t, encode(img, "webp", 90),
-                          {"format": "webp", "size": img.shape[0], **m})
+    for t, data, m in keyframes:
+        writer.write_blob(KEYFRAME, t, data, m)
     writer.write_blob(CONFIDENCE, time_s, encode(confidence, "png"),
                       {"format": "png", "size": confidence.shape[0]})
     writer.write_blob(TEXTURE, time_s, encode(texture, "png"),
