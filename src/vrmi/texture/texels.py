@@ -50,14 +50,16 @@ def weakest_slots(slot_weight: np.ndarray, weight: np.ndarray) -> tuple[np.ndarr
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Per column of values (K, N), the weighted median (weights (K, N), 0: left out; inf if
     none): the smallest value with at least half the column's weight at or below it."""
-    # 1. Sort each column, and cumulate the weights in that order.
-    order = np.argsort(values, axis=0, kind="stable")
-    v = np.take_along_axis(values, order, 0)
-    below = np.cumsum(np.take_along_axis(weights, order, 0), axis=0)
-    total = below[-1]
+    # 1. Sort each column, and cumulate the weights in that order; a column as a contiguous row
+    #    (K short): sorting and gathering along rows takes half the time of strided columns.
+    vt, wt = np.ascontiguousarray(values.T), np.ascontiguousarray(weights.T)
+    order = np.argsort(vt, axis=1, kind="stable")
+    v = np.take_along_axis(vt, order, 1)
+    below = np.cumsum(np.take_along_axis(wt, order, 1), axis=1)
+    total = below[:, -1]
     # 2. The first sorted value whose cumulated weight reaches half: one with weight of its own.
-    first = np.argmax(below >= 0.5 * total, axis=0)
-    out = v[first, np.arange(v.shape[1])]
+    first = np.argmax(below >= 0.5 * total[:, None], axis=1)
+    out = v[np.arange(len(v)), first]
     return np.where(total > 0, out, np.inf).astype(values.dtype, copy=False)
 
 
@@ -137,13 +139,20 @@ def match_levels(albedo: np.ndarray, consensus: np.ndarray, weight: np.ndarray,
     # 3. Per group of views: the gain fields from their well-seen slots, applied to all theirs.
     for first in range(0, len(present), chunk):
         views = min(chunk, len(present) - first)
-        at = np.flatnonzero((slot_view >= first) & (slot_view < first + views))
-        key = (slot_view[at] - first) * cells + slot_cell[at]
+        at: slice | np.ndarray
+        if views == len(present):
+            # One group (the usual case): all slots at once, those of no view that saw well at a
+            # last gain of exactly 1; a quarter faster than picking slots out and back in.
+            at = slice(None)
+            key = np.where(slot_view >= 0, slot_view * cells + slot_cell, views * cells)
+        else:
+            at = np.flatnonzero((slot_view >= first) & (slot_view < first + views))
+            key = (slot_view[at] - first) * cells + slot_cell[at]
         good = used[at]
-        pick = at[good]
+        pick = np.flatnonzero(good) if isinstance(at, slice) else at[good]
         gains = gain_field(key[good], w_all[pick].astype(np.float64), consensus[pick // k],
                            flat[pick], views, per_cell)
-        flat[at] *= gains[key]
+        flat[at] *= np.vstack([gains, np.ones((1, 3), np.float32)])[key]
 
 
 def fused_albedo(colour: np.ndarray, normal: np.ndarray, weight: np.ndarray, view: np.ndarray,
