@@ -216,7 +216,8 @@ def process_video(video: Path, workdir: Path, options: dict[str, Any],
         try:
             result = process_recording(str(video), ProcessOptions(
                 output=workdir / SESSION, hand_length_mm=o.hand_length_mm, mirrored=o.mirrored,
-                texture=o.texture, texture_size=o.texture_size, refine=o.texture), progress)
+                texture=o.texture, texture_size=o.texture_size, refine=o.texture,
+                workers=0), progress)  # the job pool is the parallelism: no processes of its own
         except VrmiError as e:
             raise _plain(e, video) from None
         report = result.report
