@@ -25,9 +25,10 @@ HERE = Path(__file__).resolve().parent
 PAGES = HERE / "src" / "vrmi" / "web"
 # The URL prefix the server serves each package at (streaming/server.py, clinic/device_api.py)
 # -> its npm name.
-SERVED = {"/three/": "three", "/iwer/": "iwer", "/mediapipe/": "@mediapipe/hands"}
+SERVED = {"/three/": "three", "/iwer/": "iwer", "/mediapipe/": "@mediapipe/hands", "/three-mesh-ui/": "three-mesh-ui"}
 # Bare specifiers the pages' import map resolves (web/index.html) -> file under node_modules.
-BARE = {"three": "three/build/three.module.js", "three/addons/": "three/examples/jsm/"}
+BARE = {"three": "three/build/three.module.js", "three/addons/": "three/examples/jsm/",
+        "three-mesh-ui": "three-mesh-ui/build/three-mesh-ui.module.js"}
 _IMPORT = re.compile(r"""(?:\bfrom|\bimport)\s*\(?\s*(['"])([^'"\n]+)\1""")
 _PATH = re.compile(r"""(['"])((?:""" + "|".join(map(re.escape, SERVED)) + r""")[^'"\n]*)\1""")
 
@@ -54,7 +55,8 @@ def needed_files(node_modules: Path) -> set[str]:
         if "vendor" not in page.relative_to(PAGES).parts:
             text = page.read_text(encoding="utf-8")
             specifiers = [m.group(2) for m in (*_IMPORT.finditer(text), *_PATH.finditer(text))]
-            wanted += [(t, True) for t in map(_to_module, specifiers) if t]
+            # a module is read for its imports; a font, an image or a wasm is copied as it is
+            wanted += [(t, t.endswith(".js")) for t in map(_to_module, specifiers) if t]
     found: set[str] = set()
     while wanted:
         item, follow = wanted.pop()

@@ -6,6 +6,7 @@ URL, so no access log can hold one):
 
     GET    /                     the doctor's page (vrmi/web), three.js at /three/, and the
                                  IWER WebXR emulator at /iwer/ when installed (find_node_package)
+                                 and three-mesh-ui (the VR panel) at /three-mesh-ui/
     GET    /api/health           liveness and counters, nothing about rooms' content
     POST   /api/rooms            new room (Bearer: the server's doctor key)
     POST   /api/redeem           {"code"} -> a patient token (single use)
@@ -54,6 +55,8 @@ from vrmi.streaming.tls import fingerprint, server_context
 
 WEB_DIR = Path(__file__).resolve().parent.parent / "web"
 IWER_MODULE = "build/iwer.module.js"
+# The in-headset panel's UI library and the MSDF font it ships (web/xr_panel.js).
+PANEL_UI = r"{path:build/three-mesh-ui\.module\.js|examples/assets/Roboto-msdf\.(?:json|png)}"
 
 
 def find_node_package(name: str, marker: str) -> Path | None:
@@ -67,12 +70,14 @@ def find_node_package(name: str, marker: str) -> Path | None:
     return next((c for c in candidates if (c / marker).is_file()), None)
 
 
-def find_three() -> Path:
-    three = find_node_package("three", "build/three.module.js")
-    if three is None:
-        raise VrmiError("three.js not found: install a built vrmi wheel, or run `npm ci` in the vrmi "
-                        "checkout, or set VRMI_THREE_DIR")
-    return three
+def find_page_package(name: str, marker: str) -> Path:
+    """A package the doctor's page cannot do without (three.js, three-mesh-ui)."""
+    found = find_node_package(name, marker)
+    if found is None:
+        env = f"VRMI_{re.sub('[^A-Z]+', '_', name.upper()).strip('_')}_DIR"
+        raise VrmiError(f"{name} not found: install a built vrmi wheel, or run `npm ci` in the vrmi "
+                        f"checkout, or set {env}")
+    return found
 
 
 def bearer(request: web.Request) -> str | None:
@@ -128,9 +133,10 @@ class RelayServer:
         self.registry = registry or Registry()
         self.doctor_key = doctor_key or secrets.token_urlsafe(32)
         self.fingerprint = fingerprint(self.cert)
-        self.three = find_three()
+        self.three = find_page_package("three", "build/three.module.js")
         # IWER (a WebXR emulator) lets a desktop browser try the VR view: optional.
         self.iwer = find_node_package("iwer", IWER_MODULE)
+        self.panel_ui = find_page_package("three-mesh-ui", "build/three-mesh-ui.module.js")
         self.counters: dict[str, int] = {"rejected": 0, "connections": 0}
         self.prune_interval_s = prune_interval_s
         self.limits = limits or Limits()
@@ -157,6 +163,7 @@ class RelayServer:
             web.get("/three/{path:(build|examples/jsm)/.+}", static_files(self.three)),
             *([web.get(r"/iwer/{path:build/iwer\.module\.js}", static_files(self.iwer))]
               if self.iwer else []),
+            web.get(f"/three-mesh-ui/{PANEL_UI}", static_files(self.panel_ui)),
             web.get("/api/health", self._health),
             *(self._room_routes() if self.room_api else []),
             web.get("/api/room", self._room_info),

@@ -14,6 +14,7 @@ import { createState } from './state.js';
 import { STATS_WINDOW, fail, push } from './stats.js';
 import * as ui from './ui.js';
 import { setupXR, startEmulator, updateXR } from './xr.js';
+import { exposeXR } from './xr_probe.js';
 
 // What the page does with each blob the room holds (connection.js names them as they come).
 const LOADS = {
@@ -90,6 +91,7 @@ async function start(fragment) {
   state.scene.renderer.setAnimationLoop(() => frame(state));
   window.addEventListener('resize', () => fitToWindow(state.scene));
   exposeForTests(state);
+  exposeXR(state);
   await join(state, fragment);
 }
 

@@ -2,6 +2,8 @@
 import * as THREE from 'three';
 import { VRButton } from 'three/addons/webxr/VRButton.js';
 import { fail } from './stats.js';
+import { createPanel, hidePanel, updatePanel } from './xr_panel.js';
+import { addPointer, releasePointer, selectPointer, updatePointers } from './xr_point.js';
 
 // #...&xr=emulate: a browser without a headset gets IWER's emulated Meta Quest 3 (served
 // from node_modules, as three is) to try the VR view; the tests drive the VR path this way.
@@ -15,13 +17,14 @@ export async function startEmulator(state) {
   }
 }
 
-/** The Enter VR button, the two controllers or tracked hands, and the session's start and end. */
+/** The Enter VR button, the two controllers or tracked hands, the panel, the session's start and end. */
 export function setupXR(state) {
   const { renderer } = state.scene;
   const button = VRButton.createButton(renderer, { optionalFeatures: ['hand-tracking', 'local-floor'] });
   // three places it 20 px above the window's bottom, over the status line; the footer stacks them.
   Object.assign(button.style, { position: 'static', margin: '0 0 12px' });
   document.getElementById('footer').prepend(button);
+  state.xr.panel = createPanel(state);
   state.xr.inputs = [0, 1].map((i) => createInput(state, i));
   renderer.xr.addEventListener('sessionstart', () => sessionStarted(state));
   renderer.xr.addEventListener('sessionend', () => sessionEnded(state));
@@ -33,9 +36,13 @@ function createInput(state, i) {
     xrHand: renderer.xr.getHand(i), anchor: new THREE.Object3D(), isHand: false };
   const { ray } = input;
   scene.add(ray, input.grip, input.xrHand, input.anchor);
+  addPointer(input);
   ray.addEventListener('connected', (e) => { input.isHand = !!e.data.hand; });
-  // select: trigger, or a pinch with tracked hands; squeeze: the grip button.
-  for (const ev of ['selectstart', 'squeezestart']) ray.addEventListener(ev, () => startGrab(state.xr.grab, input));
+  // select: trigger, or a pinch with tracked hands (on the panel, or pinning, it grabs nothing);
+  // squeeze: the grip button.
+  ray.addEventListener('selectstart', () => { if (!selectPointer(state, input)) startGrab(state.xr.grab, input); });
+  ray.addEventListener('squeezestart', () => startGrab(state.xr.grab, input));
+  ray.addEventListener('selectend', () => releasePointer(input));
   // An input that goes away while holding (controllers put down for hands) lets go.
   for (const ev of ['selectend', 'squeezeend', 'disconnected']) ray.addEventListener(ev, () => endGrab(state, input));
   return input;
@@ -97,6 +104,7 @@ function sessionEnded(state) {
   const { handRoot, scene } = state.scene;
   const { grab } = state.xr;
   scene.attach(handRoot);
+  hidePanel(state.xr.panel);
   grab.pending = [];
   grab.holders = [];
   if (grab.saved) { handRoot.position.copy(grab.saved.position); handRoot.quaternion.copy(grab.saved.quaternion); handRoot.scale.copy(grab.saved.scale); }
@@ -115,7 +123,8 @@ function placeInFront(state) {
   state.xr.grab.placePending = false;
 }
 
-/** Each XR frame: the hand placed on entering, the grabs taking hold, two hands scaling it. */
+/** Each XR frame: the hand placed on entering, the grabs taking hold, two hands scaling it,
+ * the rays and the panel. */
 export function updateXR(state) {
   const { grab, inputs } = state.xr;
   if (grab.placePending) placeInFront(state);
@@ -125,4 +134,5 @@ export function updateXR(state) {
     const d = grab.holders[0].anchor.position.distanceTo(grab.holders[1].anchor.position);
     state.scene.handRoot.scale.setScalar(Math.min(10, Math.max(0.1, grab.startScale * d / Math.max(grab.startDist, 1e-3))));
   }
+  updatePanel(state, updatePointers(state));
 }
