@@ -6,6 +6,9 @@ signed-in clinician, played at 1x with an annotation pinned on the hand.
 
 page_frame_ms_p95: the page's own script time per frame (scene update, follow, skinning of
 the annotation anchors, draw submission; not the wait for the GPU), desktop, one hand.
+page_frame_ms_p95_two_hands_panel: the same in VR (IWER's emulated Quest 3, both eyes drawn),
+with the in-headset panel shown and a second copy of the hand beside the first, posed as it
+(window.vrmi.secondHand, until side-by-side comparison draws two recordings), over 300 frames.
 annotation_anchor_error_px: the marker as drawn against its anchor skinned from the bone
 matrices the draw used, over the frames sampled. time_to_first_frame_ms: from the visit
 page's navigation start until the hand is first posed and drawn (model and recording
@@ -20,6 +23,7 @@ import io
 import json
 import math
 import os
+import subprocess
 import sys
 import tempfile
 import threading
@@ -32,6 +36,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from test_hardening_page import Page  # noqa: E402
 from test_web_clinic import PASSWORD  # noqa: E402
 from test_web_workspace import VIEW, stored_visit, to_the_visits  # noqa: E402
+from test_web_xr_panel import XR_PANEL_JS  # noqa: E402
 from vrmi.clinic import accounts  # noqa: E402
 from vrmi.clinic.server import ClinicConfig, ClinicServer  # noqa: E402
 from vrmi.hand import load_hand_model  # noqa: E402
@@ -39,7 +44,7 @@ from vrmi.streaming.log import setup_logging  # noqa: E402
 
 
 def measure(server: ClinicServer, tmp: Path, seconds: float) -> dict:
-    stored_visit(server, tmp, load_hand_model("right"))
+    _, visit = stored_visit(server, tmp, load_hand_model("right"))
     page = Page(server.base_url + "/")
     try:
         to_the_visits(page)
@@ -63,10 +68,25 @@ def measure(server: ClinicServer, tmp: Path, seconds: float) -> dict:
                 errors.append(math.dist(n["screen"][:2], n["skinnedScreen"][:2]))
     finally:
         page.close()
-    return {"page_frame_ms_p95": s["scriptMsP95"], "annotation_anchor_error_px": max(errors),
+    xr = measure_xr(server, visit, tmp)
+    return {"page_frame_ms_p95": s["scriptMsP95"], "page_frame_ms_p95_two_hands_panel": xr["scriptMsP95"],
+            "xr_frames": xr["frames"], "xr_frames_per_s": round(xr["frames"] / xr["seconds"], 1),
+            "annotation_anchor_error_px": max(errors),
             "annotation_pin_error_px": pin_px, "time_to_first_frame_ms": first_ms,
             "anchor_samples": len(errors), "frames": s["rendered"], "viewport": list(VIEW),
             "browser": "headless Chromium, SwiftShader WebGL", "hands": 1}
+
+
+def measure_xr(server: ClinicServer, visit: str, tmp: Path, frames: int = 300) -> dict:
+    """The visit in VR with the panel and two hands (tests/js/xr_panel.mjs --bench)."""
+    r = subprocess.run(["node", str(XR_PANEL_JS), server.base_url, visit, "moreau", PASSWORD, str(tmp),
+                        "--bench", str(frames)], capture_output=True, text=True, timeout=330)
+    if r.returncode != 0:
+        raise SystemExit(f"bench/doctor.py: the VR run failed: {r.stderr.strip()[-500:]}")
+    out = json.loads(r.stdout)
+    if not out["panel"] or out["paused"] or out["frames"] < frames:
+        raise SystemExit(f"bench/doctor.py: the VR run did not play with the panel shown: {out}")
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,4 @@
-// Usage: node tests/js/xr_panel.mjs BASE_URL VISIT_ID USER PASSWORD SHOT_DIR
+// Usage: node tests/js/xr_panel.mjs BASE_URL VISIT_ID USER PASSWORD SHOT_DIR [--bench FRAMES]
 //
 // The doctor page on the clinic's server (BASE_URL) in headless Debian Chromium: signs in,
 // opens the visit with IWER's emulated Quest 3 (&xr=emulate) and enters VR. With the right
@@ -10,13 +10,16 @@
 // Prints one JSON line: steps (the page's stats and panel after each press), view (where the
 // panel and the hand are drawn in the VR screenshot), desktop (the note after the reload),
 // pageErrors. Exit status 0 when the page ran, 2 on failure (timeout included).
+// --bench FRAMES: in VR, with a second copy of the hand (window.vrmi.secondHand) and the
+// panel, the recording playing at 1x, the page's own script time per frame over FRAMES frames
+// (at most the page's window of 300): prints {scriptMsP95, frames, panel, hands, pageErrors}.
 import { openDoctorPage } from './doctor_browser.mjs';
 
-const [base, visit, user, password, shots] = process.argv.slice(2);
+const [base, visit, user, password, shots, benchFlag, benchFrames] = process.argv.slice(2);
 if (!shots) { console.error('usage: xr_panel.mjs BASE_URL VISIT_ID USER PASSWORD SHOT_DIR'); process.exit(2); }
-const timer = setTimeout(() => { console.error('xr_panel: timed out'); process.exit(2); }, 150_000);
+const timer = setTimeout(() => { console.error('xr_panel: timed out'); process.exit(2); }, 300_000);
 const { browser, page, pageErrors } = await openDoctorPage(`${base}/`);
-const until = (fn, arg) => page.waitForFunction(fn, arg, { timeout: 60_000, polling: 100 });
+const until = (fn, arg, timeout = 60_000) => page.waitForFunction(fn, arg, { timeout, polling: 100 });
 
 async function openVisit(fragment) {
   await page.goto(`${base}/#${fragment}`);
@@ -72,16 +75,17 @@ async function inVR(steps) {
   }, steps);
 }
 
-try {
-  await page.setViewportSize({ width: 960, height: 640 });
-  await until(() => window.vrmi && window.vrmi.stats().server === 'sign in, then open a visit');
-  await page.fill('#signin-user', user);
-  await page.fill('#signin-password', password);
-  await page.click('#signin button[type=submit]');
-  await until(() => document.getElementById('whoami').textContent.length > 0);
-  await openVisit(`visit=${visit}&xr=emulate`);
-  await page.click('#VRButton');
-  await until(() => window.vrmi.stats().xrPresenting && window.vrmi.stats().xrFrames >= 30);
+async function bench(frames) {
+  if (!await page.evaluate(() => window.vrmi.secondHand())) throw new Error('no second hand');
+  const from = await page.evaluate(() => window.vrmi.stats().xrFrames);
+  const t0 = Date.now();
+  await until((end) => window.vrmi.stats().xrFrames >= end, from + frames, 200_000);
+  const s = await page.evaluate(() => ({ ...window.vrmi.stats(), panel: window.vrmi.xrPanel().visible }));
+  return { scriptMsP95: s.scriptMsP95, frames: s.xrFrames - from, seconds: (Date.now() - t0) / 1000, panel: s.panel,
+    paused: s.paused, hands: 2, pageErrors };
+}
+
+async function pressAndPin() {
   const steps = await inVR([
     { by: 'controller', button: 'pause' }, { by: 'controller', scrub: 0.25 }, { by: 'controller', button: 'slower' },
     { by: 'controller', button: 'confidence' }, { by: 'controller', button: 'skeleton' },
@@ -102,7 +106,21 @@ try {
   await page.evaluate(() => new Promise((r) => setTimeout(r, 2500)));
   const desktop = (await page.evaluate(() => window.vrmi.stats())).notes[0];
   await page.screenshot({ path: `${shots}/xr-desktop.png` });
-  process.stdout.write(JSON.stringify({ steps, view, desktop, pageErrors }) + '\n');
+  return { steps, view, desktop, pageErrors };
+}
+
+try {
+  await page.setViewportSize({ width: 960, height: 640 });
+  await until(() => window.vrmi && window.vrmi.stats().server === 'sign in, then open a visit');
+  await page.fill('#signin-user', user);
+  await page.fill('#signin-password', password);
+  await page.click('#signin button[type=submit]');
+  await until(() => document.getElementById('whoami').textContent.length > 0);
+  await openVisit(`visit=${visit}&xr=emulate`);
+  await page.click('#VRButton');
+  await until(() => window.vrmi.stats().xrPresenting && window.vrmi.stats().xrFrames >= 30);
+  const out = benchFlag === '--bench' ? await bench(Number(benchFrames)) : await pressAndPin();
+  process.stdout.write(JSON.stringify(out) + '\n');
 } catch (e) {
   console.error(`xr_panel: ${e && e.stack ? e.stack : e}; page errors: ${pageErrors.join(' | ')}`);
   process.exitCode = 2;
