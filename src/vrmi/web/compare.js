@@ -249,6 +249,19 @@ function describeA(state) {
 const recordingA = (state) => state.clinic.recordings.find((r) => r.kind === 'recording'
   && r.sha256 === state.frames.recordingSha);
 
+/** The stored measures of the recording playing ([{kind, value, t_us}]; [] until they come or
+ * when it is no stored recording), fetched once per recording for the headset's panel. */
+export function playingMeasures(state) {
+  const a = recordingA(state);
+  const c = state.clinic;
+  if (a && c.measuresOf !== a.id) {
+    c.measuresOf = a.id;
+    c.measurements = [];
+    measuresOf(state, a.id).then((m) => { if (c.measuresOf === a.id) c.measurements = m.list ?? []; });
+  }
+  return a ? c.measurements : [];
+}
+
 // --- the measures' difference table -------------------------------------------------------
 
 // Each kind's figure in the table: [the value's field, its unit, what it is].

@@ -5,6 +5,8 @@
 // It follows the doctor lazily: re-placed low and to the left when it leaves the view.
 import * as THREE from 'three';
 import * as UI from 'three-mesh-ui';
+import { playingMeasures } from './compare.js';
+import { readouts as angleReadouts } from './measures.js';
 import { nextSpeed, playedFraction } from './playback.js';
 
 const $ = (id) => document.getElementById(id);
@@ -136,20 +138,21 @@ function goToNote(state, i) {
   if (row) row.querySelector('button').click();
 }
 
-/** The measurement readouts to show: [{label, value, low}] from state.clinic.measurements
- * (the stored Measurement rows, {kind, value, t_us}, as clinic/measurements.py keeps them),
- * ROM and TAM first; low: the measure was of low confidence. */
+/** The measurement readouts to show: [{label, value, low}]: the joint angles the clinician
+ * picked on the page (measures.js), then the playing recording's stored measures (compare.js),
+ * ROM and TAM first; low: of low confidence. */
 export function panelReadouts(state) {
-  const rows = state.clinic.measurements ?? [];
+  const angles = angleReadouts(state).map(({ label, value, unit, low }) => ({
+    label, value: value === null ? 'hand lost' : `${value.toFixed(0)}${unit}`, low }));
   const order = (m) => (m.kind.startsWith('rom:') ? 0 : m.kind.startsWith('tam:') ? 1 : 2);
-  return [...rows].sort((a, b) => order(a) - order(b)).map(({ kind, value }) => ({
+  return angles.concat([...playingMeasures(state)].sort((a, b) => order(a) - order(b)).map(({ kind, value }) => ({
     label: kind.replace(':', ' ').replaceAll('_', ' '),
     value: value.status && value.status !== 'ok' ? value.status
       : kind.startsWith('rom:') ? `${value.min_deg.toFixed(0)}–${value.max_deg.toFixed(0)}°`
         : kind.startsWith('tam:') ? `${value.tam_deg.toFixed(0)}° ${value.grade ?? ''}`.trim()
           : firstNumber(value),
     low: Boolean(value.low_confidence),
-  }));
+  })));
 }
 
 function firstNumber(value) {
