@@ -132,21 +132,42 @@ def test_a_revoked_device_and_a_closed_visit_open_nothing(database, visit):
 
 def test_a_visit_moves_only_along_its_transitions(database, visit):
     doctor, v = visit
-    assert set(visits.TRANSITIONS) == set(VISIT_STATES)
+    assert set(visits.TRANSITIONS) | set(visits.LIVE) == set(VISIT_STATES)
     with database.session() as s:
         v = s.get_one(Visit, v.id)
-        for state in ("connected", "recording", "processing", "ready"):
-            visits.set_state(s, v, state, actor="device:1")
-        with pytest.raises(access.Refusal, match="from ready to recording") as e:
-            visits.set_state(s, v, "recording", actor="device:1")
+        for state in ("processing", "waiting", "ready", "processing", "ready"):
+            visits.set_state(s, v, state, actor="system")
+        with pytest.raises(access.Refusal, match="from ready to waiting") as e:
+            visits.set_state(s, v, "waiting", actor="system")
         assert e.value.status == 409
+        with pytest.raises(access.Refusal, match="from ready to connected"):
+            visits.set_state(s, v, "connected", actor="device:1")  # live: a lease (set_live)
         visits.set_state(s, v, "closed", actor=access.actor(doctor))
         assert v.closed_at is not None
         with pytest.raises(access.Refusal, match="closed"):
             visits.add_recording(s, v, "video", "upload", "obj/late", SHA, 1, actor="device:1")
         steps = s.scalars(sa.select(audit.AuditEvent.detail).where(
             audit.AuditEvent.visit_id == v.id, audit.AuditEvent.action == "visit_state")).all()
-        assert [d["to"] for d in steps] == ["connected", "recording", "processing", "ready"]
+        assert [d["to"] for d in steps] == ["processing", "waiting", "ready", "processing", "ready"]
+
+
+def test_a_live_state_no_server_renews_lapses(database, visit):
+    doctor, v = visit
+    with database.session() as s:
+        v = s.get_one(Visit, v.id)
+        now = utcnow()
+        visits.set_live(s, v, "recording", now + timedelta(seconds=30), actor="device:1")
+        assert visits.shown_state(v, now) == "recording"
+        # The server holding the patient crashed: nothing renews the lease, nothing ends it.
+        later = now + timedelta(seconds=31)
+        assert visits.live_state(v, later) is None and visits.shown_state(v, later) == "waiting"
+        visits.set_state(s, v, "processing", actor="system")
+        visits.set_live(s, v, "connected", now + timedelta(seconds=30), actor="device:1")
+        assert visits.shown_state(v, now) == "processing"  # a job running says more than a presence
+        visits.close_visit(s, v, actor="system")
+        assert v.live is None and visits.shown_state(v, now) == "closed"
+        with pytest.raises(ValueError, match="live state 'ready'"):
+            visits.set_live(s, v, "ready", now, actor="device:1")
 
 
 def test_every_recording_is_kept_and_bad_ones_are_refused(database, visit):

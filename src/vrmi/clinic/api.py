@@ -10,7 +10,7 @@ the cookie. What a clinician may not see answers 404, as what does not exist doe
     GET    /api/patients?q=              -> {patients: [...]}, most recent visit first
     POST   /api/patients                 {reference?, name?, birth_date?} -> 201 {patient}
     DELETE /api/patients/ID              the patient, their visits and every stored object
-    GET    /api/patients/ID/visits       -> {visits: [... each with recording_list]}
+    GET    /api/patients/ID/visits       -> {visits: [... each with recording_list, jobs]}
     POST   /api/patients/ID/visits       {protocol?, invite_hours?} -> 201 {visit, invite, code, qr,
                                                                   expires_at}
     GET    /api/visits/ID                -> {visit, recordings, notices, jobs}
@@ -41,7 +41,8 @@ def _iso(at) -> str | None:
 
 
 def _visit_json(v: schema.Visit, recordings: int | None = None) -> dict[str, Any]:
-    return {"id": v.id, "patient_id": v.patient_id, "state": v.state, "protocol": v.protocol,
+    return {"id": v.id, "patient_id": v.patient_id, "state": visits.shown_state(v),
+            "live": visits.live_state(v), "protocol": v.protocol,
             "created_at": _iso(v.created_at), "closed_at": _iso(v.closed_at),
             **({"recordings": recordings} if recordings is not None else {})}
 
@@ -171,8 +172,8 @@ class ClinicianApi:
         def work(s):
             vs = visits.list_visits(s, clinician, pid, address=where)
             recs = [visits.list_recordings(s, v, actor=acl.actor(clinician)) for v in vs]
-            return [{**_visit_json(v, len(rs)), "recording_list": [_recording_json(r) for r in rs]}
-                    for v, rs in zip(vs, recs, strict=True)]
+            return [{**_visit_json(v, len(rs)), "recording_list": [_recording_json(r) for r in rs],
+                     "jobs": jobs.jobs_json(s, v.id)} for v, rs in zip(vs, recs, strict=True)]
 
         return web.json_response({"visits": await in_session(self.server, work)})
 

@@ -156,16 +156,15 @@ def record_progress(s: Session, job_id: str, fraction: float, worker: str) -> No
 
 
 def _settle_visit(s: Session, visit: Visit) -> None:
-    """A job ended: a visit processing with no job left to run is ready if one of its jobs
-    is, else waiting for the patient to send again."""
+    """A job ended: a visit processing with no job left to run is ready if it holds a
+    session (a job's, or one the patient sent), else waiting for the patient to send again."""
     if visit.state != "processing":
         return
-    jobs = sa.select(Job.state).join(Recording, Job.recording_id == Recording.id).where(
-        Recording.visit_id == visit.id)
-    states = set(s.scalars(jobs))
-    if states & set(ACTIVE):
+    active = sa.select(Job.id).join(Recording, Job.recording_id == Recording.id).where(
+        Recording.visit_id == visit.id, Job.state.in_(ACTIVE)).limit(1)
+    if s.scalar(active) is not None:
         return
-    visits.set_state(s, visit, "ready" if "ready" in states else "waiting", actor=SYSTEM)
+    visits.set_state(s, visit, "ready" if visits.has_session(s, visit) else "waiting", actor=SYSTEM)
 
 
 def fail(s: Session, job: Job, code: str, error: str | None = None, **values: Any) -> None:

@@ -57,8 +57,11 @@ class VisitKeeper:
                 visit = s.get(schema.Visit, room_id)
                 if visit is None:
                     raise Refusal("this visit no longer exists", 404)
+                actor = device_actor(s, room_id)
                 visits.add_recording(s, visit, name, "upload", key, info.sha256, info.size,
-                                     actor=device_actor(s, room_id))
+                                     actor=actor)
+                if name == "recording":
+                    visits.session_stored(s, visit, actor=actor)
         except Refusal as e:  # the visit was closed meanwhile: the patient is told why
             self._forget(key)
             raise BlobRefused(str(e)) from None

@@ -41,6 +41,7 @@ NAMING = {"ix": "ix_%(column_0_label)s", "uq": "uq_%(table_name)s_%(column_0_nam
           "pk": "pk_%(table_name)s"}
 
 ROLES = ("clinician", "admin")
+# As the clinician sees them: stored (visits.TRANSITIONS) or live (visits.LIVE).
 VISIT_STATES = ("waiting", "connected", "recording", "processing", "ready", "closed")
 # What a visit's recordings hold: the relay's blob kinds, a live stream recorded as it came,
 # and a video and the two photos (palm, back) the patient's page uploaded (#15).
@@ -140,6 +141,12 @@ class Visit(Base):
     protocol: Mapped[str] = mapped_column(String(64), nullable=False, default="standard")
     created_at: Mapped[datetime] = _now_column()
     closed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    # What the patient is doing now (visits.LIVE) while a server's lease on it holds (#17).
+    live: Mapped[str | None] = mapped_column(String(16))
+    live_until: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    # The joints of the patient's last stream (its hello): a reopened room serves it, so the
+    # doctor's page binds a stored recording's hand before the patient is back.
+    stream: Mapped[dict | None] = mapped_column(JSON)
 
 
 class Invitation(Base):

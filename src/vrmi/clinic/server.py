@@ -27,6 +27,7 @@ from vrmi.clinic.live import LiveRecorder
 from vrmi.clinic.live_fit import LiveFits
 from vrmi.clinic.objects import ObjectStore, UploadStore
 from vrmi.clinic.pools import DaskTls, make_pool
+from vrmi.clinic.presence import VisitPresence
 from vrmi.clinic.retention import SWEEP_S, expire
 from vrmi.clinic.vault import Sealer, check_master_key, load_master_key
 from vrmi.streaming.limits import Limits
@@ -115,6 +116,7 @@ class ClinicServer:
         self.quic: QuicRelay | None = None
         self.fanout: Fanout | None = None  # with a broker: rooms shared by the instances
         self.recorder = LiveRecorder(self.clinic)
+        self.presence = VisitPresence(self.clinic, self.registry, self.recorder)
         self.fits = LiveFits(self.registry)  # the browser's landmarks, fitted here
         self._sweeper: asyncio.Task | None = None
         self.jobs = JobRunner(self.clinic, partial(make_pool, config.scheduler,
@@ -122,6 +124,7 @@ class ClinicServer:
 
     def _opened(self, room: Room) -> None:
         room.observers.append(self.recorder)
+        self.presence.opened(room)
         room.fitter = self.fits
         if self.fanout is not None:
             self.fanout.open(room)
@@ -133,6 +136,7 @@ class ClinicServer:
         self.recorder.recover()  # takes a crash cut, kept before anything new comes in
         await self.jobs.start()
         port = await self.relay.start()
+        await self.presence.start()
         if self.config.retention_days is not None:
             self._sweeper = asyncio.create_task(self._retention(self.config.retention_days))
         if self.config.quic:
@@ -159,6 +163,7 @@ class ClinicServer:
             self.quic.stop()
         await self.relay.stop()
         self.recorder.finish_all()
+        await self.presence.stop()
         self.fits.close()
         if self.fanout is not None:
             await self.fanout.stop()

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from datetime import date, datetime
+from datetime import UTC, date, datetime
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
@@ -39,16 +39,21 @@ from vrmi.clinic.schema import (
 from vrmi.clinic.vault import Sealer
 
 SOURCES = ("upload", "live", "job")
-# Where a visit may go from each state; closed is the end. processing -> waiting: a failed
-# job, the patient may send again.
+# A visit's state has two parts. Its stored one, kept in `state`, survives a restart: waiting
+# (for the patient's recording), processing (a job runs on an upload), ready (a session is
+# stored), closed (the end). Where it may go from each (processing -> waiting: a failed job,
+# the patient may send again):
 TRANSITIONS = {
-    "waiting": ("connected", "processing", "closed"),
-    "connected": ("waiting", "recording", "processing", "ready", "closed"),
-    "recording": ("connected", "processing", "closed"),
+    "waiting": ("processing", "ready", "closed"),
     "processing": ("waiting", "ready", "closed"),
-    "ready": ("connected", "processing", "closed"),
+    "ready": ("processing", "closed"),
     "closed": (),
 }
+# Its live one, what the patient is doing now: connected, or recording (a live take being
+# kept, an upload arriving). A restart ends every connection, so it is not stored as a state
+# but as a lease (`live`, `live_until`) that the server holding the patient renews
+# (clinic/presence.py): one that crashed lets its leases lapse, and any server reads it.
+LIVE = ("connected", "recording")
 MAX_TEXT = 64  # a reference, a protocol's name, a search
 MAX_NOTE = 20_000
 _SHA256 = re.compile(r"[0-9a-f]{64}")
@@ -190,18 +195,70 @@ def list_visits(s: Session, clinician: Clinician, patient_id: str,
 
 def set_state(s: Session, visit: Visit, state: str, *, actor: str,
               address: str | None = None) -> None:
-    """Move the visit along TRANSITIONS; the same state again changes nothing."""
+    """Move the visit's stored state along TRANSITIONS; the same state again changes nothing."""
     if state == visit.state:
         return
-    if state not in TRANSITIONS[visit.state]:
+    if state not in TRANSITIONS.get(visit.state, ()):
         raise Refusal(f"visit {visit.id}: cannot go from {visit.state} to {state}", 409)
     if state == "closed":
         close_visit(s, visit, actor=actor, address=address)
         return
-    audit.record(s, actor, "visit_state", patient_id=visit.patient_id, visit_id=visit.id,
-                 address=address, detail={"from": visit.state, "to": state})
+    before = shown_state(visit)
     visit.state = state
+    _audit_state(s, visit, before, actor, address)
     s.flush()
+
+
+def _aware(at: datetime) -> datetime:
+    return at if at.tzinfo else at.replace(tzinfo=UTC)  # SQLite gives it back without its zone
+
+
+def live_state(visit: Visit, now: datetime | None = None) -> str | None:
+    """What the patient is doing now (LIVE), if a server's lease on it still holds."""
+    if visit.live is None or visit.live_until is None or visit.state == "closed":
+        return None
+    return visit.live if _aware(visit.live_until) > (now or utcnow()) else None
+
+
+def shown_state(visit: Visit, now: datetime | None = None) -> str:
+    """The state the clinician sees: a recording under way first, then a job running, then
+    the patient connected, then the stored state (waiting, ready, closed)."""
+    live = live_state(visit, now)
+    if live == "recording" or (live == "connected" and visit.state != "processing"):
+        return live
+    return visit.state
+
+
+def set_live(s: Session, visit: Visit, live: str | None, until: datetime | None, *,
+             actor: str) -> None:
+    """The live part of the visit's state, held until `until` unless renewed; None: the
+    patient left. Audited when the state the clinician sees changes, not on each renewal."""
+    if live is not None and live not in LIVE:
+        raise ValueError(f"live state {live!r}: one of {', '.join(LIVE)}")
+    before = shown_state(visit)
+    visit.live, visit.live_until = (live, until) if live else (None, None)
+    _audit_state(s, visit, before, actor, None)
+    s.flush()
+
+
+def has_session(s: Session, visit: Visit) -> bool:
+    """Whether the visit holds a session the doctor can play (a recording, sent or made)."""
+    return s.scalar(sa.select(Recording.id).where(Recording.visit_id == visit.id,
+                                                  Recording.kind == "recording").limit(1)) is not None
+
+
+def session_stored(s: Session, visit: Visit, *, actor: str) -> None:
+    """A session was stored: a waiting visit is ready (one processing stays so until its
+    jobs end, then jobs.py settles it)."""
+    if visit.state == "waiting":
+        set_state(s, visit, "ready", actor=actor)
+
+
+def _audit_state(s: Session, visit: Visit, before: str, actor: str, address: str | None) -> None:
+    after = shown_state(visit)
+    if after != before:
+        audit.record(s, actor, "visit_state", patient_id=visit.patient_id, visit_id=visit.id,
+                     address=address, detail={"from": before, "to": after})
 
 
 def close_visit(s: Session, visit: Visit, *, actor: str, address: str | None = None) -> None:
@@ -214,8 +271,9 @@ def close_visit(s: Session, visit: Visit, *, actor: str, address: str | None = N
     s.execute(sa.update(Device).where(Device.visit_id == visit.id,
                                       Device.revoked_at.is_(None)).values(revoked_at=now))
     audit.record(s, actor, "close_visit", patient_id=visit.patient_id, visit_id=visit.id,
-                 address=address, detail={"from": visit.state})
+                 address=address, detail={"from": shown_state(visit)})
     visit.state, visit.closed_at = "closed", now
+    visit.live = visit.live_until = None
     s.flush()
 
 

@@ -28,6 +28,9 @@ from vrmi.streaming.rooms import DOCTOR, PATIENT, Room
 # Short codes: no 0/O, 1/I/L, U (it reads as V); 8 of them is ~39 bits, and a
 # code is single-use, short-lived and throttled.
 CODE_ALPHABET = "ABCDEFGHJKMNPQRSTVWXYZ23456789"
+# A room closed for good: the doctor's page reads this reason (its WebSocket close, or the
+# answer of /api/room) and stops reconnecting. 403, as any refused token: patients stop too.
+CLOSED = (403, "room closed")
 
 
 class Registry:
@@ -90,17 +93,22 @@ class Registry:
         if grant is None:
             raise AuthError(401, "no valid token")
         if grant.revoked:
-            raise AuthError(403, "token revoked")
+            # Closing a room revokes its tokens: its pages are told it is closed, for good.
+            raise AuthError(*(CLOSED if self._gone(grant.room_id) else (403, "token revoked")))
         if time.time() > grant.expires:
             raise AuthError(401, "token expired")
         if grant.scope != scope:
             raise AuthError(403, f"a {grant.scope} token cannot act as {scope}")
         room = self.rooms.get(grant.room_id)
         if room is None:
-            if self.may_reopen is None or not self.may_reopen(grant.room_id):
-                raise AuthError(403, "room closed")
+            if self._gone(grant.room_id):
+                raise AuthError(*CLOSED)
             room = self.open_room(grant.room_id)
         return room
+
+    def _gone(self, room_id: str) -> bool:
+        """A room this process does not hold and may not open again: closed for good."""
+        return room_id not in self.rooms and (self.may_reopen is None or not self.may_reopen(room_id))
 
     def redeem(self, code: str, client: str | None = None) -> str:
         """A short code -> a fresh patient token. Single-use; failures are throttled per

@@ -156,6 +156,11 @@ class Room:
             self.patient = None
             self.broadcast_state()
 
+    @property
+    def receiving(self) -> bool:
+        """Whether the connected patient is sending a blob (an upload under way)."""
+        return self.patient is not None and bool(self._partial)
+
     def reject(self, error: Exception) -> None:
         # "pose frame: truncated ..." -> counted under "pose frame"
         self.stats["rejected"] += 1
@@ -208,6 +213,16 @@ class Room:
         part = self._partial[(name, digest)] = Partial(len(data), 1)
         part.chunks[0] = data
         self._complete(name, digest, part)
+
+    def restore_stream(self, stream: object) -> None:
+        """The stream a patient's hello set before this room was last closed (a restart): the
+        doctors bind the stored recording's hand to its joints before the patient is back. A
+        hello from the patient replaces it; a stored one that fails the hello's checks is dropped."""
+        if self.stream is None:
+            try:
+                self.stream = _check_stream(stream)
+            except WireError as e:
+                self.reject(e)
 
     def _pose(self, data: bytes) -> None:
         pose = wire.decode_pose(data)
