@@ -87,6 +87,7 @@ async function listPatients(state) {
 }
 
 const POLL_MS = 5000; // the visits' live state, while a patient is open
+const BUSY_POLL_MS = 1000; // ... while one of them is live or a job of theirs runs
 // What each visit state means to the clinician.
 const STATES = { waiting: 'waiting for the patient', connected: 'patient connected', recording: 'recording',
   processing: 'processing', ready: 'ready', closed: 'closed' };
@@ -100,7 +101,38 @@ async function openPatient(state, patientId) {
   $('patient').hidden = false;
   $('new-visit').onclick = () => newVisit(state, patientId);
   clearTimeout(state.clinic.poll);
-  state.clinic.poll = setTimeout(() => { if (state.clinic.patient === patientId) openPatient(state, patientId); }, POLL_MS);
+  state.clinic.poll = setTimeout(() => { if (state.clinic.patient === patientId) openPatient(state, patientId); },
+    pollDelay(body.visits));
+}
+
+/** Sooner while something moves: a patient connected or recording, a job queued or running. */
+function pollDelay(visits) {
+  const busy = visits.some((v) => v.live || (v.jobs || []).some((j) => j.state === 'queued' || j.state === 'processing'));
+  return busy ? BUSY_POLL_MS : POLL_MS;
+}
+
+// A job as the clinician reads it: what it is doing, how far, and why it failed.
+function jobText(j) {
+  if (j.state === 'processing') return `processing ${Math.floor(100 * j.progress)} %`;
+  if (j.state === 'failed') return `failed: ${j.error || j.reason}`;
+  if (j.state === 'ready') return 'processed: ready to play';
+  return 'queued for processing';
+}
+
+/** The visit's processing jobs, newest first, each with a bar while it runs. */
+function jobsList(v) {
+  const list = element('ul', 'jobs');
+  for (const j of [...(v.jobs || [])].reverse()) {
+    const item = element('li', `job job-${j.state}`, jobText(j));
+    if (j.state === 'processing') {
+      const bar = element('progress');
+      bar.max = 1;
+      bar.value = j.progress;
+      item.append(' ', bar);
+    }
+    list.append(item);
+  }
+  return list;
 }
 
 function element(tag, className, text) {
@@ -124,7 +156,7 @@ function visitRow(state, v) {
     list.append(element('li', '', `${r.kind} (${r.source}) · ${new Date(r.created_at).toLocaleTimeString()}${secs} · ${Math.ceil(r.size / 1024)} KiB`));
   }
   if (!list.childElementCount) list.append(element('li', '', 'no recordings yet'));
-  row.append(list);
+  row.append(jobsList(v), list);
   return row;
 }
 

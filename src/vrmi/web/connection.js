@@ -4,6 +4,9 @@ import * as wire from './wire.js';
 import { clockSample, fail, nowUs } from './stats.js';
 
 const authorization = (token) => ({ Authorization: `Bearer ${token}` });
+// How the relay says a room is closed for good (the close frame's reason, or /api/room's
+// error): the page stops reconnecting and keeps what it shows.
+const CLOSED_REASONS = ['visit closed', 'room closed'];
 
 export async function fetchBlob(state, name) {
   const r = await fetch(`/api/room/blob/${name}`, { headers: authorization(state.link.token) });
@@ -24,9 +27,10 @@ export function connect(state, on) {
     ping(ws, pinger, 0);
   };
   ws.onmessage = (ev) => receive(state, ev.data, on);
-  ws.onclose = () => {
+  ws.onclose = (ev) => {
     clearTimeout(pinger.timer);
-    reconnect(state, on);
+    if (state.link.closed || (ev.code === 4403 && CLOSED_REASONS.includes(ev.reason))) visitClosed(state);
+    else reconnect(state, on);
   };
 }
 
@@ -67,7 +71,15 @@ function onControl(state, msg, on) {
     if (wire.BLOBS.includes(msg.blob)) on.blob(msg.blob, wire.digest(msg.sha256, `blob ${msg.blob}`));
   } else if (msg.kind === 'closed') {
     state.stats.patient = 'room closed';
+    state.link.closed = true; // the socket's close that follows is the end, not a drop
   }
+}
+
+/** The room is closed for good: no more reconnecting; what the page shows stays. */
+function visitClosed(state) {
+  state.link.closed = true;
+  state.stats.server = 'closed';
+  state.stats.patient = 'room closed';
 }
 
 async function reconnect(state, on) {
@@ -78,7 +90,9 @@ async function reconnect(state, on) {
     // A refused handshake looks like any other failure: ask the API why.
     const r = await fetch('/api/room', { headers: authorization(link.token) }).catch(() => null);
     if (r && (r.status === 401 || r.status === 403)) {
-      stats.server = `access denied (${r.status}): the link is invalid, expired or revoked`;
+      const body = await r.json().catch(() => ({}));
+      if (CLOSED_REASONS.includes(body.error)) visitClosed(state);
+      else stats.server = `access denied (${r.status}): the link is invalid, expired or revoked`;
       return;
     }
   }

@@ -195,6 +195,7 @@ function statusText(state) {
 
 function serverText(server) {
   if (server === 'connecting') return 'connecting to the server…';
+  if (server === 'closed') return 'This visit is closed';
   return `server: ${server}${server === 'disconnected' ? ' — reconnecting' : ''}`;
 }
 
