@@ -18,6 +18,7 @@ clinic's CA); plain tcp:// is accepted on loopback only.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ipaddress
 import multiprocessing
 import secrets
@@ -89,9 +90,22 @@ def check_scheduler(address: str, tls: DaskTls | None) -> str:
     return address
 
 
+def warm() -> None:
+    """In a new pool process: the pipeline's modules loaded (the detector's MediaPipe too,
+    which pulls in matplotlib), before a job needs them rather than inside it."""
+    __import__("vrmi.pipeline.offline")
+    with contextlib.suppress(ImportError):
+        __import__("mediapipe")
+
+
 class LocalPool:
     """Jobs in `workers` processes of this machine (processes: the pipeline is CPU-bound and
-    holds the GIL), started with the first job, not with the server."""
+    holds the GIL), started with the server and warmed in the background (`warmed`).
+
+    A cold process costs a job its spawn and the pipeline's imports: seconds on a quiet
+    machine, over a minute on a loaded one (51 s measured at a load of 17 on 2 cores), which
+    the first job waited through and the job tests' time budget with it (the "hung" runs).
+    """
 
     def __init__(self, workers: int, progress: ProgressSink) -> None:
         if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 64:
@@ -103,9 +117,21 @@ class LocalPool:
         self._pool: ProcessPoolExecutor | None = None
         self._queue: Any = None
         self._drain: threading.Thread | None = None
+        self._warming: list[asyncio.Future[None]] = []
 
     async def start(self) -> None:
-        pass
+        pool = self._ensure()
+        # One warm-up a process: each submit while none is idle starts one more process.
+        self._warming = [asyncio.wrap_future(pool.submit(warm)) for _ in range(self.capacity)]
+        for f in self._warming:  # a warm-up that failed: the job that follows says why
+            f.add_done_callback(lambda f: f.cancelled() or f.exception())
+
+    async def warmed(self, timeout_s: float) -> bool:
+        """Whether the pool's processes have loaded the pipeline within timeout_s."""
+        if not self._warming:
+            return True
+        _, pending = await asyncio.wait(self._warming, timeout=timeout_s)
+        return not pending
 
     def _ensure(self) -> ProcessPoolExecutor:
         if self._queue is None:
@@ -134,6 +160,8 @@ class LocalPool:
             raise RunLost("a process of the job pool stopped") from None
 
     async def stop(self) -> None:
+        for f in self._warming:
+            f.cancel()
         pool, self._pool = self._pool, None
         if pool is not None:
             # A job may run for minutes: its process is ended, the job stays "processing"
@@ -174,6 +202,9 @@ class DaskPool:
         except (OSError, TimeoutError) as e:
             raise VrmiError(f"scheduler {self.address}: cannot reach it ({e})") from None
         self._client.subscribe_topic(jobwork.TOPIC, self._event)
+
+    async def warmed(self, timeout_s: float) -> bool:
+        return True  # a vrmi worker loads the pipeline before it joins (run_worker)
 
     def _event(self, event: tuple[float, dict[str, Any]]) -> None:
         msg = event[1]
