@@ -68,7 +68,7 @@ def serve(tmp_path, database_url, body, **more):
         try:
             # The pool's processes load the pipeline first (a minute or more on a loaded
             # machine): the time below is the jobs', not a cold process's (pools.LocalPool).
-            assert await server.jobs.pool.warmed(300), "the job pool's processes did not start"
+            assert await server.jobs.pool.warm(300), "the job pool's processes did not start"
             async with browser_session() as http:
                 return await asyncio.wait_for(body(server, Browser(server, http)), 150)
         finally:

@@ -100,11 +100,12 @@ def warm() -> None:
 
 class LocalPool:
     """Jobs in `workers` processes of this machine (processes: the pipeline is CPU-bound and
-    holds the GIL), started with the server and warmed in the background (`warmed`).
+    holds the GIL), started with the first job, or before it by `warm`.
 
     A cold process costs a job its spawn and the pipeline's imports: seconds on a quiet
     machine, over a minute on a loaded one (51 s measured at a load of 17 on 2 cores), which
-    the first job waited through and the job tests' time budget with it (the "hung" runs).
+    the first job waits through, and the job tests' time budget did with it (their "hung"
+    runs): they warm the pool before their clock starts.
     """
 
     def __init__(self, workers: int, progress: ProgressSink) -> None:
@@ -120,16 +121,16 @@ class LocalPool:
         self._warming: list[asyncio.Future[None]] = []
 
     async def start(self) -> None:
+        pass
+
+    async def warm(self, timeout_s: float) -> bool:
+        """Start the pool's processes and load the pipeline in each now; -> whether they were
+        ready within timeout_s (the warm-ups go on after it)."""
         pool = self._ensure()
         # One warm-up a process: each submit while none is idle starts one more process.
         self._warming = [asyncio.wrap_future(pool.submit(warm)) for _ in range(self.capacity)]
         for f in self._warming:  # a warm-up that failed: the job that follows says why
             f.add_done_callback(lambda f: f.cancelled() or f.exception())
-
-    async def warmed(self, timeout_s: float) -> bool:
-        """Whether the pool's processes have loaded the pipeline within timeout_s."""
-        if not self._warming:
-            return True
         _, pending = await asyncio.wait(self._warming, timeout=timeout_s)
         return not pending
 
@@ -203,7 +204,7 @@ class DaskPool:
             raise VrmiError(f"scheduler {self.address}: cannot reach it ({e})") from None
         self._client.subscribe_topic(jobwork.TOPIC, self._event)
 
-    async def warmed(self, timeout_s: float) -> bool:
+    async def warm(self, timeout_s: float) -> bool:
         return True  # a vrmi worker loads the pipeline before it joins (run_worker)
 
     def _event(self, event: tuple[float, dict[str, Any]]) -> None:
