@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import asyncio
 import os
+import sys
+from pathlib import Path
 
 import aiohttp
 import pytest
@@ -19,6 +21,8 @@ from vrmi.clinic import presence, schema
 from vrmi.clinic.schema import AuditEvent, Visit
 from vrmi.streaming.invitation import parse_invitation, redeem, tls_for
 from vrmi.streaming.publisher import Publisher
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
 
 @pytest.fixture(autouse=True)
@@ -162,3 +166,55 @@ def test_a_closed_visit_tells_its_doctors_it_is_closed(tmp_path, database_url):
             assert s.get_one(schema.Visit, vid).state == "closed"
 
     run(tmp_path, database_url, body)
+
+
+def test_a_killed_vrmi_serve_restarts_serving_the_stored_visits_hand(tmp_path):
+    """The same with a real `vrmi serve` process, killed (SIGKILL) and started again."""
+    from clinic_instances import join
+    from clinic_proc import Clinician, ClinicProcess, browser
+    from clinic_proc import add_clinician as add_user
+    from vrmi.clinic.database import Database, default_url
+
+    data = tmp_path / "data"
+    add_user(data, "ada")
+    server = ClinicProcess(data, tmp_path / "serve.log")
+
+    def stored_stream(visit_id: str):
+        db = Database(default_url(data))
+        try:
+            with db.session() as s:
+                return s.get_one(Visit, visit_id).stream
+        finally:
+            db.dispose()
+
+    async def main():
+        async with browser() as http:
+            ada = Clinician(http, server)
+            await ada.sign_in("ada")
+            visit = await ada.new_visit("MRN-R")
+            joined = await join(visit["invite"], server, tmp_path / "phone")
+            pub = Publisher(joined, tls_for(joined))
+            pub.set_stream(STREAM)
+            task = asyncio.create_task(pub.run())
+            await asyncio.wait_for(pub.publish_blob("recording", os.urandom(80_000)), 30)
+            pub.stop()
+            await task
+            for _ in range(100):  # the stream is kept at the server's next look (a second)
+                if await asyncio.to_thread(stored_stream, visit["visit"]) is not None:
+                    break
+                await asyncio.sleep(0.1)
+            server.kill9()
+            server.start()
+            await ada.sign_in("ada")
+            watch = await ada.ok("POST", f"/api/visits/{visit['visit']}/watch")
+            ws = await http.ws_connect(server.ws_url("/ws/doctor"), ssl=server.pin(),
+                                       protocols=("vrmi.1", f"bearer.{watch['token']}"))
+            msg = await until(ws, lambda kind, m: kind == "state")
+            await ws.close()
+            return msg
+
+    try:
+        msg = asyncio.run(main())
+    finally:
+        server.stop()
+    assert msg["patient"] == "offline" and msg["stream"] == STREAM and "recording" in msg["blobs"]
