@@ -92,20 +92,33 @@ def check_scheduler(address: str, tls: DaskTls | None) -> str:
 
 def warm() -> None:
     """In a new pool process: the pipeline's modules loaded (the detector's MediaPipe too,
-    which pulls in matplotlib), before a job needs them rather than inside it."""
+    which pulls in matplotlib), and the per-frame fit's solver compiled (numba compiles it
+    at its first call, or loads its cache), by one fit of the model's own pose: a job that
+    stalled at the fit's start for minutes on a loaded machine was compiling it."""
+    import numpy as np
+
+    from vrmi.hand import lbs, load_hand_model
+    from vrmi.pose.fit import make_fitter
+
     __import__("vrmi.pipeline.offline")
     with contextlib.suppress(ImportError):
         __import__("mediapipe")
+    fitter = make_fitter(load_hand_model("right"), np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]))
+    params = np.zeros(len(fitter.art.lower))
+    params[2], params[3:6] = np.pi, (0.0, 0.05, 0.45)  # the palm to the camera, 45 cm away
+    keypoints = fitter.keypoints_camera(params)
+    fitter.fit(lbs.project(keypoints, fitter.K), keypoints)
 
 
 class LocalPool:
     """Jobs in `workers` processes of this machine (processes: the pipeline is CPU-bound and
     holds the GIL), started with the first job, or before it by `warm`.
 
-    A cold process costs a job its spawn and the pipeline's imports: seconds on a quiet
-    machine, over a minute on a loaded one (51 s measured at a load of 17 on 2 cores), which
-    the first job waits through, and the job tests' time budget did with it (their "hung"
-    runs): they warm the pool before their clock starts.
+    A cold process costs a job its spawn, the pipeline's imports (51 s measured at a load of
+    17 on 2 cores) and the solver's compilation where its cache is cold (a fresh checkout,
+    or one the compiling process was killed before it wrote): the first job waits through
+    them, and the job tests' time budget did with it (their "hung" runs, stalled at the fit's
+    start). They warm the pool before their clock starts.
     """
 
     def __init__(self, workers: int, progress: ProgressSink) -> None:
