@@ -18,6 +18,7 @@ clinic's CA); plain tcp:// is accepted on loopback only.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ipaddress
 import multiprocessing
 import secrets
@@ -89,9 +90,36 @@ def check_scheduler(address: str, tls: DaskTls | None) -> str:
     return address
 
 
+def warm() -> None:
+    """In a new pool process: the pipeline's modules loaded (the detector's MediaPipe too,
+    which pulls in matplotlib), and the per-frame fit's solver compiled (numba compiles it
+    at its first call, or loads its cache), by one fit of the model's own pose: a job that
+    stalled at the fit's start for minutes on a loaded machine was compiling it."""
+    import numpy as np
+
+    from vrmi.hand import lbs, load_hand_model
+    from vrmi.pose.fit import make_fitter
+
+    __import__("vrmi.pipeline.offline")
+    with contextlib.suppress(ImportError):
+        __import__("mediapipe")
+    fitter = make_fitter(load_hand_model("right"), np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]))
+    params = np.zeros(len(fitter.art.lower))
+    params[2], params[3:6] = np.pi, (0.0, 0.05, 0.45)  # the palm to the camera, 45 cm away
+    keypoints = fitter.keypoints_camera(params)
+    fitter.fit(lbs.project(keypoints, fitter.K), keypoints)
+
+
 class LocalPool:
     """Jobs in `workers` processes of this machine (processes: the pipeline is CPU-bound and
-    holds the GIL), started with the first job, not with the server."""
+    holds the GIL), started with the first job, or before it by `warm`.
+
+    A cold process costs a job its spawn, the pipeline's imports (51 s measured at a load of
+    17 on 2 cores) and the solver's compilation where its cache is cold (a fresh checkout,
+    or one the compiling process was killed before it wrote): the first job waits through
+    them, and the job tests' time budget did with it (their "hung" runs, stalled at the fit's
+    start). They warm the pool before their clock starts.
+    """
 
     def __init__(self, workers: int, progress: ProgressSink) -> None:
         if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 64:
@@ -103,9 +131,21 @@ class LocalPool:
         self._pool: ProcessPoolExecutor | None = None
         self._queue: Any = None
         self._drain: threading.Thread | None = None
+        self._warming: list[asyncio.Future[None]] = []
 
     async def start(self) -> None:
         pass
+
+    async def warm(self, timeout_s: float) -> bool:
+        """Start the pool's processes and load the pipeline in each now; -> whether they were
+        ready within timeout_s (the warm-ups go on after it)."""
+        pool = self._ensure()
+        # One warm-up a process: each submit while none is idle starts one more process.
+        self._warming = [asyncio.wrap_future(pool.submit(warm)) for _ in range(self.capacity)]
+        for f in self._warming:  # a warm-up that failed: the job that follows says why
+            f.add_done_callback(lambda f: f.cancelled() or f.exception())
+        _, pending = await asyncio.wait(self._warming, timeout=timeout_s)
+        return not pending
 
     def _ensure(self) -> ProcessPoolExecutor:
         if self._queue is None:
@@ -134,6 +174,8 @@ class LocalPool:
             raise RunLost("a process of the job pool stopped") from None
 
     async def stop(self) -> None:
+        for f in self._warming:
+            f.cancel()
         pool, self._pool = self._pool, None
         if pool is not None:
             # A job may run for minutes: its process is ended, the job stays "processing"
@@ -174,6 +216,9 @@ class DaskPool:
         except (OSError, TimeoutError) as e:
             raise VrmiError(f"scheduler {self.address}: cannot reach it ({e})") from None
         self._client.subscribe_topic(jobwork.TOPIC, self._event)
+
+    async def warm(self, timeout_s: float) -> bool:
+        return True  # a vrmi worker loads the pipeline before it joins (run_worker)
 
     def _event(self, event: tuple[float, dict[str, Any]]) -> None:
         msg = event[1]
