@@ -1,7 +1,8 @@
 """The clinic's tus endpoint (clinic/tus.py) over real HTTPS, on SQLite and PostgreSQL: a video
 sent in parts becomes a recording of the visit with its size and SHA-256; a wrong offset,
 no credential, another visit's device, a file too large or not a video are refused; a body
-cut off keeps what came; HEAD after a restart answers the bytes kept; termination forgets."""
+cut off keeps what came; HEAD after a restart answers the bytes kept; termination forgets;
+the hand's length sent with a video reaches its job, whose state the device's visit shows."""
 
 from __future__ import annotations
 
@@ -14,10 +15,15 @@ import time
 import tracemalloc
 
 import aiohttp
+import cv2
+import numpy as np
 import pytest
 
-from test_clinic_server import add_clinician, new_visit, run
+from test_clinic_server import Browser, add_clinician, browser_session, config, new_visit, run
 from vrmi.clinic import schema, tus
+from vrmi.clinic.server import ClinicServer
+from vrmi.hand import HandShape, load_hand_model
+from vrmi.recording import open_session
 
 WEBM = b"\x1a\x45\xdf\xa3" + bytes(8)  # EBML's magic: how a WebM (Matroska) file begins
 JPEG = b"\xff\xd8\xff\xe0" + bytes(8)
@@ -54,10 +60,11 @@ class Device:
             assert r.headers.get("Tus-Resumable") == tus.TUS_VERSION, (method, path, r.status)
             return r.status, dict(r.headers), await r.text()
 
-    async def create(self, size: int, kind: str = "video", filetype: str = "video/webm") -> str:
+    async def create(self, size: int, kind: str = "video", filetype: str = "video/webm",
+                     **more: str) -> str:
         status, headers, body = await self.call("POST", tus.PREFIX, **{
-            "Upload-Length": str(size), "Upload-Metadata": metadata(kind=kind, filetype=filetype,
-                                                                    filename="hand.webm")})
+            "Upload-Length": str(size), "Upload-Metadata": metadata(
+                kind=kind, filetype=filetype, filename="hand.webm", **more)})
         assert status == 201, body
         return headers["Location"]
 
@@ -81,7 +88,8 @@ def test_a_video_in_parts_becomes_the_visits_recording(tmp_path, database_url):
     video = WEBM + os.urandom(9 * MIB)
     started: list[str] = []
 
-    async def queued(recording_id: str) -> None:  # in place of the job: what was asked of it
+    async def queued(recording_id: str, options: dict) -> None:  # in place of the job
+        assert options == {}  # no hand length sent: the model's average
         started.append(recording_id)
 
     async def body(server, b):
@@ -242,3 +250,96 @@ def test_upload_rate_and_memory(tmp_path, database_url):
         assert server.tus.received == len(video)
 
     run(tmp_path, database_url, body)
+
+
+def short_video(path) -> bytes:
+    """Half a second of grey frames: a real MP4, too short for a capture."""
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), 30.0, (160, 120))
+    for _ in range(15):
+        out.write(np.full((120, 160, 3), 128, np.uint8))
+    out.release()
+    return path.read_bytes()
+
+
+async def device_visit(dev: Device) -> dict:
+    """GET /api/device/visit as the patient's page polls it."""
+    async with dev.http.get(dev.server.base_url + "/api/device/visit", ssl=dev.pin,
+                            headers={"Authorization": f"Bearer {dev.credential}"}) as r:
+        assert r.status == 200, await r.text()
+        return (await r.json())["visit"]
+
+
+async def job_seen(dev: Device, count: int) -> tuple[dict, list[str]]:
+    """Poll the device's visit until its count-th job has ended -> (that job, the states seen)."""
+    seen: list[str] = []
+    while True:
+        visit = await device_visit(dev)
+        assert set(visit) == {"id", "state", "protocol", "clinician", "clinic", "jobs"}
+        if len(visit["jobs"]) == count:
+            job = visit["jobs"][-1]
+            assert set(job) == {"state", "progress", "reason", "error"}  # nothing else of it
+            seen.append(job["state"])
+            if job["state"] in ("ready", "failed"):
+                return job, seen
+        await asyncio.sleep(0.2)
+
+
+def test_the_hand_length_sent_with_the_video_reaches_its_job_and_the_page_sees_it(
+        tmp_path, database_url, sample):
+    """The typed length in the video's metadata is checked, kept with the upload and given to
+    its job: the session's hand is that long. The device's visit shows the job's state while
+    it runs, and a failure's reason in the clinician's words."""
+    video = (sample / "video.mp4").read_bytes()
+    short = short_video(tmp_path / "short.mp4")
+    asked: list[dict] = []
+
+    async def body(server, b):
+        run_job = server.video_uploaded
+
+        async def fast(recording_id: str, options: dict) -> dict:  # the texture off: seconds
+            asked.append(options)
+            return await run_job(recording_id, options | {"texture": False})
+
+        server.video_uploaded = fast
+        visit_id, dev = await visit_and_device(server, b, b.http)
+        for kind, value, why in (("video", "12", "not a hand length (80-300 mm)"),
+                                 ("video", "long", "a number of millimetres"),
+                                 ("palm_photo", "187", "goes with the video")):
+            status, _, text = await dev.call("POST", tus.PREFIX, **{
+                "Upload-Length": "1000", "Upload-Metadata": metadata(kind=kind, hand_length_mm=value)})
+            assert status == 400 and why in text and "hand_length_mm" in text, text
+        url = await dev.create(len(video), filetype="video/mp4", hand_length_mm="187")
+        with server.clinic.db.session() as s:
+            assert s.get(schema.Upload, url.rsplit("/", 1)[1]).options == {"hand_length_mm": 187.0}
+        assert await dev.patch(url, 0, video) == (204, str(len(video)))
+        assert asked == [{"hand_length_mm": 187.0}]
+        job, seen = await job_seen(dev, 1)
+        assert job == {"state": "ready", "progress": 1.0, "reason": None, "error": None}
+        assert "processing" in seen or "queued" in seen
+        status, v = await b.call("GET", f"/api/visits/{visit_id}")
+        (result,) = [r for r in v["recordings"] if r["source"] == "job"]
+        status, data = await b.call("GET", f"/api/recordings/{result['id']}")
+        (tmp_path / "s.mcap").write_bytes(data)
+        h = open_session(tmp_path / "s.mcap").hand_header()
+        length = load_hand_model(h.side).hand_length(HandShape(h.betas, h.scale))
+        assert h.scale_source == "user-hand-length" and length * 1000 == pytest.approx(187.0, abs=0.5)
+        # Too short: the job fails; the page is told why, in the clinician's words.
+        url = await dev.create(len(short), filetype="video/mp4")
+        assert await dev.patch(url, 0, short) == (204, str(len(short)))
+        job, _ = await job_seen(dev, 2)
+        status, v = await b.call("GET", f"/api/visits/{visit_id}")
+        clinician_sees = v["jobs"][-1]
+        assert job["state"] == "failed" and job["reason"] == "too_short"
+        assert job["error"] == clinician_sees["error"] and "too short (0.5 s" in job["error"]
+        assert asked[-1] == {}  # none sent: the model's average
+
+    async def main():  # run()'s minute is too short for a job on a loaded machine
+        server = ClinicServer(config(tmp_path, database_url))
+        await server.start()
+        try:
+            async with browser_session() as http:
+                await asyncio.wait_for(body(server, Browser(server, http)), 240)
+        finally:
+            await server.stop()
+
+    asyncio.run(main())

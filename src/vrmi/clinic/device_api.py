@@ -5,7 +5,8 @@ that visit only, and nothing of the patient's records but what the page needs to
 
     GET  /join                   the patient's page (the invitation's secret stays in the fragment)
     POST /api/join               {invite} or {code} -> {device, visit}; 409 when another device has it
-    GET  /api/device/visit       -> {visit}: the clinic, the clinician, the capture protocol
+    GET  /api/device/visit       -> {visit}: the clinic, the clinician, the capture protocol,
+                                    and its processing jobs: [{state, progress, reason, error}]
     POST /api/device/connect     -> {token}: the relay's patient token for the visit's room
     GET  /api/room/blob/NAME     the newest blob of the room (Bearer: a doctor token; audited)
 """
@@ -18,13 +19,17 @@ from typing import Any
 import sqlalchemy as sa
 from aiohttp import web
 
-from vrmi.clinic import audit, invitations, schema, visits
+from vrmi.clinic import audit, invitations, jobs, schema, visits
 from vrmi.clinic.http import address, bearer_token, fail, field, in_session, json_body
 from vrmi.streaming.errors import AuthError
 from vrmi.streaming.guard import WrongGuesses
 from vrmi.streaming.limits import CODE_FAILURES_PER_MINUTE, CODE_FAILURES_TOTAL_PER_MINUTE
 from vrmi.streaming.rooms import DOCTOR, PATIENT
 from vrmi.streaming.server import WEB_DIR, bearer, find_node_package, static_files
+
+# What the patient's page is told of each processing job: how far it is and, failed, why, in
+# the words the clinician sees too; not its recordings, worker or attempts.
+PATIENT_JOB_FIELDS = ("state", "progress", "reason", "error")
 
 
 def _for_patient(s, v: schema.Visit) -> dict[str, Any]:
@@ -34,7 +39,8 @@ def _for_patient(s, v: schema.Visit) -> dict[str, Any]:
     steps = [] if v.protocol == "standard" else v.protocol.split(",")
     return {"id": v.id, "state": v.state, "protocol": steps,
             "clinician": clinician.display_name if clinician else None,
-            "clinic": clinic.value.get("name") if clinic else None}
+            "clinic": clinic.value.get("name") if clinic else None,
+            "jobs": [{k: j[k] for k in PATIENT_JOB_FIELDS} for j in jobs.jobs_json(s, v.id)]}
 
 
 # The patient's page: its own modules only, MediaPipe's WebAssembly, the camera's blobs.

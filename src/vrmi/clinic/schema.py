@@ -217,6 +217,8 @@ class Upload(Base):
     kind: Mapped[str] = mapped_column(String(16), nullable=False)
     sha256: Mapped[str | None] = mapped_column(String(64))  # known up front for relay blobs
     size: Mapped[int] = mapped_column(BigInteger, nullable=False)
+    # The processing job's options the page sent with a video (jobwork.JobOptions, checked).
+    options: Mapped[dict] = mapped_column(JSON, nullable=False, default=dict)
     created_at: Mapped[datetime] = _now_column()
     __table_args__ = (UniqueConstraint("visit_id", "kind", "sha256"),)
 

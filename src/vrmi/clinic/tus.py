@@ -2,7 +2,8 @@
 creation, termination) authorised by the device's credential (#15).
 
     OPTIONS /api/device/uploads/      Tus-Version, Tus-Extension, Tus-Max-Size
-    POST    /api/device/uploads/      Upload-Length, Upload-Metadata (kind, filetype, filename)
+    POST    /api/device/uploads/      Upload-Length, Upload-Metadata (kind, filetype, filename;
+                                      a video's hand_length_mm, typed or from the card)
                                       -> 201, Location: /api/device/uploads/ID
     HEAD    /api/device/uploads/ID    Upload-Offset, Upload-Length
     PATCH   /api/device/uploads/ID    application/offset+octet-stream at Upload-Offset -> 204
@@ -15,8 +16,10 @@ disk) survive a restart or kill -9: HEAD then answers the end of the last whole 
 body is read in pieces and each piece appended as it fills, so the server holds one piece
 per upload whatever the size. The first bytes must be the container the kind expects
 (WebM/Matroska or MP4 for a video, JPEG for a photo), else 415 and nothing is kept. Once
-whole: one object, a recording of the visit, and for a video `server.video_uploaded(id)`,
-the processing's hook, when the server has one. The row then stays as a receipt (its
+whole: one object, a recording of the visit, and for a video `server.video_uploaded(id,
+options)`, the processing's hook, when the server has one; options: the hand's length sent
+with the video (checked as `vrmi process --hand-length-mm` is, kept with the upload), none
+for the model's average. The row then stays as a receipt (its
 sha256 set) so a client whose last answer was lost is told the upload is whole, not
 invited to send it again.
 """
@@ -38,6 +41,7 @@ from vrmi.clinic import audit, invitations, schema, visits
 from vrmi.clinic.http import address, bearer_token, fail, in_session
 from vrmi.clinic.objects import new_key
 from vrmi.errors import VrmiError
+from vrmi.hand import check_hand_length_mm
 from vrmi.streaming.log import event
 from vrmi.streaming.server import find_node_package, static_files
 
@@ -92,6 +96,24 @@ def _number(request: web.Request, name: str) -> int:
     if not raw.isdigit() or len(raw) > 18:
         raise fail(400, f"{name}: expected a whole number of bytes, got {raw[:20]!r}")
     return int(raw)
+
+
+def job_options(meta: dict[str, str], kind: str) -> dict[str, float]:
+    """What a video's processing job takes from its metadata: {"hand_length_mm": mm} or {}."""
+    raw = meta.get("hand_length_mm", "").strip()
+    if not raw:
+        return {}
+    if kind != "video":
+        raise fail(400, f"hand_length_mm goes with the video, not a {kind}")
+    try:
+        mm = float(raw)
+    except ValueError:
+        raise fail(400, f"hand_length_mm {raw[:20]!r}: a number of millimetres") from None
+    try:
+        check_hand_length_mm(mm, "hand_length_mm")
+    except VrmiError as e:
+        raise fail(400, str(e)) from None
+    return {"hand_length_mm": mm}
 
 
 def _kind(meta: dict[str, str], size: int) -> str:
@@ -170,7 +192,9 @@ class TusApi:
         if "Upload-Defer-Length" in request.headers:
             raise fail(400, "Upload-Length is required: this server does not defer it")
         size = _number(request, "Upload-Length")
-        kind = _kind(parse_metadata(request.headers.get("Upload-Metadata", "")), size)
+        meta = parse_metadata(request.headers.get("Upload-Metadata", ""))
+        kind = _kind(meta, size)
+        options = job_options(meta, kind)
         where = address(self.server, request)
 
         def work(s):
@@ -182,7 +206,8 @@ class TusApi:
                 schema.Upload.visit_id == v.id, schema.Upload.sha256.is_(None)))
             if open_now >= MAX_OPEN:
                 raise fail(409, f"this visit has {open_now} unfinished uploads; finish or delete one")
-            u = schema.Upload(id=schema.new_id("U"), visit_id=v.id, kind=kind, size=size)
+            u = schema.Upload(id=schema.new_id("U"), visit_id=v.id, kind=kind, size=size,
+                              options=options)
             s.add(u)
             s.flush()
             audit.record(s, f"device:{d.id}", "upload_started", patient_id=v.patient_id,
@@ -313,7 +338,7 @@ class TusApi:
         event("upload_whole", upload=u.id, kind=u.kind, bytes=info.size, recording=recording_id)
         if u.kind == "video":
             try:
-                await self.server.video_uploaded(recording_id)
+                await self.server.video_uploaded(recording_id, dict(u.options or {}))
             except Exception as e:  # the recording is kept: a job not started is not a lost upload
                 event("processing_not_started", logging.ERROR, recording=recording_id,
                       error=type(e).__name__)
