@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -73,8 +74,11 @@ def server_fit() -> dict:
 
 def upload_resume() -> dict:
     test = "tests/test_web_patient.py::test_phone_capture_recorded_and_sent_through_a_cut_and_a_reload"
+    # This checkout's package, not whatever the interpreter's environment installs.
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT / "src"),
+                                                                     os.environ.get("PYTHONPATH")]))}
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", test], cwd=ROOT, capture_output=True,
-                       text=True)
+                       text=True, env=env)
     return {"upload_resume_ok": r.returncode == 0,
             "upload_resume_test": r.stdout.strip().splitlines()[-1] if r.stdout.strip() else r.stderr[-300:]}
 

@@ -39,6 +39,10 @@ def draw(image: np.ndarray, poly: np.ndarray, colour) -> None:
 
 @pytest.fixture(scope="module")
 def photo() -> tuple[np.ndarray, np.ndarray]:
+    return real_photo()
+
+
+def real_photo() -> tuple[np.ndarray, np.ndarray]:
     """The real photo at 4x (a phone's resolution), widened by the cloth's own edge (tiled)
     to make room beside the hand -> (image, the hand's keypoints (21, 2) px)."""
     from vrmi.pose.detector import HandDetector
@@ -53,6 +57,7 @@ def photo() -> tuple[np.ndarray, np.ndarray]:
 
 
 def with_card(image: np.ndarray, px_per_mm: float, centre, angle_deg: float) -> np.ndarray:
+    """image with a blue card of the ID-1 size drawn at px_per_mm, centred at centre, turned."""
     out = image.copy()
     w, h = CARD_MM[0] * px_per_mm, CARD_MM[1] * px_per_mm
     draw(out, rounded_rect(w, h, 3.18 * px_per_mm, centre, angle_deg), (150, 80, 20))

@@ -49,6 +49,18 @@ class Clinic:
         threading.Thread(target=self.loop.run_forever, daemon=True).start()
         self.server = ClinicServer(ClinicConfig(data=data, port=0, quic=False))
         self.port = self.call(self.server.start())
+        # What each video's upload asked of its job (the page's hand length), and what the
+        # tests add: the texture off (seconds, not minutes, on this CPU), the hand asked for.
+        self.asked: list[dict] = []
+        self.extra: list[dict] = []
+        queue = self.server.video_uploaded
+
+        async def video_uploaded(recording_id: str, options: dict) -> dict:
+            self.asked.append(options)
+            extra = self.extra.pop(0) if self.extra else {}
+            return await queue(recording_id, options | {"texture": False} | extra)
+
+        self.server.video_uploaded = video_uploaded
         self.base = self.server.base_url
         with self.server.clinic.db.session() as s:
             self.clinician = accounts.add_clinician(s, "ada", CLINICIAN, PASSWORD).id
@@ -118,6 +130,26 @@ def make_cameras(out: Path) -> dict[str, Path]:
     return paths
 
 
+@pytest.fixture(scope="module")
+def cards(tmp_path_factory) -> dict[str, Path]:
+    """Fake cameras of a real photo (FreiHAND's open palm, test_capture_card's) with a bank
+    card composited beside the hand at the scale at which it is CARD_MM long, and without."""
+    import cv2
+    import numpy as np
+
+    from test_capture_card import TRUE_MM, real_photo, with_card
+
+    image, keypoints = real_photo()
+    scale = np.linalg.norm(keypoints[12] - keypoints[0]) / TRUE_MM
+    out, paths = tmp_path_factory.mktemp("cards"), {}
+    for name, picture in (("card", with_card(image, scale, (1100, 300), 8.0)), ("bare", image)):
+        cv2.imwrite(str(out / f"{name}.png"), picture)
+        paths[name] = out / f"{name}.y4m"
+        subprocess.run(["ffmpeg", "-loglevel", "error", "-y", "-loop", "1", "-i", str(out / f"{name}.png"),
+                        "-t", "2", "-vf", "fps=10", "-pix_fmt", "yuv420p", str(paths[name])], check=True)
+    return paths
+
+
 def drive(plan: dict, on_signal=None, timeout_s: float = 170) -> dict:
     """Run the driver over plan; a {signal: NAME} step calls on_signal(NAME, stats) before it
     goes on."""
@@ -162,6 +194,15 @@ def test_page_modules_in_node():
     r = subprocess.run(["node", "--test", str(REPO / "tests" / "js" / "patient_modules.test.mjs")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_every_reason_a_job_fails_for_has_plain_words_in_each_table():
+    from vrmi.clinic.jobwork import REASONS
+
+    for table in ("en", "fr"):
+        words = (REPO / "src" / "vrmi" / "web" / "patient" / "strings" / f"{table}.js").read_text()
+        missing = [code for code in REASONS if f"  reason_{code}: '" not in words]
+        assert missing == [], (table, missing)
 
 
 @pytest.mark.parametrize(("video", "advice"), [("dark", "guideDark"), ("nohand", "guideNoHand")])
@@ -355,3 +396,136 @@ def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path
     assert seen["state"]["stream"]["side"] in ("right", "left")
     assert len(seen["pose"].quats) == len(seen["state"]["stream"]["moving"])
     assert clinic.server.fits.step_ms, "the server fitted nothing"
+
+
+def upload_options(clinic: Clinic, visit_id: str) -> list[dict]:
+    with clinic.server.clinic.db.session() as s:
+        return list(s.scalars(sa.select(schema.Upload.options).where(
+            schema.Upload.visit_id == visit_id, schema.Upload.kind == "video")))
+
+
+def to_the_card(clinic: Clinic, camera: Path, tmp_path: Path, name: str,
+                then: list[dict]) -> tuple[str, list[dict]]:
+    """A visit of one step (spread the fingers: the still photo does it), then the card's
+    screen, its photo taken and measured, then the steps then -> (visit id, the stats)."""
+    visit_id, secret = clinic.invite("spread")
+    out = drive({"video": str(camera), "phone": True, "allowCamera": True, "steps": [
+        {"goto": f"{clinic.base}/join#invite={secret}"},
+        {"until": "s.screen === 'consent'"},
+        {"tap": "#consent-yes"},
+        {"until": "s.screen === 'length'", "timeout_ms": 120_000, "shot": shot(tmp_path, f"{name}-length")},
+        {"tap": "#length-card"},
+        {"until": "s.screen === 'card' && s.cardHand", "timeout_ms": 90_000,
+         "shot": shot(tmp_path, f"{name}-card")},
+        {"tap": "#card-take"},
+        {"until": "s.card !== null", "timeout_ms": 60_000, "shot": shot(tmp_path, f"{name}-measured")},
+        *then,
+    ]}, timeout_s=300)
+    return visit_id, out["stats"]
+
+
+def test_the_card_measures_the_hand_and_the_length_goes_with_the_video(clinic, cards, tmp_path):
+    """The card beside the hand: the server measures the hand from the page's photo and
+    landmarks, about as long as the composite was drawn for; that length goes with the video
+    to its job; the done screen says so, and that the one-step protocol took no photo."""
+    from test_capture_card import TRUE_MM
+
+    visit_id, stats = to_the_card(clinic, cards["card"], tmp_path, "card", [
+        {"until": "s.send.phase === 'done'", "timeout_ms": 60_000, "shot": shot(tmp_path, "card-done")}])
+    answer, done = stats[-2]["card"], stats[-1]
+    assert answer["found"] is True and answer["hand_length_mm"] == pytest.approx(TRUE_MM, rel=0.04), answer
+    assert done["screen"] == "done" and done["length"] == {"mm": answer["hand_length_mm"], "source": "card"}
+    assert done["doneKey"] == "doneVideo"  # the protocol took no photo, and the page says so
+    assert upload_options(clinic, visit_id) == [{"hand_length_mm": answer["hand_length_mm"]}]
+    assert clinic.asked[-1] == {"hand_length_mm": answer["hand_length_mm"]}
+
+
+def test_no_card_in_the_photo_is_said_plainly_and_the_average_used(clinic, cards, tmp_path):
+    visit_id, stats = to_the_card(clinic, cards["bare"], tmp_path, "nocard", [
+        {"tap": "#card-average"},
+        {"until": "s.send.phase === 'done'", "timeout_ms": 60_000, "shot": shot(tmp_path, "nocard-done")}])
+    told, done = stats[-3], stats[-1]
+    assert told["card"] == {"found": False, "reason": "no_card"} and told["screen"] == "card"
+    assert done["length"] == {"mm": None, "source": "no-card"}
+    assert upload_options(clinic, visit_id) == [{}]  # the model's average: "relative" sizes
+
+
+def side_in(video: Path) -> str:
+    """The hand the job will find in the test video (MediaPipe on its middle frame)."""
+    import cv2
+
+    from vrmi.pose.detector import HandDetector
+
+    cap = cv2.VideoCapture(str(video))
+    cap.set(cv2.CAP_PROP_POS_MSEC, 4000)
+    ok, image = cap.read()
+    cap.release()
+    hand = HandDetector(video=False).detect(image) if ok else None
+    assert hand is not None
+    return hand.side
+
+
+def test_the_processing_reaches_the_page_and_a_failure_is_recorded_again(clinic, videos, tmp_path):
+    """The done screen follows the clinic's job: the first recording fails for a real reason
+    (the clinic asks for the other hand; or too short: MediaPipe on SwiftShader starves the
+    recorder here), shown in the clinician's words, with a button that starts the capture again;
+    the page then follows the second recording's job to its end, and says what the clinician's
+    API says of it. The palm-only protocol: the page says the palm's photo was taken, not both."""
+    found = side_in(VIDEO)
+    clinic.extra[:] = [{"side": "left" if found == "right" else "right"}, {}]
+    visit_id, secret = clinic.invite("palm")
+    second_ended = "s.screen === 'done' && s.job && !['jobReceived', 'jobProcessing'].includes(s.jobKey)"
+    out = drive({"video": str(videos["hd"]), "phone": True, "allowCamera": True, "steps": [
+        {"goto": f"{clinic.base}/join#invite={secret}"},
+        {"until": "s.screen === 'consent'"},
+        {"tap": "#consent-yes"},
+        {"until": "s.screen === 'length'", "timeout_ms": 150_000},
+        {"fill": "#length", "text": "176"},
+        {"tap": "#length-form button[type=submit]"},
+        {"until": "s.jobKey === 'jobFailedAgain'", "timeout_ms": 150_000,
+         "shot": shot(tmp_path, "job-failed")},
+        {"tap": "#job-again"},
+        {"until": "s.screen === 'capture'", "timeout_ms": 60_000},
+        {"until": "s.screen === 'done' && s.job === null", "timeout_ms": 150_000},
+        {"until": second_ended, "timeout_ms": 150_000, "shot": shot(tmp_path, "job-second")},
+    ]}, timeout_s=560)
+    failed, second = out["stats"][6], out["stats"][-1]
+    assert failed["job"]["state"] == "failed" and failed["job"]["reason"] in ("wrong_hand", "too_short")
+    assert failed["doneKey"] == "donePalm" and failed["length"] == {"mm": 176, "source": "user-hand-length"}
+    view = clinic.call(clinic.clinician_view(visit_id))
+    first, then = view["jobs"]
+    assert first["error"] == failed["job"]["error"] and first["reason"] == failed["job"]["reason"]
+    assert (second["job"]["state"], second["job"]["error"]) == (then["state"], then["error"])
+    assert second["jobKey"] == {"ready": "jobReady", "failed": "jobFailedAgain"}[then["state"]]
+    print(f"first job {first['reason']}; second job {then['state']} {then['reason']}")
+    assert upload_options(clinic, visit_id) == [{"hand_length_mm": 176.0}] * 2  # the length kept
+
+
+def test_expired_and_revoked_invitations_and_no_camera(clinic, tmp_path):
+    """An expired invitation and a withdrawn one: a clear page each, nothing of the visit shown
+    (the used one: test_refusals_a_reload_and_a_blocked_camera); a device with no camera at
+    all: a page saying to open the link on one that has one."""
+    from datetime import timedelta
+
+    _, expired = clinic.invite()
+    _, revoked = clinic.invite()
+    _, secret = clinic.invite()
+    with clinic.server.clinic.db.session() as s:
+        for token, change in ((expired, {"expires_at": schema.utcnow() - timedelta(minutes=1)}),
+                              (revoked, {"revoked_at": schema.utcnow()})):
+            s.execute(sa.update(schema.Invitation).where(
+                schema.Invitation.token_hash == hashlib.sha256(token.encode()).hexdigest()).values(**change))
+    out = drive({"video": None, "noCamera": True, "phone": True, "allowCamera": True, "steps": [
+        {"goto": f"{clinic.base}/join#invite={expired}"},
+        {"until": "s.screen === 'error'", "shot": shot(tmp_path, "expired")},
+        {"goto": f"{clinic.base}/join#invite={revoked}"},
+        {"until": "s.screen === 'error' && s.errorKey === 'errorRevoked'", "shot": shot(tmp_path, "revoked")},
+        {"goto": f"{clinic.base}/join#invite={secret}"},
+        {"until": "s.screen === 'consent'"},
+        {"tap": "#consent-yes"},
+        {"until": "s.screen === 'camera'", "shot": shot(tmp_path, "nocamera")},
+    ]})
+    stats = out["stats"]
+    assert (stats[1]["errorKey"], stats[1]["visit"]) == ("errorExpired", None)
+    assert (stats[3]["errorKey"], stats[3]["visit"]) == ("errorRevoked", None)
+    assert stats[-1]["cameraProblem"] == "None"

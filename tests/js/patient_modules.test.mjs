@@ -13,6 +13,8 @@ import { pickRecorderType, RECORDER_TYPES } from '../../src/vrmi/web/patient/rec
 import { percentOf, retryable } from '../../src/vrmi/web/patient/send.js';
 import { pickLanguage, TABLES, translate } from '../../src/vrmi/web/patient/strings.js';
 import { errorKey, parseFragment } from '../../src/vrmi/web/patient/visit.js';
+import { cardProblemKey } from '../../src/vrmi/web/patient/card.js';
+import { jobOf, jobStatus } from '../../src/vrmi/web/patient/jobs.js';
 
 const FIXTURE = JSON.parse(fs.readFileSync(new URL('./fixtures/hand_landmarks.json', import.meta.url)));
 const LIT = { luma: 150, sharpness: 100 };
@@ -166,7 +168,7 @@ test('strings: the browser language, English for what a table lacks', () => {
   assert.equal(pickLanguage(['ja', 'de']), 'en');
   assert.equal(translate('fr', 'consentFor', { clinic: 'Clinique A', clinician: 'Dr B' }),
     'Clinique A vous demande de filmer votre main pour Dr B.');
-  assert.equal(translate('fr', 'lengthTitle'), TABLES.en.lengthTitle);
+  assert.equal(translate('fr', 'codeTitle'), TABLES.en.codeTitle);
   for (const key of Object.keys(TABLES.fr)) assert.ok(Object.hasOwn(TABLES.en, key), key);
   assert.throws(() => translate('en', 'noSuchKey'), /noSuchKey/);
 });
@@ -198,4 +200,25 @@ test('sending: the percentage over every item, and what is tried again', () => {
   for (const status of [0, 409, 423, 500, 503]) assert.equal(retryable(status), true, status);
   for (const status of [401, 403, 404, 413, 415]) assert.equal(retryable(status), false, status);
   assert.match(translate('en', 'sendProgress', { percent: 45 }), /Sending to the clinic… 45 %/);
+});
+
+test('the clinic\'s processing as the patient is told it, and the card\'s answers', () => {
+  const jobs = [{ state: 'failed', progress: 0.2, reason: 'too_dark', error: 'x' },
+    { state: 'processing', progress: 0.407, reason: null, error: null }];
+  assert.equal(jobOf(jobs, 2), null); // this recording's job not made yet: received
+  assert.equal(jobOf(jobs, 1), jobs[1]);
+  assert.equal(jobStatus(null).key, 'jobReceived');
+  assert.deepEqual(jobStatus(jobs[1]), { key: 'jobProcessing', vars: { percent: 40 }, reasonKey: null, again: false, final: false });
+  assert.equal(translate('en', 'jobProcessing', jobStatus(jobs[1]).vars), 'Processing: 40 %');
+  const dark = jobStatus(jobs[0]);
+  assert.deepEqual([dark.key, dark.reasonKey, dark.again, dark.final], ['jobFailedAgain', 'reason_too_dark', true, true]);
+  assert.match(translate('fr', dark.key, { reason: translate('fr', dark.reasonKey) }), /^Échec : l'enregistrement est trop sombre.*enregistrer à nouveau\.$/);
+  const crashed = jobStatus({ state: 'failed', progress: 0, reason: 'crashed', error: 'x' });
+  assert.deepEqual([crashed.key, crashed.again], ['jobFailed', false]); // kept: the clinic looks at it
+  assert.equal(jobStatus({ state: 'ready', progress: 1 }).key, 'jobReady');
+  assert.equal(cardProblemKey({ found: false, reason: 'no_card' }), 'cardNone');
+  assert.equal(cardProblemKey({ found: false, reason: 'not_a_hand_length' }), 'cardNotHand');
+  assert.equal(cardProblemKey({ found: false, status: 0 }), 'cardOffline');
+  assert.equal(cardProblemKey({ found: false, status: 415 }), 'cardRefused');
+  for (const key of Object.keys(TABLES.en)) assert.ok(Object.hasOwn(TABLES.fr, key) || !/^(card|job|reason_|done|length)/.test(key), key);
 });

@@ -15,6 +15,7 @@
 //                                (the test acts meanwhile)
 // phone: a 390x844 touch viewport (is_mobile, has_touch); else a 1280x800 desktop one.
 // allowCamera: the camera permission granted (Chromium's fake UI accepts); else refused.
+// noCamera: no fake camera at all (this machine has none): the browser finds no camera.
 // Prints one JSON line: {stats: [stats after each step], pageErrors}; exit 2 when a step failed.
 import { createRequire } from 'node:module';
 import { createInterface } from 'node:readline';
@@ -26,7 +27,8 @@ if (!plan) { console.error('usage: patient_page.mjs PLAN_JSON'); process.exit(2)
 const { chromium } = require('playwright-core');
 const args = ['--headless', '--no-sandbox', '--no-first-run', '--disable-background-networking',
   '--disable-component-update', '--disable-sync', '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
-  '--use-fake-device-for-media-stream', '--autoplay-policy=no-user-gesture-required'];
+  '--autoplay-policy=no-user-gesture-required'];
+if (!plan.noCamera) args.push('--use-fake-device-for-media-stream');
 if (plan.video) args.push(`--use-file-for-fake-video-capture=${plan.video}`);
 if (plan.allowCamera) args.push('--use-fake-ui-for-media-stream');
 const browser = await chromium.launch({ executablePath: process.env.VRMI_CHROMIUM || '/usr/bin/chromium', args });

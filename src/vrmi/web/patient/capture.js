@@ -54,14 +54,19 @@ export function drawHand(canvas, video, hand, good) {
   for (const [x, y] of pts) { ctx.beginPath(); ctx.arc(x, y, unit * 1.4, 0, 2 * Math.PI); ctx.fill(); }
 }
 
-/** A JPEG of the video's current frame at its full size. */
-function photo(video) {
+/** The video's current frame at its full size, in a canvas of its own. */
+export function frameCanvas(video) {
   const c = document.createElement('canvas');
   c.width = video.videoWidth;
   c.height = video.videoHeight;
   c.getContext('2d').drawImage(video, 0, 0);
-  return new Promise((resolve) => c.toBlob(resolve, 'image/jpeg', 0.92));
+  return c;
 }
+
+/** A canvas as a JPEG Blob. */
+export const jpegOf = (canvas) => new Promise((resolve) => { canvas.toBlob(resolve, 'image/jpeg', 0.92); });
+
+const photo = (video) => jpegOf(frameCanvas(video));
 
 /** One frame through the detector, the guidance and the protocol; -> the protocol's events. */
 export async function captureFrame(state, video, overlay) {

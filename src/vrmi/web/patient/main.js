@@ -1,13 +1,17 @@
 // The patient's page, served at /join: the invitation in the link's fragment is redeemed for
 // this device (visit.js), consent is asked before the camera starts, then the guided capture
 // (capture.js) runs the visit's protocol and takes the two photos while the video records,
-// then the hand's length while the video and photos are sent to the clinic (send.js); a
-// reload with something still to send goes straight to the sending.
+// then the hand's length (typed, measured with a bank card: card.js, or the average) while
+// the photos are sent to the clinic (send.js), the video once the length is known (it goes
+// with it); then the clinic's processing of it (jobs.js), polled. A reload with something
+// still to send goes straight to the sending; one after, to the processing.
 // window.vrmiPatient.stats() is what the browser tests read.
 import { startLive, stopLive } from './live.js';
 import { cameraProblem, countCameras, openCamera, stopCamera } from './camera.js';
-import { captureFrame } from './capture.js';
-import { loadDetector } from './detector.js';
+import { captureFrame, drawHand, frameCanvas, jpegOf } from './capture.js';
+import { cardProblemKey, measureCard } from './card.js';
+import { detect, loadDetector } from './detector.js';
+import { jobOf, jobStatus, POLL_MS } from './jobs.js';
 import { stepPicture } from './pictures.js';
 import { currentStep, startRun } from './protocol.js';
 import { blobSha256, keepItem, keptItems, startRecording, stopRecording } from './recording.js';
@@ -15,9 +19,10 @@ import { deleteAll, percentOf, retryable, sendAll, statusOf } from './send.js';
 import { createState } from './state.js';
 import { pickLanguage } from './strings.js';
 import { applyStrings, say, show, text } from './ui.js';
-import { errorKey, forgetVisit, openVisit, parseFragment } from './visit.js';
+import { errorKey, fetchVisit, forgetVisit, openVisit, parseFragment } from './visit.js';
 
 const HAND_LENGTH_MM = { min: 80, max: 300 }; // vrmi.hand.HAND_LENGTH_RANGE_MM
+const CARD_LOOK_MS = 500;
 const $ = (id) => document.getElementById(id);
 
 const state = createState(pickLanguage(navigator.languages || [navigator.language]));
@@ -30,7 +35,8 @@ function stats(s) {
     cameraProblem: s.camera.problem, facing: s.camera.facing, detections: c.detections, advice: c.advice,
     hand: Boolean(c.last && c.last.hand), step: c.run ? c.run.steps[c.run.index] ?? null : null,
     photos: Object.keys(c.photos), detectMs: c.detectMs.slice(-20), finished: c.finished, length: s.length,
-    recorderType: c.record ? c.record.type : null, liveSent: s.link.seq,
+    recorderType: c.record ? c.record.type : null, liveSent: s.link.seq, doneKey: s.doneKey,
+    job: s.job.last, jobKey: s.job.key, card: s.card.answer, cardHand: Boolean(s.card.hand),
     send: { phase: s.send.phase, percent: percentOf(s.send), total: s.send.total, doneBytes: s.send.doneBytes,
       current: s.send.current, items: s.send.items },
   };
@@ -63,8 +69,19 @@ async function join(fragment) {
   applyStrings(state);
   $('clinic').textContent = state.visit.clinic ?? '';
   state.capture.run = startRun(state.visit.protocol);
+  state.job.before = state.visit.jobs ? state.visit.jobs.length : 0;
   const kept = await keptItems(state.visit.id).catch(() => []);
-  if (kept.length) { showDone(); sendKept(); return; }
+  const video = kept.find((i) => i.kind === 'video');
+  if (video) state.capture.taken = video.taken || [];
+  if (video && video.length) { state.length = video.length; showDone(); sendKept(); return; }
+  if (kept.length) { show(state, 'length'); sendKept(); return; }
+  if (state.job.before) { // everything sent before the reload: how its processing goes
+    state.job.before -= 1;
+    state.doneKey = 'doneEarlier';
+    showDone();
+    pollJobs();
+    return;
+  }
   show(state, 'consent');
 }
 
@@ -141,7 +158,9 @@ async function finishCapture() {
   stopLive(state.link);
   stopCamera(state.camera.stream);
   state.camera.stream = null;
-  show(state, 'length');
+  state.capture.taken = Object.keys(state.capture.photos);
+  if (state.length.source) showDone(); // recorded again: the length chosen the first time
+  else show(state, 'length');
   try {
     await keepCapture(video);
   } catch {
@@ -157,11 +176,13 @@ async function keepCapture(video) {
   const photos = Object.entries(state.capture.photos).map(([side, blob]) => ({ kind: `${side}_photo`, blob,
     type: 'image/jpeg', name: `${side}.jpg` }));
   const ext = video && video.type.startsWith('video/mp4') ? 'mp4' : 'webm';
-  const all = [...photos, ...(video && video.size ? [{ kind: 'video', blob: video, type: video.type, name: `capture.${ext}` }] : [])];
+  const { taken } = state.capture;
+  const all = [...photos, ...(video && video.size
+    ? [{ kind: 'video', blob: video, type: video.type, name: `capture.${ext}`, taken }] : [])];
   for (const [order, item] of all.entries()) {
     const sha256 = await blobSha256(item.blob);
     await keepItem({ ...item, id: `${state.visit.id}.${item.kind}.${sha256.slice(0, 16)}`, visit: state.visit.id,
-      size: item.blob.size, sha256, order });
+      size: item.blob.size, sha256, order, ...(state.length.source ? { length: state.length } : {}) });
   }
 }
 
@@ -173,8 +194,9 @@ async function sendKept() {
   try {
     const items = await keptItems(state.visit.id);
     send.items = items.map(({ kind, size, sha256 }) => ({ kind, size, sha256 }));
-    await sendAll(send, items, state.device);
+    await sendAll(send, items, state.device, withLength);
     $('stop').hidden = true;
+    pollJobs();
   } catch (e) {
     if (send.phase === 'deleted') return;
     const status = statusOf(e);
@@ -187,7 +209,7 @@ async function sendKept() {
 function renderSend() {
   const send = state.send;
   const key = { sending: 'sendProgress', waiting: 'sendWaiting', done: 'sendDone', failed: send.error }[send.phase];
-  $('send').hidden = !key;
+  $('send').hidden = !key || !$('job').hidden; // once the clinic has it, its processing is shown
   say(state, $('send-text'), key || null, { percent: percentOf(send) });
   $('send-bar').value = send.phase === 'done' ? 100 : percentOf(send);
   $('send-bar').hidden = send.phase === 'failed';
@@ -197,6 +219,8 @@ function renderSend() {
 
 async function stopAndDelete() {
   state.capture.running = false;
+  state.card.running = false;
+  clearTimeout(state.job.timer);
   if (state.capture.record && state.capture.record.recorder.state !== 'inactive') state.capture.record.recorder.stop();
   state.capture.record = null;
   stopLive(state.link);
@@ -216,16 +240,157 @@ async function stopAndDelete() {
 
 function setLength(mm, source) {
   state.length = { mm, source };
+  for (const resolve of state.lengthWaiters.splice(0)) resolve();
   showDone();
 }
+
+/** sendAll's prepare: the video waits for the hand's length, which then goes with it (kept
+ * with it too, for a reload). */
+async function withLength(item) {
+  if (item.kind !== 'video' || item.length) return item;
+  if (!state.length.source) await new Promise((resolve) => { state.lengthWaiters.push(resolve); });
+  const ready = { ...item, length: state.length };
+  await keepItem(ready).catch(() => {});
+  return ready;
+}
+
+// What the done screen says was taken (the photos the visit's protocol took) and of the length.
+const TAKEN_KEYS = { 'palm,back': 'doneBoth', palm: 'donePalm', back: 'doneBack', '': 'doneVideo' };
+const LENGTH_KEYS = { 'user-hand-length': 'doneLengthTyped', card: 'doneLengthCard',
+  'model-average': 'doneLengthAverage', 'no-card': 'doneLengthNoCard' };
 
 function showDone() {
   // Stop and delete stays while the clinic has not everything yet.
   $('stop').hidden = state.send.phase === 'done';
+  if (state.doneKey !== 'doneEarlier') {
+    state.doneKey = TAKEN_KEYS[['palm', 'back'].filter((k) => state.capture.taken.includes(k)).join(',')];
+  }
+  say(state, $('done-text'), state.doneKey);
+  say(state, $('done-length'), LENGTH_KEYS[state.length.source] ?? null, { mm: state.length.mm });
   const urls = Object.values(state.capture.photos).map((blob) => URL.createObjectURL(blob));
   state.capture.photoUrls = urls;
   $('photos').replaceChildren(...urls.map((url) => Object.assign(document.createElement('img'), { src: url, alt: '' })));
   show(state, 'done');
+}
+
+/** The clinic's processing of this recording, asked every POLL_MS until it ends. */
+function pollJobs() {
+  clearTimeout(state.job.timer);
+  const tick = async () => {
+    try {
+      const visit = await fetchVisit(state.device, fetch.bind(window));
+      state.job.count = visit.jobs.length;
+      state.job.last = jobOf(visit.jobs, state.job.before);
+    } catch { /* offline a moment: asked again at the next tick */ }
+    const status = renderJob();
+    if (!status.final && state.screen === 'done') state.job.timer = setTimeout(tick, POLL_MS);
+  };
+  tick();
+}
+
+function renderJob() {
+  const job = state.job.last;
+  const status = jobStatus(job);
+  state.job.key = status.key;
+  let reason = '';
+  if (status.reasonKey) {
+    try { reason = text(state, status.reasonKey); } catch { reason = job.error || job.reason; }
+  }
+  $('send').hidden = true; // the job's words take over from the sending's
+  $('job').hidden = false;
+  $('job').dataset.state = job ? job.state : 'queued';
+  say(state, $('job-text'), status.key, { ...status.vars, reason });
+  $('job-bar').hidden = !job || job.state !== 'processing';
+  $('job-bar').value = status.vars.percent ?? 0;
+  $('job-again').hidden = !status.again;
+  return status;
+}
+
+/** After a failed processing: the capture again (consent was given), the same hand length. */
+function recordAgain() {
+  clearTimeout(state.job.timer);
+  state.job.before = state.job.count; // the next job is the new recording's
+  state.job.last = null;
+  $('job').hidden = true;
+  Object.assign(state.capture, { run: startRun(state.visit.protocol), last: null, advice: null, notice: null,
+    photos: {}, taken: [], finished: false, record: null });
+  Object.assign(state.send, { phase: 'idle', total: 0, doneBytes: 0, current: 0, items: [], error: null });
+  state.doneKey = null;
+  startCamera();
+}
+
+/** The card calibration's screen: the camera, the hand drawn once found, the photo taken at
+ * the patient's tap (by the loop, so that one detection runs at a time). */
+async function startCard() {
+  const card = state.card;
+  Object.assign(card, { answer: null, hand: null, want: false });
+  say(state, $('card-problem'), null);
+  say(state, $('card-advice'), null);
+  $('card-after').hidden = true;
+  $('card-take').hidden = false;
+  $('card-take').disabled = true;
+  show(state, 'card');
+  try {
+    state.camera.stream = await openCamera(state.camera.facing);
+  } catch (e) {
+    say(state, $('card-problem'), `camera${cameraProblem(e)}`);
+    $('card-take').hidden = true;
+    $('card-after').hidden = false;
+    return;
+  }
+  const video = $('card-video');
+  video.srcObject = state.camera.stream;
+  $('card-stage').classList.toggle('mirrored', state.camera.facing === 'user');
+  await video.play().catch(() => {});
+  await loadDetector(state.detector);
+  card.running = true;
+  while (card.running) {
+    if (video.readyState >= 2 && video.videoWidth) {
+      if (card.want) {
+        card.want = false;
+        await takeCard(video);
+        continue;
+      }
+      card.hand = await detect(state.detector, video);
+      if (!card.running) break;
+      drawHand($('card-overlay'), video, card.hand, Boolean(card.hand));
+      $('card-stage').style.aspectRatio = `${video.videoWidth} / ${video.videoHeight}`;
+      say(state, $('card-advice'), card.hand ? 'cardReady' : 'guideNoHand');
+      $('card-take').disabled = false;
+    }
+    // The hand lies still here: a look twice a second is enough, and leaves the page responsive.
+    await new Promise((resolve) => { setTimeout(resolve, CARD_LOOK_MS); });
+  }
+}
+
+function stopCard() {
+  state.card.running = false;
+  stopCamera(state.camera.stream);
+  state.camera.stream = null;
+}
+
+/** The photo and its landmarks from one frame, measured by the server. */
+async function takeCard(video) {
+  const canvas = frameCanvas(video);
+  const hand = await detect(state.detector, canvas);
+  if (!hand) { say(state, $('card-problem'), 'cardNoHand'); return; }
+  stopCard();
+  $('card-take').disabled = true;
+  $('card-overlay').getContext('2d').drawImage(canvas, 0, 0); // the photo stays in view, the camera off
+  say(state, $('card-problem'), null);
+  say(state, $('card-advice'), 'cardMeasuring');
+  let answer;
+  try {
+    answer = await measureCard(await jpegOf(canvas), hand.landmarks, state.device, fetch.bind(window));
+  } catch (e) {
+    answer = { found: false, status: e.status ?? 0 };
+  }
+  state.card.answer = answer;
+  if (answer.found) { setLength(answer.hand_length_mm, 'card'); return; }
+  say(state, $('card-advice'), null);
+  say(state, $('card-problem'), cardProblemKey(answer));
+  $('card-take').hidden = true; // "take the photo again" below, beside the average
+  $('card-after').hidden = false;
 }
 
 function wire() {
@@ -253,6 +418,12 @@ function wire() {
     setLength(mm, 'user-hand-length');
   });
   $('length-average').addEventListener('click', () => setLength(null, 'model-average'));
+  $('length-card').addEventListener('click', () => startCard());
+  $('card-take').addEventListener('click', () => { state.card.want = true; });
+  $('card-again').addEventListener('click', () => startCard());
+  $('card-average').addEventListener('click', () => { stopCard(); setLength(null, 'no-card'); });
+  $('card-type').addEventListener('click', () => { stopCard(); show(state, 'length'); });
+  $('job-again').addEventListener('click', recordAgain);
   $('send-retry').addEventListener('click', () => sendKept());
 }
 

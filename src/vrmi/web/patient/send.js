@@ -36,7 +36,9 @@ function uploadOf(tus, item, device, send, handlers = {}) {
   return new tus.Upload(item.blob, {
     endpoint: ENDPOINT,
     headers: { Authorization: `Bearer ${device}` },
-    metadata: { kind: item.kind, filetype: item.type, filename: item.name },
+    // The video's hand length goes with it to its processing job (tus.py); none: the average.
+    metadata: { kind: item.kind, filetype: item.type, filename: item.name,
+      ...(item.length && item.length.mm ? { hand_length_mm: String(item.length.mm) } : {}) },
     fingerprint: async () => `vrmi-${item.id}`,
     removeFingerprintOnSuccess: true,
     retryDelays: RETRY_MS,
@@ -51,15 +53,18 @@ function uploadOf(tus, item, device, send, handlers = {}) {
 }
 
 /** Send items (recording.js's, in order) with the device's credential. send: state.send,
- * whose onChange() is called as it goes. Resolves once the clinic has them all; rejects with
- * tus-js-client's error when the clinic refused one or the retries ran out. */
-export async function sendAll(send, items, device) {
+ * whose onChange() is called as it goes; prepare(item): the item as it is to go, awaited
+ * before it begins (the video waits for the hand's length). Resolves once the clinic has them
+ * all; rejects with tus-js-client's error when the clinic refused one or the retries ran out. */
+export async function sendAll(send, items, device, prepare = async (item) => item) {
   const tus = await tusLibrary();
   send.total = items.reduce((n, i) => n + i.size, 0);
   send.doneBytes = 0;
   send.current = 0;
-  for (const item of items) {
+  for (const kept of items) {
     if (send.phase === 'deleted') return; // stopped between two items: begin no other
+    const item = await prepare(kept);
+    if (send.phase === 'deleted') return;
     await new Promise((resolve, reject) => {
       let known;
       send.urlKnown = new Promise((r) => { known = r; });

@@ -16,7 +16,7 @@ export function createState(language) {
     // taken (blobs by side) and per-detection timings (ms) for the tests and the bench.
     // record: the video being recorded (recording.js), null when the browser cannot.
     capture: { running: false, run: null, last: null, advice: null, notice: null, detections: 0,
-      detectMs: [], photos: {}, photoUrls: [], finished: false, record: null },
+      detectMs: [], photos: {}, photoUrls: [], finished: false, record: null, taken: [] },
     // Sending to the clinic (send.js): phase 'idle', 'sending', 'waiting' (the connection was
     // lost, it retries), 'done', 'failed' or 'deleted'; bytes of the items before this one
     // and of this one; what was sent (kind, size, SHA-256) for the tests.
@@ -26,7 +26,17 @@ export function createState(language) {
     // Live to the doctor (live.js): the socket the landmarks go over, the server clock's
     // offset from ours (us) by pings, the next frame's number, the doctors watching.
     link: { ws: null, offsetUs: 0, seq: 0, rttUs: null, timer: null, viewers: 0 },
-    // The hand's length: mm, and where the scale comes from (records.py's scale_source).
-    length: { mm: null, source: null },
+    // The hand's length: mm, and where it comes from: 'user-hand-length' (typed), 'card',
+    // 'model-average' or 'no-card' (the card not found: the average); lengthWaiters: what
+    // waits for it (the video's sending).
+    length: { mm: null, source: null }, lengthWaiters: [],
+    // The card calibration (card.js): the camera loop running, the hand in its last frame, a
+    // photo asked for, the server's answer.
+    card: { running: false, hand: null, want: false, answer: null },
+    // The clinic's processing (jobs.js): the visit's jobs before this recording's, their count
+    // at the last poll, this recording's job and its strings key, the poll's timer.
+    job: { before: 0, count: 0, last: null, key: null, timer: null },
+    // The done screen's words for what was taken (doneBoth, donePalm, ...).
+    doneKey: null,
   };
 }

@@ -3,7 +3,8 @@
 // browser's storage, one per visit, and the visit itself with that credential after a reload.
 //   POST /api/join {"invite": SECRET} | {"code": "ABCD-EFGH"} -> {"device", "visit"}
 //   GET  /api/device/visit (Authorization: Bearer DEVICE)    -> {"visit"}
-// The visit: {id, clinic, clinician, protocol: [step ids], language?}.
+// The visit: {id, clinic, clinician, protocol: [step ids], language?, jobs: [{state, progress,
+// reason, error}]}: the processing of what was sent, oldest first.
 
 const PREFIX = 'vrmi.patient.';
 
@@ -52,10 +53,7 @@ export async function openVisit(fragment, storage, fetchFn) {
   const hash = fragment.invite ? await secretHash(fragment.invite) : null;
   const known = fragment.visit ?? (hash && storage.getItem(`${PREFIX}invite.${hash}`));
   const device = known ? storage.getItem(`${PREFIX}device.${known}`) : null;
-  if (device) {
-    const { visit } = await call(fetchFn, '/api/device/visit', { headers: { Authorization: `Bearer ${device}` } });
-    return { device, visit };
-  }
+  if (device) return { device, visit: await fetchVisit(device, fetchFn) };
   if (!fragment.invite && !fragment.code) throw new VisitError(404, 'no invitation in the link');
   const body = fragment.invite ? { invite: fragment.invite } : { code: fragment.code };
   const joined = await call(fetchFn, '/api/join', {
@@ -64,6 +62,12 @@ export async function openVisit(fragment, storage, fetchFn) {
   storage.setItem(`${PREFIX}device.${joined.visit.id}`, joined.device);
   if (hash) storage.setItem(`${PREFIX}invite.${hash}`, joined.visit.id);
   return { device: joined.device, visit: joined.visit };
+}
+
+/** The visit again with the device's credential (its jobs' progress, polled). */
+export async function fetchVisit(device, fetchFn) {
+  const { visit } = await call(fetchFn, '/api/device/visit', { headers: { Authorization: `Bearer ${device}` } });
+  return visit;
 }
 
 /** Forget this visit's credential (the patient stopped and deleted). */
