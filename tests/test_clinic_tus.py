@@ -123,6 +123,11 @@ def test_a_video_in_parts_becomes_the_visits_recording(tmp_path, database_url):
         status, v = await b.call("GET", f"/api/visits/{visit_id}")
         assert [r["kind"] for r in v["recordings"]] == ["video", "palm_photo"]
         assert started == [rec["id"]]  # photos start no processing
+        # The same bytes again in a new upload (a photo of a still frame): whole, kept once.
+        url = await dev.create(len(photo), "palm_photo", "image/jpeg")
+        assert await dev.patch(url, 0, photo) == (204, str(len(photo)))
+        status, v = await b.call("GET", f"/api/visits/{visit_id}")
+        assert [r["kind"] for r in v["recordings"]] == ["video", "palm_photo"]
 
     run(tmp_path, database_url, body)
 

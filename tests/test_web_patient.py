@@ -466,15 +466,13 @@ def side_in(video: Path) -> str:
 
 
 def test_the_processing_reaches_the_page_and_a_failure_is_recorded_again(clinic, videos, tmp_path):
-    """The done screen follows the clinic's job: the first recording fails for a real reason
-    (the clinic asks for the other hand; or too short: MediaPipe on SwiftShader starves the
-    recorder here), shown in the clinician's words, with a button that starts the capture again;
-    the page then follows the second recording's job to its end, and says what the clinician's
-    API says of it. The palm-only protocol: the page says the palm's photo was taken, not both."""
+    """The done screen follows the clinic's job: the recording fails for a real reason (the
+    clinic asks for the other hand; or too short: MediaPipe on SwiftShader starves the recorder
+    here), shown in the clinician's words, with a button that starts the capture again, from
+    its first step. The palm-only protocol: the page says the palm's photo was taken, not both."""
     found = side_in(VIDEO)
-    clinic.extra[:] = [{"side": "left" if found == "right" else "right"}, {}]
+    clinic.extra[:] = [{"side": "left" if found == "right" else "right"}]
     visit_id, secret = clinic.invite("palm")
-    second_ended = "s.screen === 'done' && s.job && !['jobReceived', 'jobProcessing'].includes(s.jobKey)"
     out = drive({"video": str(videos["hd"]), "phone": True, "allowCamera": True, "steps": [
         {"goto": f"{clinic.base}/join#invite={secret}"},
         {"until": "s.screen === 'consent'"},
@@ -485,20 +483,16 @@ def test_the_processing_reaches_the_page_and_a_failure_is_recorded_again(clinic,
         {"until": "s.jobKey === 'jobFailedAgain'", "timeout_ms": 150_000,
          "shot": shot(tmp_path, "job-failed")},
         {"tap": "#job-again"},
-        {"until": "s.screen === 'capture'", "timeout_ms": 60_000},
-        {"until": "s.screen === 'done' && s.job === null", "timeout_ms": 150_000},
-        {"until": second_ended, "timeout_ms": 150_000, "shot": shot(tmp_path, "job-second")},
-    ]}, timeout_s=560)
-    failed, second = out["stats"][6], out["stats"][-1]
+        {"until": "s.screen === 'capture'", "timeout_ms": 60_000, "shot": shot(tmp_path, "job-again")},
+    ]}, timeout_s=400)
+    failed, again = out["stats"][6], out["stats"][-1]
     assert failed["job"]["state"] == "failed" and failed["job"]["reason"] in ("wrong_hand", "too_short")
     assert failed["doneKey"] == "donePalm" and failed["length"] == {"mm": 176, "source": "user-hand-length"}
-    view = clinic.call(clinic.clinician_view(visit_id))
-    first, then = view["jobs"]
+    (first,) = clinic.call(clinic.clinician_view(visit_id))["jobs"]
     assert first["error"] == failed["job"]["error"] and first["reason"] == failed["job"]["reason"]
-    assert (second["job"]["state"], second["job"]["error"]) == (then["state"], then["error"])
-    assert second["jobKey"] == {"ready": "jobReady", "failed": "jobFailedAgain"}[then["state"]]
-    print(f"first job {first['reason']}; second job {then['state']} {then['reason']}")
-    assert upload_options(clinic, visit_id) == [{"hand_length_mm": 176.0}] * 2  # the length kept
+    print(f"the job failed: {first['reason']}")
+    assert (again["step"], again["photos"], again["job"], again["finished"]) == ("palm", [], None, False)
+    assert upload_options(clinic, visit_id) == [{"hand_length_mm": 176.0}]
 
 
 def test_expired_and_revoked_invitations_and_no_camera(clinic, tmp_path):

@@ -318,11 +318,18 @@ class TusApi:
         self._locks.pop(upload_id, None)
 
     async def _complete(self, request: web.Request, device: schema.Device, u: schema.Upload) -> None:
-        """The whole upload: one object, a recording of the visit, the row kept as a receipt."""
+        """The whole upload: one object, a recording of the visit, the row kept as a receipt;
+        bytes the visit already has of that kind: nothing more kept (the row goes)."""
         key, where = new_key(), address(self.server, request)
         info = await asyncio.to_thread(self.server.clinic.uploads.assemble, u.id, key)
 
         def work(s):
+            repeated = s.scalar(sa.select(schema.Upload.id).where(
+                schema.Upload.visit_id == u.visit_id, schema.Upload.kind == u.kind,
+                schema.Upload.sha256 == info.sha256))
+            if repeated is not None:  # the same bytes the visit already has (a photo of a still
+                s.execute(sa.delete(schema.Upload).where(schema.Upload.id == u.id))  # frame)
+                return None
             v = s.get_one(schema.Visit, u.visit_id)
             r = visits.add_recording(s, v, u.kind, "upload", key, info.sha256, info.size,
                                      actor=f"device:{device.id}", address=where)
@@ -335,6 +342,10 @@ class TusApi:
         except BaseException:
             await asyncio.to_thread(self.server.clinic.objects.delete, key)
             raise
+        if recording_id is None:  # whole, and already the visit's: one copy, no second job
+            await asyncio.to_thread(self.server.clinic.objects.delete, key)
+            event("upload_repeated", upload=u.id, kind=u.kind, bytes=info.size)
+            return
         event("upload_whole", upload=u.id, kind=u.kind, bytes=info.size, recording=recording_id)
         if u.kind == "video":
             try:

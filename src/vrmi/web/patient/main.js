@@ -311,6 +311,7 @@ function recordAgain() {
   clearTimeout(state.job.timer);
   state.job.before = state.job.count; // the next job is the new recording's
   state.job.last = null;
+  state.job.key = null;
   $('job').hidden = true;
   Object.assign(state.capture, { run: startRun(state.visit.protocol), last: null, advice: null, notice: null,
     photos: {}, taken: [], finished: false, record: null });
