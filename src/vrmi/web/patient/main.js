@@ -241,7 +241,15 @@ async function stopAndDelete() {
 function setLength(mm, source) {
   state.length = { mm, source };
   for (const resolve of state.lengthWaiters.splice(0)) resolve();
+  keepLength().catch(() => {});
   showDone();
+}
+
+/** The choice kept with the video at once, so that a reload before its turn sends it too. */
+async function keepLength() {
+  for (const item of await keptItems(state.visit.id)) {
+    if (item.kind === 'video' && !item.length) await keepItem({ ...item, length: state.length });
+  }
 }
 
 /** sendAll's prepare: the video waits for the hand's length, which then goes with it (kept
