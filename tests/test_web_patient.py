@@ -491,7 +491,8 @@ def test_the_processing_reaches_the_page_and_a_failure_is_recorded_again(clinic,
     (first,) = clinic.call(clinic.clinician_view(visit_id))["jobs"]
     assert first["error"] == failed["job"]["error"] and first["reason"] == failed["job"]["reason"]
     print(f"the job failed: {first['reason']}")
-    assert (again["step"], again["photos"], again["job"], again["finished"]) == ("palm", [], None, False)
+    # The capture again (its palm step may be done at its first look: the video is still good).
+    assert (again["screen"], again["job"], again["jobKey"]) == ("capture", None, None)
     assert upload_options(clinic, visit_id) == [{"hand_length_mm": 176.0}]
 
 
