@@ -4,7 +4,7 @@ The stored states are waiting, processing, ready and closed; connected and recor
 now the lease (live, live_until), so a visit no code left in either goes back to waiting.
 
 Revision ID: 0004
-Revises: 0002 (on main, after the uploads' options: 0003)
+Revises: 0003
 """
 
 import sqlalchemy as sa
