@@ -17,11 +17,15 @@ the cookie. What a clinician may not see answers 404, as what does not exist doe
     POST   /api/visits/ID/invite         a new link, code and qr; the old ones stop working
     POST   /api/visits/ID/close
     POST   /api/visits/ID/watch          -> {token}: the relay's doctor token, ends with the session
-    GET    /api/recordings/ID            the stored bytes (audited)
+    GET    /api/recordings/ID[?view=1]   the stored bytes, streamed; one Range (206) for a player
+                                         that seeks; audited once per web session (see recording)
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import time
 from datetime import date, timedelta
 from typing import Any
 
@@ -31,6 +35,8 @@ from aiohttp import web
 from vrmi.clinic import access as acl
 from vrmi.clinic import accounts, audit, invitations, jobs, schema, visits
 from vrmi.clinic.http import address, fail, field, in_session, json_body
+from vrmi.clinic.objects import Segments
+from vrmi.clinic.vault import TamperedError
 from vrmi.streaming.rooms import DOCTOR
 
 Routes = list[web.AbstractRouteDef]
@@ -66,10 +72,86 @@ def qr_rows(text: str) -> list[str]:
     return ["".join("1" if m else "0" for m in row) for row in qr.get_matrix()]
 
 
+def media_type(head: bytes) -> str:
+    """What a stored object's first bytes say it is, for a browser's <video> or <img>."""
+    if head.startswith(b"\x1a\x45\xdf\xa3"):
+        return "video/webm"  # EBML: WebM (Matroska), the page's VP9 or VP8
+    if head[4:8] == b"ftyp":
+        return "video/mp4"
+    if head.startswith(b"\xff\xd8\xff"):
+        return "image/jpeg"
+    return "application/octet-stream"
+
+
+def byte_range(request: web.Request, size: int) -> tuple[int, int] | None:
+    """The one byte range a Range header asks of size bytes, as [start, stop), or None for
+    the whole: no Range, or one this route ignores, as RFC 9110 lets a server (several
+    ranges, a unit other than bytes, a malformed one). 416 when it starts past the end."""
+    try:
+        asked = request.http_range
+    except ValueError:
+        return None
+    if asked.start is None and asked.stop is None:
+        return None
+    start, stop, _ = asked.indices(size)  # a suffix (-N) counted from the end; clamped to it
+    if start >= size:
+        raise web.HTTPRequestRangeNotSatisfiable(headers={"Content-Range": f"bytes */{size}"})
+    return start, stop
+
+
+class _Opens:
+    """When each web session last had its opening of a recording audited: a <video> asks
+    for a range at every seek, and an event each would bury the trail in one scrub."""
+
+    MAX = 4096  # sessions times recordings remembered; the oldest forgotten first
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self._at: dict[tuple[str, str, str], float] = {}
+
+    def due(self, key: tuple[str, str, str]) -> bool:
+        at = self._at.get(key)
+        return at is None or time.monotonic() - at > self.window_s
+
+    def opened(self, key: tuple[str, str, str]) -> None:
+        self._at.pop(key, None)
+        self._at[key] = time.monotonic()
+        while len(self._at) > self.MAX:
+            del self._at[next(iter(self._at))]
+
+
+class _ObjectResponse(web.StreamResponse):
+    """Bytes of a stored object written a segment at a time as each is read and decrypted, so
+    at most a segment or two is in memory whatever the object's size. aiohttp prepares it
+    after the middlewares added their headers, as it does its FileResponse."""
+
+    def __init__(self, server, key: str, segments: Segments, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self._server, self._key, self._segments = server, key, segments
+
+    async def prepare(self, request: web.BaseRequest):
+        writer = await super().prepare(request)
+        try:
+            if request.method != "HEAD":
+                while (part := await asyncio.to_thread(next, self._segments, None)) is not None:
+                    await self.write(part)
+        except TamperedError:
+            # The status is sent: cutting the connection short of Content-Length is the
+            # one way left to tell the client that what it has is not the whole.
+            await self._server.object_tampered(self._key)
+            raise ConnectionAbortedError(f"object {self._key} failed its tag while served") from None
+        finally:
+            with contextlib.suppress(ValueError):  # still running in its thread: cancelled
+                self._segments.close()
+        await self.write_eof()
+        return writer
+
+
 class ClinicianApi:
     def __init__(self, server) -> None:
         self.server = server
         self.idle_s = server.config.idle_s
+        self._opens = _Opens(self.idle_s)
 
     def routes(self) -> Routes:
         return [web.post("/api/signin", self.signin), web.post("/api/signout", self.signout),
@@ -256,17 +338,40 @@ class ClinicianApi:
                                                 session_hash=accounts.session_hash(secret))
         return web.json_response({"token": token, "visit": visit, "notices": notices})
 
-    async def recording(self, request: web.Request) -> web.Response:
+    async def recording(self, request: web.Request) -> web.StreamResponse:
+        """A recording's stored bytes, streamed; a Range of one span is answered 206, so the
+        page's <video> seeks without the whole. ?view=1: shown in the page (audited "view",
+        inline), else a download. Audited when a web session first opens it, then again only
+        after the idle time: not at each of a player's range requests."""
         clinician, where = await self.who(request)
         rid = request.match_info["id"]
+        purpose = "view" if request.query.get("view") == "1" else "download"
+        opening = (accounts.session_hash(request.cookies[accounts.COOKIE_NAME]), rid, purpose)
+        due = self._opens.due(opening)
 
         def work(s):
             r = acl.require_recording(s, clinician, rid, address=where)
-            visits.open_recording(s, r, "download", actor=acl.actor(clinician), address=where)
-            return r.object_key
+            if due:
+                visits.open_recording(s, r, purpose, actor=acl.actor(clinician), address=where)
+            return r.object_key, r.sha256
 
-        key = await in_session(self.server, work)
-        data = await self.server.read_object(key)
-        return web.Response(body=data, content_type="application/octet-stream",
-                            headers={"Content-Disposition": f'attachment; filename="{rid}"'})
-
+        key, sha256 = await in_session(self.server, work)
+        if due:
+            self._opens.opened(opening)
+        objects = self.server.clinic.objects
+        size = await asyncio.to_thread(objects.size, key)
+        span = byte_range(request, size)
+        start, stop = span or (0, size)
+        try:  # the header's tag is checked here, before any answer is sent
+            head = b"".join(await asyncio.to_thread(lambda: list(objects.open(key, 0, 12))))
+            segments = await asyncio.to_thread(objects.open, key, start, stop)
+        except TamperedError as e:
+            raise await self.server.object_tampered(key) from e
+        disposition = "inline" if purpose == "view" else f'attachment; filename="{rid}"'
+        headers = {"Accept-Ranges": "bytes", "Content-Disposition": disposition, "ETag": f'"{sha256}"',
+                   **({"Content-Range": f"bytes {start}-{stop - 1}/{size}"} if span else {})}
+        response = _ObjectResponse(self.server, key, segments, status=206 if span else 200,
+                                   headers=headers)
+        response.content_type = media_type(head)
+        response.content_length = stop - start
+        return response

@@ -26,7 +26,7 @@ import secrets
 import shutil
 import struct
 import time
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -49,6 +49,7 @@ _SEGMENT_AAD = struct.Struct(">QB")
 # Server-made ids: no dot or slash, so a key is never a path of its own.
 _ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{7,127}\Z")
 _MAX_CHUNKS = 1 << 31
+Segments = Generator[bytes, None, None]  # closing one closes its file
 
 
 @dataclass(frozen=True)
@@ -125,9 +126,10 @@ class _Sealing:
         self._index += 1
 
 
-def _open_sealed(file: BinaryIO, name: bytes, wrap: AESGCM, what: str) -> Iterator[bytes]:
+def _open_sealed(file: BinaryIO, name: bytes, wrap: AESGCM, what: str, start: int = 0,
+                 stop: int | None = None) -> Segments:
     """Check the header now (TamperedError if it fails); then the plaintext segments, each
-    yielded only once its tag holds. The iterator closes file."""
+    yielded only once its tag holds, cut to the bytes [start, stop). The iterator closes file."""
     length = os.fstat(file.fileno()).st_size
     head = file.read(HEADER)
     try:
@@ -139,13 +141,21 @@ def _open_sealed(file: BinaryIO, name: bytes, wrap: AESGCM, what: str) -> Iterat
         raise TamperedError(f"{what}: its header fails its authentication tag "
                             "(changed, or not this object's file)") from None
     record, count = _records(head, length)
-    return _segments(file, AESGCM(key), name, record, count, what)
+    return _segments(file, AESGCM(key), name, (record, count), what, start, stop)
 
 
-def _segments(file: BinaryIO, aead: AESGCM, name: bytes, record: int, count: int,
-              what: str) -> Iterator[bytes]:
+def _segments(file: BinaryIO, aead: AESGCM, name: bytes, layout: tuple[int, int], what: str,
+              start: int, stop: int | None) -> Segments:
+    """layout: a record's bytes and how many the file holds. Only the segments holding
+    [start, stop) are read: a range is served without decrypting what comes before it."""
+    record, count = layout
+    segment = record - NONCE - TAG
+    first = start // segment
     with file:
-        for index in range(count):
+        file.seek(HEADER + first * record)
+        for index in range(first, count):
+            if stop is not None and index * segment >= stop and index > first:
+                return
             data = memoryview(file.read(record))
             try:
                 plaintext = aead.decrypt(data[:NONCE], data[NONCE:],
@@ -153,7 +163,9 @@ def _segments(file: BinaryIO, aead: AESGCM, name: bytes, record: int, count: int
             except (InvalidTag, ValueError):
                 raise TamperedError(f"{what}: segment {index} fails its authentication tag "
                                     "(changed, cut short, reordered or not this object's)") from None
-            yield plaintext
+            lo = max(0, start - index * segment)
+            hi = len(plaintext) if stop is None else min(len(plaintext), stop - index * segment)
+            yield plaintext if (lo, hi) == (0, len(plaintext)) else plaintext[lo:hi]
 
 
 def _plain_size(path: Path) -> int:
@@ -275,10 +287,15 @@ class ObjectStore:
             w.write(data)
             return w.commit()
 
-    def open(self, key: str) -> Iterator[bytes]:
+    def open(self, key: str, start: int = 0, stop: int | None = None) -> Segments:
         """The plaintext, segment by segment (1 MiB each by default); a segment whose tag
-        fails raises TamperedError naming the object, and none of its bytes come out."""
-        return self._open(self.path(key), b"object:" + key.encode(), f"object {key}")
+        fails raises TamperedError naming the object, and none of its bytes come out.
+        start, stop: only the bytes [start, stop) (stop None: to the end), read and decrypted
+        from the segments holding them alone; an object cut short is then found only by a
+        range that reaches its last segment (what is served is authentic all the same)."""
+        if start < 0 or (stop is not None and stop < start):
+            raise ValueError(f"object {key}: bytes {start} to {stop} are no range")
+        return self._open(self.path(key), b"object:" + key.encode(), f"object {key}", start, stop)
 
     def read(self, key: str) -> bytes:
         return b"".join(self.open(key))
@@ -320,10 +337,11 @@ class ObjectStore:
                 durable: bool = True) -> ObjectWriter:
         return ObjectWriter(key, what, name, path, temp_dir, self._wrap, self._segment, durable)
 
-    def _open(self, path: Path, name: bytes, what: str) -> Iterator[bytes]:
+    def _open(self, path: Path, name: bytes, what: str, start: int = 0,
+              stop: int | None = None) -> Segments:
         with _io(f"{what}: cannot read it"):
             file = open(path, "rb")
-        return _open_sealed(file, name, self._wrap, what)
+        return _open_sealed(file, name, self._wrap, what, start, stop)
 
 
 class UploadStore:

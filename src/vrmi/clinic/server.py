@@ -15,6 +15,7 @@ from functools import partial
 from pathlib import Path
 
 import sqlalchemy as sa
+from aiohttp import web
 
 from vrmi.clinic import audit, schema
 from vrmi.clinic.broker import NatsBroker
@@ -182,17 +183,26 @@ class ClinicServer:
 
     async def read_object(self, key: str) -> bytes:
         """A stored object, opened; one that fails its authentication tag is never served."""
-        from vrmi.clinic.http import fail
         from vrmi.clinic.vault import TamperedError
 
         try:
             return await asyncio.to_thread(self.clinic.objects.read, key)
         except TamperedError as e:
-            event("object_tampered", logging.ERROR, object=key)
+            raise await self.object_tampered(key) from e
+
+    async def object_tampered(self, key: str) -> web.HTTPException:
+        """An object failed its authentication tag: logged, audited -> the answer to give."""
+        from vrmi.clinic.http import fail
+
+        event("object_tampered", logging.ERROR, object=key)
+
+        def work() -> None:
             with self.clinic.db.session() as s:
                 audit.record(s, "system", "object_tampered", outcome="failed", detail={"object": key})
-            raise fail(500, "this recording is damaged in storage and cannot be shown; "
-                            "the clinic's administrator has been told") from e
+
+        await asyncio.to_thread(work)
+        return fail(500, "this recording is damaged in storage and cannot be shown; "
+                         "the clinic's administrator has been told")
 
     async def end_room(self, visit_id: str, reason: bytes) -> None:
         """End a visit's live room: its grants revoked, its connections closed."""
