@@ -14,6 +14,7 @@ import { createState } from './state.js';
 import { STATS_WINDOW, fail, push } from './stats.js';
 import * as ui from './ui.js';
 import { setupXR, startEmulator, updateXR } from './xr.js';
+import { bindVideo, offerVideo, updateVideo } from './video.js';
 
 // What the page does with each blob the room holds (connection.js names them as they come).
 const LOADS = {
@@ -23,6 +24,7 @@ const LOADS = {
     if (!await loadRecording(state)) return;
     ui.showRecording(state);
     if (state.clinic.visit) await loadRecordings(state); // its id, for the annotations made on it
+    offerVideo(state); // the patient's video it was made from, if the visit holds one
   },
   meshes: async (state) => { await loadMeshes(state); ui.showMeshes(state); },
   keyframes: async (state, sha) => { if (await loadKeyframes(state, sha)) ui.showMomentOption(state); },
@@ -55,6 +57,7 @@ function frame(state) {
   updateNotes(state);
   updateMoment(state);
   ui.updateScrub(state);
+  updateVideo(state);
   renderer.render(scene, camera);
   // The page's own time: the wait for the GPU comes after, at the next frame's callback.
   push(state.loop.scriptMs, performance.now() - nowMs, STATS_WINDOW);
@@ -84,6 +87,7 @@ async function join(state, fragment) {
 async function start(fragment) {
   const state = createState(fragment.get('doctor'), createScene(document.getElementById('view')));
   ui.bindControls(state);
+  bindVideo(state);
   if (fragment.get('xr') === 'emulate') await startEmulator(state);
   setupXR(state);
   state.loop.lastMs = performance.now();

@@ -4,6 +4,7 @@ import { momentShownUs, ofRecording } from './moment.js';
 import { playedTimes } from './playback.js';
 import { fps, lossPercent, median } from './stats.js';
 import { statusShown } from './ui.js';
+import { videoSnapshot } from './video.js';
 
 export function exposeForTests(state) {
   window.vrmi = { stats: () => snapshot(state), xrEmulator: state.xr.emulator };
@@ -20,6 +21,7 @@ function snapshot(state) {
     fps: fps(stats), lastSeq: live.length ? live[live.length - 1].seq : null, lastDisplayed: stats.lastDisplayed,
     ...playbackSnapshot(state), error: stats.error, status: statusShown(), bones: hand.driven.length,
     ...xrSnapshot(state), ...workspaceSnapshot(state),
+    ...videoSnapshot(state),
   };
 }
 
