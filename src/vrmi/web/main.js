@@ -16,6 +16,7 @@ import { createState } from './state.js';
 import { STATS_WINDOW, fail, push } from './stats.js';
 import * as ui from './ui.js';
 import { setupXR, startEmulator, updateXR } from './xr.js';
+import { bindVideo, offerVideo, updateVideo } from './video.js';
 import { exposeXR } from './xr_probe.js';
 
 // What the page does with each blob the room holds (connection.js names them as they come).
@@ -26,6 +27,7 @@ const LOADS = {
     if (!await loadRecording(state)) return;
     ui.showRecording(state);
     if (state.clinic.visit) await loadRecordings(state); // its id, for the annotations made on it
+    offerVideo(state); // the patient's video it was made from, if the visit holds one
   },
   meshes: async (state) => { await loadMeshes(state); ui.showMeshes(state); },
   keyframes: async (state, sha) => { if (await loadKeyframes(state, sha)) ui.showMomentOption(state); },
@@ -60,6 +62,7 @@ function frame(state) {
   updateMoment(state);
   updateMeasures(state);
   ui.updateScrub(state);
+  updateVideo(state);
   renderer.render(scene, camera);
   // The page's own time: the wait for the GPU comes after, at the next frame's callback.
   push(state.loop.scriptMs, performance.now() - nowMs, STATS_WINDOW);
@@ -91,6 +94,7 @@ async function start(fragment) {
   ui.bindControls(state);
   startCompare(state);
   bindMeasures(state);
+  bindVideo(state);
   if (fragment.get('xr') === 'emulate') await startEmulator(state);
   setupXR(state);
   state.loop.lastMs = performance.now();
