@@ -14,6 +14,7 @@ the same as the others', which run on both backends (the cluster's test: Postgre
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import sys
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from vrmi.clinic.objects import new_key
 from vrmi.clinic.pools import check_scheduler
 from vrmi.clinic.server import ClinicServer
 from vrmi.errors import VrmiError
+from vrmi.pipeline.upload import prepare_upload
 from vrmi.recording import open_session
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
@@ -101,15 +103,25 @@ def test_a_video_becomes_a_session_of_its_visit(tmp_path, database_url, sample):
         assert len(set(steps)) >= 3 and steps == sorted(steps) and 0 < steps[-1] < 1
         assert {v for *_, v in seen[:-1]} == {"processing"} and visit["visit"]["state"] == "ready"
         assert shown["progress"] == 1.0 and shown["error"] is None and shown["worker"] == "local"
-        (result,) = [r for r in visit["recordings"] if r["source"] == "job"]
-        assert result["id"] == shown["result"] and result["kind"] == "recording"
-        assert result["parent_id"] == rid and result["duration_s"] == pytest.approx(2.0)
+        results = {r["kind"]: r for r in visit["recordings"] if r["source"] == "job"}
+        result = results["session"]
+        assert result["id"] == shown["result"] and {"recording", "model"} <= set(results)
+        assert {r["parent_id"] for r in results.values()} == {rid}
+        assert result["duration_s"] == pytest.approx(2.0)
         status, data = await b.call("GET", f"/api/recordings/{result['id']}")
         assert status == 200
         (tmp_path / "s.mcap").write_bytes(data)
         s = open_session(tmp_path / "s.mcap")
         assert len(s) == 60 and s.header.side == "right" and s.tracked.mean() > 0.9
         assert s.hand_header().scale_source == "user-hand-length"
+        # Beside it, the page's blobs of that session (as vrmi upload sends them), which the
+        # visit's room holds with the joints they are bound with: the doctor's page plays it.
+        sent = prepare_upload(tmp_path / "s.mcap").blobs
+        assert {k: hashlib.sha256(v).hexdigest() for k, v in sent.items()} == \
+            {k: r["sha256"] for k, r in results.items() if k != "session"}
+        room = server.registry.open_room(vid)
+        assert room.blobs["recording"].digest == results["recording"]["sha256"]
+        assert room.stream is not None and len(room.stream["moving"]) > 0
         actions = [(actor, action) for actor, action, _ in audited(server, vid)]
         for step in ("job_queued", "job_started", "add_recording", "job_finished"):
             assert ("system", step) in actions, actions
@@ -206,7 +218,8 @@ def test_a_restart_runs_again_what_was_processing_and_stores_one_result(tmp_path
         assert actions.count("job_started") == 2 and "job_requeued" in actions
         # Running it again (a second server that picked it up, a retry) replaces nothing.
         with server.clinic.db.session() as s:
-            assert not jobs.finish(s, job.id, new_key(), "0" * 64, 1, 2.0, "local")
+            assert jobs.finish(s, job.id, {"session": (new_key(), "0" * 64, 1)}, None, 2.0,
+                               "local") is None
         retry = await server.video_uploaded(state["video"], FAST)
         assert retry["id"] != job.id
         again = await ended(server, retry["id"])

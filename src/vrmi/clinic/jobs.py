@@ -184,42 +184,49 @@ def requeue(s: Session, job_id: str, why: str) -> None:
     _audit(s, job, "job_requeued", attempts=job.attempts, why=why)
 
 
-def finish(s: Session, job_id: str, object_key: str, sha256: str, size: int,
-           duration_s: float, worker: str) -> bool:
-    """A run's session stored at object_key: the job is ready, its result a new recording of
-    the visit unless a run of this video stored one already (then -> False: the caller
-    deletes the object, nothing is replaced)."""
+def finish(s: Session, job_id: str, stored: dict[str, tuple[str, str, int]], stream: Any,
+           duration_s: float, worker: str) -> str | None:
+    """A run's results stored as objects: stored["session"] the session file, the others the
+    page's blobs made of it, each (object key, sha256, size). The job is ready, its results new
+    recordings of the visit (parent: the video) unless a run of this video stored them already.
+    -> the visit's id when they are new (the caller tells its room), None (the caller deletes
+    the objects: nothing is replaced)."""
     job = s.get(Job, job_id, with_for_update=True)
     if job is None:
-        return False
+        return None
     video, visit = _where(s, job)
     if visit.state == "closed":
         if job.state == "processing":
             fail(s, job, "visit_closed")
-        return False
-    stored = job.result_id or s.scalar(sa.select(Recording.id).where(
-        Recording.parent_id == video.id, Recording.source == "job", Recording.kind == "recording")
+        return None
+    result = job.result_id or s.scalar(sa.select(Recording.id).where(
+        Recording.parent_id == video.id, Recording.source == "job", Recording.kind == "session")
         .order_by(Recording.created_at).limit(1))
-    new = stored is None
+    new = result is None
     if new:
-        stored = visits.add_recording(s, visit, "recording", "job", object_key, sha256, size,
-                                      duration_s, parent_id=video.id, actor=SYSTEM).id
+        for kind, (key, sha256, size) in stored.items():
+            r = visits.add_recording(s, visit, kind, "job", key, sha256, size, duration_s,
+                                     parent_id=video.id, actor=SYSTEM)
+            result = r.id if kind == "session" else result
+        visit.stream = stream  # the joints the blobs are bound with, for a room reopened later
     if job.state != "ready":
-        job.state, job.progress, job.result_id = "ready", 1.0, stored
+        job.state, job.progress, job.result_id = "ready", 1.0, result
         job.error = job.reason = None
         job.worker, job.updated_at = worker, utcnow()
-        _audit(s, job, "job_finished", result=stored, worker=worker, new=new)
+        _audit(s, job, "job_finished", result=result, worker=worker, new=new)
         _settle_visit(s, visit)
-    return new
+    return visit.id if new else None
 
 
 class JobRunner:
     """The jobs of one server, run on a pool as its slots free up. pool_factory(progress):
     the pool (pools.make_pool), which reports each job's progress to `progress`; that is
-    written to the database in batches."""
+    written to the database in batches. on_result: called on the event loop with a finished
+    job's page blobs."""
 
-    def __init__(self, clinic, pool_factory) -> None:
+    def __init__(self, clinic, pool_factory, on_result=lambda visit_id, blobs, stream: None) -> None:
         self.clinic = clinic
+        self.on_result = on_result  # (visit id, {name: bytes}, stream): tell its room, if open
         self.pool = pool_factory(self.progress)
         self.folder = clinic.config.data / "jobs"
         self._pending: dict[str, tuple[float, str]] = {}
@@ -305,7 +312,9 @@ class JobRunner:
             outcome = await self.pool.run(job_id, video, workdir, options)
             await asyncio.to_thread(self._flush)  # the last progress before the end
             if outcome.get("ok"):
-                await asyncio.to_thread(self._store, job_id, outcome)
+                visit_id = await asyncio.to_thread(self._store, job_id, outcome)
+                if visit_id is not None:
+                    self.on_result(visit_id, outcome["blobs"], outcome["stream"])
             else:
                 await asyncio.to_thread(self._failed, job_id, outcome["reason"], outcome["error"],
                                         worker=outcome.get("worker"))
@@ -334,20 +343,32 @@ class JobRunner:
             for segment in self.clinic.objects.open(key):
                 f.write(segment)
 
-    def _store(self, job_id: str, outcome: dict[str, Any]) -> None:
-        key = new_key()
-        with self.clinic.objects.writer(key) as w, open(outcome["session"], "rb") as f:
-            while chunk := f.read(1 << 20):
-                w.write(chunk)
-            info = w.commit()
+    def _store(self, job_id: str, outcome: dict[str, Any]) -> str | None:
+        """The run's session and page blobs kept -> the visit to tell (finish's answer)."""
+        stored: dict[str, tuple[str, str, int]] = {}
         try:
+            key = new_key()
+            with self.clinic.objects.writer(key) as w, open(outcome["session"], "rb") as f:
+                while chunk := f.read(1 << 20):
+                    w.write(chunk)
+                info = w.commit()
+            stored["session"] = (key, info.sha256, info.size)
+            for name, data in outcome["blobs"].items():
+                key = new_key()
+                info = self.clinic.objects.put(key, data)
+                stored[name] = (key, info.sha256, info.size)
             with self.clinic.db.session() as s:
-                new = finish(s, job_id, key, info.sha256, info.size, outcome["duration_s"],
-                             outcome["worker"])
+                visit_id = finish(s, job_id, stored, outcome["stream"], outcome["duration_s"],
+                                  outcome["worker"])
         except BaseException:
-            self.clinic.objects.delete(key)
+            self._forget(stored)
             raise
-        if not new:
+        if visit_id is None:
+            self._forget(stored)
+        return visit_id
+
+    def _forget(self, stored: dict[str, tuple[str, str, int]]) -> None:
+        for key, _, _ in stored.values():
             self.clinic.objects.delete(key)
 
     def _failed(self, job_id: str, code: str, error: str | None, cause: str = "",

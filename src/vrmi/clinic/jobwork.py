@@ -202,7 +202,7 @@ def _plain(e: VrmiError, video: Path) -> JobFailed:
 def process_video(video: Path, workdir: Path, options: dict[str, Any],
                   sink: Callable[[float], None]) -> dict[str, Any]:
     """Run one job on the video file; the session goes to workdir/SESSION. -> the outcome:
-    {"ok": True, "session": path, "duration_s", "report"} or {"ok": False, "reason": code,
+    {"ok": True, "session": path, "duration_s", "report", "blobs", "stream"} or {"ok": False, "reason": code,
     "error": sentence}. sink: the progress fraction, called as it moves."""
     from vrmi.pipeline.offline import ProcessOptions, process_recording
 
@@ -233,7 +233,18 @@ def process_video(video: Path, workdir: Path, options: dict[str, Any],
         return {"ok": False, "reason": "failed", "error": reason_text("failed", cause=str(e))}
     progress.set(_DONE)
     return {"ok": True, "session": str(workdir / SESSION), "duration_s": facts.duration_s,
-            "seconds": time.perf_counter() - started, "report": _finite(report)}
+            "seconds": time.perf_counter() - started, "report": _finite(report),
+            **page_blobs(workdir / SESSION)}
+
+
+def page_blobs(session: Path) -> dict[str, Any]:
+    """The session as the doctor's page loads it (pipeline.upload's blobs: the hand model,
+    poses, texture, key frames) and the stream's joints they are bound with, made here in the
+    job's process so the server loads no hand model for it."""
+    from vrmi.pipeline.upload import prepare_upload
+
+    upload = prepare_upload(session)
+    return {"blobs": upload.blobs, "stream": upload.stream}
 
 
 def _finite(report: dict[str, Any]) -> dict[str, Any]:

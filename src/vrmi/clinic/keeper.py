@@ -14,6 +14,7 @@ from vrmi.clinic import schema, visits
 from vrmi.clinic.access import Refusal
 from vrmi.clinic.objects import new_key
 from vrmi.errors import VrmiError
+from vrmi.streaming import wire
 from vrmi.streaming.errors import BlobRefused
 from vrmi.streaming.log import event
 
@@ -79,11 +80,14 @@ class VisitKeeper:
             pass
 
     def restore(self, room_id: str) -> dict[str, bytes]:
+        """The newest of each blob kind the visit holds, sent or made by a job: only what the
+        page loads (not the videos, photos and session files, which can be large)."""
         with self.clinic.db.session() as s:
             newest: dict[str, str] = {}
             for kind, key in s.execute(sa.select(schema.Recording.kind, schema.Recording.object_key)
                                        .where(schema.Recording.visit_id == room_id,
-                                              schema.Recording.source == "upload")
+                                              schema.Recording.source.in_(("upload", "job")),
+                                              schema.Recording.kind.in_(tuple(wire.BLOB_KINDS)))
                                        .order_by(schema.Recording.created_at)):
                 newest[kind] = key
         return {kind: self.clinic.objects.read(key) for kind, key in newest.items()}

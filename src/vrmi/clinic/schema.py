@@ -44,9 +44,10 @@ ROLES = ("clinician", "admin")
 # As the clinician sees them: stored (visits.TRANSITIONS) or live (visits.LIVE).
 VISIT_STATES = ("waiting", "connected", "recording", "processing", "ready", "closed")
 # What a visit's recordings hold: the relay's blob kinds, a live stream recorded as it came,
-# and a video and the two photos (palm, back) the patient's page uploaded (#15).
+# a video and the two photos (palm, back) the patient's page uploaded (#15), and the session
+# file a job made of the video (beside the blobs made of it for the doctor's page).
 RECORDING_KINDS = ("recording", "model", "texture", "keyframes", "meshes", "live", "video",
-                   "palm_photo", "back_photo")
+                   "palm_photo", "back_photo", "session")
 JOB_STATES = ("queued", "processing", "ready", "failed")
 
 

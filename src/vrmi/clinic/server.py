@@ -121,7 +121,15 @@ class ClinicServer:
         self.fits = LiveFits(self.registry, recorder=self.recorder)  # the browser's landmarks, fitted here
         self._sweeper: asyncio.Task | None = None
         self.jobs = JobRunner(self.clinic, partial(make_pool, config.scheduler,
-                                                   config.scheduler_tls, config.job_workers))
+                                                   config.scheduler_tls, config.job_workers),
+                              on_result=self._job_result)
+
+    def _job_result(self, visit_id: str, blobs: dict[str, bytes], stream: object) -> None:
+        """A job's page blobs to its visit's room, if open here (else they are restored when it
+        opens): a doctor watching sees the processed recording without reloading."""
+        room = self.registry.rooms.get(visit_id)
+        if room is not None:
+            room.adopt(blobs, stream)
 
     def _opened(self, room: Room) -> None:
         room.observers.append(self.recorder)

@@ -278,14 +278,35 @@ class Room:
                 self.stats["blobs_refused"] += 1
                 return [wire.encode_control({"kind": "refused", "blob": name,
                                              "sha256": digest.hex(), "reason": str(e)})]
-        old = self.blobs.get(name)
-        self.blobs[name] = Blob(digest.hex(), whole)
-        if old is not None:  # the new version's bytes were reserved with its offer
-            self.memory.release(len(old.data))
+        self._hold(name, digest.hex(), whole)
         self.stats[f"blobs_stored:{name}"] += 1
-        self.broadcast(wire.encode_control({"kind": "blob", "blob": name, "sha256": digest.hex(),
-                                            "size": len(whole)}), in_state=True)
         return [wire.encode_control({"kind": "stored", "blob": name, "sha256": digest.hex()})]
+
+    def _hold(self, name: str, digest: str, data: bytes) -> None:
+        """A whole, kept blob (its bytes reserved) in place of the last, told to the doctors."""
+        old = self.blobs.get(name)
+        self.blobs[name] = Blob(digest, data)
+        if old is not None:
+            self.memory.release(len(old.data))
+        self.broadcast(wire.encode_control({"kind": "blob", "blob": name, "sha256": digest,
+                                            "size": len(data)}), in_state=True)
+
+    def adopt(self, blobs: dict[str, bytes], stream: object) -> None:
+        """Blobs the server keeps already (a clinic job's result), held and told as a stored
+        upload is, not kept again. stream: the joints they are bound with, taken unless a
+        patient is connected (its hello's joints win)."""
+        if self.patient is None:
+            try:
+                self.stream = _check_stream(stream)
+            except WireError as e:
+                self.reject(e)
+                return
+        for name, data in blobs.items():
+            if self.memory.reserve(len(data)):
+                self._hold(name, hashlib.sha256(data).hexdigest(), data)
+            else:
+                self.reject(WireError(f"job result: no memory for the {name}"))
+        self.broadcast_state()
 
     def _control(self, msg: dict[str, Any]) -> list[bytes]:
         kind = msg["kind"]
