@@ -1,6 +1,7 @@
 """The joint fit over time (pose/temporal.py) on a short clip of exact skeleton motion seen
 through noisy detections: steadier and nearer the truth than the per-frame fit, lost frames
-filled and flagged, the recording's ends left lost, and the flag kept by a session file."""
+filled and flagged, the recording's ends left lost, and the flag kept by a session file; fast
+taps kept by the robust motion prior; filled frames neither refined nor counted as tracked."""
 
 import numpy as np
 
@@ -35,24 +36,32 @@ def _error_mm(fitter, params, truth):
     return 1000 * float(np.mean(np.linalg.norm(fitter.keypoints_camera(params) - truth, axis=-1)))
 
 
+def _seen(fitter, times, true, seed, lost=()):
+    """Noisy detections of the true motion (NaN in the lost frames) and the per-frame fit of
+    them, unsmoothed: (kp2d, world, per_frame)."""
+    true_kp = fitter.keypoints_camera(true)
+    rng = np.random.default_rng(seed)
+    kp2d = lbs.project(true_kp, K) + rng.normal(0, 1.5, (len(times), 21, 2))
+    world = true_kp - true_kp[:, :1] + rng.normal(0, 0.004, true_kp.shape)
+    kp2d[list(lost)], world[list(lost)] = np.nan, np.nan
+    tracker = FrameTracker(fitter, None)
+    per_frame = np.full_like(true, np.nan)
+    for i in range(len(times)):
+        if i in lost:
+            tracker.lost()
+        else:
+            per_frame[i] = tracker.step(Detection(kp2d[i], world[i], "right", 1.0), times[i])
+    return kp2d, world, per_frame
+
+
 def test_joint_fit_is_steadier_and_nearer_the_truth_and_fills_gaps(right_hand):
     art = build_articulation(right_hand)
     fitter = PoseFitter(right_hand, art, right_hand.mean_shape(), K)
     times, true = _clip(art, 36)
     true_kp = fitter.keypoints_camera(true)
-    rng = np.random.default_rng(7)
-    kp2d = lbs.project(true_kp, K) + rng.normal(0, 1.5, (len(times), 21, 2))
-    world = true_kp - true_kp[:, :1] + rng.normal(0, 0.004, true_kp.shape)
-    lost = np.zeros(len(times), dtype=bool)
-    lost[[0, 1, 17, 18, 19]] = True  # two at the start (stay lost), three in the middle (filled)
-    kp2d[lost], world[lost] = np.nan, np.nan
-    tracker = FrameTracker(fitter, None)  # the per-frame fit, unsmoothed
-    per_frame = np.full_like(true, np.nan)
-    for i in range(len(times)):
-        if lost[i]:
-            tracker.lost()
-        else:
-            per_frame[i] = tracker.step(Detection(kp2d[i], world[i], "right", 1.0), times[i])
+    # two lost at the start (stay lost), three in the middle (filled)
+    kp2d, world, per_frame = _seen(fitter, times, true, 7, lost=(0, 1, 17, 18, 19))
+    lost = np.isnan(kp2d).all(axis=(1, 2))
 
     fit = fit_sequence(fitter, times, kp2d, world, per_frame, TemporalWeights())
 
@@ -88,3 +97,80 @@ def test_a_filled_frame_survives_a_session_file_and_old_messages_read_as_seen(tm
     old = codec.frame_to_json(frame, right_hand.num_joints)
     del old["filled"]
     assert not codec.frame_from_json(old, right_hand.num_joints).filled
+
+
+def _taps(art, n):
+    """(N, P) the fingers closing and opening at 2.5 Hz (a tapping test's pace), the hand still."""
+    t = np.arange(n) / FPS
+    p = np.zeros((n, NUM_PARAMS))
+    p[:, 0:3] = [0.0, 0.0, np.pi]
+    p[:, 3:6] = [0.0, 0.05, 0.45]
+    grip = 0.5 - 0.5 * np.cos(2 * np.pi * 2.5 * t)
+    p[:, 6:] = art.lower[6:] + (0.15 + 0.55 * grip[:, None]) * (art.upper[6:] - art.lower[6:])
+    return t, art.clip(p)
+
+
+def test_the_robust_motion_prior_keeps_fast_taps_the_gaussian_one_flattens(right_hand):
+    """A 2.5 Hz tap's reversal is a large, rare acceleration, jitter a small one everywhere:
+    under the Cauchy loss the taps keep their amplitude (the Gaussian prior of the same weight
+    cuts it), and the jitter still falls well below the per-frame fit's."""
+    art = build_articulation(right_hand)
+    fitter = PoseFitter(right_hand, art, right_hand.mean_shape(), K)
+    times, true = _taps(art, 30)
+    kp2d, world, per_frame = _seen(fitter, times, true, 3)
+    robust = fit_sequence(fitter, times, kp2d, world, per_frame, TemporalWeights()).params
+    gaussian = fit_sequence(fitter, times, kp2d, world, per_frame,
+                            TemporalWeights(accel_robust=0.0)).params
+
+    def amplitude_mm(params):  # the index tip's swing relative to the wrist
+        kp = fitter.keypoints_camera(params)
+        tip = kp[:, 8] - kp[:, 0]
+        return 1000 * float(np.linalg.norm(tip.max(0) - tip.min(0)))
+
+    truth = amplitude_mm(true)
+    assert abs(amplitude_mm(robust) - truth) < 0.5 * abs(amplitude_mm(gaussian) - truth)
+    assert abs(amplitude_mm(robust) - truth) < 0.15 * truth
+    assert _jitter_mm(fitter, robust) < 0.7 * _jitter_mm(fitter, per_frame)
+
+
+def test_refine_track_neither_refines_nor_offers_a_filled_frame(right_hand):
+    """A filled frame has no detection: no image evidence of the hand to refine it on, nor to
+    take its texture from."""
+    from vrmi.pose.refine import refine_track
+    from vrmi.records import PoseFrame
+
+    rest = right_hand.rest(right_hand.mean_shape())
+    quats = np.tile([0, 0, 0, 1.0], (right_hand.num_joints, 1))
+    frames = [PoseFrame(i, i / FPS, True, 0.0 if i == 2 else 0.9, quats, np.array([0, 0, 0.45]),
+                        filled=i == 2) for i in range(4)]
+    images = [np.zeros((480, 640, 3), np.uint8) for _ in frames]
+    asked = []
+    refined, count = refine_track(right_hand, rest, K, images, frames,
+                                  build_articulation(right_hand).moving_joints, every=2,
+                                  also=lambda f, image: asked.append(f.index) is not None)
+    assert asked == [0, 1, 3]
+    assert refined[2].filled and np.array_equal(refined[2].quats, quats)
+
+
+def test_evaluate_does_not_count_a_filled_frame_as_tracked(tmp_path, right_hand):
+    from vrmi.evaluate import evaluate
+    from vrmi.evaluate.metrics import session_keypoints
+    from vrmi.recording import SessionWriter, open_session
+    from vrmi.records import Intrinsics, PoseFrame, SessionHeader
+
+    header = SessionHeader("anny", "right", np.zeros(right_hand.num_betas), 1.0, "model-average",
+                           right_hand.joint_names, right_hand.parents,
+                           Intrinsics(560, 560, 320, 240, 640, 480), 30.0)
+    quats = np.tile([0, 0, 0, 1.0], (right_hand.num_joints, 1))
+    with SessionWriter(tmp_path / "s.mcap", header) as w:
+        for i in range(6):
+            seen = i != 0
+            w.write_pose(PoseFrame(i, i / FPS, seen, 0.9 if seen else 0.0, quats if seen else None,
+                                   np.array([0, 0, 0.45]) if seen else None, filled=i == 4))
+    session = open_session(tmp_path / "s.mcap")
+    kp3d, kp2d = session_keypoints(session)
+    np.savez(tmp_path / "truth.npz", times=np.arange(6) / FPS, keypoints3d=np.nan_to_num(kp3d),
+             keypoints2d=np.nan_to_num(kp2d))
+    ev = evaluate(session, tmp_path)
+    assert ev["frames_tracked_ratio"] == 4 / 6 and ev["frames_filled_ratio"] == 1 / 6
+    assert ev["mpjpe_mm"] < 1e-6

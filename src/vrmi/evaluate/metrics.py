@@ -48,7 +48,9 @@ def session_keypoints(session: Session, mano_path: str | None = None) -> tuple[n
 
 
 def evaluate(session: Session, truth_dir: str | Path) -> dict:
-    """mpjpe_mm, pa_mpjpe_mm, keypoints2d_px_mean (tracked frames) and frames_tracked_ratio."""
+    """mpjpe_mm, pa_mpjpe_mm, keypoints2d_px_mean (over every frame with a pose, filled ones
+    included: what the user gets), frames_tracked_ratio (frames the hand was seen in: a frame
+    the motion prior filled is not tracked) and frames_filled_ratio."""
     path = Path(truth_dir) / "truth.npz"
     try:
         truth = np.load(path)
@@ -58,12 +60,14 @@ def evaluate(session: Session, truth_dir: str | Path) -> dict:
         raise VrmiError(f"{path}: {len(truth['times'])} frames of truth, session has {len(session)}")
     kp3d, kp2d = session_keypoints(session)
     ok = session.tracked
+    filled = np.array([f.filled for f in session.frames], dtype=bool)
     if not ok.any():
         raise VrmiError(f"{session.path}: no tracked frame to evaluate")
     return {
         "mpjpe_mm": 1000 * mpjpe(kp3d[ok], truth["keypoints3d"][ok]),
         "pa_mpjpe_mm": 1000 * pa_mpjpe(kp3d[ok], truth["keypoints3d"][ok]),
         "keypoints2d_px_mean": float(np.linalg.norm(kp2d[ok] - truth["keypoints2d"][ok], axis=-1).mean()),
-        "frames_tracked_ratio": float(ok.mean()),
+        "frames_tracked_ratio": float((ok & ~filled).mean()),
+        "frames_filled_ratio": float(filled.mean()),
         "frames": int(len(ok)),
     }

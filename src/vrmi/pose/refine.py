@@ -363,8 +363,9 @@ def refine_track(model: HandModel, rest: RestHand, K: np.ndarray, images: Iterab
     corrections of those improved (per joint R <- R exp([d]x), and the translation) are
     interpolated in time over the frames between two of them, and held for up to `every`
     frames before the first and after the last of a tracked stretch. Frames farther from a kept
-    refinement, and lost frames, stay as they are. progress(done, total) is called after each
-    frame read.
+    refinement, and lost frames, stay as they are. A frame the motion prior filled (no
+    detection: the hand hidden or blurred) is neither refined nor offered to also; it takes the
+    corrections around it. progress(done, total) is called after each frame read.
     """
     samples: dict[int, np.ndarray] = {}  # position in frames -> correction (3J + 3,)
     count = 0
@@ -372,7 +373,7 @@ def refine_track(model: HandModel, rest: RestHand, K: np.ndarray, images: Iterab
         count += 1
         if progress:
             progress(count, len(frames))
-        if not f.tracked:
+        if not f.tracked or f.filled:  # filled: the hand was not detected there, its pose is a guess
             continue
         picked = also is not None and also(f, image)  # asked of every tracked frame
         if f.index % every and not picked:

@@ -5,23 +5,28 @@ a pixel or so from frame to frame: the fit passed that on, and the causal One Eu
 that calms it lags behind the hand. Once a recording is complete, every frame is solved at
 once, with the recording's one shape:
 
-    min  sum_i |fit.py's terms at frame i|^2                        (frames with a detection)
-       + w_acc^2 sum_i |acceleration of the 21 keypoints at i|^2    (m/s^2: the motion prior)
-       + w_dof^2 sum_i |acceleration of the 22 finger angles|^2     (rad/s^2: what no keypoint shows)
+    min  sum_i |fit.py's terms at frame i|^2                      (frames with a detection)
+       + w_acc^2 sum_i,k rho(|acceleration of keypoint k at i|)   (m/s^2: the motion prior)
+       + w_dof^2 sum_i,d rho(|acceleration of finger angle d|)    (rad/s^2: what no keypoint shows)
 
 within the joint limits, the reprojection under a Huber loss (a swapped fingertip in one
-frame is outvoted by its neighbours instead of bending the pose). The motion prior ties a
-frame to two neighbours on each side, so the normal equations are banded (3 x 28 wide) and a
-projected Levenberg-Marquardt step is one banded Cholesky solve (compiled): linear in the recording's
-length. A frame borrows evidence from the frames after it as much as from those before, so
-there is no lag. Lost frames between two tracked ones at most max_gap_s apart have no data
-term: the motion prior fills them, and they are marked as filled; longer gaps and the
-recording's ends stay lost.
+frame is outvoted by its neighbours instead of bending the pose). rho is Cauchy's loss
+(a0^2 log(1 + (a / a0)^2), by reweighted least squares): jitter is small and everywhere and
+costs as under a Gaussian, a real reversal (a tap, the turn at a fist's extreme) is large and
+rare and costs little more, so it is not flattened. Cauchy's loss has local minima: it
+starts from the Gaussian prior's solution, where a one-frame spike of the per-frame fit is
+already smoothed away (from the per-frame fit it would keep every spike as a "fast motion").
+The motion prior ties a frame to two neighbours on each side, so the normal equations are
+banded (3 x 28 wide) and a projected Levenberg-Marquardt step is one banded Cholesky solve
+(compiled): linear in the recording's length. A frame borrows evidence from the frames
+after it as much as from those before, so there is no lag. Lost frames between two tracked
+ones at most max_gap_s apart have no data term: the motion prior fills them, and they are
+marked as filled; longer gaps and the recording's ends stay lost.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
@@ -30,17 +35,26 @@ from scipy.spatial.transform import Rotation, Slerp
 from vrmi.pose.fit import PoseFitter
 
 DEFAULT_DT = 1 / 30  # seconds between frames whose times do not increase (an image folder)
+ANGLE_PER_ACCEL = 50.0  # rad/s^2 of a finger angle counted as 1 m/s^2 by the robust loss's scale
 
 
 @dataclass(frozen=True)
 class TemporalWeights:
-    # bench/pose.py's two samples and bench/clinical.py (4 s clips): at 1, 2.8x / 5x the true
-    # jitter, clinical angle error 7.7 degrees (per frame 7.9), tapping amplitude 44 % short
-    # (33 %); at 3, 1.7x / 2.7x but 8.3 degrees and 64 % short: a Gaussian motion prior flattens
-    # fast taps, so the clinical figures chose 1; 10 over-smoothed the mesh too (+0.7 px).
-    accel: float = 1.0  # px-equivalent per m/s^2 of a keypoint's acceleration
+    # bench/pose.py's two samples and bench/clinical.py's 4 s clips, in one run (per frame;
+    # Gaussian prior at 1, the previous default; this one): jitter 12x / 38x, 2.8x / 5.0x,
+    # 1.3x / 2.0x the truth's (95th percentile 10x / 50x, 1.3x / 1.6x, 0.8x / 0.7x); PA-MPJPE
+    # 7.6, 6.5, 5.9 mm; tapping amplitude 33, 44, 30 % short; TAM error 22, 37, 15 degrees; ROM
+    # extreme error at most 42, 46, 42; angle error 7.9, 7.7, 8.0. A Gaussian prior flattens
+    # the 2.5 Hz taps (at weight 3: 64 % short); Cauchy from the per-frame start matched per
+    # frame's ROM and TAM only by keeping its one-frame spikes (95th percentile 4x / 16x). The
+    # clinical figures rest on a few extremes of one clip each and move by +-10 degrees between
+    # neighbouring weights (accel 4 or 7, scale 0.7 or 1.5): 5 and 1 sit mid-way.
+    accel: float = 5.0  # px-equivalent per m/s^2 of a keypoint's acceleration
     finger_accel: float = 0.02  # per rad/s^2 of a finger angle's acceleration
     huber_px: float = 4.0  # reprojection beyond this costs linearly
+    # Cauchy scale of the motion prior, m/s^2 (ANGLE_PER_ACCEL times it in rad/s^2 for the
+    # angles): a tap's reversal (~10 m/s^2 at a fingertip) costs little more than jitter; 0: Gaussian
+    accel_robust: float = 1.0
     max_gap_s: float = 0.5  # lost stretches up to this long between tracked frames are filled
     iterations: int = 8
 
@@ -129,22 +143,47 @@ class _Problem:
             out.append(s)
         return out
 
-    def _accel(self, state: dict) -> tuple[np.ndarray, np.ndarray]:
+    def _raw_accel(self, state: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Per triple of neighbours, the keypoints' (M', 63) m/s^2 and finger angles' (M', 22)
+        rad/s^2 accelerations."""
         c, k = self.coef, self.centres
         kp, fingers = state["kp"], state["params"][:, 6:]
-        ra = self.w.accel * sum(c[:, q, None] * kp[k - 1 + q] for q in range(3))
-        rf = self.w.finger_accel * sum(c[:, q, None] * fingers[k - 1 + q] for q in range(3))
+        return (sum(c[:, q, None] * kp[k - 1 + q] for q in range(3)),
+                sum(c[:, q, None] * fingers[k - 1 + q] for q in range(3)))
+
+    def accel_scale(self, state: dict) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per keypoint (its 3 rows) and finger angle of each acceleration term, the row scale
+        making its square Cauchy's loss (IRLS); None: Gaussian."""
+        a0 = self.w.accel_robust
+        if not a0 or not len(self.centres):
+            return None
+        kp, fingers = self._raw_accel(state)
+        size = np.linalg.norm(kp.reshape(-1, 21, 3), axis=2) / a0
+        turn = np.abs(fingers) / (ANGLE_PER_ACCEL * a0)
+        return np.repeat(1 / np.sqrt(1 + size ** 2), 3, axis=1), 1 / np.sqrt(1 + turn ** 2)
+
+    def _accel(self, state: dict, robust: tuple | None) -> tuple[np.ndarray, np.ndarray]:
+        kp, fingers = self._raw_accel(state)
+        ra, rf = self.w.accel * kp, self.w.finger_accel * fingers
+        if robust is not None:
+            ra, rf = ra * robust[0], rf * robust[1]
         return ra, rf
 
-    def cost(self, state: dict, scale: list) -> float:
+    def scales(self, state: dict) -> tuple[list, tuple | None]:
+        """The IRLS row scales at state: the reprojection's (Huber) and the motion prior's."""
+        return self.huber_scale(state), self.accel_scale(state)
+
+    def cost(self, state: dict, scales: tuple) -> float:
+        scale, robust = scales
         total = sum(float(np.sum((d[0] * s) ** 2)) for d, s in zip(state["data"], scale) if d is not None)
         if len(self.centres):
-            ra, rf = self._accel(state)
+            ra, rf = self._accel(state, robust)
             total += float(np.sum(ra ** 2) + np.sum(rf ** 2))
         return total
 
-    def normal_equations(self, state: dict, scale: list) -> tuple[np.ndarray, np.ndarray]:
+    def normal_equations(self, state: dict, scales: tuple) -> tuple[np.ndarray, np.ndarray]:
         """Blocks (M, 3, P, P) of J^T J ([j, d]: frame j with frame j + d) and J^T r (M, P)."""
+        scale, robust = scales
         m, P = state["params"].shape
         blocks = np.zeros((m, 3, P, P))
         grad = np.zeros((m, P))
@@ -155,17 +194,18 @@ class _Problem:
                 grad[j] += jr @ r
         if not len(self.centres):
             return blocks, grad
-        ra, rf = self._accel(state)
+        ra, rf = self._accel(state, robust)
         c, k, wa, wf = self.coef, self.centres, self.w.accel, self.w.finger_accel
+        sa, sf = robust if robust is not None else (np.ones_like(ra), np.ones_like(rf))
         jac = state["jac"]
         for a in range(3):
-            ja = wa * c[:, a, None, None] * jac[k - 1 + a]
+            ja = wa * c[:, a, None, None] * jac[k - 1 + a] * sa[:, None, :]
             grad[k - 1 + a] += (ja @ ra[:, :, None])[:, :, 0]
-            grad[k - 1 + a, 6:] += wf * c[:, a, None] * rf
+            grad[k - 1 + a, 6:] += wf * c[:, a, None] * sf * rf
             for b in range(a, 3):
-                jb = wa * c[:, b, None, None] * jac[k - 1 + b]
+                jb = wa * c[:, b, None, None] * jac[k - 1 + b] * sa[:, None, :]
                 blocks[k - 1 + a, b - a] += ja @ jb.transpose(0, 2, 1)
-                diag = (wf ** 2 * c[:, a] * c[:, b])[:, None]
+                diag = wf ** 2 * c[:, a, None] * c[:, b, None] * sf ** 2
                 f = 6 + np.arange(P - 6)
                 blocks[(k - 1 + a)[:, None], b - a, f, f] += diag
         return blocks, grad
@@ -220,7 +260,7 @@ def _solve(problem: _Problem, start: np.ndarray, lower: np.ndarray, upper: np.nd
     """Projected Levenberg-Marquardt over all active frames at once."""
     x = np.minimum(np.maximum(start, lower), upper)
     state = problem.evaluate(x)
-    scale = problem.huber_scale(state)
+    scale = problem.scales(state)
     cost = problem.cost(state, scale)
     lam = 1e-3
     for _ in range(problem.w.iterations):
@@ -237,7 +277,7 @@ def _solve(problem: _Problem, start: np.ndarray, lower: np.ndarray, upper: np.nd
         if c_new < cost:
             gain = cost - c_new
             x, state = cand["params"], cand
-            scale = problem.huber_scale(state)
+            scale = problem.scales(state)
             cost = problem.cost(state, scale)
             lam = max(lam / 3, 1e-7)
             if gain < 1e-4 * cost:
@@ -259,6 +299,12 @@ def fit_sequence(fitter: PoseFitter, times: np.ndarray, kp2d: np.ndarray, world:
     if not seen.any():
         return TemporalFit(out, fill)
     start = _interpolate(params, times, seen, fill)[active]
-    problem = _Problem(fitter, times, kp2d, world, seen, active, weights)
-    out[active] = _solve(problem, start, fitter.art.lower, fitter.art.upper)
+    x = start
+    stages = [weights]
+    if weights.accel_robust:  # graduated: from the Gaussian fit, where a lone spike is gone
+        stages.insert(0, replace(weights, accel_robust=0.0))
+    for w in stages:
+        problem = _Problem(fitter, times, kp2d, world, seen, active, w)
+        x = _solve(problem, x, fitter.art.lower, fitter.art.upper)
+    out[active] = x
     return TemporalFit(out, fill)
