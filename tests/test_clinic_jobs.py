@@ -225,8 +225,10 @@ def test_a_restart_runs_again_what_was_processing_and_stores_one_result(tmp_path
         again = await ended(server, retry["id"])
         assert again.state == "ready" and again.result_id == job.result_id
         with server.clinic.db.session() as s:
-            made = s.scalars(sa.select(schema.Recording.id).where(schema.Recording.source == "job")).all()
-        assert made == [job.result_id]
+            made = s.execute(sa.select(schema.Recording.id, schema.Recording.kind)
+                             .where(schema.Recording.source == "job")).all()
+        assert [i for i, kind in made if kind == "session"] == [job.result_id]
+        assert sorted(kind for _, kind in made) == ["keyframes", "model", "recording", "session"]  # once each
 
     serve(tmp_path, database_url, first)
     assert job_row_after(tmp_path, database_url, state["job"]) == "processing"

@@ -322,7 +322,7 @@ def test_the_hand_length_sent_with_the_video_reaches_its_job_and_the_page_sees_i
         assert job == {"state": "ready", "progress": 1.0, "reason": None, "error": None}
         assert "processing" in seen or "queued" in seen
         status, v = await b.call("GET", f"/api/visits/{visit_id}")
-        (result,) = [r for r in v["recordings"] if r["source"] == "job"]
+        (result,) = [r for r in v["recordings"] if r["source"] == "job" and r["kind"] == "session"]
         status, data = await b.call("GET", f"/api/recordings/{result['id']}")
         (tmp_path / "s.mcap").write_bytes(data)
         h = open_session(tmp_path / "s.mcap").hand_header()

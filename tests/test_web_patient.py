@@ -491,8 +491,10 @@ def test_the_processing_reaches_the_page_and_a_failure_is_recorded_again(clinic,
     (first,) = clinic.call(clinic.clinician_view(visit_id))["jobs"]
     assert first["error"] == failed["job"]["error"] and first["reason"] == failed["job"]["reason"]
     print(f"the job failed: {first['reason']}")
-    # The capture again (its palm step may be done at its first look: the video is still good).
-    assert (again["screen"], again["job"], again["jobKey"]) == ("capture", None, None)
+    # The capture began again (the until above saw its screen; its one palm step may be done at
+    # its first look, the video being still good, and the page on to the next screen): the
+    # failure's notice is gone with the old recording.
+    assert again["screen"] in ("capture", "done") and (again["job"], again["jobKey"]) == (None, None)
     assert upload_options(clinic, visit_id) == [{"hand_length_mm": 176.0}]
 
 
