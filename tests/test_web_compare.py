@@ -166,7 +166,8 @@ def test_side_by_side(clinic, tmp_path, right_hand, left_hand, monkeypatch):  # 
         assert s["compare"] is None and "recording: frame 0" in s["compareError"], s["compareError"]
         page.ask(text="#compare-error", expect="the first recording plays on alone",
                  shot=str(shots / "c0-broken.png"))
-        assert "could not be shown" in page.until("s.rendered > 0")["status"]  # the status line says it too
+        # The status line says it too (it is redrawn every tenth frame: waited for, not raced).
+        page.until("s.status.includes('could not be shown')", 10)
         later = page.until(f"s.rendered > {s['rendered'] + 20} && s.elapsedUs !== {s['elapsedUs']}")
         assert not later["paused"] and later["handScreen"] is not None
 
