@@ -398,6 +398,15 @@ def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path
     assert clinic.server.fits.step_ms, "the server fitted nothing"
 
 
+def eventually(read, timeout_s: float = 10.0):
+    """read() once it gives something, or its last answer after timeout_s (a make test run saw
+    the upload's row missing just after the page said it was sent; not seen again alone)."""
+    end = time.monotonic() + timeout_s
+    while not (got := read()) and time.monotonic() < end:
+        time.sleep(0.2)
+    return got
+
+
 def upload_options(clinic: Clinic, visit_id: str) -> list[dict]:
     with clinic.server.clinic.db.session() as s:
         return list(s.scalars(sa.select(schema.Upload.options).where(
@@ -447,7 +456,7 @@ def test_no_card_in_the_photo_is_said_plainly_and_the_average_used(clinic, cards
     told, done = stats[-3], stats[-1]
     assert told["card"] == {"found": False, "reason": "no_card"} and told["screen"] == "card"
     assert done["length"] == {"mm": None, "source": "no-card"}
-    assert upload_options(clinic, visit_id) == [{}]  # the model's average: "relative" sizes
+    assert eventually(lambda: upload_options(clinic, visit_id)) == [{}]  # the model's average
 
 
 def side_in(video: Path) -> str:
