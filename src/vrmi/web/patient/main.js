@@ -311,6 +311,8 @@ function renderJob() {
   $('job-bar').hidden = !job || job.state !== 'processing';
   $('job-bar').value = status.vars.percent ?? 0;
   $('job-again').hidden = !status.again;
+  // Not "you are done" above a request to record again.
+  say(state, $('done-title'), status.again ? 'doneTitleAgain' : 'doneTitle');
   return status;
 }
 

@@ -86,6 +86,7 @@ export default {
   cardType: 'Type the length instead',
   // The end: what was taken, the hand's length, then the clinic's processing
   doneTitle: 'Thank you, you are done',
+  doneTitleAgain: 'One more recording, please',
   doneBoth: 'Your hand was filmed and both photos were taken: the palm and the back. {clinic} will look at them.',
   donePalm: 'Your hand was filmed and a photo of your palm was taken. {clinic} will look at them.',
   doneBack: 'Your hand was filmed and a photo of the back of your hand was taken. {clinic} will look at them.',

@@ -56,6 +56,7 @@ export default {
   cardAgain: 'Reprendre la photo',
   cardType: 'Saisir la longueur à la place',
   doneTitle: 'Merci, c\'est terminé',
+  doneTitleAgain: 'Encore un enregistrement, s\'il vous plaît',
   doneBoth: 'Votre main a été filmée et les deux photos ont été prises : la paume et le dos. {clinic} les examinera.',
   donePalm: 'Votre main a été filmée et une photo de votre paume a été prise. {clinic} les examinera.',
   doneBack: 'Votre main a été filmée et une photo du dos de votre main a été prise. {clinic} les examinera.',
