@@ -101,7 +101,12 @@ def test_a_video_becomes_a_session_of_its_visit(tmp_path, database_url, sample):
         assert shown["state"] == "ready", shown
         steps = [p for state, p, _ in seen if state == "processing"]
         assert len(set(steps)) >= 3 and steps == sorted(steps) and 0 < steps[-1] < 1
-        assert {v for *_, v in seen[:-1]} == {"processing"} and visit["visit"]["state"] == "ready"
+        assert {v for *_, v in seen[:-1]} == {"processing"}
+        # The visit is ready with its job: PostgreSQL (read committed) may read the visit's row
+        # before the job's end commits and the job after, within the one request; the next shows it.
+        if visit["visit"]["state"] != "ready":
+            status, visit = await b.call("GET", f"/api/visits/{vid}")
+        assert visit["visit"]["state"] == "ready"
         assert shown["progress"] == 1.0 and shown["error"] is None and shown["worker"] == "local"
         results = {r["kind"]: r for r in visit["recordings"] if r["source"] == "job"}
         result = results["session"]
