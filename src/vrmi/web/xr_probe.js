@@ -53,12 +53,12 @@ function xrView(state) {
 // The copy's bones take the first hand's pose just before it is drawn (a frame late: the
 // cost of posing and skinning a second hand is the same).
 function secondHand(state) {
-  const { hand, scene } = state;
+  const { hand } = state;
   if (!hand.mesh || state.xr.benchHand) return Boolean(state.xr.benchHand);
   const copy = clone(hand.scene);
   state.xr.benchHand = copy;
   copy.position.x += 0.2;
-  scene.recenter.add(copy);
+  hand.recenter.add(copy); // beside the first, framed with it
   let mesh = null;
   copy.traverse((o) => { if (o.isSkinnedMesh) mesh = o; });
   const pairs = hand.mesh.skeleton.bones.map((b, i) => [b, mesh.skeleton.bones[i]]);
