@@ -13,3 +13,8 @@ export async function call(state, method, path, body) {
     return [0, { error: 'the clinic cannot be reached; check the connection' }];
   }
 }
+
+/** The visit's stored recording the page plays (recordings: the visit's list, sha: the
+ * SHA-256 of the recording blob loaded), or undefined for a live stream or an old upload. */
+export const playedRecording = (recordings, sha) => recordings.find((r) => r.kind === 'recording'
+  && r.sha256 === sha);

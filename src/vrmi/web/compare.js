@@ -7,7 +7,7 @@
 // recordings (GET /api/recordings/ID), its bones bound by the first hand's joint list.
 import * as THREE from 'three';
 import * as wire from './wire.js';
-import { call } from './api.js';
+import { call, playedRecording } from './api.js';
 import { decodeImage } from './images.js';
 import { disposeHand, parseModel, placeModel, wearTexture } from './model.js';
 import { bisect, ends, frames, pairAt, seek } from './playback.js';
@@ -245,9 +245,8 @@ function describeA(state) {
   return a ? `this visit · recorded ${new Date(a.created_at).toLocaleTimeString()}` : 'the hand playing';
 }
 
-// The stored recording the first hand plays (the room's, by its SHA-256), or undefined.
-const recordingA = (state) => state.clinic.recordings.find((r) => r.kind === 'recording'
-  && r.sha256 === state.frames.recordingSha);
+// The stored recording the first hand plays, or undefined.
+const recordingA = (state) => playedRecording(state.clinic.recordings, state.frames.recordingSha);
 
 /** The stored measures of the recording playing ([{kind, value, t_us}]; [] until they come or
  * when it is no stored recording), fetched once per recording for the headset's panel. */

@@ -3,6 +3,7 @@
 // video as parent (a processed upload). It follows the player's time: a recording's frame
 // times are seconds from the video's first frame (frame i at i / fps), so the video's time is
 // the playback time. Hidden without a video (a live stream, an old upload, the relay alone).
+import { playedRecording } from './api.js';
 import { fitToWindow } from './scene.js';
 
 const $ = (id) => document.getElementById(id);
@@ -40,7 +41,7 @@ export function bindVideo(state) {
 
 /** The video the recording played was made from, in the visit's recordings: its id, or null. */
 export function videoOf(recordings, recordingSha) {
-  const played = recordings.find((r) => r.kind === 'recording' && r.sha256 === recordingSha);
+  const played = playedRecording(recordings, recordingSha);
   const video = played?.parent_id && recordings.find((r) => r.id === played.parent_id);
   return video && video.kind === 'video' ? video.id : null;
 }
