@@ -374,6 +374,7 @@ def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path
     visit_id, secret = clinic.invite()
     token = clinic.server.clinic.grants.issue(visit_id, "doctor", 600)
     seen: dict = {}
+    leave = asyncio.Event()  # the page sends only while a doctor watches: stay until it has sent
 
     async def watch() -> None:
         pin = aiohttp.Fingerprint(bytes.fromhex(clinic.server.relay.fingerprint))
@@ -382,6 +383,7 @@ def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path
                                        protocols=("vrmi.1", f"bearer.{token}"))
             seen["state"] = await doctor_until(ws, lambda k, m: k == "state" and m["stream"], 90)
             seen["pose"] = await doctor_until(ws, lambda k, p: k == "pose" and p.tracked, 90)
+            await asyncio.wait_for(leave.wait(), 300)
             await ws.close()
 
     watching = asyncio.run_coroutine_threadsafe(watch(), clinic.loop)  # the doctor first
@@ -391,6 +393,7 @@ def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path
         {"tap": "#consent-yes"},
         {"until": "s.liveSent >= 6", "timeout_ms": 120_000},
     ]}, timeout_s=300)
+    clinic.loop.call_soon_threadsafe(leave.set)
     watching.result(180)
     assert out["stats"][-1]["liveSent"] >= 6
     assert seen["state"]["stream"]["side"] in ("right", "left")
