@@ -103,6 +103,7 @@ def test_a_video_in_parts_becomes_the_visits_recording(tmp_path, database_url):
         assert await dev.offset(url) == 0
         assert await dev.patch(url, 0, video[:5 * MIB]) == (204, str(5 * MIB))
         assert await dev.offset(url) == 5 * MIB
+        assert (await device_visit(dev))["received"] == []  # not whole: not received
         assert (await dev.patch(url, 4 * MIB, video[4 * MIB:]))[0] == 409  # not where it is
         status, _, text = await dev.call("PATCH", url, b"x", **{"Upload-Offset": str(5 * MIB),
                                                                  "Content-Type": "text/plain"})
@@ -114,6 +115,8 @@ def test_a_video_in_parts_becomes_the_visits_recording(tmp_path, database_url):
         assert (rec["kind"], rec["source"], rec["size"]) == ("video", "upload", len(video))
         assert rec["sha256"] == hashlib.sha256(video).hexdigest()
         assert started == [rec["id"]]
+        # The page says "received" only of what the clinic lists by the SHA-256 it computed.
+        assert (await device_visit(dev))["received"] == [hashlib.sha256(video).hexdigest()]
         status, data = await b.call("GET", f"/api/recordings/{rec['id']}")
         assert status == 200 and data == video
         # A photo is an upload too, of its own kind.
@@ -225,6 +228,37 @@ def test_a_cut_body_keeps_what_came_and_a_restart_answers_it(tmp_path, database_
         assert not (server.clinic.uploads.root / url2.rsplit("/", 1)[1]).exists()
         status, _, text = await dev.call("DELETE", url)
         assert status == 409 and "already received" in text
+
+    run(tmp_path, database_url, first, again)
+
+
+def test_every_byte_held_but_not_made_whole_is_made_whole_by_the_head(tmp_path, database_url):
+    """The server stopped after an upload's last append, before it was made whole: the
+    client's HEAD then answers every byte, on which tus-js-client calls the upload done and
+    sends nothing more, so that HEAD makes it the visit's recording and starts its job."""
+    video = WEBM + os.urandom(MIB)
+    started: list[str] = []
+
+    async def queued(recording_id: str, options: dict) -> None:  # in place of the job
+        started.append(recording_id)
+
+    async def first(server, b):
+        visit_id, dev = await visit_and_device(server, b, b.http)
+        url = await dev.create(len(video))
+        server.clinic.uploads.append(url.rsplit("/", 1)[1], 0, video)  # as PATCH appends it
+        return {"url": url, "device": dev.credential, "visit": visit_id}
+
+    async def again(server, b, state):
+        server.video_uploaded = queued
+        dev = Device(server, b.http, state["device"])
+        assert await dev.offset(state["url"]) == len(video)
+        assert await b.sign_in("ada") == 200
+        status, v = await b.call("GET", f"/api/visits/{state['visit']}")
+        (rec,) = v["recordings"]
+        assert rec["kind"] == "video" and rec["sha256"] == hashlib.sha256(video).hexdigest()
+        assert started == [rec["id"]]
+        assert await dev.offset(state["url"]) == len(video)  # the receipt answers it since
+        assert started == [rec["id"]]
 
     run(tmp_path, database_url, first, again)
 

@@ -53,10 +53,16 @@ class Clinic:
         # tests add: the texture off (seconds, not minutes, on this CPU), the hand asked for.
         self.asked: list[dict] = []
         self.extra: list[dict] = []
+        # Set by a test: the next video, once whole, is not listed to the device as received
+        # (its receipt undone), as if the clinic had lost it; the page must send it again.
+        self.unlist_next = False
         queue = self.server.video_uploaded
 
         async def video_uploaded(recording_id: str, options: dict) -> dict:
             self.asked.append(options)
+            if self.unlist_next:
+                self.unlist_next = False
+                self.unlist(recording_id)
             extra = self.extra.pop(0) if self.extra else {}
             return await queue(recording_id, options | {"texture": False} | extra)
 
@@ -65,6 +71,12 @@ class Clinic:
         with self.server.clinic.db.session() as s:
             self.clinician = accounts.add_clinician(s, "ada", CLINICIAN, PASSWORD).id
             s.add(schema.Setting(key="clinic_name", value={"name": CLINIC}))
+
+    def unlist(self, recording_id: str) -> None:
+        with self.server.clinic.db.session() as s:
+            r = s.get_one(schema.Recording, recording_id)
+            s.execute(sa.update(schema.Upload).where(
+                schema.Upload.visit_id == r.visit_id, schema.Upload.sha256 == r.sha256).values(sha256=None))
 
     def call(self, coro, timeout_s: float = 30):
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout_s)
@@ -401,13 +413,13 @@ def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path
     assert clinic.server.fits.step_ms, "the server fitted nothing"
 
 
-def upload_asked(clinic: Clinic, since: int, timeout_s: float = 30.0) -> list[dict]:
-    """The options the videos uploaded since the since-th asked of their jobs, once one has.
-    (The card tests read this: see SENT_BUT_NOT_RECEIVED.)"""
-    end = time.monotonic() + timeout_s
-    while len(clinic.asked) <= since and time.monotonic() < end:
-        time.sleep(0.2)
-    return clinic.asked[since:]
+def asked_since(clinic: Clinic, since: int, uploads: list[str]) -> list[dict]:
+    """The options the videos uploaded since the since-th asked of their jobs. The page says
+    "sent" only once the clinic lists the video whole, and its job is asked before the upload's
+    last answer: so they are asked by now. uploads: the page's tus requests, shown on a failure."""
+    asked = clinic.asked[since:]
+    assert asked, f"no job asked of the video the page sent: {uploads}"
+    return asked
 
 
 def upload_options(clinic: Clinic, visit_id: str) -> list[dict]:
@@ -417,9 +429,10 @@ def upload_options(clinic: Clinic, visit_id: str) -> list[dict]:
 
 
 def to_the_card(clinic: Clinic, camera: Path, tmp_path: Path, name: str,
-                then: list[dict]) -> tuple[str, list[dict]]:
+                then: list[dict]) -> tuple[str, list[dict], list[str]]:
     """A visit of one step (spread the fingers: the still photo does it), then the card's
-    screen, its photo taken and measured, then the steps then -> (visit id, the stats)."""
+    screen, its photo taken and measured, then the steps then -> (visit id, the stats, the
+    page's upload requests)."""
     visit_id, secret = clinic.invite("spread")
     out = drive({"video": str(camera), "phone": True, "allowCamera": True, "steps": [
         {"goto": f"{clinic.base}/join#invite={secret}"},
@@ -433,17 +446,9 @@ def to_the_card(clinic: Clinic, camera: Path, tmp_path: Path, name: str,
         {"until": "s.card !== null", "timeout_ms": 60_000, "shot": shot(tmp_path, f"{name}-measured")},
         *then,
     ]}, timeout_s=300)
-    return visit_id, out["stats"]
+    return visit_id, out["stats"], out["uploads"]
 
 
-# Open defect (#15, in the closing note): run after other tests of this module, the page has
-# said the video was sent while the server asked no job of it within 30 s and (one run looked)
-# held no upload or recording of the visit. Each passes alone.
-SENT_BUT_NOT_RECEIVED = pytest.mark.xfail(strict=False, reason="the page said the video was sent "
-                                          "and the server has no upload: under investigation (#15)")
-
-
-@SENT_BUT_NOT_RECEIVED
 def test_the_card_measures_the_hand_and_the_length_goes_with_the_video(clinic, cards, tmp_path):
     """The card beside the hand: the server measures the hand from the page's photo and
     landmarks, about as long as the composite was drawn for; that length goes with the video
@@ -451,26 +456,30 @@ def test_the_card_measures_the_hand_and_the_length_goes_with_the_video(clinic, c
     from test_capture_card import TRUE_MM
 
     before = list(clinic.asked)
-    visit_id, stats = to_the_card(clinic, cards["card"], tmp_path, "card", [
+    visit_id, stats, uploads = to_the_card(clinic, cards["card"], tmp_path, "card", [
         {"until": "s.send.phase === 'done'", "timeout_ms": 60_000, "shot": shot(tmp_path, "card-done")}])
     answer, done = stats[-2]["card"], stats[-1]
     assert answer["found"] is True and answer["hand_length_mm"] == pytest.approx(TRUE_MM, rel=0.04), answer
     assert done["screen"] == "done" and done["length"] == {"mm": answer["hand_length_mm"], "source": "card"}
     assert done["doneKey"] == "doneVideo"  # the protocol took no photo, and the page says so
-    # What the video's job was asked (the upload's row is not read here: see upload_asked).
-    assert upload_asked(clinic, len(before)) == [{"hand_length_mm": answer["hand_length_mm"]}]
+    assert asked_since(clinic, len(before), uploads) == [{"hand_length_mm": answer["hand_length_mm"]}]
 
 
-@SENT_BUT_NOT_RECEIVED
 def test_no_card_in_the_photo_is_said_plainly_and_the_average_used(clinic, cards, tmp_path):
+    """No card: the patient is told and the average is used. And the page says "sent" only of
+    what the clinic lists as received: the video it does not list is sent again."""
     before = list(clinic.asked)
-    visit_id, stats = to_the_card(clinic, cards["bare"], tmp_path, "nocard", [
+    clinic.unlist_next = True
+    visit_id, stats, uploads = to_the_card(clinic, cards["bare"], tmp_path, "nocard", [
         {"tap": "#card-average"},
         {"until": "s.send.phase === 'done'", "timeout_ms": 60_000, "shot": shot(tmp_path, "nocard-done")}])
     told, done = stats[-3], stats[-1]
     assert told["card"] == {"found": False, "reason": "no_card"} and told["screen"] == "card"
     assert done["length"] == {"mm": None, "source": "no-card"}
-    assert upload_asked(clinic, len(before)) == [{}]  # the model's average: "relative" sizes
+    assert done["send"]["resent"] == 1, uploads
+    assert uploads.count("POST /api/device/uploads/ offset -") == 2, uploads
+    # Both uploads asked a job with the model's average ("relative" sizes).
+    assert asked_since(clinic, len(before), uploads) == [{}, {}]
 
 
 def side_in(video: Path) -> str:

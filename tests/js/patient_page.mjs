@@ -16,7 +16,8 @@
 // phone: a 390x844 touch viewport (is_mobile, has_touch); else a 1280x800 desktop one.
 // allowCamera: the camera permission granted (Chromium's fake UI accepts); else refused.
 // noCamera: no fake camera at all (this machine has none): the browser finds no camera.
-// Prints one JSON line: {stats: [stats after each step], pageErrors}; exit 2 when a step failed.
+// Prints one JSON line: {stats: [stats after each step], pageErrors, uploads: the page's tus
+// requests and their answers, in order, for a failing test to show}; exit 2 when a step failed.
 import { createRequire } from 'node:module';
 import { createInterface } from 'node:readline';
 
@@ -39,6 +40,10 @@ const context = await browser.newContext({ ignoreHTTPSErrors: true, locale: plan
 if (!plan.allowCamera) await context.clearPermissions();
 const page = await context.newPage();
 const pageErrors = [];
+const uploads = [];
+const isUpload = (r) => new URL(r.url()).pathname.startsWith('/api/device/uploads/');
+page.on('request', (r) => { if (isUpload(r)) uploads.push(`${r.method()} ${new URL(r.url()).pathname} offset ${r.headers()['upload-offset'] ?? '-'}`); });
+page.on('response', (r) => { if (isUpload(r)) uploads.push(`  ${r.status()} offset ${r.headers()['upload-offset'] ?? '-'}`); });
 page.on('pageerror', (e) => pageErrors.push(String(e && e.message ? e.message : e)));
 // A failed load is named by its response (the console's line does not say which); the API's
 // refusals are answers the page shows, not errors.
@@ -86,7 +91,7 @@ async function run(step) {
   if (step.shot) await page.screenshot({ path: step.shot, timeout: 90_000 });
 }
 
-const out = { stats: [], pageErrors };
+const out = { stats: [], pageErrors, uploads };
 let status = 0;
 try {
   for (const step of plan.steps) {

@@ -6,7 +6,8 @@ that visit only, and nothing of the patient's records but what the page needs to
     GET  /join                   the patient's page (the invitation's secret stays in the fragment)
     POST /api/join               {invite} or {code} -> {device, visit}; 409 when another device has it
     GET  /api/device/visit       -> {visit}: the clinic, the clinician, the capture protocol,
-                                    and its processing jobs: [{state, progress, reason, error}]
+                                    its processing jobs: [{state, progress, reason, error}],
+                                    and received: the SHA-256 of each upload the clinic holds whole
     POST /api/device/connect     -> {token}: the relay's patient token for the visit's room
     POST /api/device/card        multipart: photo (JPEG of the hand flat beside a bank card),
                                  hand (JSON, its 21 landmarks [x, y] as fractions of the photo)
@@ -50,7 +51,11 @@ def _for_patient(s, v: schema.Visit) -> dict[str, Any]:
     return {"id": v.id, "state": v.state, "protocol": steps,
             "clinician": clinician.display_name if clinician else None,
             "clinic": clinic.value.get("name") if clinic else None,
-            "jobs": [{k: j[k] for k in PATIENT_JOB_FIELDS} for j in jobs.jobs_json(s, v.id)]}
+            "jobs": [{k: j[k] for k in PATIENT_JOB_FIELDS} for j in jobs.jobs_json(s, v.id)],
+            # What the clinic holds whole of what this visit sent, by the SHA-256 the page
+            # computed of each item: the page says "received" only of what is listed here.
+            "received": sorted(s.scalars(sa.select(schema.Upload.sha256).where(
+                schema.Upload.visit_id == v.id, schema.Upload.sha256.is_not(None))))}
 
 
 # The patient's page: its own modules only, MediaPipe's WebAssembly, the camera's blobs.

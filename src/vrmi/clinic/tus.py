@@ -222,9 +222,15 @@ class TusApi:
         return self._locks.setdefault(upload_id, asyncio.Lock())
 
     async def head(self, request: web.Request) -> web.Response:
-        _, u = await in_session(self.server, lambda s: self._upload(s, request))
+        device, u = await in_session(self.server, lambda s: self._upload(s, request))
         async with self._lock(u.id):  # a PATCH still reading finishes (or times out) first
             offset = u.size if await self._whole(u.id) else await self._offset(u.id)
+            if offset == u.size and not await self._whole(u.id):
+                # Every byte held but not made whole (the server stopped, or the completing
+                # PATCH failed, after its last append): the client will call it done on this
+                # answer and send nothing more, so it is made whole now.
+                await self._complete(request, device, u)
+                self._locks.pop(u.id, None)
         return web.Response(status=200, headers={"Upload-Offset": str(offset),
                                                  "Upload-Length": str(u.size)})
 

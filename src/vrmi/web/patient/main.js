@@ -38,7 +38,7 @@ function stats(s) {
     recorderType: c.record ? c.record.type : null, liveSent: s.link.seq, doneKey: s.doneKey,
     job: s.job.last, jobKey: s.job.key, card: s.card.answer, cardHand: Boolean(s.card.hand),
     send: { phase: s.send.phase, percent: percentOf(s.send), total: s.send.total, doneBytes: s.send.doneBytes,
-      current: s.send.current, items: s.send.items },
+      current: s.send.current, items: s.send.items, resent: s.send.resent ?? 0 },
   };
 }
 
@@ -194,7 +194,7 @@ async function sendKept() {
   try {
     const items = await keptItems(state.visit.id);
     send.items = items.map(({ kind, size, sha256 }) => ({ kind, size, sha256 }));
-    await sendAll(send, items, state.device, withLength);
+    await sendAll(send, items, state.device, withLength, clinicHas);
     $('stop').hidden = true;
     pollJobs();
   } catch (e) {
@@ -250,6 +250,12 @@ async function keepLength() {
   for (const item of await keptItems(state.visit.id)) {
     if (item.kind === 'video' && !item.length) await keepItem({ ...item, length: state.length });
   }
+}
+
+/** sendAll's received: the clinic lists the item's SHA-256 among what it holds whole. */
+async function clinicHas(item) {
+  const visit = await fetchVisit(state.device, fetch.bind(window));
+  return Array.isArray(visit.received) && visit.received.includes(item.sha256);
 }
 
 /** sendAll's prepare: the video waits for the hand's length, which then goes with it (kept

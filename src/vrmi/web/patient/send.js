@@ -52,30 +52,51 @@ function uploadOf(tus, item, device, send, handlers = {}) {
   });
 }
 
+// An item whose upload tus called done but the clinic does not list as received is sent
+// once more (a new upload); still not listed, the sending fails and the item stays kept.
+const SEND_TRIES = 2;
+
+/** tus-js-client's error-like refusal of an item the clinic did not list after its upload. */
+export class NotReceived extends Error {}
+
+function uploadOne(tus, item, device, send) {
+  return new Promise((resolve, reject) => {
+    let known;
+    send.urlKnown = new Promise((r) => { known = r; });
+    const upload = uploadOf(tus, item, device, send,
+      { onSuccess: resolve, onError: reject, onUploadUrlAvailable: () => known() });
+    send.live = upload;
+    upload.findPreviousUploads().then((previous) => {
+      if (previous.length) upload.resumeFromPreviousUpload(previous[0]);
+      upload.start();
+    }, reject);
+  });
+}
+
 /** Send items (recording.js's, in order) with the device's credential. send: state.send,
  * whose onChange() is called as it goes; prepare(item): the item as it is to go, awaited
- * before it begins (the video waits for the hand's length). Resolves once the clinic has them
- * all; rejects with tus-js-client's error when the clinic refused one or the retries ran out. */
-export async function sendAll(send, items, device, prepare = async (item) => item) {
+ * before it begins (the video waits for the hand's length); received(item): whether the clinic
+ * lists the item's SHA-256 as held whole, asked after each upload, so that "received" is the
+ * clinic's word, not the upload library's. Resolves once the clinic has them all; rejects
+ * with tus-js-client's error when the clinic refused one or the retries ran out, or with
+ * NotReceived. */
+export async function sendAll(send, items, device, prepare, received) {
   const tus = await tusLibrary();
   send.total = items.reduce((n, i) => n + i.size, 0);
   send.doneBytes = 0;
   send.current = 0;
+  send.resent = 0;
   for (const kept of items) {
     if (send.phase === 'deleted') return; // stopped between two items: begin no other
     const item = await prepare(kept);
     if (send.phase === 'deleted') return;
-    await new Promise((resolve, reject) => {
-      let known;
-      send.urlKnown = new Promise((r) => { known = r; });
-      const upload = uploadOf(tus, item, device, send,
-        { onSuccess: resolve, onError: reject, onUploadUrlAvailable: () => known() });
-      send.live = upload;
-      upload.findPreviousUploads().then((previous) => {
-        if (previous.length) upload.resumeFromPreviousUpload(previous[0]);
-        upload.start();
-      }, reject);
-    });
+    for (let tried = 1; ; tried += 1) {
+      await uploadOne(tus, item, device, send);
+      if (send.phase === 'deleted' || await received(item)) break;
+      if (tried >= SEND_TRIES) throw new NotReceived(`the clinic does not list the ${item.kind}`);
+      send.resent += 1;
+    }
+    if (send.phase === 'deleted') return;
     send.live = null;
     send.doneBytes += item.size;
     send.current = 0;
