@@ -1,4 +1,5 @@
 import json
+import subprocess
 
 import cv2
 import numpy as np
@@ -58,6 +59,22 @@ def test_video_folder_and_image_sources(tmp_path):
     src = open_source(folder)
     assert src.fps == 0 and [f.image[0, 0, 0] for f in src] == [0, 1, 2]
     assert len(list(open_source(folder / "01.png"))) == 1
+
+
+def test_a_variable_rate_video_keeps_its_frames_times(tmp_path):
+    """A recording whose frames are not evenly spaced (a browser's MediaRecorder WebM): each
+    frame's time is the container's, not index / fps. Made with FFmpeg: 30 fps with a 0.2 s
+    pause after the first second."""
+    path = tmp_path / "vfr.webm"
+    subprocess.run(["ffmpeg", "-v", "error", "-f", "lavfi", "-i",
+                    "testsrc=size=160x120:rate=30:duration=2", "-vf",
+                    "setpts='if(gte(N,30),N/30/TB+0.2/TB,N/30/TB)'", "-fps_mode", "passthrough",
+                    "-c:v", "libvpx", "-b:v", "200k", str(path)], check=True)
+    times = [f.time_s for f in open_source(path)]
+    assert len(times) == 60 and times[0] == 0.0
+    assert times[29] == pytest.approx(29 / 30, abs=0.002)
+    assert times[30] == pytest.approx(1.2, abs=0.002)  # index / fps would say 1.0
+    assert all(b > a for a, b in zip(times, times[1:], strict=False))
 
 
 def test_bad_sources(tmp_path):

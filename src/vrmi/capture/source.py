@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import math
 import re
 import struct
 import time
@@ -50,16 +51,26 @@ def _video(path: Path) -> FrameSource:
     count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
 
     def frames() -> Iterator[Frame]:
-        image, i = first, 0
+        image, i, t = first, 0, 0.0
+        origin_ms = cap.get(cv2.CAP_PROP_POS_MSEC)
         while image is not None:
-            yield Frame(i, i / fps, image)
+            yield Frame(i, t, image)
             ok, image = cap.read()
             i += 1
             if not ok:
                 break
+            t = _next_time(t, cap.get(cv2.CAP_PROP_POS_MSEC) - origin_ms, fps)
         cap.release()
 
     return FrameSource(str(path), frames(), first.shape[1], first.shape[0], fps, count)
+
+
+def _next_time(last_s: float, container_ms: float, fps: float) -> float:
+    """A frame's time from the container's timestamp: a phone's or a browser's recording
+    (MediaRecorder WebM) has a variable rate, where index / fps drifts by a tenth of a second
+    in two. A container that gives none (or one not after the last frame's): one frame on."""
+    t = container_ms / 1000.0
+    return t if math.isfinite(t) and t > last_s else last_s + 1.0 / fps
 
 
 def read_image(path: str | Path, *, whole: bool = False) -> np.ndarray:
