@@ -239,3 +239,53 @@ def test_the_latency_figures(tls, nats_server):
     assert figures["cross_instance_frames_received"] >= 25 and figures["dropped"] == 0
     assert 0 < figures["same_instance_latency_ms_median"] < 100
     assert 0 < figures["cross_instance_latency_ms_median"] < 100
+
+
+def test_a_job_ended_on_one_instance_reaches_the_room_on_another(tmp_path, nats_server):
+    """A job's page blobs stored by instance A: the visit's room open on instance B (a real
+    ClinicServer on the same NATS) loads them from the clinic's records when A tells it, so a
+    doctor watching through B sees the processed recording without reopening the room."""
+    import sqlalchemy as sa
+
+    from test_clinic_server import add_clinician
+    from vrmi.clinic import schema, visits
+    from vrmi.clinic.fanout import Fanout
+    from vrmi.clinic.objects import new_key
+    from vrmi.clinic.server import ClinicConfig, ClinicServer
+
+    blobs = {"recording": b"poses " * 1000, "model": b"glTF" + bytes(5000)}
+    stream = STREAM
+
+    async def body():
+        server = ClinicServer(ClinicConfig(data=tmp_path / "b", port=0, quic=False,
+                                           broker=nats_server.url))
+        await server.start()
+        (a,) = await brokers(nats_server.url, 1)
+        instance_a = Fanout(a)
+        await instance_a.start()
+        try:
+            add_clinician(server, "ada")
+            with server.clinic.db.session() as s:
+                ada = s.scalar(sa.select(schema.Clinician))
+                p = visits.create_patient(s, server.clinic.sealer, ada, reference="MRN-9")
+                visit_id = visits.create_visit(s, ada, p.id).id
+            room = server.registry.open_room(visit_id)  # a doctor watches through B
+            await server.fanout.open(room)
+            with server.clinic.db.session() as s:  # then A's job stores its results
+                v = s.get_one(schema.Visit, visit_id)
+                v.stream = stream
+                for kind, data in blobs.items():
+                    key = new_key()
+                    info = server.clinic.objects.put(key, data)
+                    visits.add_recording(s, v, kind, "job", key, info.sha256, info.size,
+                                         actor="system")
+            assert room.blobs == {}
+            instance_a.job_done(visit_id)
+            await until(lambda: set(room.blobs) == set(blobs))
+            assert {k: b.data for k, b in room.blobs.items()} == blobs
+            assert room.stream == stream
+        finally:
+            await instance_a.stop()
+            await a.close()
+            await server.stop()
+    run(body)

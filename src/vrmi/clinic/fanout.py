@@ -12,6 +12,8 @@ subscribes to its subjects. What crosses, by kind:
                       the patient has sent its hello to answers with its state and, as
                       `latest`, its latest pose
     latest            that answer's pose, taken only by a room that has none yet
+    job               a job of the room's visit has stored its page's blobs (no payload: each
+                      instance reads them from the clinic's records, Fanout.on_job)
 
 What arrives goes to the doctors here through Room.remote_*, which never publish again. The
 state a room shows from elsewhere: each instance's last one is kept; the newest with the
@@ -36,7 +38,7 @@ import asyncio
 import logging
 import time
 from collections import Counter
-from collections.abc import Coroutine
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from typing import Any
 
@@ -69,11 +71,13 @@ def _offline(message: bytes) -> bytes:
 class Fanout:
     """broker: where the rooms' messages cross (broker.LocalBroker: nowhere); heartbeat_s:
     how often the state of a room whose patient is here is published again; outbox: how
-    many messages may wait for the broker before the newest are dropped."""
+    many messages may wait for the broker before the newest are dropped. on_job(room): a job
+    of the room's visit ended on another instance (the clinic's server loads its blobs)."""
 
     def __init__(self, broker: Broker, heartbeat_s: float = HEARTBEAT_S,
                  outbox: int = OUTBOX) -> None:
         self.broker, self.heartbeat_s = broker, heartbeat_s
+        self.on_job: Callable[[Room], None] = lambda room: None
         self.rooms: dict[str, Room] = {}
         self.stats: Counter[str] = Counter()  # in:KIND, out:KIND, dropped, failed, rejected
         self._subscriptions: dict[str, asyncio.Task[Subscription | None]] = {}
@@ -150,6 +154,10 @@ class Fanout:
             return
         self._send(room_id, "notice_in_state" if in_state else "notice", message)
 
+    def job_done(self, room_id: str) -> None:
+        """A job of this visit stored its blobs here: the room's other instances load them."""
+        self._send(room_id, "job", b"")
+
     def _send(self, room_id: str, kind: str, payload: bytes) -> None:
         try:
             self._out.put_nowait((room_id, kind, payload))
@@ -201,6 +209,8 @@ class Fanout:
                 room.remote_notice(payload, NOTICES[kind])
             elif kind == "sync":
                 self._answer(room)
+            elif kind == "job":
+                self.on_job(room)
             else:
                 raise WireError("broker: unknown message kind")
             self.stats[f"in:{kind}"] += 1

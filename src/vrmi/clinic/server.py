@@ -106,8 +106,9 @@ class ClinicServer:
         cert, key = ((config.cert, config.key) if config.cert and config.key
                      else ensure_self_signed(config.data / "tls", hosts=hosts))
         self.tus = TusApi(self)  # the page's resumable uploads (#15)
+        self.keeper = VisitKeeper(self.clinic)
         self.registry = Registry(config.device_ttl_s, blob_memory=config.upload_memory,
-                                 grants=self.clinic.grants, keeper=VisitKeeper(self.clinic),
+                                 grants=self.clinic.grants, keeper=self.keeper,
                                  may_reopen=self.clinic.visit_open, on_open=self._opened)
         self.relay = RelayServer(cert, key, config.host, config.port, self.registry,
                                  public_host=config.public_host, limits=config.limits,
@@ -116,6 +117,7 @@ class ClinicServer:
                                  + self.tus.routes() + AnnotationApi(self).routes())
         self.quic: QuicRelay | None = None
         self.fanout: Fanout | None = None  # with a broker: rooms shared by the instances
+        self._loading: set[asyncio.Task[None]] = set()  # blobs of jobs ended elsewhere
         self.recorder = LiveRecorder(self.clinic)
         self.presence = VisitPresence(self.clinic, self.registry, self.recorder)
         self.fits = LiveFits(self.registry, recorder=self.recorder)  # the browser's landmarks, fitted here
@@ -130,6 +132,27 @@ class ClinicServer:
         room = self.registry.rooms.get(visit_id)
         if room is not None:
             room.adopt(blobs, stream)
+        if self.fanout is not None:  # a doctor watching through another instance sees it too
+            self.fanout.job_done(visit_id)
+
+    def _job_elsewhere(self, room: Room) -> None:
+        """Another instance's job of this room's visit ended: its blobs, from the records."""
+        async def load() -> None:
+            try:
+                blobs, stream = await asyncio.to_thread(self._job_blobs, room.id)
+            except Exception as e:  # the room keeps what it has; reopened, it restores them
+                event("job_blobs_not_loaded", logging.WARNING, room=room.id, error=type(e).__name__)
+                return
+            if not room.closed:
+                room.adopt(blobs, stream)
+        task = asyncio.get_running_loop().create_task(load())
+        self._loading.add(task)
+        task.add_done_callback(self._loading.discard)
+
+    def _job_blobs(self, visit_id: str) -> tuple[dict[str, bytes], object]:
+        with self.clinic.db.session() as s:
+            stream = s.scalar(sa.select(schema.Visit.stream).where(schema.Visit.id == visit_id))
+        return self.keeper.restore(visit_id), stream
 
     def _opened(self, room: Room) -> None:
         room.observers.append(self.recorder)
@@ -141,6 +164,7 @@ class ClinicServer:
     async def start(self) -> int:
         if self.config.broker:
             self.fanout = Fanout(await NatsBroker.connect(self.config.broker))
+            self.fanout.on_job = self._job_elsewhere
             await self.fanout.start()
         self.recorder.recover()  # takes a crash cut, kept before anything new comes in
         await self.jobs.start()
