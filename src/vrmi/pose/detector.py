@@ -38,22 +38,24 @@ class Detection:
 
 
 class HandDetector:
-    """Wraps mediapipe.solutions.hands for one hand.
+    """Wraps mediapipe.solutions.hands for one hand, or up to max_hands.
 
     video=True uses MediaPipe's tracking mode (landmarks seed the next frame's
     search), as a recording or a webcam stream should; False treats every
     image on its own. mirrored: the images are selfie-mirrored (MediaPipe's
-    own assumption for its handedness label).
+    own assumption for its handedness label). In video mode, room for a second
+    hand runs the palm search on every frame where fewer are tracked (pose/hands.py).
     """
 
     def __init__(self, video: bool = True, mirrored: bool = False,
-                 min_detection_confidence: float = 0.5, min_tracking_confidence: float = 0.5):
+                 min_detection_confidence: float = 0.5, min_tracking_confidence: float = 0.5,
+                 max_hands: int = 1):
         with _quiet_native_stderr():
             import mediapipe as mp
 
             self._hands = mp.solutions.hands.Hands(
                 static_image_mode=not video,
-                max_num_hands=1,
+                max_num_hands=max_hands,
                 model_complexity=1,
                 min_detection_confidence=min_detection_confidence,
                 min_tracking_confidence=min_tracking_confidence,
@@ -63,6 +65,12 @@ class HandDetector:
 
     def detect(self, bgr: np.ndarray) -> Detection | None:
         """bgr: (H, W, 3) uint8 -> the most confident hand, or None."""
+        hands = self.detect_hands(bgr)
+        return hands[0] if hands else None
+
+    def detect_hands(self, bgr: np.ndarray) -> list[Detection]:
+        """bgr: (H, W, 3) uint8 -> up to max_hands hands, in MediaPipe's order (the first is
+        the one detect() returns)."""
         h, w = bgr.shape[:2]
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         if self._started:
@@ -72,10 +80,12 @@ class HandDetector:
                 result = self._hands.process(rgb)
             self._started = True
         if not result.multi_hand_landmarks:
-            return None
-        lm = result.multi_hand_landmarks[0].landmark
-        wl = result.multi_hand_world_landmarks[0].landmark
-        cls = result.multi_handedness[0].classification[0]
+            return []
+        return [self._detection(lm.landmark, wl.landmark, hd.classification[0], w, h)
+                for lm, wl, hd in zip(result.multi_hand_landmarks,
+                                      result.multi_hand_world_landmarks, result.multi_handedness)]
+
+    def _detection(self, lm, wl, cls, w: int, h: int) -> Detection:
         # MediaPipe labels as if the image were mirrored; a plain camera sees the opposite hand.
         label = cls.label.lower()
         if not self._mirrored:

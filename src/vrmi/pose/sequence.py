@@ -1,4 +1,4 @@
-"""From frames to a fitted, personalised hand: detect, choose side and shape, fit, smooth.
+"""From frames to fitted, personalised hands: detect, choose side and shape, fit, smooth.
 
 An offline recording runs in two passes: MediaPipe over every frame, then
 the shape over key frames and the pose of every frame. The second pass is
@@ -8,20 +8,20 @@ detector alone.
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from vrmi.capture import FrameSource, default_intrinsics
 from vrmi.errors import VrmiError
 from vrmi.hand import HandModel, HandShape, load_hand_model
 from vrmi.hand.articulation import Articulation
-from vrmi.pose.detector import Detection, HandDetector
+from vrmi.pose.detector import Detection
 from vrmi.pose.fit import FitWeights, fit_shape, make_fitter
+from vrmi.pose.hands import detect_hands, hand_sides, split_tracks
 from vrmi.pose.smoothing import OneEuroSettings
 from vrmi.pose.temporal import TemporalWeights, fit_sequence
 from vrmi.pose.tracking import FrameTracker
@@ -41,6 +41,7 @@ class TrackOptions:
     weights: FitWeights = field(default_factory=FitWeights)
     # The whole recording's poses fitted jointly over time (pose/temporal.py); None: per frame.
     temporal: TemporalWeights | None = field(default_factory=TemporalWeights)
+    hands: int = 2  # the most hands tracked, 1 or 2 (1: no search for a second)
 
 
 @dataclass
@@ -56,7 +57,8 @@ class Track:
     reprojection_px: np.ndarray  # (N,) mean over keypoints vs detections, NaN where lost
     seconds: float  # wall time of the whole pipeline
     seconds_detect: float
-    video_jpegs: list[bytes]
+    video_jpegs: list[bytes]  # the first hand's track holds them
+    second: Track | None = None  # the other hand, when two are seen (pose/hands.py)
 
     @property
     def fps(self) -> float:
@@ -70,19 +72,6 @@ def _key_frames(detections: list[Detection | None], count: int) -> list[int]:
         return found
     bins = np.array_split(np.array(found), count)
     return [int(b[np.argmax([detections[i].score for i in b])]) for b in bins]
-
-
-def detect_all(source: FrameSource, detector: HandDetector, keep_video: bool,
-               progress: Callable[[str, int, int | None], None] | None = None):
-    times, detections, jpegs = [], [], []
-    for frame in source:
-        detections.append(detector.detect(frame.image))
-        times.append(frame.time_s)
-        if keep_video:
-            jpegs.append(cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, 85])[1].tobytes())
-        if progress:
-            progress("detect", len(times), source.count)
-    return np.array(times), detections, jpegs
 
 
 def _joint_fit(fitter, times: np.ndarray, detections: list[Detection | None], params: np.ndarray,
@@ -100,24 +89,41 @@ def _joint_fit(fitter, times: np.ndarray, detections: list[Detection | None], pa
 
 def track(source: FrameSource, options: TrackOptions = TrackOptions(),
           progress: Callable[[str, int, int | None], None] | None = None) -> Track:
-    """Run the whole pose pipeline over one source.
+    """Run the whole pose pipeline over one source: each hand seen (up to options.hands)
+    its own track, shape and fit over time (pose/hands.py); the hand seen most is the one
+    returned, the other its `second`.
 
     Raises VrmiError when no frame shows a hand.
     """
+    if options.hands not in (1, 2):
+        raise VrmiError(f"hands: {options.hands} (1 or 2 hands to track)")
     start = time.perf_counter()
-    with HandDetector(video=source.fps > 0, mirrored=options.mirrored) as detector:
-        times, detections, jpegs = detect_all(source, detector, options.keep_video, progress)
+    times, found, jpegs = detect_hands(source, options.mirrored, options.keep_video,
+                                       options.hands, progress)
     seconds_detect = time.perf_counter() - start
-    found = [d for d in detections if d is not None]
-    if not found:
-        raise VrmiError(f"{source.name}: no hand found in any of its {len(detections)} frames")
-    side = Counter(d.side for d in found).most_common(1)[0][0]
+    hands = split_tracks(times, found)
+    if not hands:
+        raise VrmiError(f"{source.name}: no hand found in any of its {len(found)} frames")
+    tracks = [_fit_hand(source, times, detections, side, options, progress)
+              for detections, side in zip(hands, hand_sides(hands))]
+    seconds = time.perf_counter() - start
+    second = (dataclasses.replace(tracks[1], seconds=seconds, seconds_detect=seconds_detect)
+              if len(tracks) == 2 else None)
+    return dataclasses.replace(tracks[0], seconds=seconds, seconds_detect=seconds_detect,
+                               video_jpegs=jpegs, second=second)
+
+
+def _fit_hand(source: FrameSource, times: np.ndarray, detections: list[Detection | None],
+              side: str, options: TrackOptions,
+              progress: Callable[[str, int, int | None], None] | None) -> Track:
+    """One hand's track over the recording: its shape, per-frame fits, the fit over time."""
     model = load_hand_model(side, options.mano_path)
     intr = options.intrinsics or default_intrinsics(source.width, source.height)
     length, scale_source = model.scale_for(options.hand_length_mm)
     fitter = make_fitter(model, intr.K, length, weights=options.weights)
     keys = _key_frames(detections, KEY_FRAMES)
-    shape, _ = fit_shape(fitter, [(detections[i].keypoints2d, detections[i].world) for i in keys], length)
+    shape, _ = fit_shape(fitter, [(d.keypoints2d, d.world) for i in keys
+                                  if (d := detections[i]) is not None], length)
 
     n = len(detections)
     params = np.full((n, 28), np.nan)
@@ -127,7 +133,7 @@ def track(source: FrameSource, options: TrackOptions = TrackOptions(),
         if d is None:
             # Lost: marked; the joint fit fills short gaps from the motion prior and marks
             # them filled. (A detection whose handedness label flips for a frame is kept:
-            # the side is the recording's.)
+            # the side is the track's.)
             tracker.lost()
             continue
         params[i] = tracker.step(d, t)
@@ -144,7 +150,7 @@ def track(source: FrameSource, options: TrackOptions = TrackOptions(),
     quats[tracked] = fitter.art.quats(params[tracked])  # one batched conversion
     frames = [PoseFrame(i, float(t), False, 0.0) if not tracked[i] else
               PoseFrame(i, float(t), True, 0.0, quats[i], params[i, 3:6].copy(), filled=True)
-              if filled[i] else
+              if filled[i] or d is None else
               PoseFrame(i, float(t), True, d.score, quats[i], params[i, 3:6].copy(), d.keypoints2d)
               for i, (t, d) in enumerate(zip(times, detections))]
     header = SessionHeader(
@@ -152,5 +158,4 @@ def track(source: FrameSource, options: TrackOptions = TrackOptions(),
         scale_source=scale_source, joint_names=model.joint_names, parents=model.parents,
         intrinsics=intr, source_fps=source.fps,
     )
-    return Track(header, frames, model, fitter.art, shape, params, reproj, time.perf_counter() - start,
-                 seconds_detect, jpegs)
+    return Track(header, frames, model, fitter.art, shape, params, reproj, 0.0, 0.0, [])
