@@ -126,16 +126,22 @@ def test_a_one_hand_photo_gives_one_hand(tmp_path):
     assert found >= 8, found  # 10 of the 12 photos show MediaPipe their hand
 
 
-def test_a_second_hand_entering_a_video_is_tracked_from_when_it_came(tmp_path):
+def two_hand_video(path):
+    """A 40-frame video (composed here) of a real photo's hand, alone for 20 frames, then
+    joined by its mirror twin; path."""
     image = cv2.imread(str(shared_testdata("hands", "mmpose_onehand10k", "1402.jpg")))
     blank = np.full_like(image, image.reshape(-1, 3).mean(0).astype(np.uint8))
     two = np.hstack([image, image[:, ::-1]])
     h, w = two.shape[:2]
-    path = tmp_path / "two.mp4"
     out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, (w, h))
-    for i in range(40):  # alone for 20 frames, then joined by its twin
+    for i in range(40):
         out.write(two if i >= 20 else np.hstack([image, blank]))
     out.release()
+    return path
+
+
+def test_a_second_hand_entering_a_video_is_tracked_from_when_it_came(tmp_path):
+    path = two_hand_video(tmp_path / "two.mp4")
     t = track(open_source(str(path)), TrackOptions())
     assert t.second is not None
     assert all(f.tracked for f in t.frames)
@@ -149,3 +155,17 @@ def test_hands_is_one_or_two(tmp_path):
     with pytest.raises(VrmiError, match="hands: 3"):
         track(open_source(str(shared_testdata("hands", "mmpose_onehand10k", "9.jpg"))),
               TrackOptions(hands=3))
+
+
+def test_a_two_hand_video_makes_a_two_hand_session(tmp_path):
+    from vrmi.pipeline.offline import ProcessOptions, process_recording
+    from vrmi.recording import open_session
+
+    video = two_hand_video(tmp_path / "two.mp4")
+    r = process_recording(str(video), ProcessOptions(tmp_path / "s.mcap", texture=False))
+    s = open_session(tmp_path / "s.mcap")
+    assert s.second is not None and {s.header.side, s.second.header.side} == {"left", "right"}
+    assert s.tracked.all() and s.second.tracked.tolist() == [i >= 20 for i in range(40)]
+    assert s.second.angles is not None and s.second.angles.stored.all()
+    assert r.report["second_hand"]["frames_tracked"] == 20
+    assert r.report["second_hand"]["reprojection_px_mean"] < 4

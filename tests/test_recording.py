@@ -229,8 +229,8 @@ def test_unknown_major_version_is_rejected_minor_accepted(tmp_path: Path) -> Non
     with pytest.raises(SessionError, match=r"v2.mcap: not a vrmi session \(unsupported format "
                                            r"vrmi.session/2"):
         open_session(tmp_path / "v2.mcap")
-    write_with_format(tmp_path / "v1_3.mcap", "vrmi.session/1.3")
-    assert open_session(tmp_path / "v1_3.mcap").header.side == "left"
+    write_with_format(tmp_path / "v1_9.mcap", "vrmi.session/1.9")
+    assert open_session(tmp_path / "v1_9.mcap").header.side == "left"
 
 
 def test_version_1_0_header_without_kind_is_a_hand_header(tmp_path: Path) -> None:

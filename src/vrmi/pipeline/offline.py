@@ -59,6 +59,7 @@ class ProcessOptions:
     temporal: bool = True  # fit the poses jointly over the whole recording (False: per frame)
     report: str | Path | None = None  # also write the report here as JSON
     workers: int = 2  # processes refining frames side by side; 0: all in this process
+    hands: int = 2  # the most hands tracked (1 or 2); a second is stored, neither refined nor textured
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,7 @@ def process_recording(source: str, options: ProcessOptions,
         t = track(frames, TrackOptions(
             hand_length_mm=options.hand_length_mm, intrinsics=intr, mano_path=options.mano_path,
             mirrored=options.mirrored, keep_video=options.keep_video, smoothing=options.smoothing,
-            temporal=TemporalWeights() if options.temporal else None,
+            temporal=TemporalWeights() if options.temporal else None, hands=options.hands,
         ), progress)
         started = time.perf_counter()
         refined, keys = 0, None
@@ -166,6 +167,12 @@ def track_report(t: Track) -> dict:
         "scale_source": t.header.scale_source,
         "hand_length_mm": 1000 * t.model.hand_length(t.shape),
         "intrinsics_source": t.header.intrinsics.source,
+        # The other hand, when two were seen (pose/hands.py), else None.
+        "second_hand": None if t.second is None else {
+            "hand": t.second.header.side,
+            "frames_tracked": sum(f.tracked for f in t.second.frames),
+            "reprojection_px_mean": float(np.nanmean(t.second.reprojection_px)),
+            "hand_length_mm": 1000 * t.second.model.hand_length(t.second.shape)},
     }
 
 
@@ -176,12 +183,11 @@ def write_session(path: str | Path, t: Track, texture: Texture | None, report: d
     left there, not even the .partial (killed, the process leaves the .partial, readable as
     far as it got: docs/session.md)."""
     try:
-        with SessionWriter(path, t.header) as w:
-            by_index = {a.index: a for a in angles}
-            for f in t.frames:
-                w.write_pose(f)
-                if f.index in by_index:
-                    w.write_angles(by_index[f.index])
+        with SessionWriter(path, t.header, second=t.second.header if t.second else None) as w:
+            _write_hand(w, t.frames, angles)
+            if t.second is not None:  # the other hand: its poses (not refined) and angles
+                o = t.second
+                _write_hand(w, o.frames, angle_frames(o.model, o.articulation, o.shape, o.frames), 1)
             for f, jpeg in zip(t.frames, t.video_jpegs):
                 w.write_blob("/vrmi/video", f.time_s, jpeg, {"index": f.index, "format": "jpeg"})
             if texture:
@@ -193,6 +199,16 @@ def write_session(path: str | Path, t: Track, texture: Texture | None, report: d
         with contextlib.suppress(OSError):
             partial_path(path).unlink(missing_ok=True)
         raise
+
+
+def _write_hand(w: SessionWriter, frames: Sequence[PoseFrame], angles: Sequence[AngleFrame],
+                hand: int = 0) -> None:
+    """One hand's poses, each followed by its angles where it has them."""
+    by_index = {a.index: a for a in angles}
+    for f in frames:
+        w.write_pose(f, hand)
+        if f.index in by_index:
+            w.write_angles(by_index[f.index], hand)
 
 
 def pose_bytes_per_frame(t: Track) -> int:

@@ -19,7 +19,7 @@ from vrmi import json_fields as fields
 from vrmi import limits
 from vrmi.records import AngleFrame, Intrinsics, MeshSessionHeader, PoseFrame, SessionHeader
 
-FORMAT = "vrmi.session/1.2"
+FORMAT = "vrmi.session/1.3"
 FORMAT_PREFIX = "vrmi.session/"
 FORMAT_MAJOR = 1
 # The header's "kind" (since 1.1): a hand's poses, or per-frame meshes with no hand model.
@@ -31,7 +31,14 @@ HEADER_TOPIC = "/vrmi/header"
 POSE_TOPIC = "/vrmi/pose"
 SUMMARY_TOPIC = "/vrmi/summary"
 ANGLES_TOPIC = "/vrmi/angles"  # since 1.2
-RESERVED_TOPICS = frozenset({HEADER_TOPIC, POSE_TOPIC, SUMMARY_TOPIC, ANGLES_TOPIC})
+# A second hand (since 1.3): its header, poses and angles as the first hand's, on its own topics.
+SECOND_HEADER_TOPIC = "/vrmi/hand/1/header"
+SECOND_POSE_TOPIC = "/vrmi/hand/1/pose"
+SECOND_ANGLES_TOPIC = "/vrmi/hand/1/angles"
+# Each hand's pose and angles topics, the first hand's first.
+HAND_TOPICS = ((POSE_TOPIC, ANGLES_TOPIC), (SECOND_POSE_TOPIC, SECOND_ANGLES_TOPIC))
+RESERVED_TOPICS = frozenset({HEADER_TOPIC, POSE_TOPIC, SUMMARY_TOPIC, ANGLES_TOPIC,
+                             SECOND_HEADER_TOPIC, SECOND_POSE_TOPIC, SECOND_ANGLES_TOPIC})
 MAX_ANGLES = 64  # angles in one /vrmi/angles message (vrmi.measure has 22)
 N_KEYPOINTS = 21
 # Blob channels whose first blob has one of these formats are named foxglove.CompressedImage,
@@ -214,6 +221,9 @@ def max_message_bytes(topic: str) -> int:
     """The largest message a reader takes on topic (and the writer writes)."""
     return {HEADER_TOPIC: limits.MAX_HEADER_MESSAGE_BYTES, POSE_TOPIC: limits.MAX_POSE_MESSAGE_BYTES,
             ANGLES_TOPIC: limits.MAX_POSE_MESSAGE_BYTES,
+            SECOND_HEADER_TOPIC: limits.MAX_HEADER_MESSAGE_BYTES,
+            SECOND_POSE_TOPIC: limits.MAX_POSE_MESSAGE_BYTES,
+            SECOND_ANGLES_TOPIC: limits.MAX_POSE_MESSAGE_BYTES,
             SUMMARY_TOPIC: limits.MAX_SUMMARY_BYTES}.get(topic, limits.MAX_BLOB_MESSAGE_BYTES)
 
 

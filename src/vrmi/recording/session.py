@@ -112,8 +112,11 @@ class Session:
 
     def __init__(self, path: Path, header: SessionHeader | MeshSessionHeader, frames: list[PoseFrame],
                  summary: dict | None, blob_channels: tuple[str, ...], complete: bool,
-                 angles: AngleSeries | None = None) -> None:
+                 angles: AngleSeries | None = None, second: Session | None = None) -> None:
         self.path = path
+        # The second hand (since 1.3): a Session of its header, frames and angles, the file's
+        # summary and blob channels; None when the recording shows one hand.
+        self.second = second
         # The joint angles stored with the poses (since 1.2), or None: recompute them from the poses.
         self.angles = angles
         self.header = header
@@ -213,6 +216,52 @@ def _stack(values: list[np.ndarray | None], shape: tuple[int, ...]) -> np.ndarra
     return _frozen(out)
 
 
+class _Hand:
+    """One hand's header, frames and angles as open_session reads them."""
+
+    def __init__(self, header: SessionHeader | MeshSessionHeader) -> None:
+        self.header = header
+        self.frames: list[PoseFrame] = []
+        self.angles: list[AngleFrame] = []
+
+    def take(self, path: Path, channel: Channel, message: Message, value: dict, pose: bool) -> None:
+        """A pose (pose True) or angles message of this hand."""
+        if not pose:
+            self.angles.append(_angles(path, channel, message, value, len(self.angles)))
+            return
+        n_joints = codec.n_joints(self.header)
+        if not n_joints:
+            raise SessionError(f"{path}: damaged session (a {channel.topic} message in a "
+                               f"mesh-only session)")
+        if len(self.frames) == limits.MAX_FRAMES:
+            raise SessionError(f"{path}: damaged session (more than {limits.MAX_FRAMES} frames)")
+        try:
+            self.frames.append(codec.frame_from_json(value, n_joints))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise _damaged(path, channel, message, exc) from exc
+
+    def session(self, path: Path, summary: dict | None, blob_channels: tuple[str, ...],
+                complete: bool, second: Session | None = None) -> Session:
+        angles = self.angles
+        if not complete:  # the poses of the last angles may not have reached the disk
+            known = {f.index for f in self.frames}
+            angles = [a for a in angles if a.index in known]
+        return Session(path, self.header, self.frames, summary, blob_channels, complete,
+                       _angle_series(path, self.frames, angles), second)
+
+
+def _second_header(path: Path, channel: Channel, message: Message, hands: list[_Hand]) -> _Hand:
+    """The second hand, from its header message (since 1.3)."""
+    if len(hands) > 1:
+        raise SessionError(f"{path}: damaged session (a second {channel.topic} message)")
+    if not codec.n_joints(hands[0].header):
+        raise SessionError(f"{path}: damaged session (a second hand in a mesh-only session)")
+    header = _read_header(path, channel, message)
+    if not isinstance(header, SessionHeader):
+        raise _damaged(path, channel, message, ValueError("the second hand's header is not a hand's"))
+    return _Hand(header)
+
+
 def open_session(path: str | Path, *, allow_incomplete: bool = False) -> Session:
     """Read a session file.
 
@@ -223,52 +272,44 @@ def open_session(path: str | Path, *, allow_incomplete: bool = False) -> Session
     path = Path(path)
     _check_magic(path)
     scan = Scan()
-    header: SessionHeader | MeshSessionHeader | None = None
-    frames: list[PoseFrame] = []
+    hands: list[_Hand] = []  # the first hand's (or the meshes') header, then a second hand's
     summary: dict | None = None
     blob_channels: dict[str, None] = {}
-    angles: list[AngleFrame] = []
     for channel, message in messages(path, scan):
         topic = channel.topic
-        if header is None:
+        if not hands:
             if topic != codec.HEADER_TOPIC:
                 raise _not_session(path, f"the first message is on {topic}, "
                                          f"not {codec.HEADER_TOPIC}")
-            header = _read_header(path, channel, message)
+            hands.append(_Hand(_read_header(path, channel, message)))
             continue
         if topic == codec.HEADER_TOPIC:
             raise SessionError(f"{path}: damaged session (a second {topic} message)")
         if topic not in codec.RESERVED_TOPICS:
             blob_channels[topic] = None
             continue
+        if topic == codec.SECOND_HEADER_TOPIC:
+            hands.append(_second_header(path, channel, message, hands))
+            continue
         value = _json(path, channel, message)
         if topic == codec.SUMMARY_TOPIC:
             summary = value
             continue
-        if topic == codec.ANGLES_TOPIC:
-            angles.append(_angles(path, channel, message, value, len(angles)))
-            continue
-        n_joints = codec.n_joints(header)
-        if not n_joints:
-            raise SessionError(f"{path}: damaged session (a {topic} message in a mesh-only session)")
-        if len(frames) == limits.MAX_FRAMES:
-            raise SessionError(f"{path}: damaged session (more than {limits.MAX_FRAMES} frames)")
-        try:
-            frames.append(codec.frame_from_json(value, n_joints))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise _damaged(path, channel, message, exc) from exc
-    if header is None:
+        hand = int(topic in codec.HAND_TOPICS[1])
+        if hand >= len(hands):
+            raise SessionError(f"{path}: damaged session (a {topic} message before "
+                               f"{codec.SECOND_HEADER_TOPIC})")
+        hands[hand].take(path, channel, message, value, topic in (codec.POSE_TOPIC, codec.SECOND_POSE_TOPIC))
+    if not hands:
         raise _not_session(path, f"no {codec.HEADER_TOPIC} message" if scan.damage is None
                            else f"cut off before the {codec.HEADER_TOPIC} message: {scan.damage}")
     if not scan.complete and not allow_incomplete:
         raise SessionError(f"{path}: incomplete session ({scan.damage}, as when the writer "
-                           f"stopped before close(); {len(frames)} frames are readable with "
+                           f"stopped before close(); {len(hands[0].frames)} frames are readable with "
                            f"open_session(path, allow_incomplete=True))")
-    if not scan.complete:  # the poses of the last angles may not have reached the disk
-        known = {f.index for f in frames}
-        angles = [a for a in angles if a.index in known]
-    return Session(path, header, frames, summary, tuple(blob_channels), scan.complete,
-                   _angle_series(path, frames, angles))
+    blobs = tuple(blob_channels)
+    second = hands[1].session(path, summary, blobs, scan.complete) if len(hands) > 1 else None
+    return hands[0].session(path, summary, blobs, scan.complete, second)
 
 
 def _angles(path: Path, channel: Channel, message: Message, value: dict, count: int) -> AngleFrame:

@@ -8,6 +8,7 @@ import json
 import math
 import os
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO, Literal
@@ -45,6 +46,19 @@ def check_writable(path: str | Path) -> None:
         raise SessionError(f"{path}: cannot write a session there (folder {parent} is not writable)")
 
 
+@dataclass
+class _HandChannels:
+    """What the writer knows of one hand's channels: where each goes next."""
+
+    topics: tuple[str, str]  # its pose and angles topics (codec.HAND_TOPICS)
+    pose_channel: int
+    frames: int = 0
+    last_index: int = -1
+    last_time: float = -math.inf
+    angles_channel: int | None = None  # registered with the first angles
+    last_angles: int = -1
+
+
 class SessionWriter:
     """Writes a session to "<path>.partial", renamed to path by a clean close().
 
@@ -53,11 +67,13 @@ class SessionWriter:
     open_session(partial, allow_incomplete=True). abort() (and an exception inside
     the with block) keeps the .partial, flushed, for that purpose; nothing is
     ever left at path itself. A MeshSessionHeader makes a mesh-only session: blobs and a
-    summary, no poses.
+    summary, no poses. second: a second hand's header (since 1.3), whose poses and angles
+    are written with hand=1.
     """
 
     def __init__(self, path: str | Path, header: SessionHeader | MeshSessionHeader, *,
-                 compression: Literal["zstd", "lz4"] = "zstd", flush_every: int = 30) -> None:
+                 compression: Literal["zstd", "lz4"] = "zstd", flush_every: int = 30,
+                 second: SessionHeader | None = None) -> None:
         self.path = Path(path)
         self.partial_path = partial_path(self.path)
         if compression not in _COMPRESSION:
@@ -66,6 +82,12 @@ class SessionWriter:
             raise SessionError(f"{self.path}: flush_every must be >= 1, got {flush_every}")
         header_message = self._encode("the header", codec.HEADER_TOPIC,
                                       lambda: codec.header_to_json(header))
+        if second is not None and not isinstance(header, SessionHeader):
+            raise SessionError(f"{self.path}: a mesh-only session holds no second hand")
+        if second is not None and not isinstance(second, SessionHeader):
+            raise SessionError(f"{self.path}: the second hand's header is not a hand's")
+        second_message = None if second is None else self._encode(
+            "the second hand's header", codec.SECOND_HEADER_TOPIC, lambda: codec.header_to_json(second))
         check_writable(self.path)
         try:
             # Health data: readable by its owner only. A .partial an earlier run left would
@@ -76,31 +98,34 @@ class SessionWriter:
         except OSError as exc:
             raise SessionError(f"{self.path}: cannot write a session there "
                                f"({exc.strerror or exc}: {self.partial_path})") from exc
-        self._n_joints = codec.n_joints(header)
+        self._n_joints = [codec.n_joints(header)] + ([] if second is None else [codec.n_joints(second)])
         self._flush_every = flush_every
         self._closed = False
-        self._frames = 0
-        self._last_index = -1
-        self._last_time = -math.inf
+        self._hands: list[_HandChannels] = []
+        self._poses = 0  # of all hands, for the flushes
         self._end_ns = 0
         self._sequence: dict[int, int] = {}
         self._blob_channels: dict[str, int] = {}
         self._summary_written = False
-        self._angles_channel: int | None = None  # registered with the first angles
-        self._last_angles = -1
         self._mcap = Writer(self._file, compression=_COMPRESSION[compression])
         try:
-            self._guard(lambda: self._start(header_message, codec.header_schema(header)))
+            self._guard(lambda: self._start(header_message, codec.header_schema(header), second_message))
         except SessionError:
             self.abort()
             raise
 
-    def _start(self, header_message: bytes, header_schema: dict) -> None:
+    def _start(self, header_message: bytes, header_schema: dict, second_message: bytes | None) -> None:
         self._mcap.start(library=f"vrmi {__version__}; {LIBRARY_IDENTIFIER}")
         header = self._channel(codec.HEADER_TOPIC, header_schema)
-        self._pose_channel = self._channel(codec.POSE_TOPIC, codec.POSE_SCHEMA)
+        self._hands.append(_HandChannels(codec.HAND_TOPICS[0],
+                                         self._channel(codec.POSE_TOPIC, codec.POSE_SCHEMA)))
         self._summary_channel = self._channel(codec.SUMMARY_TOPIC, codec.SUMMARY_SCHEMA)
         self._mcap.add_message(header, log_time=0, publish_time=0, data=header_message)
+        if second_message is not None:
+            second = self._channel(codec.SECOND_HEADER_TOPIC, codec.HEADER_SCHEMA)
+            self._hands.append(_HandChannels(codec.HAND_TOPICS[1],
+                                             self._channel(codec.SECOND_POSE_TOPIC, codec.POSE_SCHEMA)))
+            self._mcap.add_message(second, log_time=0, publish_time=0, data=second_message)
         # A reader needs the header to recognise a crashed file at all.
         self._mcap.flush()
 
@@ -148,46 +173,54 @@ class SessionWriter:
         self._guard(lambda: self._mcap.add_message(
             channel, log_time=ns, publish_time=ns, data=data, sequence=sequence))
 
-    def write_pose(self, frame: PoseFrame) -> None:
-        """Append one frame; index must increase and time_s must not decrease."""
+    def _hand(self, hand: int, what: str) -> _HandChannels:
         self._check_open()
-        if not self._n_joints:
-            raise SessionError(f"{self.path}: a mesh-only session holds no poses")
-        if frame.index <= self._last_index:
+        if not self._n_joints[0]:
+            raise SessionError(f"{self.path}: a mesh-only session holds no {what}")
+        if hand not in range(len(self._hands)):
+            raise SessionError(f"{self.path}: no hand {hand!r} in this session (it holds "
+                               f"{len(self._hands)}; a second one is given to the writer)")
+        return self._hands[hand]
+
+    def write_pose(self, frame: PoseFrame, hand: int = 0) -> None:
+        """Append one frame of a hand (0, or 1: the second hand); index must increase and
+        time_s must not decrease, in each hand."""
+        h = self._hand(hand, "poses")
+        if frame.index <= h.last_index:
             raise SessionError(f"{self.path}: frame index {frame.index} comes after "
-                               f"{self._last_index}; indices must increase")
-        if frame.time_s < self._last_time:
+                               f"{h.last_index}; indices must increase")
+        if frame.time_s < h.last_time:
             raise SessionError(f"{self.path}: frame {frame.index} at {frame.time_s} s comes "
-                               f"after {self._last_time} s; times must not decrease")
-        if self._frames == limits.MAX_FRAMES:
+                               f"after {h.last_time} s; times must not decrease")
+        if h.frames == limits.MAX_FRAMES:
             raise SessionError(f"{self.path}: a session holds at most {limits.MAX_FRAMES} frames")
         ns = self._ns(frame.time_s, f"frame {frame.index}")
-        data = self._encode(f"frame {frame.index}", codec.POSE_TOPIC,
-                            lambda: codec.frame_to_json(frame, self._n_joints))
-        self._add(self._pose_channel, ns, data)
-        self._last_index, self._last_time = frame.index, frame.time_s
-        self._frames += 1
-        if self._frames % self._flush_every == 0:
+        data = self._encode(f"frame {frame.index}", h.topics[0],
+                            lambda: codec.frame_to_json(frame, self._n_joints[hand]))
+        self._add(h.pose_channel, ns, data)
+        h.last_index, h.last_time = frame.index, frame.time_s
+        h.frames += 1
+        self._poses += 1
+        if self._poses % self._flush_every == 0:
             self._guard(self._mcap.flush)
 
-    def write_angles(self, frame: AngleFrame) -> None:
-        """Append one frame's joint angles (/vrmi/angles, since 1.2): frame.index a pose's
-        index, increasing; a session without angles has no such channel."""
-        self._check_open()
-        if not self._n_joints:
-            raise SessionError(f"{self.path}: a mesh-only session holds no joint angles")
-        if frame.index <= self._last_angles:
+    def write_angles(self, frame: AngleFrame, hand: int = 0) -> None:
+        """Append one frame's joint angles (/vrmi/angles, since 1.2) of a hand (0 or 1, as
+        write_pose): frame.index a pose's index, increasing; a session without angles has
+        no such channel."""
+        h = self._hand(hand, "joint angles")
+        if frame.index <= h.last_angles:
             raise SessionError(f"{self.path}: angles of frame {frame.index} come after those of "
-                               f"{self._last_angles}; indices must increase")
+                               f"{h.last_angles}; indices must increase")
         ns = self._ns(frame.time_s, f"angles of frame {frame.index}")
-        data = self._encode(f"the angles of frame {frame.index}", codec.ANGLES_TOPIC,
+        data = self._encode(f"the angles of frame {frame.index}", h.topics[1],
                             lambda: codec.angles_to_json(frame))
-        if self._angles_channel is None:
-            self._guard(lambda: setattr(self, "_angles_channel",
-                                        self._channel(codec.ANGLES_TOPIC, codec.ANGLES_SCHEMA)))
-        assert self._angles_channel is not None
-        self._add(self._angles_channel, ns, data)
-        self._last_angles = frame.index
+        if h.angles_channel is None:
+            self._guard(lambda: setattr(h, "angles_channel",
+                                        self._channel(h.topics[1], codec.ANGLES_SCHEMA)))
+        assert h.angles_channel is not None
+        self._add(h.angles_channel, ns, data)
+        h.last_angles = frame.index
 
     def write_blob(self, channel: str, time_s: float, data: bytes, meta: dict) -> None:
         """Append one binary payload (JPEG frame, PNG texture, Draco mesh...) to a channel.
