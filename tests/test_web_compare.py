@@ -40,17 +40,21 @@ CURL = 1.2  # radians, the fingers' curl at each recording's end
 TEXTURE_A, TEXTURE_B = (110, 200, 110), (110, 140, 235)  # greenish, bluish: told apart by hue
 
 
-def curling(hand, n: int) -> bytes:
-    """n frames at 30 Hz, the fingers curling from straight to CURL at an even pace, the wrist
+def curling_frames(hand, n: int, curl: float = CURL) -> list[PoseFrame]:
+    """n frames at 30 Hz, the fingers curling from straight to curl at an even pace, the wrist
     still: a frame's time is read back from the pose drawn."""
-    moving = build_articulation(hand).moving_joints
     frames = []
     for i in range(n):
-        a = CURL * i / (n - 1)
+        a = curl * i / (n - 1)
         quats = np.tile([math.sin(a / 2), 0.0, 0.0, math.cos(a / 2)], (hand.num_joints, 1))
         quats[0] = [0.0, 0.0, 0.0, 1.0]
         frames.append(PoseFrame(i, i / 30, True, 1.0, quats, np.array([0.0, 0.05, 0.4])))
-    return recording_blob(frames, moving)
+    return frames
+
+
+def curling(hand, n: int) -> bytes:
+    """curling_frames as a recording blob."""
+    return recording_blob(curling_frames(hand, n), build_articulation(hand).moving_joints)
 
 
 def texture_png(colour, tmp_path: Path, name: str) -> bytes:

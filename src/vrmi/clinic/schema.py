@@ -47,7 +47,7 @@ VISIT_STATES = ("waiting", "connected", "recording", "processing", "ready", "clo
 # a video and the two photos (palm, back) the patient's page uploaded (#15), and the session
 # file a job made of the video (beside the blobs made of it for the doctor's page).
 RECORDING_KINDS = ("recording", "model", "texture", "keyframes", "meshes", "live", "video",
-                   "palm_photo", "back_photo", "session")
+                   "palm_photo", "back_photo", "session", "second_model", "second_recording")
 JOB_STATES = ("queued", "processing", "ready", "failed")
 
 

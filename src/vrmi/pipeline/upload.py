@@ -17,7 +17,7 @@ from vrmi.pipeline.handmodel import model_glb, stream_info
 from vrmi.pipeline.sink import PoseSink
 from vrmi.pipeline.transmission import session_texture
 from vrmi.reconstruct.storage import MESH_CHANNEL
-from vrmi.recording import open_session
+from vrmi.recording import Session, open_session
 from vrmi.records import PoseFrame
 from vrmi.streaming import wire
 from vrmi.texture.formats import KEYFRAME
@@ -36,6 +36,7 @@ class Upload:
     keyframes: int  # texture key frames sent
     keyframe_step: int  # every keyframe_step-th of the session's key frames is sent
     keyframes_in_session: int
+    second_hand: str | None = None  # the side of a second hand sent (second_model, second_recording)
 
 
 def recording_blob(frames: Sequence[PoseFrame], moving: np.ndarray) -> bytes:
@@ -62,10 +63,25 @@ def keyframes_blob(keyframes: list[tuple[float, dict, bytes]], recording: bytes)
                     f"{wire.MAX_BLOB} (a smaller --texture-size)")
 
 
+def second_hand_blobs(second: Session, recording: bytes, moving: np.ndarray) -> dict[str, bytes]:
+    """A session's second hand (Session.second, an Anny hand) as its "second_model" and
+    "second_recording" blobs, bound to the first hand's stream (moving: its moving joints,
+    the same skeleton) and to its recording blob recording."""
+    h = second.hand_header()
+    model = load_hand_model(h.side)
+    frames = recording_blob(second.frames, moving)
+    try:
+        return {"second_model": model_glb(model, HandShape(h.betas, h.scale)),
+                "second_recording": wire.pack_second_recording(recording, frames)}
+    except wire.WireError as e:
+        raise VrmiError(f"{second.path}: the second hand: {e}") from None
+
+
 def prepare_upload(path: str | Path, mano_path: str | None = None) -> Upload:
     """A session file's upload: its hand model (mano_path: the MANO pkl a MANO session was
-    made with) and poses, a reconstruction's per-frame meshes, its texture, and its video
-    key frames' partials. Raises VrmiError when it holds nothing to send."""
+    made with) and poses, its second hand's (an Anny session's), a reconstruction's
+    per-frame meshes, its texture, and its video key frames' partials. Raises VrmiError when
+    it holds nothing to send."""
     s = open_session(path)
     blobs, stream = {}, None
     if len(s):  # a pose session: the hand model and its poses
@@ -77,6 +93,8 @@ def prepare_upload(path: str | Path, mano_path: str | None = None) -> Upload:
         stream = stream_info(model, art, h.source_fps)
         blobs = {"model": model_glb(model, HandShape(h.betas, h.scale)),
                  "recording": recording_blob(s.frames, art.moving_joints)}
+        if s.second is not None and h.hand_model == "anny":  # a MANO pkl is of one side
+            blobs.update(second_hand_blobs(s.second, blobs["recording"], art.moving_joints))
     meshes = s.blobs(MESH_CHANNEL)
     if meshes:  # a reconstruction session (vrmi reconstruct): its per-frame Draco meshes
         try:
@@ -98,8 +116,9 @@ def prepare_upload(path: str | Path, mano_path: str | None = None) -> Upload:
             raise VrmiError(f"{path}: {e}") from None
     if not blobs:
         raise VrmiError(f"{path}: no poses, meshes or texture to send")
+    second = s.second.hand_header().side if s.second is not None and "second_model" in blobs else None
     return Upload(Path(path), blobs, stream, len(s), len(meshes), len(keyframes[::step]), step,
-                  len(keyframes))
+                  len(keyframes), second)
 
 
 async def deliver(upload: Upload, sink: PoseSink, link: asyncio.Future, timeout: float) -> None:

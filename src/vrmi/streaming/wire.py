@@ -117,7 +117,8 @@ def decode_pose(data: bytes) -> WirePose:
 CHUNK = 2
 CONTROL = 3
 LANDMARKS = 4  # a browser's detection, for the server to fit (streaming/landmarks.py)
-BLOB_KINDS = {"model": 1, "texture": 2, "recording": 3, "meshes": 4, "keyframes": 5}
+BLOB_KINDS = {"model": 1, "texture": 2, "recording": 3, "meshes": 4, "keyframes": 5,
+              "second_model": 6, "second_recording": 7}
 _BLOB_NAMES = {v: k for k, v in BLOB_KINDS.items()}
 _CHUNK_HEAD = struct.Struct("<BBBBIII32s32s")
 _LEN = struct.Struct("<I")
@@ -255,6 +256,17 @@ def pack_keyframes(recording: bytes, items: list[tuple[int, bytes]]) -> bytes:
     import hashlib
 
     return pack_timed("keyframes", items, hashlib.sha256(recording).digest())
+
+
+def pack_second_recording(recording: bytes, second: bytes) -> bytes:
+    """The "second_recording" blob: the SHA-256 of the recording blob (the first hand's) it goes
+    with, then the second hand's frames as a recording blob holds them. The page shows the
+    second hand only beside that recording, as it does key frames."""
+    import hashlib
+
+    if 32 + len(second) > MAX_BLOB:
+        raise WireError(f"second_recording: {32 + len(second)} bytes, at most {MAX_BLOB}")
+    return hashlib.sha256(recording).digest() + second
 
 
 def frame_stream(message: bytes) -> bytes:

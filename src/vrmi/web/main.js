@@ -12,6 +12,7 @@ import { loadKeyframes, updateMoment } from './moment.js';
 import { choose, display, loadRecording, onPose, settleLatencies } from './playback.js';
 import { exposeForTests } from './probe.js';
 import { createScene, fitToWindow, frameHand } from './scene.js';
+import { loadSecondModel, loadSecondRecording, showSecondHand } from './second_hand.js';
 import { createState } from './state.js';
 import { STATS_WINDOW, fail, push } from './stats.js';
 import * as ui from './ui.js';
@@ -21,16 +22,19 @@ import { exposeXR } from './xr_probe.js';
 
 // What the page does with each blob the room holds (connection.js names them as they come).
 const LOADS = {
-  model: async (state) => { if (state.link.stream) await loadModel(state); },
+  model: async (state) => { if (state.link.stream) { await loadModel(state); await showSecondHand(state); } },
   texture: (state, sha) => loadTexture(state, sha),
   recording: async (state) => {
     if (!await loadRecording(state)) return;
     ui.showRecording(state);
+    await showSecondHand(state); // the second hand goes with one recording
     if (state.clinic.visit) await loadRecordings(state); // its id, for the annotations made on it
     offerVideo(state); // the patient's video it was made from, if the visit holds one
   },
   meshes: async (state) => { await loadMeshes(state); ui.showMeshes(state); },
   keyframes: async (state, sha) => { if (await loadKeyframes(state, sha)) ui.showMomentOption(state); },
+  second_model: (state) => loadSecondModel(state),
+  second_recording: (state) => loadSecondRecording(state),
 };
 
 // A blob is loaded once per version: the state message of every reconnect names all the room

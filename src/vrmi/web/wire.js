@@ -147,13 +147,20 @@ export function decodeKeyframes(buffer) {
   return { recording: toHex(new Uint8Array(buffer, 0, 32)), items: decodeTimed(buffer, 'keyframes', 32) };
 }
 
+/** The "second_recording" blob -> {recording: the hex SHA-256 of the recording blob it goes
+ * with, frames: decodeRecording's list of the second hand's frames}. Throws WireError. */
+export function decodeSecondRecording(buffer) {
+  if (buffer.byteLength < 32) throw new WireError(`second_recording: ${buffer.byteLength} bytes, no recording's SHA-256`);
+  return { recording: toHex(new Uint8Array(buffer, 0, 32)), frames: decodeRecording(buffer.slice(32)) };
+}
+
 /** Bytes (Uint8Array) -> lower-case hex, as the relay names digests. */
 export function toHex(bytes) {
   return Array.from(bytes, (b) => b.toString(16).padStart(2, '0')).join('');
 }
 
-// The blobs a room may hold (ids 1-5 of a chunk's blob byte), in the order a joining page loads them.
-export const BLOBS = ['model', 'texture', 'recording', 'meshes', 'keyframes'];
+// The blobs a room may hold (ids 1-7 of a chunk's blob byte), in the order a joining page loads them.
+export const BLOBS = ['model', 'texture', 'recording', 'meshes', 'keyframes', 'second_model', 'second_recording'];
 
 /** A blob's SHA-256 as the relay names it (64 lower-case hex digits) -> itself. Throws WireError. */
 export function digest(value, what) {
