@@ -6,6 +6,7 @@ The two-hand images are composed by the test: a real annotated photo (FreiHAND, 
 from the shared test data) beside its mirror image, a hand and its other-side twin, whose
 keypoints are the photo's mirrored. Nothing was tuned on them."""
 
+import itertools
 import json
 
 import cv2
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from conftest import shared_testdata
-from vrmi.capture import open_source
+from vrmi.capture import FrameSource, open_source
 from vrmi.errors import VrmiError
 from vrmi.hand import lbs
 from vrmi.pose import TrackOptions, track
@@ -169,3 +170,21 @@ def test_a_two_hand_video_makes_a_two_hand_session(tmp_path):
     assert s.second.angles is not None and s.second.angles.stored.all()
     assert r.report["second_hand"]["frames_tracked"] == 20
     assert r.report["second_hand"]["reprojection_px_mean"] < 4
+
+
+def _first_frames(path, n: int) -> FrameSource:
+    """The first n frames of a video."""
+    source = open_source(str(path))
+    return FrameSource(source.name, itertools.islice(iter(source), n), source.width, source.height,
+                       source.fps, n)
+
+
+def test_one_hand_in_a_real_video_is_tracked_as_before():
+    """The search for a second hand leaves a one-hand video's poses as they were with room
+    for one hand only (the same detector runs on every frame)."""
+    video = shared_testdata("video", "mediapipe_samples", "hand_landmarker_test_video.mp4")
+    two = track(_first_frames(video, 45), TrackOptions(hands=2))
+    one = track(_first_frames(video, 45), TrackOptions(hands=1))
+    assert two.second is None
+    assert np.array_equal(two.params, one.params, equal_nan=True)
+    assert np.isfinite(two.params[:, 0]).sum() >= 40

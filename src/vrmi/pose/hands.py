@@ -6,7 +6,9 @@ landmarks); with room for one, only when the hand is lost. So a video is detecte
 hand, with a still-image search for two every PROBE_S; once it finds two, a two-hand tracker
 takes over from the last search that found one (its frames, kept, are detected again) to the
 end. A second hand seen for less than PROBE_S between two searches is missed. Still images
-are searched for two each.
+are searched for two each. On the shared one-hand video the searches cost 13 % more CPU time
+than room for one alone (4.3 against 3.8 CPU s for 202 frames, decoding included; medians of
+3, load 14-21); TrackOptions(hands=1) does without them.
 
 The detections are then split into at most two tracks ("slots"): a lone detection belongs
 to the first slot until a frame has shown two; after that each goes where it is nearest the
