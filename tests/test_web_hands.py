@@ -72,6 +72,8 @@ def test_the_upload_of_a_two_hand_session_holds_the_second_hand(tmp_path, right_
     assert one.second_hand is None and set(one.blobs) == {"model", "recording", "keyframes"}
     with pytest.raises(wire.WireError, match="second_recording: .* at most"):
         wire.pack_second_recording(b"", bytes(wire.MAX_BLOB))
+    # A job's blobs are kept as the visit's recordings of their kind: every one the wire carries.
+    assert set(wire.BLOB_KINDS) <= set(schema.RECORDING_KINDS)
 
 
 def signed_in(clinic, vid: str) -> Page:  # noqa: F811
