@@ -354,7 +354,7 @@ def test_process_leaves_no_partial_when_writing_fails(tmp_path: Path) -> None:
     from vrmi.pipeline.offline import write_session
 
     path = tmp_path / "s.mcap"
-    track = SimpleNamespace(header=make_header(), frames=FRAMES, video_jpegs=[])
+    track = SimpleNamespace(header=make_header(), frames=FRAMES, video_jpegs=[], second=None)
     with pytest.raises(SessionError, match="cannot store the summary"):
         write_session(path, track, None, {"not json": object()})  # type: ignore[arg-type]
     assert list(tmp_path.iterdir()) == []
