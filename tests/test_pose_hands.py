@@ -158,18 +158,25 @@ def test_hands_is_one_or_two(tmp_path):
               TrackOptions(hands=3))
 
 
-def test_a_two_hand_video_makes_a_two_hand_session(tmp_path):
-    from vrmi.pipeline.offline import ProcessOptions, process_recording
+def test_a_two_hand_video_makes_a_two_hand_session(tmp_path, capsys):
+    """vrmi process stores the second hand and says so; --hands 1 keeps to one."""
+    from vrmi.cli import main
     from vrmi.recording import open_session
 
     video = two_hand_video(tmp_path / "two.mp4")
-    r = process_recording(str(video), ProcessOptions(tmp_path / "s.mcap", texture=False))
+    assert main(["process", str(video), "-o", str(tmp_path / "s.mcap"), "--no-texture",
+                 "--report", str(tmp_path / "r.json")]) == 0
     s = open_session(tmp_path / "s.mcap")
     assert s.second is not None and {s.header.side, s.second.header.side} == {"left", "right"}
     assert s.tracked.all() and s.second.tracked.tolist() == [i >= 20 for i in range(40)]
     assert s.second.angles is not None and s.second.angles.stored.all()
-    assert r.report["second_hand"]["frames_tracked"] == 20
-    assert r.report["second_hand"]["reprojection_px_mean"] < 4
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["second_hand"]["frames_tracked"] == 20
+    assert report["second_hand"]["reprojection_px_mean"] < 4
+    assert f"and the {s.second.header.side} hand: 20 frames tracked" in capsys.readouterr().out
+    assert main(["process", str(video), "-o", str(tmp_path / "one.mcap"), "--no-texture",
+                 "--hands", "1"]) == 0
+    assert open_session(tmp_path / "one.mcap").second is None
 
 
 def _first_frames(path, n: int) -> FrameSource:

@@ -33,6 +33,9 @@ def add_parser(sub) -> None:
     p.add_argument("--no-temporal", action="store_true",
                    help="fit each frame on its own (the live path's causal fit) instead of all "
                         "frames jointly over time")
+    p.add_argument("--hands", type=int, choices=(1, 2), default=2,
+                   help="the most hands tracked: with 2, a second hand in view is stored too "
+                        "(its poses; the texture and refinement are the first hand's)")
     p.add_argument("--report", help="write a JSON report of the run here")
 
 
@@ -45,7 +48,7 @@ def run(args) -> int:
         mano_path=args.mano, mirrored=args.mirrored, keep_video=args.keep_video,
         smoothing=None if args.no_smoothing else OneEuroSettings(args.min_cutoff, args.beta),
         texture=not args.no_texture, texture_size=args.texture_size, refine=not args.no_refine,
-        temporal=not args.no_temporal, report=args.report)
+        temporal=not args.no_temporal, hands=args.hands, report=args.report)
     report = process_recording(args.input, options, Progress()).report
     if report["intrinsics_source"] == "default-fov":
         print("intrinsics: none given, assuming a 60 degree horizontal field of view")
@@ -53,4 +56,8 @@ def run(args) -> int:
           f"{report['hand']} hand, {report['fps']:.1f} fps, reprojection "
           f"{report['reprojection_px_mean']:.2f} px, {report['pose_bytes_per_frame']} bytes per "
           "pose frame")
+    if report["second_hand"]:
+        o = report["second_hand"]
+        print(f"  and the {o['hand']} hand: {o['frames_tracked']} frames tracked, reprojection "
+              f"{o['reprojection_px_mean']:.2f} px")
     return 0
