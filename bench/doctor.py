@@ -13,6 +13,8 @@ annotation_anchor_error_px: the marker as drawn against its anchor skinned from 
 matrices the draw used, over the frames sampled. time_to_first_frame_ms: from the visit
 page's navigation start until the hand is first posed and drawn (model and recording
 fetched, decoded, the GLB parsed). Chromium draws with SwiftShader (software GL) here.
+page_frame_ms_breakdown: for each configuration, each part of the frame's [median, p95] in ms
+(web/stats.js's PARTS: render is three's draw submission, panelLayout three-mesh-ui's update).
 """
 
 from __future__ import annotations
@@ -70,7 +72,9 @@ def measure(server: ClinicServer, tmp: Path, seconds: float) -> dict:
         page.close()
     xr = measure_xr(server, visit, tmp)
     return {"page_frame_ms_p95": s["scriptMsP95"], "page_frame_ms_p95_two_hands_panel": xr["scriptMsP95"],
-            "xr_frames": xr["frames"], "xr_frames_per_s": round(xr["frames"] / xr["seconds"], 1),
+            "page_frame_ms_p50": s["scriptMsP50"], "page_frame_ms_p50_two_hands_panel": xr["scriptMsP50"],
+            "page_frame_ms_breakdown": {"one_hand": s["scriptMsParts"], "two_hands_panel": xr["scriptMsParts"]},
+            "load_average": os.getloadavg()[0], "xr_frames": xr["frames"], "xr_frames_per_s": round(xr["frames"] / xr["seconds"], 1),
             "annotation_anchor_error_px": max(errors),
             "annotation_pin_error_px": pin_px, "time_to_first_frame_ms": first_ms,
             "anchor_samples": len(errors), "frames": s["rendered"], "viewport": list(VIEW),

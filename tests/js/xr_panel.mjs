@@ -12,7 +12,8 @@
 // pageErrors. Exit status 0 when the page ran, 2 on failure (timeout included).
 // --bench FRAMES: in VR, with a second copy of the hand (window.vrmi.secondHand) and the
 // panel, the recording playing at 1x, the page's own script time per frame over FRAMES frames
-// (at most the page's window of 300): prints {scriptMsP95, frames, panel, hands, pageErrors}.
+// (at most the page's window of 300): prints {scriptMsP95, scriptMsP50,
+// scriptMsParts (each part's median and p95, ms), frames, panel, hands, pageErrors}.
 import { openDoctorPage } from './doctor_browser.mjs';
 
 const [base, visit, user, password, shots, benchFlag, benchFrames] = process.argv.slice(2);
@@ -81,7 +82,7 @@ async function bench(frames) {
   const t0 = Date.now();
   await until((end) => window.vrmi.stats().xrFrames >= end, from + frames, 200_000);
   const s = await page.evaluate(() => ({ ...window.vrmi.stats(), panel: window.vrmi.xrPanel().visible }));
-  return { scriptMsP95: s.scriptMsP95, frames: s.xrFrames - from, seconds: (Date.now() - t0) / 1000, panel: s.panel,
+  return { scriptMsP95: s.scriptMsP95, scriptMsP50: s.scriptMsP50, scriptMsParts: s.scriptMsParts, frames: s.xrFrames - from, seconds: (Date.now() - t0) / 1000, panel: s.panel,
     paused: s.paused, hands: 2, pageErrors };
 }
 

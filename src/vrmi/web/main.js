@@ -13,7 +13,7 @@ import { choose, display, loadRecording, onPose, settleLatencies } from './playb
 import { exposeForTests } from './probe.js';
 import { createScene, fitToWindow, frameHand } from './scene.js';
 import { createState } from './state.js';
-import { STATS_WINDOW, fail, push } from './stats.js';
+import { PART, STATS_WINDOW, beginLaps, fail, lap, push } from './stats.js';
 import * as ui from './ui.js';
 import { setupXR, startEmulator, updateXR } from './xr.js';
 import { bindVideo, offerVideo, updateVideo } from './video.js';
@@ -49,21 +49,32 @@ function loadBlob(state, name, sha) {
 
 function frame(state) {
   const { renderer, scene, camera, controls } = state.scene;
+  const { laps } = state.loop;
   const nowMs = performance.now();
+  beginLaps(laps, nowMs);
   settleLatencies(state);
   const dt = nowMs - state.loop.lastMs;
   state.loop.lastMs = nowMs;
-  if (renderer.xr.isPresenting) updateXR(state);
-  else controls.update();
+  if (renderer.xr.isPresenting) updateXR(state); // its laps: xr, panel, panelLayout
+  else { controls.update(); lap(laps, PART.controls); }
   display(state, choose(state, nowMs, dt));
+  lap(laps, PART.pose);
   updateCompare(state);
+  lap(laps, PART.compare);
   frameHand(state, dt);
+  lap(laps, PART.framing);
   updateNotes(state);
+  lap(laps, PART.notes);
   updateMoment(state);
+  lap(laps, PART.moment);
   updateMeasures(state);
+  lap(laps, PART.measures);
   ui.updateScrub(state);
+  lap(laps, PART.scrub);
   updateVideo(state);
+  lap(laps, PART.video);
   renderer.render(scene, camera);
+  lap(laps, PART.render);
   // The page's own time: the wait for the GPU comes after, at the next frame's callback.
   push(state.loop.scriptMs, performance.now() - nowMs, STATS_WINDOW);
   state.stats.rendered++;

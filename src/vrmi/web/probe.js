@@ -2,7 +2,7 @@
 import * as THREE from 'three';
 import { momentShownUs, ofRecording } from './moment.js';
 import { playedTimes } from './playback.js';
-import { fps, lossPercent, median } from './stats.js';
+import { fps, lapFigures, lossPercent, median } from './stats.js';
 import { statusShown } from './ui.js';
 import { videoSnapshot } from './video.js';
 
@@ -34,6 +34,7 @@ function workspaceSnapshot(state) {
     elapsedUs: times ? times[0] : null, totalUs: times ? times[1] : null, loop: view.loop, framing: view.framing,
     mirrored: state.view.mirror, timeText: document.getElementById('time').textContent,
     firstPoseMs: state.stats.firstPoseMs, scriptMsP95: sorted.length ? sorted[Math.floor(0.95 * (sorted.length - 1))] : null,
+    scriptMsP50: sorted.length ? sorted[Math.floor(0.5 * (sorted.length - 1))] : null, scriptMsParts: lapFigures(loop.laps),
     handScreen: state.hand.mesh ? toScreen(state, handMiddle(state.hand)) : null,
     notes: state.notes.list.map((n) => noteSnapshot(state, n)),
     compare: compareSnapshot(state), compareError: state.compare.error,

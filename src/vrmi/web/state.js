@@ -3,6 +3,7 @@
 import * as THREE from 'three';
 import { DRACOLoader } from 'three/addons/loaders/DRACOLoader.js';
 import { createHand } from './scene.js';
+import { createLaps } from './stats.js';
 
 /** token: the doctor's room token (null until a room is made); scene: scene.js's createScene(). */
 export function createState(token, scene) {
@@ -46,8 +47,9 @@ export function createState(token, scene) {
       patient: 'connecting', server: 'connecting', offsetUs: 0, rttUs: null, samples: [],
       modelLoads: 0, lastDisplayed: null, lastBytes: 0, error: null, xrFrames: 0, firstPoseMs: null },
     // pendingLatency: live frames drawn in this callback, whose latency the next one takes.
-    // scriptMs: the page's own time per frame (scene update, skinning, draw submission).
-    loop: { lastMs: 0, pendingLatency: [], scriptMs: [] },
+    // scriptMs: the page's own time per frame (scene update, skinning, draw submission);
+    // laps: that time by part of the frame (stats.js).
+    loop: { lastMs: 0, pendingLatency: [], scriptMs: [], laps: createLaps() },
     xr: { emulator: null, inputs: [],
       grab: { placePending: false, saved: null, pending: [], holders: [], startDist: 0, startScale: 1 } },
   };

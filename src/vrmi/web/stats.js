@@ -6,6 +6,39 @@ export const STATS_WINDOW = 300;
 export const nowUs = () => (performance.timeOrigin + performance.now()) * 1000;
 export const serverNowUs = (stats) => nowUs() + stats.offsetUs;
 
+// The frame's parts (main.js's frame, xr.js's), each one's milliseconds in each of the last
+// STATS_WINDOW frames, in one preallocated ring: where the page's own time per frame goes
+// (window.vrmi.stats().scriptMsParts, bench/doctor.py). A part not run in a frame counts 0.
+export const PARTS = ['xr', 'controls', 'pose', 'compare', 'framing', 'notes', 'moment', 'measures', 'scrub',
+  'video', 'panel', 'panelLayout', 'render'];
+export const PART = Object.fromEntries(PARTS.map((name, k) => [name, k]));
+
+export const createLaps = () => ({ ms: new Float32Array(PARTS.length * STATS_WINDOW), frames: 0, row: 0, t: 0 });
+
+/** A frame begins at nowMs: its row of the ring, zeroed. */
+export function beginLaps(laps, nowMs) {
+  laps.row = (laps.frames++ % STATS_WINDOW) * PARTS.length;
+  laps.ms.fill(0, laps.row, laps.row + PARTS.length);
+  laps.t = nowMs;
+}
+
+/** The time since the last lap (or the frame's start) goes to part k (PART's). */
+export function lap(laps, k) {
+  const now = performance.now();
+  laps.ms[laps.row + k] += now - laps.t;
+  laps.t = now;
+}
+
+/** Each part's [median, p95] in ms over the frames held: {name: [p50, p95]}. */
+export function lapFigures(laps) {
+  const n = Math.min(laps.frames, STATS_WINDOW);
+  return Object.fromEntries(PARTS.map((name, k) => {
+    const v = Array.from({ length: n }, (_, i) => laps.ms[i * PARTS.length + k]).sort((a, b) => a - b);
+    const at = (q) => (n ? Math.round(1000 * v[Math.floor(q * (n - 1))]) / 1000 : null);
+    return [name, [at(0.5), at(0.95)]];
+  }));
+}
+
 export function push(list, value, limit) {
   list.push(value);
   if (list.length > limit) list.splice(0, list.length - limit);

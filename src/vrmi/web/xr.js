@@ -1,7 +1,7 @@
 // VR: the hand in front of the doctor, grabbed, turned and scaled with both hands.
 import * as THREE from 'three';
 import { VRButton } from 'three/addons/webxr/VRButton.js';
-import { fail } from './stats.js';
+import { PART, fail, lap } from './stats.js';
 import { createPanel, hidePanel, updatePanel } from './xr_panel.js';
 import { addPointer, releasePointer, selectPointer, updatePointers } from './xr_point.js';
 
@@ -134,5 +134,7 @@ export function updateXR(state) {
     const d = grab.holders[0].anchor.position.distanceTo(grab.holders[1].anchor.position);
     state.scene.handRoot.scale.setScalar(Math.min(10, Math.max(0.1, grab.startScale * d / Math.max(grab.startDist, 1e-3))));
   }
-  updatePanel(state, updatePointers(state));
+  const hovered = updatePointers(state);
+  lap(state.loop.laps, PART.xr);
+  updatePanel(state, hovered);
 }

@@ -8,6 +8,8 @@ import * as UI from 'three-mesh-ui';
 import { playingMeasures } from './compare.js';
 import { readouts as angleReadouts } from './measures.js';
 import { nextSpeed, playedFraction } from './playback.js';
+import { PART, lap } from './stats.js';
+import { canvasLabel, keepTextProgram } from './xr_label.js';
 
 const $ = (id) => document.getElementById(id);
 const FONT = { fontFamily: '/three-mesh-ui/examples/assets/Roboto-msdf.json',
@@ -70,8 +72,10 @@ export function createPanel(state) {
     contentDirection: 'column', backgroundColor: BACK, backgroundOpacity: 0.92, borderRadius: 0.012 });
   const panel = { root, buttons: new Map(), labels: {}, noteRows: [], readoutRows: [], pinning: false,
     track: null, thumb: null, shown: {}, target: null };
-  panel.labels.time = text('–');
-  root.add(block(TRACK, 0.024, { backgroundOpacity: 0 }).add(panel.labels.time));
+  // The time and the readouts change as the hand plays: canvas labels (xr_label.js).
+  panel.labels.time = canvasLabel(TRACK, 0.024, { fontSize: 0.012 });
+  panel.labels.time.set({ content: '–' });
+  root.add(block(TRACK, 0.024, { backgroundOpacity: 0 }).add(panel.labels.time.mesh));
   panel.track = block(TRACK, 0.022, { backgroundColor: srgb(0x3a4450) });
   panel.thumb = new THREE.Mesh(new THREE.PlaneGeometry(0.006, 0.024), new THREE.MeshBasicMaterial({ color: 0xffffff }));
   panel.thumb.position.z = 0.004;
@@ -93,12 +97,14 @@ export function createPanel(state) {
   for (const [list, n] of [[panel.noteRows, ROWS.notes], [panel.readoutRows, ROWS.readouts]]) {
     for (let i = 0; i < n; i++) {
       const b = block(TRACK, 0.022, { justifyContent: 'center', alignItems: 'start', padding: 0.006 });
-      const label = text('', 0.011);
-      b.add(label);
+      const label = list === panel.readoutRows ? canvasLabel(TRACK, 0.022, { fontSize: 0.011, align: 'left', padding: 0.006 })
+        : text('', 0.011);
+      b.add(label.mesh ?? label);
       list.push({ block: b, label, shown: null });
       root.add(b);
     }
   }
+  keepTextProgram(root, panel.labels.pause);
   root.visible = false;
   state.scene.scene.add(root);
   return panel;
@@ -193,7 +199,9 @@ export function updatePanel(state, hovered) {
   showRows(panel, panel.noteRows, [...state.notes.list].reverse().map((n) => `${n.t_us === null ? '' : '@ '}${n.body || '(no text)'}`));
   const readouts = panelReadouts(state).map((r) => `${r.label}: ${r.value}${r.low ? ' (low confidence)' : ''}`);
   showRows(panel, panel.readoutRows, readouts.length ? readouts : ['no measurements stored']);
+  lap(state.loop.laps, PART.panel);
   UI.update();
+  lap(state.loop.laps, PART.panelLayout);
 }
 
 // An empty row stays in the layout, in the panel's colour; a note's row is not pressed then.
