@@ -73,8 +73,10 @@ def measure(server: ClinicServer, tmp: Path, seconds: float) -> dict:
     xr = measure_xr(server, visit, tmp)
     return {"page_frame_ms_p95": s["scriptMsP95"], "page_frame_ms_p95_two_hands_panel": xr["scriptMsP95"],
             "page_frame_ms_p50": s["scriptMsP50"], "page_frame_ms_p50_two_hands_panel": xr["scriptMsP50"],
-            "page_frame_ms_breakdown": {"one_hand": s["scriptMsParts"], "two_hands_panel": xr["scriptMsParts"]},
-            "load_average": os.getloadavg()[0], "xr_frames": xr["frames"], "xr_frames_per_s": round(xr["frames"] / xr["seconds"], 1),
+            "page_frame_ms_breakdown": {"one_hand": s["scriptMsParts"],
+                                        "two_hands_panel": xr["scriptMsParts"]},
+            "load_average": os.getloadavg()[0], "xr_frames": xr["frames"],
+            "xr_frames_per_s": round(xr["frames"] / xr["seconds"], 1),
             "annotation_anchor_error_px": max(errors),
             "annotation_pin_error_px": pin_px, "time_to_first_frame_ms": first_ms,
             "anchor_samples": len(errors), "frames": s["rendered"], "viewport": list(VIEW),

@@ -167,10 +167,11 @@ function besidePanel(state) {
   const { camera, renderer } = state.scene;
   const { clientWidth: w, clientHeight: h } = renderer.domElement;
   const panel = $('panel');
-  const shift = panel.open ? Math.min(w / 4, Math.round(panel.getBoundingClientRect().right / 2)) : 0;
-  const key = `${shift} ${w} ${h}`;
+  // The panel's width is fixed (style.css): its place is read (a layout) only when this changes.
+  const key = `${panel.open} ${w} ${h}`;
   if (key === state.compare.shifted) return;
   state.compare.shifted = key;
+  const shift = panel.open ? Math.min(w / 4, Math.round(panel.getBoundingClientRect().right / 2)) : 0;
   if (shift) camera.setViewOffset(w, h, -shift, 0, w, h);
   else camera.clearViewOffset();
 }
@@ -199,11 +200,13 @@ function setText(el, text) {
 // Over the hand's slot, as high as its radius (CSS pixels of the canvas).
 function placeLabel(state, el, hand) {
   const { camera } = state.scene;
-  const p = hand.slot.localToWorld(new THREE.Vector3(0, hand.radius, 0)).project(camera);
+  const p = hand.slot.localToWorld(_over.set(0, hand.radius, 0)).project(camera);
   const c = state.scene.renderer.domElement;
-  el.style.left = `${Math.round((p.x + 1) / 2 * c.clientWidth)}px`;
-  el.style.top = `${Math.round((1 - p.y) / 2 * c.clientHeight)}px`;
+  const [left, top] = [`${Math.round((p.x + 1) / 2 * c.clientWidth)}px`, `${Math.round((1 - p.y) / 2 * c.clientHeight)}px`];
+  if (el.style.left !== left || el.style.top !== top) Object.assign(el.style, { left, top });
 }
+
+const _over = new THREE.Vector3();
 
 /** Aligned on a moment: the first paused where it is, the second shown at its capture time us. */
 function alignB(state, us) {

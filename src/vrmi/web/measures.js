@@ -21,7 +21,8 @@ export const label = (name) => name.split('_').map((w, i) => (i === 1 ? w.toUppe
 /** The measures' state in state.measures, the panel's joint menu, and its clicks. */
 export function bindMeasures(state) {
   state.measures = { table: null, stream: null, rest: null, restOf: null, version: 0, chosen: 0, picked: [],
-    shownFrame: null, drawnMs: 0, range: null, rangeOf: null };
+    shownFrame: null, plotStale: true, plottedLength: 0, drawnMs: 0, range: null, rangeOf: null,
+    layer: null, layerOf: null, scale: null };
   $('measure-joint').addEventListener('change', () => choose(state, Number($('measure-joint').value)));
   $('measure-add').addEventListener('click', () => pick(state, state.measures.chosen));
   $('measure-min').addEventListener('click', () => jump(state, 'min'));
@@ -75,7 +76,7 @@ function ready(state) {
   const m = state.measures;
   const { stream } = state.link;
   if (stream !== m.stream) {
-    Object.assign(m, { stream, table: tableFor(stream), rest: null, restOf: null });
+    Object.assign(m, { stream, table: tableFor(stream), rest: null, restOf: null, shownFrame: null });
     $('measures').hidden = !stream;
     $('measure-none').hidden = !!m.table || !stream;
     $('measure-body').hidden = !m.table;
@@ -92,7 +93,8 @@ function ready(state) {
       rest.push(p < 0 ? [at.x, at.y, at.z] : [at.x + rest[p][0], at.y + rest[p][1], at.z + rest[p][2]]);
       return true;
     });
-    Object.assign(m, { rest: ok ? rest : null, restOf: state.hand.mesh, version: m.version + 1, rangeOf: null });
+    Object.assign(m, { rest: ok ? rest : null, restOf: state.hand.mesh, version: m.version + 1, rangeOf: null,
+      shownFrame: null });
   }
   return m.table !== null;
 }
@@ -141,21 +143,31 @@ export function readouts(state) {
   }));
 }
 
-/** Each rendered frame: the readouts when the frame shown changed, the plot now and then. */
+/** Each rendered frame: the readouts when the frame shown changed; the plot then too, at most
+ * every REDRAW_MS while the hand plays (at once when paused: a step, a scrub, a jump). */
 export function updateMeasures(state) {
   if (!state.measures || !ready(state) || state.view.source === 'reconstruction') return;
   const m = state.measures;
   const list = frames(state);
   const f = shownFrame(state, list);
   const now = performance.now();
+  const stepped = f !== m.shownFrame && state.view.paused;
   if (f !== m.shownFrame) {
     m.shownFrame = f;
+    m.plotStale = true;
     writeReadouts(state);
-  } else if (now - m.drawnMs < REDRAW_MS) return;
-  m.drawnMs = now;
+  }
+  if (list.length !== m.plottedLength) m.plotStale = true; // the live stream's newer frames
+  if (!m.plotStale || (now - m.drawnMs < REDRAW_MS && !stepped)) return;
+  Object.assign(m, { plotStale: false, drawnMs: now, plottedLength: list.length });
   const span = plotted(state, list);
   updateRange(state, span);
   drawPlot(state, span, f);
+}
+
+// The DOM written only where the text or the class differs.
+function setText(el, text) {
+  if (el.textContent !== text) el.textContent = text;
 }
 
 function writeReadouts(state) {
@@ -163,8 +175,8 @@ function writeReadouts(state) {
   readouts(state).forEach((r, i) => {
     const value = rows[i]?.querySelector('.value');
     if (!value) return;
-    value.textContent = r.value === null ? 'hand lost' : `${r.value.toFixed(1)}${r.unit}${r.low ? ' low confidence' : ''}`;
-    rows[i].classList.toggle('low', r.low);
+    setText(value, r.value === null ? 'hand lost' : `${r.value.toFixed(1)}${r.unit}${r.low ? ' low confidence' : ''}`);
+    if (rows[i].classList.contains('low') !== r.low) rows[i].classList.toggle('low', r.low);
   });
 }
 
@@ -198,13 +210,35 @@ function jump(state, kind) {
   $('pause').textContent = 'play';
 }
 
+// The curve, its greyed spans, axes and marks are drawn into a layer of their own once per
+// range (updateRange's key); each redraw puts that layer back and the time shown over it.
 function drawPlot(state, span, shown) {
   const m = state.measures;
-  const canvas = $('measure-plot');
-  const g = canvas.getContext('2d');
+  // In memory, not on the GPU, which a software GL (SwiftShader) keeps busy drawing the hand.
+  const g = $('measure-plot').getContext('2d', { willReadFrequently: true });
   g.clearRect(0, 0, PLOT.w, PLOT.h);
-  placeMarks(m.range && span.length >= 2 ? m.range : null);
-  if (span.length < 2) return;
+  if (span.length < 2) { placeMarks(null); m.layerOf = null; return; }
+  if (m.layerOf !== m.rangeOf) {
+    m.layer ??= Object.assign(document.createElement('canvas'), { width: PLOT.w, height: PLOT.h });
+    m.scale = drawCurve(state, m.layer.getContext('2d', { willReadFrequently: true }), span);
+    m.layerOf = m.rangeOf;
+    placeMarks(m.range, m.range && m.scale.x, m.scale.y);
+  }
+  g.drawImage(m.layer, 0, 0);
+  if (!shown) return;
+  const { x, t0, t1 } = m.scale;
+  g.strokeStyle = '#fff';
+  g.beginPath();
+  g.moveTo(x(Math.min(t1, Math.max(t0, state.view.playUs))), PLOT.top);
+  g.lineTo(x(Math.min(t1, Math.max(t0, state.view.playUs))), PLOT.h - PLOT.bottom);
+  g.stroke();
+}
+
+// The chosen joint's angle over span (two frames or more) into g -> {x, y, t0, t1}: the plot's
+// x of a capture time (µs) and y of an angle (degrees).
+function drawCurve(state, g, span) {
+  const m = state.measures;
+  g.clearRect(0, 0, PLOT.w, PLOT.h);
   const k = m.chosen, low = m.table.low_confidence;
   const t0 = span[0].captureUs, t1 = span[span.length - 1].captureUs;
   const values = span.filter((f) => f.angles.degrees).map((f) => f.angles.degrees[k]);
@@ -233,14 +267,7 @@ function drawPlot(state, span, shown) {
     g.stroke();
   }
   g.setLineDash([]);
-  if (shown) {
-    g.strokeStyle = '#fff';
-    g.beginPath();
-    g.moveTo(x(Math.min(t1, Math.max(t0, state.view.playUs))), PLOT.top);
-    g.lineTo(x(Math.min(t1, Math.max(t0, state.view.playUs))), PLOT.h - PLOT.bottom);
-    g.stroke();
-  }
-  drawMarks(state, x, y);
+  return { x, y, t0, t1 };
 }
 
 function axes(g, lo, hi, y) {
@@ -255,20 +282,16 @@ function axes(g, lo, hi, y) {
   g.stroke();
 }
 
-// The extremes' marks: round buttons over the plot, where the angle reached them.
-function drawMarks(state, x, y) {
-  const r = state.measures.range;
-  if (!r) return;
-  placeMarks(r, x, y);
-}
-
+// The extremes' marks: round buttons over the plot, where the angle reached them (none: hidden).
 function placeMarks(range, x, y) {
   for (const kind of ['min', 'max']) {
     const mark = $(`measure-mark-${kind}`);
-    mark.hidden = !range || !x;
-    if (mark.hidden) continue;
-    mark.style.left = `${x(range[kind].frame.captureUs) - MARK_PX / 2}px`;
-    mark.style.top = `${y(range[kind].value) - MARK_PX / 2}px`;
-    mark.title = `${kind} ${range[kind].value.toFixed(1)}°: go to its frame`;
+    const hidden = !range || !x;
+    if (mark.hidden !== hidden) mark.hidden = hidden;
+    if (hidden) continue;
+    const [left, top] = [`${x(range[kind].frame.captureUs) - MARK_PX / 2}px`, `${y(range[kind].value) - MARK_PX / 2}px`];
+    if (mark.style.left !== left || mark.style.top !== top) Object.assign(mark.style, { left, top });
+    const title = `${kind} ${range[kind].value.toFixed(1)}°: go to its frame`;
+    if (mark.title !== title) mark.title = title;
   }
 }

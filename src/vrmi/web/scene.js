@@ -100,19 +100,20 @@ export function applyViews(state) {
   LIGHTING[display.lighting](state.scene.lights);
 }
 
+const _qa = new THREE.Quaternion();
+const _qb = new THREE.Quaternion();
+
 /** The hand between pose frames a and b (alpha 0..1); false when there is nothing to pose. */
 export function applyPose(hand, a, b, alpha) {
   // A frame of another stream than the model's (its rotation count) would read past its rotations.
   const fits = (f) => f.tracked && f.quats.length === 4 * hand.rotations;
   if (!hand.mesh || !fits(b)) return false;
   if (!fits(a)) a = b;
-  const qa = new THREE.Quaternion();
-  const qb = new THREE.Quaternion();
   for (const { rotation, bone } of hand.driven) {
-    qa.fromArray(a.quats, 4 * rotation);
-    qb.fromArray(b.quats, 4 * rotation);
-    if (qa.dot(qb) < 0) qb.set(-qb.x, -qb.y, -qb.z, -qb.w); // the short way round
-    bone.quaternion.slerpQuaternions(qa, qb, alpha);
+    _qa.fromArray(a.quats, 4 * rotation);
+    _qb.fromArray(b.quats, 4 * rotation);
+    if (_qa.dot(_qb) < 0) _qb.set(-_qb.x, -_qb.y, -_qb.z, -_qb.w); // the short way round
+    bone.quaternion.slerpQuaternions(_qa, _qb, alpha);
   }
   for (let i = 0; i < 3; i++) {
     hand.root.position.setComponent(i, hand.rootRest.getComponent(i) + a.translation[i] + (b.translation[i] - a.translation[i]) * alpha);

@@ -166,9 +166,10 @@ export function updateScrub(state) {
   const text = times ? `${clock(times[0])} / ${clock(times[1])}` : '–';
   if ($('time').textContent !== text) $('time').textContent = text;
   const fraction = playedFraction(state);
-  if (!state.view.following && fraction !== null && document.activeElement !== $('scrub')) {
-    $('scrub').value = String(Math.round(1000 * fraction));
-  } else if (state.view.following) $('scrub').value = '1000';
+  const scrub = $('scrub');
+  const value = state.view.following ? '1000'
+    : fraction !== null && document.activeElement !== scrub ? String(Math.round(1000 * fraction)) : scrub.value;
+  if (scrub.value !== value) scrub.value = value; // the DOM written only when it changes
 }
 
 export function updateStatus(state) {
