@@ -62,8 +62,10 @@ const LAYOUT = [['back', 'pause', 'fwd', 'slower', 'faster'], ['texture', 'confi
 const text = (content, fontSize = 0.012) => new UI.Text({ content, fontSize });
 
 function block(width, height, extra = {}) {
-  return new UI.Block({ width, height, margin: 0.003, justifyContent: 'center', contentDirection: 'row',
+  const b = new UI.Block({ width, height, margin: 0.003, justifyContent: 'center', contentDirection: 'row',
     backgroundColor: IDLE, backgroundOpacity: 1, borderRadius: 0.006, ...extra });
+  b.frame.visible = extra.backgroundOpacity !== 0; // a see-through background is not drawn (two draws fewer)
+  return b;
 }
 
 /** Builds the panel (hidden until a session starts) -> state.xr.panel's value. */
@@ -204,12 +206,13 @@ export function updatePanel(state, hovered) {
   lap(state.loop.laps, PART.panelLayout);
 }
 
-// An empty row stays in the layout, in the panel's colour; a note's row is not pressed then.
+// An empty row stays in the layout, not drawn; a note's row is not pressed then.
 function showRows(panel, rows, texts) {
   rows.forEach((row, i) => {
     const t = texts[i] ?? null;
     const note = panel.noteRows.includes(row); // a button: coloured as the others when shown
-    if (t === null || !note) setColour(row.block, t === null ? BACK : IDLE);
+    row.block.visible = t !== null;
+    if (t !== null && !note) setColour(row.block, IDLE);
     if (row.shown === t) return;
     row.shown = t;
     setText(row.label, (t ?? '').slice(0, 48));
