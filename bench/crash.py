@@ -403,16 +403,15 @@ async def crash_patient(server: Server, video: Path, runs: int, rng: random.Rand
 
 # --- vrmi serve -----------------------------------------------------------------------------------
 
-def wait_chunks(uploads: Path, count: int, proc: subprocess.Popen) -> bool:
-    """Poll (2 ms) until one blob upload under uploads holds count chunks on the server's disk
-    -> True; False once proc (the upload) ended first. A blob's folder is named by a SHA-256
-    (clinic/keeper.py); the live take beside it (U-...) is not an upload of the patient's."""
+def wait_chunks(folder: Path, count: int, proc: subprocess.Popen) -> bool:
+    """Poll (2 ms) until the blob upload in folder (the largest blob's: a smaller one may be
+    whole and gone before the kill) holds count chunks on the server's disk -> True; False
+    once proc (the upload) ended first."""
     while proc.poll() is None:
         try:
-            folders = [e.path for e in os.scandir(uploads) if e.is_dir() and len(e.name) == 64]
-            if any(sum(n.endswith(".chunk") for n in os.listdir(f)) >= count for f in folders):
+            if sum(n.endswith(".chunk") for n in os.listdir(folder)) >= count:
                 return True
-        except OSError:  # a folder removed as its blob was stored
+        except OSError:  # not made yet, or removed as its blob was stored
             pass
         time.sleep(0.002)
     return False
@@ -487,12 +486,15 @@ def audit_kept(server: ClinicProcess, made: list[dict], events_before: int) -> l
 
 
 async def kill_during_upload(server: ClinicProcess, proc: subprocess.Popen, phase: str,
-                             chunks: int, rng: random.Random) -> dict:
-    """Wait for the phase's moment, then kill -9 the server -> what was chosen."""
+                             largest: tuple[str, int], rng: random.Random) -> dict:
+    """Wait for the phase's moment, then kill -9 the server -> what was chosen. largest: the
+    largest blob's upload id (clinic/keeper.py's upload_id) and its count of chunks."""
     r: dict = {"phase": phase}
     if phase == "uploading":
+        folder, chunks = largest
         r["at_chunks"] = rng.randint(1, max(1, chunks - 1))
-        if not await asyncio.to_thread(wait_chunks, server.data / "uploads", r["at_chunks"], proc):
+        if not await asyncio.to_thread(wait_chunks, server.data / "uploads" / folder,
+                                       r["at_chunks"], proc):
             r["phase"] = "delivered (the upload ended before its chunks were on disk)"
     else:
         await asyncio.to_thread(proc.wait)  # a few lines of output: no pipe fills up
@@ -512,11 +514,13 @@ async def crash_serve(session: Path, work: Path, runs: int, rng: random.Random,
     1 s after the upload said it was delivered. After each restart, everything acknowledged
     of every run so far must be there (missing_after_restart, audit_kept) and an interrupted
     upload must resume (the server logs upload_resumed with chunks_kept) and finish."""
+    from vrmi.clinic.keeper import upload_id
     from vrmi.pipeline.upload import prepare_upload
 
     blobs = prepare_upload(session).blobs
     expected = {k: hashlib.sha256(v).hexdigest() for k, v in blobs.items()}
-    chunks = max(-(-len(v) // wire.CHUNK_SIZE) for v in blobs.values())
+    largest = max(blobs, key=lambda k: len(blobs[k]))
+    chunks = -(-len(blobs[largest]) // wire.CHUNK_SIZE)
     data, log = work / "serve-data", work / "serve.log"
     shutil.rmtree(data, ignore_errors=True)
     add_clinician(data, "ada")
@@ -533,7 +537,8 @@ async def crash_serve(session: Path, work: Path, runs: int, rng: random.Random,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env(home))
                 phase = ("uploading" if mid_upload or not after_delivery and rng.random() < 0.5
                          else "delivered")
-                r = await kill_during_upload(server, proc, phase, chunks, rng)
+                folder = upload_id(v["visit"], largest, expected[largest])
+                r = await kill_during_upload(server, proc, phase, (folder, chunks), rng)
                 results.append(r)
                 began = time.monotonic()
                 try:

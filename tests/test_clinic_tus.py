@@ -313,7 +313,7 @@ async def job_seen(dev: Device, count: int) -> tuple[dict, list[str]]:
     seen: list[str] = []
     while True:
         visit = await device_visit(dev)
-        assert set(visit) == {"id", "state", "protocol", "clinician", "clinic", "jobs"}
+        assert set(visit) == {"id", "state", "protocol", "clinician", "clinic", "jobs", "received"}
         if len(visit["jobs"]) == count:
             job = visit["jobs"][-1]
             assert set(job) == {"state", "progress", "reason", "error"}  # nothing else of it

@@ -422,6 +422,12 @@ def asked_since(clinic: Clinic, since: int, uploads: list[str]) -> list[dict]:
     return asked
 
 
+def recorded(stats: dict) -> str:
+    """What the page's recorder gave, for a failure's message."""
+    return (f"recorder {stats['recorderType']} (error {stats['recorderError']}), "
+            f"{stats['videoBytes']} bytes, send {stats['send']}")
+
+
 def upload_options(clinic: Clinic, visit_id: str) -> list[dict]:
     with clinic.server.clinic.db.session() as s:
         return list(s.scalars(sa.select(schema.Upload.options).where(
@@ -462,6 +468,7 @@ def test_the_card_measures_the_hand_and_the_length_goes_with_the_video(clinic, c
     assert answer["found"] is True and answer["hand_length_mm"] == pytest.approx(TRUE_MM, rel=0.04), answer
     assert done["screen"] == "done" and done["length"] == {"mm": answer["hand_length_mm"], "source": "card"}
     assert done["doneKey"] == "doneVideo"  # the protocol took no photo, and the page says so
+    assert done["videoBytes"] and done["send"]["items"], recorded(done)
     assert asked_since(clinic, len(before), uploads) == [{"hand_length_mm": answer["hand_length_mm"]}]
 
 
@@ -470,13 +477,17 @@ def test_no_card_in_the_photo_is_said_plainly_and_the_average_used(clinic, cards
     what the clinic lists as received: the video it does not list is sent again."""
     before = list(clinic.asked)
     clinic.unlist_next = True
-    visit_id, stats, uploads = to_the_card(clinic, cards["bare"], tmp_path, "nocard", [
-        {"tap": "#card-average"},
-        {"until": "s.send.phase === 'done'", "timeout_ms": 60_000, "shot": shot(tmp_path, "nocard-done")}])
+    try:
+        visit_id, stats, uploads = to_the_card(clinic, cards["bare"], tmp_path, "nocard", [
+            {"tap": "#card-average"},
+            {"until": "s.send.phase === 'done'", "timeout_ms": 60_000,
+             "shot": shot(tmp_path, "nocard-done")}])
+    finally:
+        clinic.unlist_next = False  # not left for another test's upload
     told, done = stats[-3], stats[-1]
     assert told["card"] == {"found": False, "reason": "no_card"} and told["screen"] == "card"
     assert done["length"] == {"mm": None, "source": "no-card"}
-    assert done["send"]["resent"] == 1, uploads
+    assert done["videoBytes"] and done["send"]["resent"] == 1, (recorded(done), uploads)
     assert uploads.count("POST /api/device/uploads/ offset -") == 2, uploads
     # Both uploads asked a job with the model's average ("relative" sizes).
     assert asked_since(clinic, len(before), uploads) == [{}, {}]

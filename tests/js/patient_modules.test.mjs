@@ -9,7 +9,7 @@ import { advise, LIMITS, observe } from '../../src/vrmi/web/patient/guidance.js'
 import { grey, laplacianVariance, meanLuma } from '../../src/vrmi/web/patient/image.js';
 import { facing, handSide, toPixels } from '../../src/vrmi/web/patient/landmarks.js';
 import { DEFAULT_PROTOCOL, next, startRun } from '../../src/vrmi/web/patient/protocol.js';
-import { pickRecorderType, RECORDER_TYPES } from '../../src/vrmi/web/patient/recording.js';
+import { pickRecorderType, recordedNothing, RECORDER_TYPES } from '../../src/vrmi/web/patient/recording.js';
 import { percentOf, retryable } from '../../src/vrmi/web/patient/send.js';
 import { pickLanguage, TABLES, translate } from '../../src/vrmi/web/patient/strings.js';
 import { errorKey, parseFragment } from '../../src/vrmi/web/patient/visit.js';
@@ -191,6 +191,14 @@ test('the recorder takes the first codec the browser offers; Safari gets MP4', (
   assert.equal(pickRecorderType((t) => t === 'video/mp4'), 'video/mp4');
   assert.equal(pickRecorderType(() => false), null);
   assert.equal(RECORDER_TYPES.length, 4);
+});
+
+test('a recorder that gave no video is recorded again; a browser with none is not asked to', () => {
+  const rec = { recorder: {}, parts: [], type: 'video/webm', error: null };
+  assert.equal(recordedNothing(rec, new Blob([])), true); // ran, gave 0 bytes
+  assert.equal(recordedNothing(rec, null), true);
+  assert.equal(recordedNothing(rec, new Blob([new Uint8Array(10)])), false);
+  assert.equal(recordedNothing(null, null), false); // no MediaRecorder: the photos alone go
 });
 
 test('sending: the percentage over every item, and what is tried again', () => {

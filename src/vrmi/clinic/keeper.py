@@ -19,7 +19,8 @@ from vrmi.streaming.errors import BlobRefused
 from vrmi.streaming.log import event
 
 
-def _upload_id(room_id: str, name: str, digest: str) -> str:
+def upload_id(room_id: str, name: str, digest: str) -> str:
+    """The upload store's id (its folder's name) of a room's blob still arriving."""
     return hashlib.sha256(f"{room_id}/{name}/{digest}".encode()).hexdigest()
 
 
@@ -40,12 +41,12 @@ class VisitKeeper:
     def chunk(self, room_id: str, name: str, digest: str, index: int, data: bytes) -> None:
         # Best effort: a chunk not kept is asked for again after a restart.
         try:
-            self.clinic.uploads.put_chunk(_upload_id(room_id, name, digest), index, data)
+            self.clinic.uploads.put_chunk(upload_id(room_id, name, digest), index, data)
         except (OSError, VrmiError) as e:
             event("chunk_not_kept", logging.WARNING, room=room_id, blob=name, error=str(e))
 
     def resume(self, room_id: str, name: str, digest: str, size: int) -> dict[int, bytes]:
-        kept = self.clinic.uploads.kept(_upload_id(room_id, name, digest))
+        kept = self.clinic.uploads.kept(upload_id(room_id, name, digest))
         if kept:
             event("upload_resumed", room=room_id, blob=name, chunks_kept=len(kept))
         return kept
@@ -71,7 +72,7 @@ class VisitKeeper:
             event("blob_not_kept", logging.ERROR, room=room_id, blob=name, error=type(e).__name__)
             raise BlobRefused("the clinic could not keep it just now (its storage failed); "
                               "it will be sent again") from None
-        self.clinic.uploads.discard(_upload_id(room_id, name, digest))
+        self.clinic.uploads.discard(upload_id(room_id, name, digest))
 
     def _forget(self, key: str) -> None:
         try:

@@ -14,7 +14,7 @@ import { detect, loadDetector } from './detector.js';
 import { jobOf, jobStatus, POLL_MS } from './jobs.js';
 import { stepPicture } from './pictures.js';
 import { currentStep, startRun } from './protocol.js';
-import { blobSha256, keepItem, keptItems, startRecording, stopRecording } from './recording.js';
+import { blobSha256, keepItem, keptItems, recordedNothing, startRecording, stopRecording } from './recording.js';
 import { deleteAll, percentOf, retryable, sendAll, statusOf } from './send.js';
 import { createState } from './state.js';
 import { pickLanguage } from './strings.js';
@@ -35,7 +35,8 @@ function stats(s) {
     cameraProblem: s.camera.problem, facing: s.camera.facing, detections: c.detections, advice: c.advice,
     hand: Boolean(c.last && c.last.hand), step: c.run ? c.run.steps[c.run.index] ?? null : null,
     photos: Object.keys(c.photos), detectMs: c.detectMs.slice(-20), finished: c.finished, length: s.length,
-    recorderType: c.record ? c.record.type : null, liveSent: s.link.seq, doneKey: s.doneKey,
+    recorderType: c.record ? c.record.type : null, recorderError: c.record ? c.record.error : null,
+    videoBytes: c.videoBytes ?? null, liveSent: s.link.seq, doneKey: s.doneKey,
     job: s.job.last, jobKey: s.job.key, card: s.card.answer, cardHand: Boolean(s.card.hand),
     send: { phase: s.send.phase, percent: percentOf(s.send), total: s.send.total, doneBytes: s.send.doneBytes,
       current: s.send.current, items: s.send.items, resent: s.send.resent ?? 0 },
@@ -155,6 +156,8 @@ async function finishCapture() {
   state.capture.running = false;
   state.capture.finished = true;
   const video = await stopRecording(state.capture.record);
+  state.capture.videoBytes = video ? video.size : null;
+  state.capture.recordFailed = recordedNothing(state.capture.record, video);
   stopLive(state.link);
   stopCamera(state.camera.stream);
   state.camera.stream = null;
@@ -195,6 +198,11 @@ async function sendKept() {
     const items = await keptItems(state.visit.id);
     send.items = items.map(({ kind, size, sha256 }) => ({ kind, size, sha256 }));
     await sendAll(send, items, state.device, withLength, clinicHas);
+    if (state.capture.recordFailed) { // the photos are sent; the video must be recorded again
+      Object.assign(send, { phase: 'failed', error: 'sendNothingRecorded' });
+      renderSend();
+      return;
+    }
     $('stop').hidden = true;
     pollJobs();
   } catch (e) {
@@ -214,6 +222,7 @@ function renderSend() {
   $('send-bar').value = send.phase === 'done' ? 100 : percentOf(send);
   $('send-bar').hidden = send.phase === 'failed';
   $('send-retry').hidden = send.phase !== 'failed' || send.error !== 'sendOffline';
+  $('send-again').hidden = send.phase !== 'failed' || send.error !== 'sendNothingRecorded';
   $('send').dataset.phase = send.phase;
 }
 
@@ -330,7 +339,7 @@ function recordAgain() {
   state.job.key = null;
   $('job').hidden = true;
   Object.assign(state.capture, { run: startRun(state.visit.protocol), last: null, advice: null, notice: null,
-    photos: {}, taken: [], finished: false, record: null });
+    photos: {}, taken: [], finished: false, record: null, recordFailed: false, videoBytes: null });
   Object.assign(state.send, { phase: 'idle', total: 0, doneBytes: 0, current: 0, items: [], error: null });
   state.doneKey = null;
   startCamera();
@@ -442,6 +451,7 @@ function wire() {
   $('card-type').addEventListener('click', () => { stopCard(); show(state, 'length'); });
   $('job-again').addEventListener('click', recordAgain);
   $('send-retry').addEventListener('click', () => sendKept());
+  $('send-again').addEventListener('click', recordAgain);
 }
 
 wire();

@@ -19,15 +19,24 @@ export function pickRecorderType(isSupported) {
   return RECORDER_TYPES.find((t) => isSupported(t)) ?? null;
 }
 
-/** Start recording stream -> {recorder, parts, type}, or null when the browser cannot. */
+/** Start recording stream -> {recorder, parts, type, error (the recorder's, once it failed)},
+ * or null when the browser cannot. */
 export function startRecording(stream) {
   const type = window.MediaRecorder ? pickRecorderType((t) => MediaRecorder.isTypeSupported(t)) : null;
   if (!type) return null;
   const recorder = new MediaRecorder(stream, { mimeType: type, videoBitsPerSecond: BITS_PER_S });
   const parts = [];
+  const rec = { recorder, parts, type, error: null };
   recorder.addEventListener('dataavailable', (e) => { if (e.data && e.data.size) parts.push(e.data); });
+  recorder.addEventListener('error', (e) => { rec.error = (e.error && e.error.name) || 'error'; });
   recorder.start(PART_MS);
-  return { recorder, parts, type };
+  return rec;
+}
+
+/** Whether a recorder ran (rec: startRecording's, null when the browser has none) and gave
+ * no video (video: stopRecording's): the capture must be recorded again, not sent as done. */
+export function recordedNothing(rec, video) {
+  return Boolean(rec) && !(video && video.size);
 }
 
 /** Stop the recording (null: none) -> its video as one Blob (null when none). */

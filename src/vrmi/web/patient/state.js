@@ -14,9 +14,11 @@ export function createState(language) {
     detector: { hands: null, latest: null, loading: null },
     // The guided capture: the protocol's run, the last observation and advice, the photos
     // taken (blobs by side) and per-detection timings (ms) for the tests and the bench.
-    // record: the video being recorded (recording.js), null when the browser cannot.
+    // record: the video being recorded (recording.js), null when the browser cannot;
+    // recordFailed: it recorded nothing (to be recorded again); videoBytes: what it gave.
     capture: { running: false, run: null, last: null, advice: null, notice: null, detections: 0,
-      detectMs: [], photos: {}, photoUrls: [], finished: false, record: null, taken: [] },
+      detectMs: [], photos: {}, photoUrls: [], finished: false, record: null, taken: [],
+      recordFailed: false, videoBytes: null },
     // Sending to the clinic (send.js): phase 'idle', 'sending', 'waiting' (the connection was
     // lost, it retries), 'done', 'failed' or 'deleted'; bytes of the items before this one
     // and of this one; what was sent (kind, size, SHA-256) for the tests.

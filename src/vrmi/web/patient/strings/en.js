@@ -121,6 +121,7 @@ export default {
   sendOffline: 'Your recording could not be sent yet. It is kept on this device: check your internet connection and try again.',
   sendRefused: 'The clinic did not accept this recording. Please contact your clinic.',
   sendNoRoom: 'This device has no room left to keep the recording for sending. Free some space, then film again.',
+  sendNothingRecorded: 'The video of your hand could not be recorded on this device. Please record it again.',
   deletedTitle: 'Stopped and deleted',
   deletedText: 'The camera is off. What was recorded is deleted from this device, and what was still being sent to the clinic is deleted too.',
 };

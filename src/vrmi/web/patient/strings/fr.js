@@ -86,4 +86,5 @@ export default {
   sendProgress: 'Envoi à la clinique… {percent} %',
   sendWaiting: 'La connexion a été perdue. L\'envoi reprendra tout seul dès son retour.',
   sendDone: 'La clinique a bien reçu votre enregistrement.',
+  sendNothingRecorded: 'La vidéo de votre main n\'a pas pu être enregistrée sur cet appareil. Veuillez l\'enregistrer à nouveau.',
 };
