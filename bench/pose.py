@@ -295,6 +295,9 @@ def main() -> int:
     result["detail"] = {"demo_sample": demo, "second_sample": other, "quick": args.quick}
     result["baseline_original_system"] = {"seconds_per_frame": 0.15, "bytes_per_frame": 2000}
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
+    if Path(args.output).exists():  # bench/process.py's speed figures, kept
+        kept = json.loads(Path(args.output).read_text())
+        result.update({k: v for k, v in kept.items() if k.startswith("process_realtime_factor")})
     Path(args.output).write_text(json.dumps(result, indent=2) + "\n")
     for k, v in result.items():
         if not k.endswith("_runs"):

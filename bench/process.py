@@ -1,14 +1,21 @@
 """`vrmi process` speed: the whole offline job against the video's own length.
 
-    .venv/bin/python bench/process.py [--runs 3] [--seconds 4] [--workers 2 0]
+    .venv/bin/python bench/process.py [--runs 3] [--seconds 4] [--workers 2 0] [--quality]
 
-Writes out/bench/process.json. Each run processes the synthetic sample (the demo's, or
-one --seconds long) as `make demo` does (intrinsics, hand length, frames kept, refinement
-and texture) once per --workers setting, right after MediaPipe alone over the same decoded
-frames in the same process: the machine is shared, so every figure comes with that
-baseline and the load average, and settings are compared run by run, back to back.
-process_realtime_factor is video seconds over wall seconds (median of runs, the first
---workers setting); above 1 the job keeps up with the video.
+Writes out/bench/process.json, and process_realtime_factor into out/bench/pose.json (the
+issue's figures: the demo's 4 s as process_realtime_factor, another length as
+process_realtime_factor_<seconds>s), keeping that file's other figures. Each run processes
+the synthetic sample (the demo's, or one --seconds long) as `make demo` does (intrinsics,
+hand length, frames kept, refinement and texture) once per --workers setting, right after
+MediaPipe alone over the same decoded frames in the same process: the machine is shared,
+so every figure comes with that baseline and the load average, and settings are compared
+run by run, back to back. process_realtime_factor is video seconds over wall seconds
+(median of runs, the first --workers setting); above 1 the job keeps up with the video.
+--quality scores each run's
+session against the sample's truth: the stored poses' mesh error in the image (px, as
+bench/pose.py's mesh_px_error_est) and the texture's PSNR over the texels seen (dB, after
+one exposure gain per channel, as bench/texture.py's), so that a faster job is seen to be
+as good.
 """
 
 from __future__ import annotations
@@ -22,16 +29,24 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
+
 os.environ.setdefault("GLOG_minloglevel", "2")
 
 from vrmi.capture import open_source
-from vrmi.pipeline.offline import ProcessOptions, process_recording
+from vrmi.hand import HandShape, lbs, load_hand_model
+from vrmi.pipeline.offline import ProcessOptions, ProcessResult, process_recording
 from vrmi.pose.detector import HandDetector
+from vrmi.recording import open_session
 from vrmi.synth import synthesize
+from vrmi.texture import quality
+from vrmi.texture.formats import CONFIDENCE, TEXTURE, decode
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "out" / "bench"
 STAGES = ("pose_seconds", "detect_seconds", "refine_seconds", "texture_seconds", "write_seconds")
+SCORES = ("mesh_px_error", "texture_psnr_db")
 
 
 def _cpu_seconds() -> float:
@@ -50,18 +65,43 @@ def mediapipe_seconds(video: Path) -> float:
         return time.perf_counter() - start
 
 
-def one_run(sample: Path, workers: int, hand_length_mm: float) -> dict:
-    """process_recording on the sample as the demo runs it: wall and CPU seconds, its report."""
-    options = ProcessOptions(output=OUT / "process-session.mcap",
+def scores(sample: Path, result: ProcessResult) -> dict:
+    """The job's output against the sample's truth: the stored poses' mesh error in the image
+    (median over tracked frames of the mean vertex distance, px) and the stored texture's PSNR
+    over the texels it saw (dB, exposure matched)."""
+    truth = np.load(sample / "truth.npz")
+    t = result.track
+    K, rest = t.header.intrinsics.K, t.model.rest(t.shape)
+    true_model = load_hand_model(json.loads((sample / "truth.json").read_text())["side"])
+    true_rest = true_model.rest(HandShape(truth["betas"], float(truth["scale"])))
+    errors = [np.linalg.norm(lbs.project(t.model.pose(rest, f.quats, f.translation)[0], K) - lbs.project(
+        true_model.pose(true_rest, truth["quats"][f.index], truth["translations"][f.index])[0], K),
+        axis=1).mean() for f in t.frames if f.tracked]
+    session = open_session(result.output)
+    texture = decode(session.blobs(TEXTURE)[-1][2])
+    seen = decode(session.blobs(CONFIDENCE)[-1][2]) > 0
+    true_texture = cv2.imread(str(sample / "texture.png"))
+    matched = quality.exposure_matched(texture, true_texture, seen)
+    return {"mesh_px_error": float(np.median(errors)),
+            "texture_psnr_db": quality.psnr(matched, true_texture, seen)}
+
+
+def one_run(sample: Path, workers: int, hand_length_mm: float, session: Path,
+            score: bool = False) -> dict:
+    """process_recording on the sample as the demo runs it, into session: wall and CPU
+    seconds, its report (and its scores when score)."""
+    options = ProcessOptions(output=session,
                              intrinsics=str(sample / "intrinsics.json"),
                              hand_length_mm=hand_length_mm, keep_video=True, workers=workers)
     load = os.getloadavg()[0]
     cpu, start = _cpu_seconds(), time.perf_counter()
-    report = process_recording(str(sample / "video.mp4"), options).report
+    result = process_recording(str(sample / "video.mp4"), options)
     wall = time.perf_counter() - start
+    report = result.report
     return {"workers": workers, "wall_seconds": wall, "cpu_seconds": _cpu_seconds() - cpu,
             "load_before": load, "load_after": os.getloadavg()[0],
-            **{k: report[k] for k in STAGES}, "frames_refined": report["frames_refined"]}
+            **{k: report[k] for k in STAGES}, "frames_refined": report["frames_refined"],
+            **(scores(sample, result) if score else {})}
 
 
 def summary(runs: list[dict], video_seconds: float) -> dict:
@@ -69,7 +109,16 @@ def summary(runs: list[dict], video_seconds: float) -> dict:
     wall = statistics.median(r["wall_seconds"] for r in runs)
     return {"process_realtime_factor": video_seconds / wall, "wall_seconds": wall,
             "cpu_seconds": statistics.median(r["cpu_seconds"] for r in runs),
-            **{k: statistics.median(r[k] for r in runs) for k in STAGES}}
+            **{k: statistics.median(r[k] for r in runs) for k in STAGES + SCORES if k in runs[0]}}
+
+
+def record_in_pose_json(path: Path, factor: float, seconds: float) -> None:
+    """The figure in path (out/bench/pose.json) beside bench/pose.py's (which keeps it when it
+    rewrites the file): process_realtime_factor for the demo's 4 s, process_realtime_factor_<s>s
+    else."""
+    figures = json.loads(path.read_text()) if path.exists() else {}
+    figures["process_realtime_factor" if seconds == 4 else f"process_realtime_factor_{seconds:g}s"] = factor
+    path.write_text(json.dumps(figures, indent=2) + "\n")
 
 
 def main() -> int:
@@ -78,7 +127,11 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=4.0, help="the sample's length (the demo's: 4)")
     ap.add_argument("--workers", type=int, nargs="+", default=[2, 0],
                     help="refining processes; each setting is run in every run, the first reported")
-    ap.add_argument("-o", "--output", default=str(OUT / "process.json"))
+    ap.add_argument("--quality", action="store_true", help="score each run's session against the truth")
+    ap.add_argument("-o", "--output", default=str(OUT / "process.json"),
+                    help="the figures (the session beside it, .mcap)")
+    ap.add_argument("--pose-json", default=str(OUT / "pose.json"),
+                    help="where process_realtime_factor is recorded ('': nowhere)")
     args = ap.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     sample = OUT / f"process-sample-{args.seconds:g}s"
@@ -91,7 +144,8 @@ def main() -> int:
     for _ in range(args.runs):
         mediapipe.append(mediapipe_seconds(sample / "video.mp4"))
         for workers in args.workers:
-            runs.append(one_run(sample, workers, meta["hand_length_mm"]))
+            runs.append(one_run(sample, workers, meta["hand_length_mm"],
+                                Path(args.output).with_suffix(".mcap"), args.quality))
             print(json.dumps({k: round(v, 3) if isinstance(v, float) else v
                               for k, v in runs[-1].items()}), flush=True)
     by_workers = {w: summary([r for r in runs if r["workers"] == w], video_seconds)
@@ -108,6 +162,8 @@ def main() -> int:
         "runs": runs,
     }
     Path(args.output).write_text(json.dumps(result, indent=2) + "\n")
+    if args.pose_json:
+        record_in_pose_json(Path(args.pose_json), result["process_realtime_factor"], args.seconds)
     print(f"vrmi process: {result['process_realtime_factor']:.2f}x real time "
           f"({result['wall_seconds']:.1f} s for {video_seconds:g} s of video, {args.workers[0]} "
           f"workers); MediaPipe alone {result['mediapipe_realtime_factor']:.2f}x; stages "

@@ -721,6 +721,37 @@ def test_track_refinement_in_worker_processes_gives_the_same_poses(sample):
     assert not np.array_equal(here[4].translation, frames[4].translation), "refined at all"
 
 
+def test_refining_processes_run_one_blas_thread_and_leave_this_environment_alone(monkeypatch):
+    """vrmi process's refining processes start with one BLAS and OpenMP thread each (the
+    processes are the parallelism), and the job's own environment is as it was."""
+    from vrmi.pipeline.offline import _refiners
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    with _refiners(2) as pool:
+        assert pool is not None
+        seen = {pool.submit(os.getenv, name).result() for name in
+                ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") for _ in range(4)}
+    assert seen == {"1"}
+    assert os.environ["OMP_NUM_THREADS"] == "3" and "OPENBLAS_NUM_THREADS" not in os.environ
+
+
+def test_key_frame_partial_keeps_its_confidence_and_colour():
+    """A partial's WebP (formats.keyframe_blob) keeps the alpha (its confidence) exactly and
+    the colour within a few grey levels where seen."""
+    rng = np.random.default_rng(5)
+    image = np.zeros((256, 256, 4), np.uint8)
+    skin = cv2.GaussianBlur(rng.integers(90, 200, (120, 140, 3), dtype=np.uint8), (9, 9), 3)
+    image[60:180, 50:190, :3] = skin
+    image[60:180, 50:190, 3] = rng.integers(1, 256, (120, 140), dtype=np.uint8)
+    time_s, data, meta = formats.keyframe_blob(1.5, image, {"index": 3})
+    back = decode(data)
+    assert (time_s, meta) == (1.5, {"format": "webp", "size": 256, "index": 3}) and data[8:12] == b"WEBP"
+    assert np.array_equal(back[..., 3], image[..., 3])
+    seen = image[..., 3] > 0
+    assert np.abs(back[..., :3].astype(int) - image[..., :3])[seen].mean() < 3
+
+
 def test_track_refinement_also_refines_the_frames_it_is_asked_to(sample):
     """The texture's key frames are refined themselves, not only given carried corrections:
     `also` is asked of every tracked frame in order, and the frames it picks are refined."""

@@ -274,14 +274,15 @@ class Refinement:
 
 
 def refine_pose(model: HandModel, rest: RestHand, quats: np.ndarray, translation: np.ndarray,
-                K: np.ndarray, image: np.ndarray, joints: np.ndarray, rounds: int = 3,
+                K: np.ndarray, image: np.ndarray, joints: np.ndarray, rounds: int = 2,
                 iterations: int = 8, crop_px: int = MAX_CROP_PX) -> Refinement:
     """A posed hand, tightened on the hand's silhouette in image.
 
     quats: (J, 4) local joint rotations (x, y, z, w); translation: (3,) metres; K: (3, 3);
     image: (H, W, 3) uint8 BGR; joints: the joints that may be corrected (the articulation's
     moving joints: the others are never streamed or animated, so a correction there would be
-    lost on the way to the viewer); rounds: times the outline vertices are picked anew,
+    lost on the way to the viewer); rounds: times the outline vertices are picked anew (two:
+    a third left the demo's mesh error and texture PSNR as they were),
     iterations: Levenberg-Marquardt steps per round, crop_px: the segmentation's resolution
     (segment). The mask is the segmentation where it agrees with the (refined) silhouette, for
     the texture's distance-from-the-outline weight.
