@@ -11,7 +11,6 @@ The GLB exporter embeds the last /vrmi/texture blob.
 
 from __future__ import annotations
 
-import io
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -77,21 +76,13 @@ def decode(data: bytes, what: str = "texture") -> np.ndarray:
 
 
 KEYFRAME_QUALITY = 90  # the partials' WebP quality
-# libwebp's effort, 0-6 (OpenCV's encoder has no setting: 4): a 1024^2 partial in 0.7 of the
-# time at 2, 4 % larger, the same quality (0: a quarter of the time, twice the bytes).
-KEYFRAME_METHOD = 2
 
 
 def keyframe_blob(time_s: float, image: np.ndarray, meta: dict) -> tuple[float, bytes, dict]:
     """One key frame's partial, (T, T, 4) BGRA, as its session blob: (time_s, WebP, meta
-    with the format and size). Pillow's encoder, which takes an effort and lets go of the
-    interpreter's lock as OpenCV's does."""
-    from PIL import Image
-
-    out = io.BytesIO()
-    Image.fromarray(cv2.cvtColor(image, cv2.COLOR_BGRA2RGBA)).save(
-        out, "WEBP", quality=KEYFRAME_QUALITY, method=KEYFRAME_METHOD)
-    return time_s, out.getvalue(), {"format": "webp", "size": image.shape[0], **meta}
+    with the format and size)."""
+    return (time_s, encode(image, "webp", KEYFRAME_QUALITY),
+            {"format": "webp", "size": image.shape[0], **meta})
 
 
 def write_session_blobs(writer, texture: np.ndarray, confidence: np.ndarray, meta: dict,
