@@ -7,6 +7,7 @@
 // (Safari). The clinic's server reads WebM VP8/VP9 with OpenCV (its FFmpeg); MP4 H.264 too.
 export const RECORDER_TYPES = ['video/webm;codecs=vp9', 'video/webm;codecs=vp8', 'video/webm', 'video/mp4'];
 const PART_MS = 1000; // the recorder hands over a part each second, so no one buffer grows
+const FIRST_PART_MS = 15_000;
 // The skin's detail is what the texture is made of: 4 Mbit/s keeps 720p sharp (a browser's
 // default is lower), and a two-minute capture stays near 60 MB.
 const BITS_PER_S = 4_000_000;
@@ -39,10 +40,25 @@ export function recordedNothing(rec, video) {
   return Boolean(rec) && !(video && video.size);
 }
 
-/** Stop the recording (null: none) -> its video as one Blob (null when none). */
-export function stopRecording(rec) {
-  if (!rec) return Promise.resolve(null);
-  if (rec.recorder.state === 'inactive') return Promise.resolve(new Blob(rec.parts, { type: rec.type }));
+/** Until the recorder has handed over its first part, or waitMs passed. */
+function firstPart(rec, waitMs) {
+  const end = performance.now() + waitMs;
+  return new Promise((resolve) => {
+    const look = () => {
+      if (rec.parts.length || rec.recorder.state === 'inactive' || performance.now() > end) resolve();
+      else setTimeout(look, 200);
+    };
+    look();
+  });
+}
+
+/** Stop the recording (null: none) -> its video as one Blob (null when none). Chromium's
+ * recorder has handed over nothing in the first seconds (seen here: 0 bytes when stopped 6 s
+ * in): a capture done that quickly records on until its first part, up to FIRST_PART_MS. */
+export async function stopRecording(rec) {
+  if (!rec) return null;
+  await firstPart(rec, FIRST_PART_MS);
+  if (rec.recorder.state === 'inactive') return new Blob(rec.parts, { type: rec.type });
   return new Promise((resolve) => {
     rec.recorder.addEventListener('stop', () => resolve(new Blob(rec.parts, { type: rec.type })), { once: true });
     rec.recorder.stop();
