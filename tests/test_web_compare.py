@@ -148,19 +148,26 @@ def settled_shot(page, path: Path) -> dict:
     return s
 
 
+def signed_in(clinic, vid: str, patient: str) -> Page:  # noqa: F811
+    """The doctor's page signed in as the fixture's clinician (the patient's reference in its
+    list), then reloaded on visit vid, which it opens."""
+    page = Page(clinic.base_url + f"/#visit={vid}")
+    page.ask(viewport=list(VIEW))
+    page.until("s.server === 'sign in, then open a visit'")
+    page.ask(fill={"#signin-user": "moreau", "#signin-password": PASSWORD},
+             click="#signin button[type=submit]")
+    page.ask(text="#patients", expect=patient)
+    page.ask(reload=True)
+    return page
+
+
 def test_side_by_side(clinic, tmp_path, right_hand, left_hand, monkeypatch):  # noqa: F811
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "patient-home"))
     shots = Path(os.environ.get("VRMI_SHOTS", tmp_path))
     shots.mkdir(parents=True, exist_ok=True)
     ids = patient_with_three_visits(clinic, tmp_path, right_hand, left_hand)
-    page = Page(clinic.base_url + f"/#visit={ids['a']}")
+    page = signed_in(clinic, ids["a"], "MRN-9")
     try:
-        page.ask(viewport=list(VIEW))
-        page.until("s.server === 'sign in, then open a visit'")
-        page.ask(fill={"#signin-user": "moreau", "#signin-password": PASSWORD},
-                 click="#signin button[type=submit]")
-        page.ask(text="#patients", expect="MRN-9")
-        page.ask(reload=True)  # signed in: the page opens visit A
         page.until("s.modelLoads === 1 && s.recordingFrames === 60 && s.rendered > 30", 60)
         page.ask(text="#visits", expect="broken upload")
 

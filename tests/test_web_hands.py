@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_hardening_page import Page, only_reported
+from test_hardening_page import only_reported
 from test_web_clinic import PASSWORD, clinic  # noqa: F401 (fixture)
-from test_web_compare import curl_of, curling_frames, upload
+from test_web_compare import curl_of, curling_frames, signed_in, upload
 from test_web_doctor import pytestmark  # noqa: F401 (skip mark)
 from test_web_workspace import VIEW
 from vrmi.capture import default_intrinsics
@@ -76,18 +76,6 @@ def test_the_upload_of_a_two_hand_session_holds_the_second_hand(tmp_path, right_
     assert set(wire.BLOB_KINDS) <= set(schema.RECORDING_KINDS)
 
 
-def signed_in(clinic, vid: str) -> Page:  # noqa: F811
-    """The doctor's page signed in as the fixture's clinician, on visit vid."""
-    page = Page(clinic.base_url + f"/#visit={vid}")
-    page.ask(viewport=list(VIEW))
-    page.until("s.server === 'sign in, then open a visit'")
-    page.ask(fill={"#signin-user": "moreau", "#signin-password": PASSWORD},
-             click="#signin button[type=submit]")
-    page.ask(text="#patients", expect="MRN-2")
-    page.ask(reload=True)  # signed in: the page opens the visit
-    return page
-
-
 def test_the_doctor_sees_both_hands(clinic, tmp_path, right_hand, left_hand, monkeypatch):  # noqa: F811
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "patient-home"))
     shots = Path(os.environ.get("VRMI_SHOTS", tmp_path))
@@ -100,7 +88,7 @@ def test_the_doctor_sees_both_hands(clinic, tmp_path, right_hand, left_hand, mon
     # Another visit whose newest recording is a one-hand one: the second hand there is of another.
     one = recording_blob(_frames(right_hand, 0.0)[:40], build_articulation(right_hand).moving_joints)
     stale = upload(clinic, tmp_path, pid, "stale second hand", right_hand, {**up.blobs, "recording": one})
-    page = signed_in(clinic, vid)
+    page = signed_in(clinic, vid, "MRN-2")
     try:
         s = page.until("s.recordingFrames === 60 && s.compare !== null && s.compare.secondHand"
                        " && s.rendered > 30", 60)
@@ -119,7 +107,7 @@ def test_the_doctor_sees_both_hands(clinic, tmp_path, right_hand, left_hand, mon
     finally:
         page.close()
     assert only_reported(errors, "status of 401") == []
-    page = signed_in(clinic, stale)
+    page = signed_in(clinic, stale, "MRN-2")
     try:
         s = page.until("s.recordingFrames === 40 && s.modelLoads === 1 && s.secondHandLoaded.model"
                        " && s.secondHandLoaded.frames === 60", 60)
