@@ -20,7 +20,7 @@ from vrmi.hand import lbs
 from vrmi.pose import TrackOptions, track
 from vrmi.pose.detector import Detection, HandDetector
 from vrmi.pose.fit import PoseFitter
-from vrmi.pose.hands import distinct, split_tracks
+from vrmi.pose.hands import distinct, other_side_only, split_tracks
 
 
 def _hand(x: float, side: str, score: float = 0.9) -> Detection:
@@ -125,6 +125,21 @@ def test_a_one_hand_photo_gives_one_hand(tmp_path):
         found += 1
         assert t.second is None, name
     assert found >= 8, found  # 10 of the 12 photos show MediaPipe their hand
+
+
+def test_a_second_hand_of_the_same_side_in_a_still_image_is_not_kept():
+    """A FreiHAND crop of one right hand that MediaPipe finds twice, both "right" (0.97, 0.86):
+    one hand; a real photo beside its mirror image (a right and a left): two."""
+    photo = shared_testdata("hands", "freihand_eval_handmesh", "3891_img.jpg")
+    with HandDetector(video=False, max_hands=2) as d:
+        raw = distinct(d.detect_hands(cv2.imread(str(photo))))
+    assert len(raw) == 2 and raw[0].side == raw[1].side  # what MediaPipe says of it
+    assert len(other_side_only(raw)) == 1
+    assert track(open_source(str(photo))).second is None
+    image = cv2.imread(str(shared_testdata("hands", "mmpose_onehand10k", "1402.jpg")))
+    with HandDetector(video=False, max_hands=2) as d:
+        found = distinct(d.detect_hands(np.concatenate([image, image[:, ::-1]], 1)))
+    assert len(found) == 2 and len(other_side_only(found)) == 2
 
 
 def two_hand_video(path):

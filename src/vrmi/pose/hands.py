@@ -58,6 +58,13 @@ def distinct(hands: Sequence[Detection]) -> list[Detection]:
     return kept
 
 
+def other_side_only(hands: Sequence[Detection]) -> list[Detection]:
+    """A still image's hands, a second kept only when MediaPipe calls it the other side: one
+    patient's two hands are a left and a right, and a still image has no frames around it to
+    confirm a second of the same side (a shared FreiHAND crop of one hand gave two "right")."""
+    return list(hands[:1]) + [d for d in hands[1:2] if d.side != hands[0].side]
+
+
 def detect_hands(source: FrameSource, mirrored: bool, keep_video: bool, hands: int = 2,
                  progress: Progress | None = None
                  ) -> tuple[np.ndarray, list[list[Detection]], list[bytes]]:
@@ -91,7 +98,8 @@ def detect_hands(source: FrameSource, mirrored: bool, keep_video: bool, hands: i
             if two is not None:
                 found.append(distinct(two.detect_hands(frame.image)))
             else:
-                found.append(distinct(one.detect_hands(frame.image)))
+                hands_here = distinct(one.detect_hands(frame.image))
+                found.append(hands_here if video else other_side_only(hands_here))
                 if probe is not None:
                     since.append((k, frame.image))
             if progress:
