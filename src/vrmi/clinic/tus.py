@@ -224,8 +224,9 @@ class TusApi:
     async def head(self, request: web.Request) -> web.Response:
         device, u = await in_session(self.server, lambda s: self._upload(s, request))
         async with self._lock(u.id):  # a PATCH still reading finishes (or times out) first
-            offset = u.size if await self._whole(u.id) else await self._offset(u.id)
-            if offset == u.size and not await self._whole(u.id):
+            whole = await self._whole(u.id)
+            offset = u.size if whole else await self._offset(u.id)
+            if not whole and offset == u.size:
                 # Every byte held but not made whole (the server stopped, or the completing
                 # PATCH failed, after its last append): the client will call it done on this
                 # answer and send nothing more, so it is made whole now.

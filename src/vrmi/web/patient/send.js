@@ -57,7 +57,7 @@ function uploadOf(tus, item, device, send, handlers = {}) {
 const SEND_TRIES = 2;
 
 /** tus-js-client's error-like refusal of an item the clinic did not list after its upload. */
-export class NotReceived extends Error {}
+class NotReceived extends Error {}
 
 function uploadOne(tus, item, device, send) {
   return new Promise((resolve, reject) => {
