@@ -169,6 +169,8 @@ def test_side_by_side(clinic, tmp_path, right_hand, left_hand, monkeypatch):  # 
     page = signed_in(clinic, ids["a"], "MRN-9")
     try:
         page.until("s.modelLoads === 1 && s.recordingFrames === 60 && s.rendered > 30", 60)
+        status = page.until("s.status.includes('recording')", 10)["status"]
+        assert "no frames yet" not in status, status  # a recording shown waits for no live frame
         page.ask(text="#visits", expect="broken upload")
 
         # The broken recording: said plainly, and A plays on alone.

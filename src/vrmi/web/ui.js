@@ -187,7 +187,9 @@ function statusText(state) {
   const parts = [...patientText(state), `${fps(stats)} fps`, `latency ${lat === null ? '–' : lat.toFixed(0)} ms`,
     `loss ${lossPercent(stats).toFixed(1)} %`];
   if (stats.rttUs !== null) parts.push(`rtt ${(stats.rttUs / 1000).toFixed(1)} ms`);
-  parts.push(stats.lastBytes ? `${stats.lastBytes} B/frame` : 'no frames yet');
+  // A recording or a reconstruction shown while no live frame came is not waiting for one.
+  if (stats.lastBytes) parts.push(`${stats.lastBytes} B/frame`);
+  else if (view.source === 'live') parts.push('no frames yet');
   const mode = view.source !== 'live' ? view.source : view.following ? 'live' : 'review';
   parts.push(`${mode}${view.paused ? ' (paused)' : ''}${view.speed !== 1 ? ` ${view.speed}x` : ''}`);
   if (stats.error) parts.push(`error: ${stats.error}`);
