@@ -202,6 +202,8 @@ class ClinicServer:
             await self.fanout.stop()
             await self.fanout.broker.close()
         await self.jobs.stop()
+        # A job's blobs still loading from the records read the database: it closes after them.
+        await asyncio.gather(*self._loading, return_exceptions=True)
         self.clinic.close()
 
     async def video_uploaded(self, recording_id: str, options: dict | None = None, *,
