@@ -1,14 +1,16 @@
 """The joint fit over time (pose/temporal.py) on a short clip of exact skeleton motion seen
 through noisy detections: steadier and nearer the truth than the per-frame fit, lost frames
 filled and flagged, the recording's ends left lost, and the flag kept by a session file; fast
-taps kept by the robust motion prior; filled frames neither refined nor counted as tracked."""
+taps kept by the robust motion prior; world landmarks turned onto the fitted palm; filled
+frames neither refined nor counted as tracked."""
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from vrmi.hand import lbs
 from vrmi.hand.articulation import NUM_PARAMS, build_articulation
 from vrmi.pose.detector import Detection
-from vrmi.pose.fit import PoseFitter
+from vrmi.pose.fit import PoseFitter, palm_aligned
 from vrmi.pose.temporal import TemporalWeights, fit_sequence, gaps_to_fill
 from vrmi.pose.tracking import FrameTracker
 
@@ -75,6 +77,33 @@ def test_joint_fit_is_steadier_and_nearer_the_truth_and_fills_gaps(right_hand):
         0.9 * _error_mm(fitter, per_frame[seen], true_kp[seen])
     # The filled frames follow the motion within a few millimetres.
     assert _error_mm(fitter, fit.params[17:20], true_kp[17:20]) < 8.0
+
+
+def test_world_landmarks_turned_away_from_the_hand_shape_the_fingers_not_its_orientation(right_hand):
+    # MediaPipe's world landmarks get the hand's orientation wrong (by ~30 degrees at a 30-degree
+    # view); turned onto the fitted palm, how they are turned no longer matters.
+    art = build_articulation(right_hand)
+    fitter = PoseFitter(right_hand, art, right_hand.mean_shape(), K)
+    times, true = _clip(art, 24)
+    true_kp = fitter.keypoints_camera(true)
+    kp2d, world, per_frame = _seen(fitter, times, true, 3)
+    turned = world @ Rotation.from_euler("y", 30, degrees=True).as_matrix().T
+
+    def error(world_seen, aligned):
+        weights = TemporalWeights(world_palm_aligned=aligned)
+        return _error_mm(fitter, fit_sequence(fitter, times, kp2d, world_seen, per_frame, weights).params,
+                         true_kp)
+
+    assert abs(error(turned, True) - error(world, True)) < 0.05
+    assert error(turned, True) < error(turned, False) - 1.0
+
+
+def test_palm_aligned_turns_the_landmarks_onto_the_palm_about_the_wrist():
+    rng = np.random.default_rng(0)
+    world = rng.normal(0, 0.03, (21, 3))
+    world -= world[0]
+    turn = Rotation.from_rotvec([0.3, -0.5, 0.2])
+    assert np.allclose(palm_aligned(world, turn.apply(world)), turn.apply(world), atol=1e-12)
 
 
 def test_only_gaps_between_seen_frames_within_the_limit_are_filled():

@@ -138,13 +138,18 @@ class PoseFitter:
                 return fresh
         return p
 
-    def frame_terms(self, params: np.ndarray, kp2d: np.ndarray, world_rel: np.ndarray | None
+    def frame_terms(self, params: np.ndarray, kp2d: np.ndarray, world_rel: np.ndarray | None,
+                    align_palm: bool = False
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """fit()'s residuals for one frame (reprojection px, world agreement, rest prior), their
         exact Jacobian, and the posed keypoints with theirs: (P,), (21, 2), world_target(world)
-        or None -> r (R,), jacobian (P, R), keypoints (21, 3), keypoint jacobian (P, 21, 3)."""
+        or None -> r (R,), jacobian (P, R), keypoints (21, 3), keypoint jacobian (P, 21, 3).
+        align_palm: world_rel is first turned onto the posed palm (palm_aligned), so that it
+        pulls on the fingers relative to the palm and not on the hand's orientation."""
         p = np.asarray(params, dtype=float)
         x, jx = solver.keypoints_jacobian(p, *self._kernel)
+        if align_palm and world_rel is not None:
+            world_rel = palm_aligned(world_rel, x - x[0])
         r, jr = solver.terms(x, jx, p, np.asarray(kp2d, dtype=float),
                              world_rel if world_rel is not None else np.zeros((21, 3)),
                              world_rel is not None, self.K, self.w.world, self.w.prior)
@@ -168,6 +173,18 @@ def make_fitter(model: HandModel, K: np.ndarray, length_m: float | None = None,
     that is already built for this model."""
     shape = model.mean_shape() if length_m is None else model.with_length(model.mean_shape(), length_m)
     return PoseFitter(model, articulation or build_articulation(model), shape, K, weights)
+
+
+def palm_aligned(world_rel: np.ndarray, keypoints_rel: np.ndarray) -> np.ndarray:
+    """world_rel (21, 3) turned about the wrist so that its palm (PALM) lies best on that of
+    keypoints_rel (21, 3), both relative to the wrist. MediaPipe's world landmarks get the
+    hand's orientation wrong by 14 and 32 degrees (median, bench/pose.py's two samples) while
+    their fingers relative to the palm are the depth cue the fit needs."""
+    h = world_rel[PALM].T @ keypoints_rel[PALM]
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return world_rel @ rot.T
 
 
 def _palm_size(kp: np.ndarray) -> float:

@@ -9,7 +9,9 @@ once, with the recording's one shape:
        + w_acc^2 sum_i,k rho(|acceleration of keypoint k at i|)   (m/s^2: the motion prior)
        + w_dof^2 sum_i,d rho(|acceleration of finger angle d|)    (rad/s^2: what no keypoint shows)
 
-within the joint limits, the reprojection under a Huber loss (a swapped fingertip in one
+within the joint limits, the world landmarks turned onto each frame's fitted palm
+(fit.palm_aligned: MediaPipe's orientation of the hand is its weakest part), the reprojection
+under a Huber loss (a swapped fingertip in one
 frame is outvoted by its neighbours instead of bending the pose). rho is Cauchy's loss
 (a0^2 log(1 + (a / a0)^2), by reweighted least squares): jitter is small and everywhere and
 costs as under a Gaussian, a real reversal (a tap, the turn at a fist's extreme) is large and
@@ -56,6 +58,11 @@ class TemporalWeights:
     # angles): a tap's reversal (~10 m/s^2 at a fingertip) costs little more than jitter; 0: Gaussian
     accel_robust: float = 1.0
     max_gap_s: float = 0.5  # lost stretches up to this long between tracked frames are filled
+    # MediaPipe's world landmarks turned onto each frame's fitted palm before they are compared
+    # (fit.palm_aligned): they shape the fingers, the 2D keypoints and the motion prior orient
+    # the hand. bench/pose.py --quick, mesh error / PA-MPJPE, demo and second sample: without
+    # 4.63 px / 5.90 mm and 4.67 px / 10.53 mm, with 4.41 / 5.03 and 4.10 / 10.56.
+    world_palm_aligned: bool = True
     iterations: int = 8
 
 
@@ -122,7 +129,8 @@ class _Problem:
         data: list[tuple[np.ndarray, np.ndarray] | None] = []
         for j in range(m):
             if self.seen[j]:
-                r, jr, x, jx = self.fitter.frame_terms(params[j], self.kp2d[j], self.world[j])
+                r, jr, x, jx = self.fitter.frame_terms(params[j], self.kp2d[j], self.world[j],
+                                                       self.w.world_palm_aligned)
                 data.append((r, jr))
             else:
                 x, jx = self.fitter.keypoints_jacobian(params[j])
