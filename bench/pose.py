@@ -127,6 +127,11 @@ def pose_figures(t, sample: Path, refine: bool) -> dict:
     true_rest = true_model.rest(HandShape(truth["betas"], float(truth["scale"])))
     rest = t.model.rest(t.shape)
 
+    # The true keypoints from the true poses by the model as it is now: the stored ones hold
+    # the keypoint offsets (hand/anny_hand.py) of when the sample was rendered.
+    true_kp = np.stack([true_model.pose(true_rest, q, tr)[1]
+                        for q, tr in zip(truth["quats"], truth["translations"])])
+
     def mesh_px(frames) -> float:
         errors = [np.linalg.norm(lbs.project(t.model.pose(rest, f.quats, f.translation)[0], K) - lbs.project(
             true_model.pose(true_rest, truth["quats"][f.index], truth["translations"][f.index])[0], K),
@@ -135,12 +140,12 @@ def pose_figures(t, sample: Path, refine: bool) -> dict:
 
     kp = _keypoints(t.model, rest, t.frames)
     ok = np.array([k is not None for k in kp])
-    true_jitter = jitter(list(truth["keypoints3d"]))
+    true_jitter = jitter(list(true_kp))
     out = {"mesh_px_error": mesh_px(t.frames), "jitter_mm": 1000 * jitter(kp),
            "jitter_mm_truth": 1000 * true_jitter, "jitter_ratio_to_truth": jitter(kp) / true_jitter,
            "pa_mpjpe_mm": 1000 * pa_mpjpe(np.stack([k for k in kp if k is not None]),
-                                          truth["keypoints3d"][ok]),
-           "lag_ms": lag_ms(kp, truth["keypoints3d"], meta["fps"]),
+                                          true_kp[ok]),
+           "lag_ms": lag_ms(kp, true_kp, meta["fps"]),
            "frames_filled": sum(f.filled for f in t.frames), "frames_tracked_ratio": float(ok.mean())}
     if refine:
         from vrmi.pipeline.offline import refine_frames

@@ -54,12 +54,13 @@ def test_shape_fit_explains_a_non_mean_hand_better(right_hand):
     truth = PoseFitter(right_hand, art, true_shape, K, EXACT)
     obs = [_observations(truth, p) for p in _random_poses(art, 8, 4)]
     fitter = PoseFitter(right_hand, art, right_hand.with_length(right_hand.mean_shape(), 0.18), K, EXACT)
-    before = np.mean([fitter.reprojection_px(fitter.fit(a, b), a).mean() for a, b in obs])
+    before = np.array([fitter.reprojection_px(fitter.fit(a, b), a).mean() for a, b in obs])
     shape, poses = fit_shape(fitter, obs, 0.18)
-    after = np.mean([fitter.reprojection_px(p, a).mean() for p, (a, _) in zip(poses, obs)])
+    after = np.array([fitter.reprojection_px(p, a).mean() for p, (a, _) in zip(poses, obs)])
     assert right_hand.hand_length(shape) == np.float64(right_hand.hand_length(shape))
     assert abs(right_hand.hand_length(shape) - 0.18) < 1e-9
-    assert after < before * 0.8
+    # Every key frame explained better (this hand lies 4-6 px from what the space reaches).
+    assert np.all(after < before) and after.mean() < 0.85 * before.mean()
 
 
 def test_one_euro_smooths_still_input_and_follows_a_step():

@@ -7,6 +7,7 @@ frames neither refined nor counted as tracked."""
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from vrmi.evaluate import pa_mpjpe
 from vrmi.hand import lbs
 from vrmi.hand.articulation import NUM_PARAMS, build_articulation
 from vrmi.pose.detector import Detection
@@ -89,13 +90,13 @@ def test_world_landmarks_turned_away_from_the_hand_shape_the_fingers_not_its_ori
     kp2d, world, per_frame = _seen(fitter, times, true, 3)
     turned = world @ Rotation.from_euler("y", 30, degrees=True).as_matrix().T
 
-    def error(world_seen, aligned):
+    def pa_mm(world_seen, aligned):  # the hand's shape, after a similarity alignment per frame
         weights = TemporalWeights(world_palm_aligned=aligned)
-        return _error_mm(fitter, fit_sequence(fitter, times, kp2d, world_seen, per_frame, weights).params,
-                         true_kp)
+        fit = fit_sequence(fitter, times, kp2d, world_seen, per_frame, weights).params
+        return 1000 * pa_mpjpe(fitter.keypoints_camera(fit), true_kp)
 
-    assert abs(error(turned, True) - error(world, True)) < 0.05
-    assert error(turned, True) < error(turned, False) - 1.0
+    assert abs(pa_mm(turned, True) - pa_mm(world, True)) < 0.05
+    assert pa_mm(turned, True) < 0.75 * pa_mm(turned, False)
 
 
 def test_palm_aligned_turns_the_landmarks_onto_the_palm_about_the_wrist():

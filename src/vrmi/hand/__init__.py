@@ -7,6 +7,7 @@ Models are built once and cached under the user's cache directory.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 
@@ -49,10 +50,13 @@ def load_hand_model(side: str = "right", mano_path: str | Path | None = None) ->
 
         return load_mano(mano_path, side)
     path = cache_dir() / f"anny-hand-{side}-v{_CACHE_VERSION}.npz"
+    from vrmi.hand.anny_hand import build_anny_hand, keypoint_offsets
+
     if path.exists():
         with np.load(path) as data:
-            return HandModel.from_arrays(dict(data))
-    from vrmi.hand.anny_hand import build_anny_hand
+            # The offsets from the table, not the cache: a recalibration needs no rebuild.
+            return dataclasses.replace(HandModel.from_arrays(dict(data)),
+                                       keypoint_offsets=keypoint_offsets(side))
 
     model = build_anny_hand(side)
     path.parent.mkdir(parents=True, exist_ok=True)

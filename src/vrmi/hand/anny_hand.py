@@ -22,15 +22,16 @@ from vrmi.hand.model import HandModel
 NUM_BETAS = 10
 # Keypoint offsets from Anny's rotation centres to the landmarks MediaPipe and
 # the MANO-based datasets mark, right hand, mm in the model frame (+y towards
-# the fingers, +z out of the back), from bench/calibrate_keypoints.py (seed 101).
+# the fingers, +z out of the back), from bench/calibrate_keypoints.py (five clips of
+# varied views, distances, motions and hands, neither of bench/pose.py's samples).
 # The left hand is the mirror image, x negated (its own calibration agrees within 3 mm).
 KEYPOINT_OFFSETS_MM = np.array([
-    [0.9, 17.8, 3.7],  # wrist
-    [-0.7, -7.6, -12.1], [-2.6, 6.5, -4.9], [3.8, 2.1, -1.3], [5.0, -5.0, 6.0],  # thumb
-    [3.2, -11.1, -3.3], [0.8, -1.4, -6.2], [0.6, -0.9, -2.9], [1.5, -6.4, 4.3],  # index
-    [-0.9, -7.6, -7.1], [-1.8, -0.9, -4.6], [-1.0, -2.3, -2.1], [-0.8, -7.4, 1.6],  # middle
-    [-1.3, -6.4, -9.9], [-1.3, -0.1, -6.6], [-0.3, -0.6, -4.7], [-2.7, -7.0, -0.1],  # ring
-    [-4.2, -8.2, -8.5], [-1.4, -2.8, -4.3], [0.3, -0.5, -3.1], [-1.5, -4.9, 1.9],  # little
+    [0.3, 14.4, -1.8],  # wrist
+    [-0.8, -4.4, -9.5], [-1.4, 5.9, -3.6], [4.6, 1.8, -0.8], [4.3, -4.3, 2.3],  # thumb
+    [2.3, -8.1, -4.3], [0.5, -0.9, -5.2], [0.3, -0.3, -3.2], [0.8, -5.3, 2.5],  # index
+    [-1.0, -6.2, -7.7], [-1.6, -0.3, -3.7], [-0.7, -2.2, -2.3], [-0.9, -7.0, 0.7],  # middle
+    [-0.7, -5.3, -8.1], [-1.0, -0.1, -4.7], [-0.3, -0.8, -3.9], [-2.7, -6.3, -0.2],  # ring
+    [-2.5, -5.8, -6.0], [-0.5, -1.5, -2.7], [0.4, -0.5, -2.4], [-2.2, -4.0, 0.8],  # little
 ])
 NUM_SAMPLES = 400
 _FINGER_BONES = [[f"finger{f}-{b}" for b in (1, 2, 3)] for f in range(1, 6)]
@@ -91,5 +92,10 @@ def build_anny_hand(side: str) -> HandModel:
         finger_joints=finger_joints,
         tip_vertices=tips,
         wrist_joint=wrist,
-        keypoint_offsets=KEYPOINT_OFFSETS_MM / 1000 * ([1, 1, 1] if side == "right" else [-1, 1, 1]),
+        keypoint_offsets=keypoint_offsets(side),
     )
+
+
+def keypoint_offsets(side: str) -> np.ndarray:
+    """(21, 3) KEYPOINT_OFFSETS_MM for one side, metres (the left hand's x mirrored)."""
+    return KEYPOINT_OFFSETS_MM / 1000 * ([1, 1, 1] if side == "right" else [-1, 1, 1])
