@@ -8,7 +8,13 @@ runs MediaPipe on it, and solves, per keypoint, the offset in its attached
 bone's frame that best explains the detections in 2D over all frames.
 Prints the table that vrmi.hand.anny_hand.KEYPOINT_OFFSETS_MM holds.
 
-    .venv/bin/python bench/calibrate_keypoints.py [--side right]
+--sigma SEED... instead measures how far each of MediaPipe's landmarks errs from
+the model's keypoints (the offsets in use) on renders of other seeds (their own
+shapes, skins and backgrounds: neither the calibration's, the demo sample's
+(seed 0) nor the test photos): the median over all frames, a fraction of the
+hand's box. Prints the table that vrmi.pose.fit.KEYPOINT_SIGMA_2D holds.
+
+    .venv/bin/python bench/calibrate_keypoints.py [--side right] [--sigma 202 303 404 505 606]
 """
 
 from __future__ import annotations
@@ -16,11 +22,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import tempfile
+from pathlib import Path
 
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from vrmi.capture import open_source
 from vrmi.hand import KEYPOINT_NAMES, lbs, load_hand_model
 from vrmi.pose.detector import HandDetector
 from vrmi.synth import synthesize
@@ -34,11 +42,34 @@ def _offset_residual(o: np.ndarray, base: np.ndarray, r_att: np.ndarray, target:
     return (lbs.project(moved, K) - target).ravel()
 
 
+def keypoint_sigma(side: str, seeds: list[int]) -> np.ndarray:
+    """(21,) MediaPipe's median 2D distance to the model's keypoints over the renders of
+    seeds (the demo's choreography), each frame's a fraction of its true keypoints' box."""
+    errors = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in seeds:
+            folder = synthesize(Path(tmp) / str(seed), seconds=4.0, side=side, seed=seed)
+            truth = np.load(folder / "truth.npz")["keypoints2d"]
+            with HandDetector(video=True) as det:
+                for frame in open_source(folder / "video.mp4"):
+                    d = det.detect(frame.image)
+                    if d is not None:
+                        gt = truth[frame.index]
+                        errors.append(np.linalg.norm(d.keypoints2d - gt, axis=1) / np.ptp(gt, axis=0).max())
+    return np.median(errors, axis=0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--side", default="right")
     ap.add_argument("--seed", type=int, default=101)
+    ap.add_argument("--sigma", type=int, nargs="+", metavar="SEED",
+                    help="measure MediaPipe's error per keypoint on these seeds' renders")
     args = ap.parse_args()
+    if args.sigma:
+        sigma = keypoint_sigma(args.side, args.sigma)
+        print(f"KEYPOINT_SIGMA_2D = ({', '.join(f'{s:.3f}' for s in sigma)})")
+        return
     model = load_hand_model(args.side)
     model = dataclasses.replace(model, keypoint_offsets=np.zeros((21, 3)))
     with tempfile.TemporaryDirectory() as tmp:

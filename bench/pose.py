@@ -1,6 +1,6 @@
 """Pose pipeline benchmark: speed against MediaPipe alone, accuracy, wire size.
 
-    .venv/bin/python bench/pose.py [--runs 3] [--seconds 4] [--quick]
+    .venv/bin/python bench/pose.py [--runs 3] [--seconds 4] [--quick] [--real-photos]
 
 Accuracy on two synthetic samples (the demo's, and a second one of another hand, skin, light,
 distance and motion: second_sample), each tracked with the offline joint fit over time and
@@ -38,7 +38,7 @@ from vrmi.hand import HandShape, lbs, load_hand_model
 from vrmi.hand.articulation import build_articulation
 from vrmi.pose import TrackOptions, track
 from vrmi.pose.detector import HandDetector
-from vrmi.pose.fit import make_fitter
+from vrmi.pose.fit import KEYPOINT_SIGMA_2D, FitWeights, make_fitter
 from vrmi.pose.temporal import TemporalWeights
 from vrmi.synth import synthesize
 
@@ -230,7 +230,8 @@ def _real_annotations():
             yield TESTDATA / folder / files[a["image_id"]], kp[:, :2], kp[:, 2] > 0, max(a["bbox"][2:])
 
 
-def real_photos() -> dict:
+def real_photos(weights: FitWeights = FitWeights()) -> dict:
+    """The fitted model's 2D error on the real photos and MediaPipe's, fitted with weights."""
     models = {side: load_hand_model(side) for side in ("right", "left")}
     fitted, mediapipe, per_kp, missed, n = [], [], [], 0, 0
     with HandDetector(video=False) as det:
@@ -243,7 +244,7 @@ def real_photos() -> dict:
                 continue
             model = models[d.side]
             intr = default_intrinsics(image.shape[1], image.shape[0])
-            fitter = make_fitter(model, intr.K)
+            fitter = make_fitter(model, intr.K, weights=weights)
             p = fitter.fit(d.keypoints2d, d.world)
             proj = lbs.project(fitter.keypoints_camera(p), intr.K)
             fitted.append(np.linalg.norm(proj - gt, axis=1)[visible].mean() / box)
@@ -271,8 +272,15 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=4.0, help="of each synthetic sample (the demo's: 4)")
     ap.add_argument("--quick", action="store_true", help="one speed run, no silhouette refinement, "
                     "3 s of the real video")
+    ap.add_argument("--real-photos", action="store_true", help="only the real photos' 2D error, "
+                    "fitted as in use and with KEYPOINT_SIGMA_2D's weights (pose.json left as it is)")
     ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench" / "pose.json"))
     args = ap.parse_args()
+    if args.real_photos:
+        print(json.dumps({"in_use": real_photos(),
+                          "keypoint_sigma": real_photos(FitWeights(keypoint_sigma=KEYPOINT_SIGMA_2D))},
+                         indent=2))
+        return 0
     sample = ROOT / "out" / "bench" / f"pose-sample-{args.seconds:g}s"
     if not (sample / "truth.json").exists():
         synthesize(sample, seconds=args.seconds)

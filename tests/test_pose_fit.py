@@ -2,7 +2,7 @@ import numpy as np
 
 from vrmi.hand import HandShape, lbs
 from vrmi.hand.articulation import NUM_PARAMS, build_articulation
-from vrmi.pose.fit import FitWeights, PoseFitter, fit_shape
+from vrmi.pose.fit import KEYPOINT_SIGMA_2D, FitWeights, PoseFitter, fit_shape, keypoint_weights
 from vrmi.pose.smoothing import OneEuroFilter, OneEuroSettings
 
 K = np.array([[560.0, 0, 320], [0, 560.0, 240], [0, 0, 1]])
@@ -90,3 +90,34 @@ def test_compiled_keypoints_and_jacobian_match_the_numpy_skeleton(right_hand, le
             numeric = np.stack([(fitter.keypoints_camera(p + eps * e) - fitter.keypoints_camera(p - eps * e))
                                 / (2 * eps) for e in np.eye(NUM_PARAMS)])
             np.testing.assert_allclose(jac, numeric, atol=1e-7)
+
+
+def test_reprojection_weights_follow_each_landmarks_trust(right_hand):
+    w = keypoint_weights(KEYPOINT_SIGMA_2D)
+    assert np.isclose(np.mean(w**2), 1.0)
+    assert np.all(keypoint_weights(None) == 1.0)
+    # The wrist and the knuckles err furthest on renders: they weigh least.
+    assert w[0] < w[[6, 10, 14, 18]].min() and w[[5, 9, 13, 17]].max() < w[[6, 10, 14, 18]].min()
+    fitter = PoseFitter(right_hand, build_articulation(right_hand), right_hand.mean_shape(), K,
+                        FitWeights(keypoint_sigma=KEYPOINT_SIGMA_2D))
+    p = _random_poses(fitter.art, 1, 5)[0]
+    kp2d, _ = _observations(fitter, p)
+    r, _, _, _ = fitter.frame_terms(p + 0.01, kp2d, None)
+    moved = lbs.project(fitter.keypoints_camera(p + 0.01), K) - kp2d
+    assert np.allclose(r[:42], (moved * w[:, None]).ravel())
+
+
+def test_a_wrong_wrist_detection_bends_the_weighted_fit_less(right_hand):
+    art = build_articulation(right_hand)
+    fitted = {}
+    for name, sigma in (("weighted", KEYPOINT_SIGMA_2D), ("uniform", None)):
+        fitter = PoseFitter(right_hand, art, right_hand.mean_shape(), K,
+                            FitWeights(prior=0.0, keypoint_sigma=sigma))
+        p = _random_poses(art, 1, 6)[0]
+        kp2d, kp3d = _observations(fitter, p)
+        wrong = kp2d.copy()
+        wrong[0] += [25.0, -15.0]  # a wrist detection 30 px off
+        fit = fitter.fit(wrong, kp3d)
+        # How far the fingers' keypoints were dragged from where the image shows them.
+        fitted[name] = fitter.reprojection_px(fit, kp2d)[1:].mean()
+    assert fitted["weighted"] < 0.8 * fitted["uniform"]

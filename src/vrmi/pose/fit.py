@@ -2,16 +2,18 @@
 
 Each frame solves, within anatomical limits (articulation.py),
 
-    min_p  sum |project(kp(p)) - kp2d|^2 / 1 px^2            (reprojection)
+    min_p  sum w_k^2 |project(kp_k(p)) - kp2d_k|^2 / 1 px^2  (reprojection)
          + w_world^2 sum |rel(kp(p)) - s * rel(world)|^2     (depth cue)
          + w_prior^2 |angles(p)|^2                           (rest-pose prior)
 
 where rel() is relative to the wrist and world are MediaPipe's metric
 landmarks: a monocular 2D fit alone cannot tell a finger bending towards the
-camera from one bending away. Per frame, the solver (pose/solver.py) is a
-compiled projected Levenberg-Marquardt with the exact Jacobian: about a
-millisecond a frame. The shape, once per recording, is fitted here in numpy
-with finite differences over the batched skeleton.
+camera from one bending away. w_k (root mean square 1) is the inverse of how far
+MediaPipe's landmark k errs (FitWeights.keypoint_sigma; all 1 by default).
+Per frame, the solver (pose/solver.py) is a compiled projected
+Levenberg-Marquardt with the exact Jacobian: about a millisecond a frame. The
+shape, once per recording, is fitted here in numpy with finite differences over
+the batched skeleton.
 """
 
 from __future__ import annotations
@@ -27,6 +29,14 @@ from vrmi.hand.articulation import NUM_PARAMS, Articulation, build_articulation
 from vrmi.pose import solver
 
 PALM = [0, 5, 9, 13, 17]  # wrist and the four finger MCPs: a rigid-ish base
+# MediaPipe's median 2D error per keypoint (a fraction of the hand's box) against the model's
+# keypoints, on renders of other hands than the samples' and never the real photos
+# (bench/calibrate_keypoints.py --sigma 202 303 404 505 606): its wrist errs three times as
+# far as its finger joints, its knuckles twice, where the rigid palm knows better.
+KEYPOINT_SIGMA_2D = (
+    0.072, 0.036, 0.035, 0.024, 0.026, 0.048, 0.024, 0.021, 0.021, 0.040, 0.025, 0.020,
+    0.024, 0.033, 0.021, 0.018, 0.022, 0.036, 0.022, 0.020, 0.023,
+)
 
 
 @dataclass(frozen=True)
@@ -34,6 +44,9 @@ class FitWeights:
     world: float = 100.0  # per metre: 1 cm of 3D disagreement costs as much as 1 px
     prior: float = 0.5  # per radian of joint angle
     shape_prior: float = 5.0  # per unit shape coefficient, against ~500 residuals
+    # Each keypoint's 2D error sigma (KEYPOINT_SIGMA_2D: real photos 0.0795 of the box, not
+    # 0.0834, at +0.1 px mesh error on the renders, docs/pose_accuracy.md); None: all alike.
+    keypoint_sigma: tuple[float, ...] | None = None
 
 
 class PoseFitter:
@@ -42,6 +55,7 @@ class PoseFitter:
     def __init__(self, model: HandModel, articulation: Articulation, shape: HandShape,
                  K: np.ndarray, weights: FitWeights = FitWeights()):
         self.model, self.art, self.K, self.w = model, articulation, K, weights
+        self.w2d = keypoint_weights(weights.keypoint_sigma)
         self.set_shape(shape)
 
     def set_shape(self, shape: HandShape) -> None:
@@ -68,7 +82,7 @@ class PoseFitter:
 
     def _residuals(self, params: np.ndarray, kp2d: np.ndarray, world_rel: np.ndarray | None):
         cam = self.keypoints_camera(params)
-        res = [(lbs.project(cam, self.K) - kp2d).reshape(len(params), -1)]
+        res = [((lbs.project(cam, self.K) - kp2d) * self.w2d[:, None]).reshape(len(params), -1)]
         if world_rel is not None:
             rel = cam - cam[:, :1]
             res.append(self.w.world * (rel - world_rel).reshape(len(params), -1))
@@ -113,7 +127,7 @@ class PoseFitter:
         def solve(start: np.ndarray, n: int, tol: float) -> tuple[np.ndarray, float]:
             return solver.levenberg_marquardt(
                 np.asarray(start, dtype=float), self.art.lower, self.art.upper, n, tol,
-                np.asarray(kp2d, dtype=float), world_rel, use_world, self.K, self.w.world,
+                np.asarray(kp2d, dtype=float), self.w2d, world_rel, use_world, self.K, self.w.world,
                 self.w.prior, *self._kernel)
 
         # A cold start has far to go and must not stop on a slow stretch. Fingers
@@ -145,7 +159,7 @@ class PoseFitter:
         or None -> r (R,), jacobian (P, R), keypoints (21, 3), keypoint jacobian (P, 21, 3)."""
         p = np.asarray(params, dtype=float)
         x, jx = solver.keypoints_jacobian(p, *self._kernel)
-        r, jr = solver.terms(x, jx, p, np.asarray(kp2d, dtype=float),
+        r, jr = solver.terms(x, jx, p, np.asarray(kp2d, dtype=float), self.w2d,
                              world_rel if world_rel is not None else np.zeros((21, 3)),
                              world_rel is not None, self.K, self.w.world, self.w.prior)
         return r, jr, x, jx
@@ -168,6 +182,15 @@ def make_fitter(model: HandModel, K: np.ndarray, length_m: float | None = None,
     that is already built for this model."""
     shape = model.mean_shape() if length_m is None else model.with_length(model.mean_shape(), length_m)
     return PoseFitter(model, articulation or build_articulation(model), shape, K, weights)
+
+
+def keypoint_weights(sigma: tuple[float, ...] | None) -> np.ndarray:
+    """(21,) reprojection weights: inverse to each keypoint's error sigma, root mean square 1
+    so that the 2D term keeps its weight against the others; None: all 1."""
+    if sigma is None:
+        return np.ones(21)
+    w = 1 / np.asarray(sigma, dtype=float)
+    return w / np.sqrt(np.mean(w**2))
 
 
 def _palm_size(kp: np.ndarray) -> float:

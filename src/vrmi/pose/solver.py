@@ -11,7 +11,8 @@ call per frame (numba, cached on disk after the first run):
 - derivatives: a revolute DoF about world axis w through joint centre c moves
   each keypoint x it carries by w x (x - c) per radian; the root's rotation
   vector enters through SO(3)'s left Jacobian; translation is the identity;
-- residuals (pixels): reprojection, world-landmark agreement, rest prior;
+- residuals (pixels): reprojection (each keypoint's weighted by how far its
+  detection can be trusted), world-landmark agreement, rest prior;
 - projected Levenberg-Marquardt with Marquardt's diagonal damping.
 """
 
@@ -101,16 +102,17 @@ def keypoints_jacobian(params, parents, rest_joints, kp_local, attach, dof_joint
 
 
 @njit(cache=True)
-def residuals(params, kp2d, world_rel, use_world, K, w_world, w_prior, parents, rest_joints,
-              kp_local, attach, dof_joint, dof_axis, carries, root):
+def residuals(params, kp2d, w2d, world_rel, use_world, K, w_world, w_prior, parents,
+              rest_joints, kp_local, attach, dof_joint, dof_axis, carries, root):
     x, jx = keypoints_jacobian(params, parents, rest_joints, kp_local, attach, dof_joint,
                                dof_axis, carries, root)
-    return terms(x, jx, params, kp2d, world_rel, use_world, K, w_world, w_prior)
+    return terms(x, jx, params, kp2d, w2d, world_rel, use_world, K, w_world, w_prior)
 
 
 @njit(cache=True)
-def terms(x, jx, params, kp2d, world_rel, use_world, K, w_world, w_prior):
-    """The residuals and their Jacobian (P, R) from the posed keypoints x (21, 3) and theirs."""
+def terms(x, jx, params, kp2d, w2d, world_rel, use_world, K, w_world, w_prior):
+    """The residuals and their Jacobian (P, R) from the posed keypoints x (21, 3) and theirs;
+    w2d (21,) scales each keypoint's reprojection residual."""
     n_p = params.shape[0]
     n_kp = x.shape[0]
     n_prior = n_p - 6
@@ -120,12 +122,13 @@ def terms(x, jx, params, kp2d, world_rel, use_world, K, w_world, w_prior):
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     for k in range(n_kp):
         z = max(x[k, 2], 1e-6)
-        r[2 * k] = fx * x[k, 0] / z + cx - kp2d[k, 0]
-        r[2 * k + 1] = fy * x[k, 1] / z + cy - kp2d[k, 1]
+        w = w2d[k]
+        r[2 * k] = w * (fx * x[k, 0] / z + cx - kp2d[k, 0])
+        r[2 * k + 1] = w * (fy * x[k, 1] / z + cy - kp2d[k, 1])
         for p in range(n_p):
             d = jx[p, k]
-            jr[p, 2 * k] = fx * (d[0] / z - x[k, 0] * d[2] / (z * z))
-            jr[p, 2 * k + 1] = fy * (d[1] / z - x[k, 1] * d[2] / (z * z))
+            jr[p, 2 * k] = w * fx * (d[0] / z - x[k, 0] * d[2] / (z * z))
+            jr[p, 2 * k + 1] = w * fy * (d[1] / z - x[k, 1] * d[2] / (z * z))
     o = 2 * n_kp
     if use_world:
         for k in range(n_kp):
@@ -141,13 +144,13 @@ def terms(x, jx, params, kp2d, world_rel, use_world, K, w_world, w_prior):
 
 
 @njit(cache=True)
-def levenberg_marquardt(x0, lower, upper, iterations, tol, kp2d, world_rel, use_world, K,
+def levenberg_marquardt(x0, lower, upper, iterations, tol, kp2d, w2d, world_rel, use_world, K,
                         w_world, w_prior, parents, rest_joints, kp_local, attach, dof_joint,
                         dof_axis, carries, root):
     """Projected LM from x0 (P,) within [lower, upper] -> (x, cost)."""
     x = np.minimum(np.maximum(x0, lower), upper)
-    r, jr = residuals(x, kp2d, world_rel, use_world, K, w_world, w_prior, parents, rest_joints,
-                       kp_local, attach, dof_joint, dof_axis, carries, root)
+    r, jr = residuals(x, kp2d, w2d, world_rel, use_world, K, w_world, w_prior, parents,
+                      rest_joints, kp_local, attach, dof_joint, dof_axis, carries, root)
     cost = r @ r
     lam = 1e-3
     n = x.shape[0]
@@ -159,9 +162,9 @@ def levenberg_marquardt(x0, lower, upper, iterations, tol, kp2d, world_rel, use_
             a[i, i] += lam * (h[i, i] + 1e-9)
         step = np.linalg.solve(a, g)
         x_new = np.minimum(np.maximum(x - step, lower), upper)
-        r_new, jr_new = residuals(x_new, kp2d, world_rel, use_world, K, w_world, w_prior,
-                                   parents, rest_joints, kp_local, attach, dof_joint, dof_axis,
-                                   carries, root)
+        r_new, jr_new = residuals(x_new, kp2d, w2d, world_rel, use_world, K, w_world, w_prior,
+                                  parents, rest_joints, kp_local, attach, dof_joint, dof_axis,
+                                  carries, root)
         c_new = r_new @ r_new
         if c_new < cost:
             gain = cost - c_new
