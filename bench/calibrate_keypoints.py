@@ -14,7 +14,13 @@ from 35 degrees further off at 0.57 m, bench/clinical.py's range of motion seen 
 depends on the view: a table fitted on the demo's choreography alone put the second
 sample's wrist 24 mm off and its hand 10 % too near the camera (docs/pose_accuracy.md).
 
-    .venv/bin/python bench/calibrate_keypoints.py [--side right]
+--sigma SEED... instead measures how far each of MediaPipe's landmarks errs from
+the model's keypoints (the offsets in use) on renders of other seeds (their own
+shapes, skins and backgrounds: neither the calibration's, the demo sample's
+(seed 0) nor the test photos): the median over all frames, a fraction of the
+hand's box. Prints the table that vrmi.pose.fit.KEYPOINT_SIGMA_2D holds.
+
+    .venv/bin/python bench/calibrate_keypoints.py [--side right] [--sigma 202 303 404 505 606]
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from vrmi.capture import open_source
 from vrmi.hand import KEYPOINT_NAMES, HandShape, lbs, load_hand_model
 from vrmi.hand.articulation import build_articulation
 from vrmi.pose.detector import HandDetector
+from vrmi.synth import synthesize
 from vrmi.synth.sample import motion
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -91,10 +98,33 @@ def _clip_frames(model, art, params: np.ndarray, seed: int, folder: Path):
     return kp[seen], rots[seen], targets, np.full(len(seen), shape.scale)
 
 
+def keypoint_sigma(side: str, seeds: list[int]) -> np.ndarray:
+    """(21,) MediaPipe's median 2D distance to the model's keypoints over the renders of
+    seeds (the demo's choreography), each frame's a fraction of its true keypoints' box."""
+    errors = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in seeds:
+            folder = synthesize(Path(tmp) / str(seed), seconds=4.0, side=side, seed=seed)
+            truth = np.load(folder / "truth.npz")["keypoints2d"]
+            with HandDetector(video=True) as det:
+                for frame in open_source(folder / "video.mp4"):
+                    d = det.detect(frame.image)
+                    if d is not None:
+                        gt = truth[frame.index]
+                        errors.append(np.linalg.norm(d.keypoints2d - gt, axis=1) / np.ptp(gt, axis=0).max())
+    return np.median(errors, axis=0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--side", default="right")
+    ap.add_argument("--sigma", type=int, nargs="+", metavar="SEED",
+                    help="measure MediaPipe's error per keypoint on these seeds' renders")
     args = ap.parse_args()
+    if args.sigma:
+        sigma = keypoint_sigma(args.side, args.sigma)
+        print(f"KEYPOINT_SIGMA_2D = ({', '.join(f'{s:.3f}' for s in sigma)})")
+        return
     model = load_hand_model(args.side)
     model = dataclasses.replace(model, keypoint_offsets=np.zeros((21, 3)))
     art = build_articulation(model)
