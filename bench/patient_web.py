@@ -9,6 +9,9 @@
 - server_ms_per_live_frame: the server's fit of one frame of landmarks (pipeline.remote_fit),
   the median over 300 frames of MediaPipe landmarks of a real video's frames, in this process;
   live_rooms_per_core: rooms at 30 frames a second that one core's fitting time holds.
+- live_uplink_bytes_per_two_hand_frame, server_ms_per_two_hand_frame, two_hand_fit_ratio: the
+  same frames each with its mirror twin as the second hand (both hands in view), run
+  alternately with the one-hand frames in this process (medians of 3 runs each).
 - upload_resume_ok: tests/test_web_patient.py's upload through a cut connection and a reload
   (the page resumes from the server's offset), run here.
 - processing_*, distributed_*: bench/clinic_jobs.py's measure().
@@ -55,21 +58,47 @@ def browser_detect_fps() -> dict:
             "browser_note": "headless Chromium, WebGL on SwiftShader, this 2-core CPU"}
 
 
-def server_fit() -> dict:
-    from test_clinic_live_fit import landmark_frames
-    from vrmi.pipeline.remote_fit import RemoteFit
-    from vrmi.streaming.landmarks import encode_landmarks
+def _with_twin(m):
+    """m with its mirror twin beside it (x mirrored, the other side) as the frame's second hand."""
+    import dataclasses
 
-    frames, fit, times = landmark_frames(300), RemoteFit(), []
+    from vrmi.streaming.landmarks import HandLandmarks
+
+    twin = HandLandmarks(m.score, "left" if m.side == "right" else "right",
+                         m.image * [-1, 1] + [1, 0], m.world * [-1, 1, 1])
+    return dataclasses.replace(m, second=twin)
+
+
+def _fit_ms(frames) -> float:
+    from vrmi.pipeline.remote_fit import RemoteFit
+
+    fit, times = RemoteFit(), []
     for m in frames:
         began = time.perf_counter()
         fit.step(m)
         times.append((time.perf_counter() - began) * 1000)
     fit.close()
-    ms = statistics.median(times[30:])  # past the start, the side votes and the shape fit
+    return statistics.median(times[30:])  # past the start, the side votes and the shape fit
+
+
+def server_fit() -> dict:
+    from test_clinic_live_fit import landmark_frames
+    from vrmi.streaming.landmarks import encode_landmarks
+
+    frames = landmark_frames(300)
+    two = [_with_twin(m) for m in frames]
+    # Alternated, so that both see the same load; the medians of 3 runs each.
+    one_ms, two_ms = [], []
+    for _ in range(3):
+        one_ms.append(_fit_ms(frames))
+        two_ms.append(_fit_ms(two))
+    ms, ms2 = statistics.median(one_ms), statistics.median(two_ms)
     return {"live_uplink_bytes_per_frame": len(encode_landmarks(frames[0])),
             "server_ms_per_live_frame": round(ms, 2),
-            "live_rooms_per_core": round(1000 / (ms * 30), 1)}
+            "live_rooms_per_core": round(1000 / (ms * 30), 1),
+            "live_uplink_bytes_per_two_hand_frame": len(encode_landmarks(two[0])),
+            "server_ms_per_two_hand_frame": round(ms2, 2),
+            "two_hand_fit_ratio": round(ms2 / ms, 2)}
 
 
 def upload_resume() -> dict:

@@ -6,6 +6,7 @@ of a real hand video (tests/js/fixtures/hand_landmarks.json)."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import statistics
 import time
@@ -16,6 +17,7 @@ import numpy as np
 
 from test_clinic_server import Browser, add_clinician, new_visit, run
 from test_streaming_server import until
+from vrmi.streaming import wire
 from vrmi.streaming.invitation import parse_invitation, redeem, tls_for
 from vrmi.streaming.landmarks import WireLandmarks, decode_landmarks, encode_landmarks
 
@@ -54,30 +56,45 @@ def test_landmarks_round_trip_and_bad_ones_are_refused():
             decode_landmarks(data)
 
 
+@contextlib.asynccontextmanager
+async def live_room(server, b: Browser, tmp_path: Path):
+    """A visit with a clinician watching and the patient's device connected: (the visit, the
+    doctor's token, the doctor's socket, the patient's socket)."""
+    add_clinician(server, "ada")
+    assert await b.sign_in("ada") == 200
+    v = await new_visit(b)
+    inv = parse_invitation(v["invite"])
+    joined = await redeem(inv, tls_for(inv), devices=tmp_path / "phone")
+    _, watch = await b.call("POST", f"/api/visits/{v['visit']['id']}/watch")
+    ws_url = f"wss://127.0.0.1:{server.relay.port}/ws"
+    doctor = await b.http.ws_connect(f"{ws_url}/doctor", ssl=b.pin,
+                                     protocols=("vrmi.1", f"bearer.{watch['token']}"))
+    async with aiohttp.ClientSession() as phone:
+        patient = await phone.ws_connect(f"{ws_url}/patient", ssl=b.pin, protocols=("vrmi.1",),
+                                         headers={"Authorization": f"Bearer {joined.token}"})
+        yield v, watch["token"], doctor, patient
+
+
+async def send_frames(patient, frames: list[WireLandmarks]) -> None:
+    """The frames over the patient's socket at 30 a second, as the page sends them."""
+    for m in frames:
+        await patient.send_bytes(encode_landmarks(m))
+        await asyncio.sleep(1 / 30)
+
+
 def test_the_server_fits_a_browsers_landmarks_for_the_doctor(tmp_path, database_url):
     frames = landmark_frames(60)
 
     async def body(server, b: Browser):
-        add_clinician(server, "ada")
-        assert await b.sign_in("ada") == 200
-        v = await new_visit(b)
-        inv = parse_invitation(v["invite"])
-        joined = await redeem(inv, tls_for(inv), devices=tmp_path / "phone")
-        status, watch = await b.call("POST", f"/api/visits/{v['visit']['id']}/watch")
-        pin, ws_url = b.pin, f"wss://127.0.0.1:{server.relay.port}/ws"
-        doctor = await b.http.ws_connect(f"{ws_url}/doctor", ssl=pin,
-                                         protocols=("vrmi.1", f"bearer.{watch['token']}"))
-        async with aiohttp.ClientSession() as phone:
-            patient = await phone.ws_connect(f"{ws_url}/patient", ssl=pin, protocols=("vrmi.1",),
-                                             headers={"Authorization": f"Bearer {joined.token}"})
-            for m in frames:
-                await patient.send_bytes(encode_landmarks(m))
-                await asyncio.sleep(1 / 30)
+        async with live_room(server, b, tmp_path) as (_, _, doctor, patient):
+            await send_frames(patient, frames)
             state = await until(doctor, lambda k, msg: k == "state" and msg["stream"], 20)
             assert state["stream"]["side"] == "right" and state["stream"]["moving"]
             await until(doctor, lambda k, msg: k == "blob" and msg["blob"] == "model", 20)
             tracked = await until(doctor, lambda k, p: k == "pose" and p.tracked, 20)
             assert len(tracked.quats) == len(state["stream"]["moving"])
+            # One hand in view: a one-hand frame, as before both hands were fitted.
+            assert tracked.second is None and len(wire.encode_pose(tracked)) == 87
             await patient.close()
         fits = server.fits
         assert len(fits.step_ms) >= 10

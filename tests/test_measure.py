@@ -349,7 +349,7 @@ def test_the_clinics_live_fit_keeps_each_poses_angles_in_the_take(tmp_path: Path
         assert status == 200
         header, frames = live.read_live(data)
         stored = live.read_live_angles(data)
-        assert header["format"] == "vrmi.live/1.1" and len(stored) >= 8
+        assert header["format"] == live.FORMAT and len(stored) >= 8
         want = wire_angles(header["stream"], [f for _, f in frames])
         tracked = [a for _, a in stored if a.degrees is not None]
         assert tracked and all(a.names == ANGLE_NAMES for _, a in stored)

@@ -3,6 +3,7 @@ and the JavaScript decoder (src/vrmi/web/wire.js) held to the Python encoder."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import shutil
@@ -202,7 +203,7 @@ def test_a_code_past_the_unit_sphere_still_decodes_to_a_rotation():
 def test_the_pages_landmarks_encoder_matches_the_servers_decoder():
     """wire.js's encodeLandmarks (the patient's page) -> streaming.landmarks' decoder, with a
     hand and without."""
-    from vrmi.streaming.landmarks import WireLandmarks, decode_landmarks, encode_landmarks
+    from vrmi.streaming.landmarks import HandLandmarks, WireLandmarks, decode_landmarks, encode_landmarks
 
     rng = np.random.default_rng(3)
     image, world = rng.uniform(0, 1, (21, 2)), rng.uniform(-0.1, 0.1, (21, 3))
@@ -220,3 +221,59 @@ def test_the_pages_landmarks_encoder_matches_the_servers_decoder():
     assert with_hand == encode_landmarks(WireLandmarks(9, found["captureUs"], True, 0.9, 640, 360,
                                                        "left", image, world))
     assert len(without) == 24 and not decode_landmarks(without).found
+    # Both hands in view: the second after the first, 868 bytes, the one-hand frame unchanged.
+    image2, world2 = rng.uniform(0, 1, (21, 2)), rng.uniform(-0.1, 0.1, (21, 3))
+    two = {**found, "second": {"score": 0.8, "side": "right", "image": image2.tolist(),
+                               "world": world2.tolist()}}
+    r = subprocess.run(["node", str(JS)], input=json.dumps([{"hex": json.dumps(two).encode().hex(),
+                                                             "as": "encode-landmarks"}]),
+                       capture_output=True, text=True, timeout=30, check=True)
+    (both,) = (bytes.fromhex(h) for h in json.loads(r.stdout))
+    m = decode_landmarks(both)
+    assert len(both) == 868 and both[:444] == bytes([with_hand[0], with_hand[1], 3]) + with_hand[3:]
+    assert m.side == "left" and m.second is not None and m.second.side == "right"
+    assert m.second.score == pytest.approx(0.8, abs=1 / 255)
+    assert np.allclose(m.second.world, world2, atol=1e-7)
+    assert [h.side for h in m.hands()] == ["left", "right"] and np.allclose(m.second.image, image2, atol=1e-6)
+    assert both == encode_landmarks(WireLandmarks(9, found["captureUs"], True, 0.9, 640, 360, "left",
+                                                  image, world, HandLandmarks(0.8, "right", image2, world2)))
+    for bad, why in ((both[:-4], "868 expected"), (bytes([*both[:2], 2]) + both[3:], "without a first"),
+                     (both[:445] + b"\x07" + both[446:], "second hand's side")):
+        with pytest.raises(WireError, match=why):
+            decode_landmarks(bad)
+
+
+def test_a_pose_frame_with_a_second_hand():
+    """Both hands in one frame (flag bit 1): 9 + 4n bytes more; each hand its own translation,
+    rotations and tracked flag; Python and the page read it alike, in a recording too; a
+    one-hand frame is as before, and a frame that says a second hand follows but lacks it is
+    refused."""
+    rng = np.random.default_rng(5)
+    q1, q2 = (q / np.linalg.norm(q, axis=1, keepdims=True) for q in rng.normal(size=(2, 16, 4)))
+    one = wire.WirePose(7, 1_700_000_000_000_000, True, 0.8, np.array([-0.1, 0.02, 0.45]), q1)
+    second = wire.WirePose(7, one.capture_us, True, 0.6, np.array([0.12, 0.03, 0.5]), q2)
+    lost = wire.WirePose(7, one.capture_us, False, 0.0, np.zeros(3), np.zeros((0, 4)))
+    both, gone = (wire.encode_pose(dataclasses.replace(one, second=s)) for s in (second, lost))
+    assert len(wire.encode_pose(one)) == 87 and len(both) == 87 + 9 + 64 and len(gone) == 96
+    back = wire.decode_pose(both)
+    assert back.second is not None and back.second.tracked and back.second.seq == 7
+    assert np.allclose(back.second.translation, second.translation, atol=1e-4)
+    assert np.allclose(np.abs((back.second.quats * q2).sum(1)), 1, atol=1e-4)
+    assert np.allclose(back.translation, one.translation, atol=1e-4)
+    assert wire.decode_pose(gone).second.tracked is False
+    assert wire.decode_pose(wire.encode_pose(one)).second is None
+    for bad in (both[:-1], both + b"\0", both[:90]):
+        with pytest.raises(wire.WireError, match="second hand"):
+            wire.decode_pose(bad)
+    items = [{"hex": both.hex(), "as": "pose"},
+             {"hex": (both + wire.encode_pose(one) + gone).hex(), "as": "recording"},
+             {"hex": both[:-1].hex(), "as": "pose"}]
+    r = subprocess.run(["node", str(JS)], input=json.dumps(items), capture_output=True, text=True,
+                       timeout=30, check=True)
+    pose, recording, short = json.loads(r.stdout)
+    assert np.allclose(pose["second"]["translation"], second.translation, atol=1e-4) and pose["size"] == 160
+    quats = np.array([pose["second"]["quats"][str(i)] for i in range(64)]).reshape(16, 4)
+    assert np.allclose(np.abs((quats * q2).sum(1)), 1, atol=1e-4)
+    assert [f["second"] is None for f in recording] == [False, True, False]
+    assert recording[2]["second"]["tracked"] is False
+    assert short["wireError"] and "second hand" in short["error"]

@@ -1,12 +1,14 @@
 """A session with both hands (docs/session.md 1.3) as `vrmi upload` sends it and the doctor's
 page shows it: prepare_upload's second_model and second_recording (of the first hand's
 recording, docs/protocol.md); in headless Chromium on the clinic's server, the patient's
-device (the real Publisher) sending them, the page drawing the two hands side by side, the
-second posed from its own frames on the first's clock; a one-hand recording sent after it
+device (the real Publisher) sending them, the page drawing the second hand where it was beside
+the first (both hands' translations are in the one camera's space), posed from its own frames
+on the first's clock; a one-hand recording sent after it
 takes the second hand away (its frames are of the other recording)."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 from pathlib import Path
@@ -29,6 +31,7 @@ from vrmi.streaming import wire
 
 FRAMES = 60
 CURL = 1.2
+APART = 0.15
 
 
 def _header(hand, side: str) -> SessionHeader:
@@ -43,11 +46,11 @@ def _frames(hand, curl: float) -> list[PoseFrame]:
 
 
 def two_hand_session(path: Path, right_hand, left_hand) -> Path:
-    """A right hand kept open, a left one curling, in one session."""
+    """A right hand kept open, a left one curling APART m to its right (camera x), in one session."""
     with SessionWriter(path, _header(right_hand, "right"), second=_header(left_hand, "left")) as w:
         for a, b in zip(_frames(right_hand, 0.0), _frames(left_hand, CURL)):
             w.write_pose(a)
-            w.write_pose(b, hand=1)
+            w.write_pose(dataclasses.replace(b, translation=b.translation + [APART, 0, 0]), hand=1)
     return path
 
 
@@ -98,8 +101,11 @@ def test_the_doctor_sees_both_hands(clinic, tmp_path, right_hand, left_hand, mon
         page.ask(click="#panel summary")
         s = page.until(f"s.rendered > {s['rendered'] + 60}")
         s = page.ask(shot=str(shots / "h1-both-hands.png"))["stats"]
-        xa, xb = s["handScreen"][0], s["compare"]["handScreen"][0]
-        assert xa < VIEW[0] / 2 < xb, (xa, xb)
+        (xa, ya, _), (xb, yb, _) = s["handScreen"], s["compare"]["handScreen"]
+        # Where the camera saw it: APART to the right of the first, at its height (the pair
+        # framed together about the middle of the canvas beside the panel).
+        assert xa < xb and abs(ya - yb) < 0.05 * VIEW[1], (xa, ya, xb, yb)
+        assert xa < VIEW[0] / 2 < xb and s["compare"]["sync"] == "same", (xa, xb)
         # The second hand's pose is its own frames' at the first hand's time.
         t = s["elapsedUs"] / 1e6
         assert abs(curl_of(s["compare"]["boneQuats"][1]) - CURL * min(1.0, t * 30 / (FRAMES - 1))) < 0.05, t

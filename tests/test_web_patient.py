@@ -377,28 +377,42 @@ def test_stop_and_delete_while_sending(clinic, videos, tmp_path):
     assert unfinished == [] and "video" not in kinds and len(deleted) >= 1, (unfinished, kinds, deleted)
 
 
-def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path):
-    """The page sends its landmarks while the patient follows the steps and a doctor watches
-    (the server's pongs say so); the server fits the hand to them and the doctor gets tracked
-    pose frames."""
+def watch_live(clinic: Clinic, visit_id: str, wants: dict, fetch: tuple[str, ...] = (),
+               timeout_s: float = 90):
+    """A doctor watching the visit's room (started first, on the clinic's loop): reads until
+    each of wants (name -> pred(kind, value), in turn) holds, keeping the value by its name,
+    then fetches the room's blobs named in fetch (their bytes by name); stays until leave is
+    set (the page sends only while a doctor watches). -> (seen, leave, the watch's future)."""
     from test_streaming_server import until as doctor_until
 
-    visit_id, secret = clinic.invite()
     token = clinic.server.clinic.grants.issue(visit_id, "doctor", 600)
     seen: dict = {}
-    leave = asyncio.Event()  # the page sends only while a doctor watches: stay until it has sent
+    leave = asyncio.Event()
 
     async def watch() -> None:
         pin = aiohttp.Fingerprint(bytes.fromhex(clinic.server.relay.fingerprint))
         async with aiohttp.ClientSession() as http:
             ws = await http.ws_connect(f"wss://127.0.0.1:{clinic.port}/ws/doctor", ssl=pin,
                                        protocols=("vrmi.1", f"bearer.{token}"))
-            seen["state"] = await doctor_until(ws, lambda k, m: k == "state" and m["stream"], 90)
-            seen["pose"] = await doctor_until(ws, lambda k, p: k == "pose" and p.tracked, 90)
+            for name, pred in wants.items():
+                seen[name] = await doctor_until(ws, pred, timeout_s)
+            for blob in fetch:
+                r = await http.get(f"{clinic.base}/api/room/blob/{blob}", ssl=pin,
+                                   headers={"Authorization": f"Bearer {token}"})
+                seen[blob] = await r.read()
             await asyncio.wait_for(leave.wait(), 300)
             await ws.close()
 
-    watching = asyncio.run_coroutine_threadsafe(watch(), clinic.loop)  # the doctor first
+    return seen, leave, asyncio.run_coroutine_threadsafe(watch(), clinic.loop)
+
+
+def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path):
+    """The page sends its landmarks while the patient follows the steps and a doctor watches
+    (the server's pongs say so); the server fits the hand to them and the doctor gets tracked
+    pose frames."""
+    visit_id, secret = clinic.invite()
+    seen, leave, watching = watch_live(clinic, visit_id, {
+        "state": lambda k, m: k == "state" and m["stream"], "pose": lambda k, p: k == "pose" and p.tracked})
     out = drive({"video": str(videos["hd"]), "phone": False, "allowCamera": True, "steps": [
         {"goto": f"{clinic.base}/join#invite={secret}"},
         {"until": "s.screen === 'consent'"},
@@ -410,6 +424,8 @@ def test_live_the_doctor_gets_the_hand_the_page_detects(clinic, videos, tmp_path
     assert out["stats"][-1]["liveSent"] >= 6
     assert seen["state"]["stream"]["side"] in ("right", "left")
     assert len(seen["pose"].quats) == len(seen["state"]["stream"]["moving"])
+    # One hand in view: one-hand pose frames, as before both hands were sent.
+    assert seen["pose"].second is None
     assert clinic.server.fits.step_ms, "the server fitted nothing"
 
 

@@ -7,7 +7,9 @@ import { test } from 'node:test';
 
 import { advise, LIMITS, observe } from '../../src/vrmi/web/patient/guidance.js';
 import { grey, laplacianVariance, meanLuma } from '../../src/vrmi/web/patient/image.js';
-import { facing, handSide, toPixels } from '../../src/vrmi/web/patient/landmarks.js';
+import { facing, handSide, landmarksMessage, toPixels } from '../../src/vrmi/web/patient/landmarks.js';
+import { handsOf } from '../../src/vrmi/web/patient/detector.js';
+import { encodeLandmarks } from '../../src/vrmi/web/wire.js';
 import { DEFAULT_PROTOCOL, next, startRun } from '../../src/vrmi/web/patient/protocol.js';
 import { pickRecorderType, recordedNothing, RECORDER_TYPES } from '../../src/vrmi/web/patient/recording.js';
 import { percentOf, retryable } from '../../src/vrmi/web/patient/send.js';
@@ -229,4 +231,41 @@ test('the clinic\'s processing as the patient is told it, and the card\'s answer
   assert.equal(cardProblemKey({ found: false, status: 0 }), 'cardOffline');
   assert.equal(cardProblemKey({ found: false, status: 415 }), 'cardRefused');
   for (const key of Object.keys(TABLES.en)) assert.ok(Object.hasOwn(TABLES.fr, key) || !/^(card|job|reason_|done|length)/.test(key), key);
+});
+
+// MediaPipe's results as its JavaScript solution gives them: {x, y, z} points, one list a hand.
+function results(hands) {
+  const points = (list) => list.map(([x, y, z]) => ({ x, y, z }));
+  return { multiHandLandmarks: hands.map((h) => points(h.landmarks)), multiHandWorldLandmarks: hands.map((h) => points(h.world)),
+    multiHandedness: hands.map((h) => ({ label: h.label, score: h.score })) };
+}
+
+test('both hands of a frame go to the server, each with its side, the one-hand message as before', () => {
+  const f = FIXTURE.open_palm;
+  const palm = f.hands[0];
+  // Its mirror twin beside it: the other side (MediaPipe labels a mirrored hand the other way).
+  const twin = { ...turned('open_palm').hands[0], label: palm.label === 'Left' ? 'Right' : 'Left', score: 0.8 };
+  const hands = handsOf(results([palm, twin]));
+  assert.equal(hands.length, 2);
+  assert.deepEqual(hands.map((h) => h.label), [palm.label, twin.label]);
+  assert.deepEqual(hands[1].world, twin.world);
+  assert.deepEqual(handsOf(null), []);
+  assert.deepEqual(handsOf(results([])), []);
+  const two = landmarksMessage(hands, f.width, f.height, 7, 1e15);
+  // An unmirrored frame: MediaPipe's "Left" is a right hand.
+  assert.equal(two.side, handSide(palm.label));
+  assert.equal(two.second.side, handSide(twin.label));
+  assert.notEqual(two.side, two.second.side);
+  assert.deepEqual(two.second.image, twin.landmarks.map(([x, y]) => [x, y]));
+  assert.equal(encodeLandmarks(two).byteLength, 868);
+  // One hand: 444 bytes as before; none: 24; a hand without world landmarks is not sent, a third is left out.
+  const one = landmarksMessage(hands.slice(0, 1), f.width, f.height, 8, 1e15);
+  assert.equal(one.second, null);
+  assert.equal(encodeLandmarks(one).byteLength, 444);
+  assert.equal(encodeLandmarks(landmarksMessage([], f.width, f.height, 9, 1e15)).byteLength, 24);
+  const noWorld = { ...hands[0], world: [] };
+  assert.equal(landmarksMessage([noWorld, hands[1]], f.width, f.height, 10, 1e15).second, null);
+  assert.equal(landmarksMessage([...hands, hands[0]], f.width, f.height, 11, 1e15).second.side, two.second.side);
+  const bytes = new Uint8Array(encodeLandmarks(two));
+  assert.deepEqual([bytes[2], bytes[445]], [3, two.second.side === 'left' ? 1 : 0]);
 });

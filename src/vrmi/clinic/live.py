@@ -6,12 +6,13 @@ encrypted on disk as they come (every FLUSH_S, as chunks of an upload), and at i
 become one recording of the visit (kind "live"). A take cut by a crash is kept too: at the
 next start, what reached the disk becomes its recording.
 
-The format, `vrmi.live/1.1`: one JSON line {"format", "stream", "started_us"}, then per record
+The format, `vrmi.live/1.2`: one JSON line {"format", "stream", "started_us"}, then per record
 u32 length, u64 server time (microseconds), and either a pose frame as the patient sent it
-(docs/protocol.md) or, where the server fitted the pose (live_fit.py), after it that pose's
-joint angles: a JSON object as a session's /vrmi/angles message (docs/session.md), `index` the
-pose's sequence number (a pose frame begins with the wire version byte 1, an angles record
-with "{"). `vrmi.live/1` (no angles) reads the same.
+(docs/protocol.md; with both hands in view it carries the second hand too) or, where the
+server fitted the pose (live_fit.py), after it that pose's joint angles: a JSON object as a
+session's /vrmi/angles message (docs/session.md), `index` the pose's sequence number, and
+`"hand": 1` for the second hand's (a pose frame begins with the wire version byte 1, an
+angles record with "{"). `vrmi.live/1.1` (one hand) and `vrmi.live/1` (no angles) read the same.
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ from vrmi.streaming import wire
 from vrmi.streaming.errors import WireError
 from vrmi.streaming.log import event
 
-FORMAT = "vrmi.live/1.1"
-_READS = (FORMAT, "vrmi.live/1")
+FORMAT = "vrmi.live/1.2"
+_READS = (FORMAT, "vrmi.live/1.1", "vrmi.live/1")
 FLUSH_S = 2.0  # at most this much of a take is lost to a crash
 _RECORD = struct.Struct("<IQ")
 
@@ -80,12 +81,13 @@ def read_live(data: bytes) -> tuple[dict[str, Any], list[tuple[int, bytes]]]:
     return header, [(t, r) for t, r in records if not r.startswith(b"{")]
 
 
-def read_live_angles(data: bytes) -> list[tuple[int, AngleFrame]]:
-    """A live recording's joint angles -> [(server time us, the angles of the pose before)]."""
+def read_live_angles(data: bytes, hand: int = 0) -> list[tuple[int, AngleFrame]]:
+    """A live recording's joint angles of hand (0 the first, 1 the second) -> [(server time
+    us, the angles of the pose before)]."""
     try:
-        return [(t, codec.angles_from_json(json.loads(r))) for t, r in _records(data)[1]
-                if r.startswith(b"{")]
-    except (KeyError, TypeError, ValueError) as e:
+        records = [(t, json.loads(r)) for t, r in _records(data)[1] if r.startswith(b"{")]
+        return [(t, codec.angles_from_json(r)) for t, r in records if r.get("hand", 0) == hand]
+    except (AttributeError, KeyError, TypeError, ValueError) as e:
         raise VrmiError(f"live recording: damaged angles ({e})") from None
 
 
@@ -100,9 +102,11 @@ class LiveRecorder:
         if self._record(room_id, frame):
             self.takes[room_id].frames += 1
 
-    def angles(self, room_id: str, angles: AngleFrame) -> None:
-        """The joint angles of the pose the server fitted and just sent (live_fit.py)."""
-        self._record(room_id, codec.dumps(codec.angles_to_json(angles)))
+    def angles(self, room_id: str, angles: AngleFrame, hand: int = 0) -> None:
+        """The joint angles of hand (0 the first, 1 the second) in the pose the server fitted
+        and just sent (live_fit.py)."""
+        record = codec.angles_to_json(angles)
+        self._record(room_id, codec.dumps({**record, "hand": hand} if hand else record))
 
     def _record(self, room_id: str, record: bytes) -> bool:
         take = self.takes.get(room_id)

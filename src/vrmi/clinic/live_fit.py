@@ -1,5 +1,5 @@
-"""The server's side of a browser's live capture: each room's landmarks fitted off the event
-loop (pipeline.remote_fit), one frame at a time per room; a frame that arrives while the
+"""The server's side of a browser's live capture: each room's landmarks (one hand or two)
+fitted off the event loop (pipeline.remote_fit), one frame at a time per room; a frame that arrives while the
 previous one is being fitted waits, and a newer one replaces it (the newest pose wins, as
 on the wire), so a slow server drops frames, never falls behind.
 """
@@ -57,14 +57,18 @@ class LiveFits:
             event("fit_failed", logging.ERROR, room=room_id, error=type(task.exception()).__name__)
         elif room is not None and not room.closed:
             out: Fitted = task.result()
-            if out.stream is not None:  # the hello and the model before the pose they explain
+            if out.stream is not None:  # the hello and the models before the pose they explain
                 room.server_hello(out.stream)
                 if out.model is not None:
                     room.server_blob("model", out.model)
+            if out.second_model is not None:
+                room.server_blob("second_model", out.second_model)
             if out.pose is not None:
                 room.server_pose(out.pose)
-            if out.angles is not None and self.recorder is not None:
-                self.recorder.angles(room_id, out.angles)
+            if self.recorder is not None:
+                for hand, angles in enumerate((out.angles, out.second_angles)):
+                    if angles is not None:
+                        self.recorder.angles(room_id, angles, hand)
         if room is None or room.closed:
             self.forget(room_id)
         elif room_id in self.waiting:

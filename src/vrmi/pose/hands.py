@@ -107,9 +107,10 @@ def detect_hands(source: FrameSource, mirrored: bool, keep_video: bool, hands: i
     return np.array(times), found, jpegs
 
 
-class _Slot:
-    def __init__(self, n: int):
-        self.detections: list[Detection | None] = [None] * n
+class Slot:
+    """One hand's track as it goes: its labels so far and where it was last seen."""
+
+    def __init__(self) -> None:
         self.labels: Counter[str] = Counter()
         self.last: tuple[float, np.ndarray, float] | None = None  # time, centre, size
 
@@ -122,11 +123,30 @@ class _Slot:
             cost += _LABEL_COST
         return cost
 
-    def take(self, i: int, d: Detection, t: float) -> None:
-        self.detections[i] = d
+    def take(self, d: Detection, t: float) -> None:
         self.labels[d.side] += 1
         box = _box(d)
         self.last = (t, d.keypoints2d.mean(0), max(float(np.max(box[2:] - box[:2])), 1.0))
+
+
+def assign(slots: Sequence[Slot], hands: Sequence[Detection], t: float, two_seen: bool
+           ) -> list[tuple[int, Detection]]:
+    """One frame's distinct detections (at most two) at time t -> [(slot index, detection)],
+    each slot of the two having taken its own. two_seen: whether an earlier frame showed two
+    (until then a lone detection is the first slot's). Offline (split_tracks) and live
+    (pipeline.remote_fit) alike."""
+    if not hands:
+        return []
+    if len(hands) == 1:
+        s = int(two_seen and slots[1].cost(hands[0], t) < slots[0].cost(hands[0], t))
+        pairs = [(s, hands[0])]
+    else:
+        a, b = hands[0], hands[1]
+        swap = slots[0].cost(b, t) + slots[1].cost(a, t) < slots[0].cost(a, t) + slots[1].cost(b, t)
+        pairs = [(0, b if swap else a), (1, a if swap else b)]
+    for s, d in pairs:
+        slots[s].take(d, t)
+    return pairs
 
 
 def split_tracks(times: np.ndarray, found: Sequence[Sequence[Detection]]
@@ -134,27 +154,17 @@ def split_tracks(times: np.ndarray, found: Sequence[Sequence[Detection]]
     """The detections as one or two hands over time (each a list with one entry a frame,
     None where that hand is not seen), the hand seen most first; [] when none is seen."""
     n = len(found)
-    slots = [_Slot(n), _Slot(n)]
+    slots = [Slot(), Slot()]
+    tracks: list[list[Detection | None]] = [[None] * n, [None] * n]
     two_seen = False
     for i, (t, hands) in enumerate(zip(times, found)):
-        if not hands:
-            continue
-        if len(hands) == 1 and not two_seen:
-            slots[0].take(i, hands[0], t)
-            continue
-        two_seen = True
-        if len(hands) == 1:
-            s = int(slots[1].cost(hands[0], t) < slots[0].cost(hands[0], t))
-            slots[s].take(i, hands[0], t)
-            continue
-        a, b = hands[0], hands[1]
-        swap = slots[0].cost(b, t) + slots[1].cost(a, t) < slots[0].cost(a, t) + slots[1].cost(b, t)
-        slots[0].take(i, b if swap else a, t)
-        slots[1].take(i, a if swap else b, t)
-    seen = sorted((s for s in slots if s.labels), key=lambda s: -sum(s.labels.values()))
-    if len(seen) == 2 and sum(seen[1].labels.values()) < min(MIN_SECOND, n):
+        for s, d in assign(slots, hands, t, two_seen):
+            tracks[s][i] = d
+        two_seen = two_seen or len(hands) >= 2
+    seen = sorted((k for k in (0, 1) if slots[k].labels), key=lambda k: -sum(slots[k].labels.values()))
+    if len(seen) == 2 and sum(slots[seen[1]].labels.values()) < min(MIN_SECOND, n):
         seen = seen[:1]
-    return [s.detections for s in seen]
+    return [tracks[k] for k in seen]
 
 
 def hand_sides(tracks: Sequence[Sequence[Detection | None]]) -> list[str]:

@@ -228,9 +228,10 @@ class Room:
         pose = wire.decode_pose(data)
         if self.stream is None:
             raise WireError("pose frame: before the stream's hello")
-        if pose.tracked and len(pose.quats) != len(self.stream["moving"]):
-            raise WireError(f"pose frame: {len(pose.quats)} joints, the stream sends "
-                            f"{len(self.stream['moving'])}")
+        for hand in (pose, pose.second):  # the second hand shares the first's skeleton
+            if hand is not None and hand.tracked and len(hand.quats) != len(self.stream["moving"]):
+                raise WireError(f"pose frame: {len(hand.quats)} joints, the stream sends "
+                                f"{len(self.stream['moving'])}")
         # Datagrams may arrive out of order: an older frame than the newest is stale.
         if self._last_seq is not None and (self._last_seq - pose.seq) % 2**32 < 2**31:
             self.stats["poses_stale"] += 1

@@ -9,7 +9,7 @@ A pose frame, little-endian:
     offset size  field
     0      1     version (1)
     1      1     message type (1 = pose)
-    2      1     flags: bit 0 tracked
+    2      1     flags: bit 0 tracked, bit 1 a second hand follows
     3      1     confidence, 0-255
     4      4     sequence number, uint32
     8      8     capture time, int64 microseconds (sender's clock)
@@ -17,6 +17,11 @@ A pose frame, little-endian:
     22     1     n, the number of joint rotations that follow
     23     4n    rotations, smallest-three: 2 bits index of the largest component,
                  then the other three, 10 bits each over [-1/sqrt2, 1/sqrt2]
+
+With flag bit 1, the second hand of the same camera frame follows (live, when both hands
+are in view; its model the room's second_model): flags (bit 0 tracked), confidence,
+translation (3 x int16), n, and its n rotations as above: 9 + 4n bytes. A one-hand frame is
+as it always was.
 
 Only joints that can move are sent (the stream's header names them), so a
 MANO-like hand of 16 moving joints costs 87 bytes per frame. The 10-bit
@@ -44,6 +49,7 @@ from vrmi.streaming.limits import MAX_POSE_JOINTS
 VERSION = 1
 POSE = 1
 _HEAD = struct.Struct("<BBBBIq3hB")
+_SECOND = struct.Struct("<BB3hB")  # the second hand's part: flags, confidence, translation, n
 _BITS = 10
 _LEVELS = (1 << _BITS) - 1
 _RANGE = 1 / np.sqrt(2)
@@ -57,6 +63,8 @@ class WirePose:
     confidence: float
     translation: np.ndarray  # (3,) metres
     quats: np.ndarray  # (n, 4) x, y, z, w, for the stream's moving joints
+    # The second hand of the same camera frame (its seq and capture_us are this one's), or None.
+    second: WirePose | None = None
 
 
 def pack_quats(quats: np.ndarray) -> np.ndarray:
@@ -87,14 +95,24 @@ def unpack_quats(codes: np.ndarray) -> np.ndarray:
     return out
 
 
-def encode_pose(p: WirePose) -> bytes:
+def _hand_part(p: WirePose) -> tuple[list[int], bytes]:
+    """A hand's confidence, translation (0.1 mm) and rotation count, and its rotations."""
     t = np.clip(np.round(np.asarray(p.translation) * 1e4), -32768, 32767).astype(int)
     n = len(p.quats)
     if n > MAX_POSE_JOINTS:
         raise WireError(f"pose frame: {n} joints, at most {MAX_POSE_JOINTS}")
-    head = _HEAD.pack(VERSION, POSE, int(bool(p.tracked)), int(round(np.clip(p.confidence, 0, 1) * 255)),
-                      p.seq & 0xFFFFFFFF, int(p.capture_us), *t.tolist(), n)
-    return head + pack_quats(p.quats).astype("<u4").tobytes() if n else head
+    codes = pack_quats(p.quats).astype("<u4").tobytes() if n else b""
+    return [int(round(np.clip(p.confidence, 0, 1) * 255)), *t.tolist(), n], codes
+
+
+def encode_pose(p: WirePose) -> bytes:
+    (conf, *rest), codes = _hand_part(p)
+    flags = int(bool(p.tracked)) | (2 if p.second is not None else 0)
+    out = _HEAD.pack(VERSION, POSE, flags, conf, p.seq & 0xFFFFFFFF, int(p.capture_us), *rest) + codes
+    if p.second is None:
+        return out
+    part, codes = _hand_part(p.second)
+    return out + _SECOND.pack(int(bool(p.second.tracked)), *part) + codes
 
 
 def decode_pose(data: bytes) -> WirePose:
@@ -105,11 +123,26 @@ def decode_pose(data: bytes) -> WirePose:
         raise WireError(f"pose frame: unsupported version {version} (this side speaks {VERSION})")
     if kind != POSE:
         raise WireError(f"pose frame: message type {kind} is not a pose")
-    if len(data) != _HEAD.size + 4 * n:
-        raise WireError(f"pose frame: {len(data)} bytes, {_HEAD.size + 4 * n} expected for {n} joints")
-    codes = np.frombuffer(data, dtype="<u4", offset=_HEAD.size, count=n)
+    end = _HEAD.size + 4 * n
+    if flags & 2 and len(data) < end + _SECOND.size:
+        raise WireError(f"pose frame: {len(data)} bytes, too few for a second hand after {n} joints")
+    n2 = _SECOND.unpack_from(data, end)[-1] if flags & 2 else 0
+    size = end + (_SECOND.size + 4 * n2 if flags & 2 else 0)
+    if len(data) != size:
+        raise WireError(f"pose frame: {len(data)} bytes, {size} expected for {n} joints"
+                        + (f" and a second hand's {n2}" if flags & 2 else ""))
+    second = None
+    if flags & 2:
+        f2, c2, x2, y2, z2, _ = _SECOND.unpack_from(data, end)
+        second = WirePose(seq, capture_us, bool(f2 & 1), c2 / 255, np.array([x2, y2, z2]) / 1e4,
+                          _rotations(data, end + _SECOND.size, n2))
     return WirePose(seq, capture_us, bool(flags & 1), conf / 255, np.array([tx, ty, tz]) / 1e4,
-                    unpack_quats(codes) if n else np.zeros((0, 4)))
+                    _rotations(data, _HEAD.size, n), second)
+
+
+def _rotations(data: bytes, offset: int, n: int) -> np.ndarray:
+    codes = np.frombuffer(data, dtype="<u4", offset=offset, count=n)
+    return unpack_quats(codes) if n else np.zeros((0, 4))
 
 
 # --- Everything else on the wire: blob chunks and control messages -----------------
@@ -305,7 +338,8 @@ def quaternion_error_deg(quats: np.ndarray) -> np.ndarray:
 def wire_pose(frame: PoseFrame, moving: np.ndarray, seq: int, capture_us: int) -> WirePose:
     """A fitted frame as the stream sends it: the rotations of the moving joints (indices
     into the frame's (J, 4) quats); a lost hand goes too, with no rotations and a zero
-    translation, so the doctor sees it is lost."""
+    translation, so the doctor sees it is lost. A second hand is added with
+    dataclasses.replace(pose, second=...)."""
     if frame.quats is None or frame.translation is None:  # not tracked
         return WirePose(seq, capture_us, False, frame.confidence, np.zeros(3), np.zeros((0, 4)))
     return WirePose(seq, capture_us, True, frame.confidence, frame.translation, frame.quats[moving])

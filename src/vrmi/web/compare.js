@@ -147,7 +147,7 @@ const elapsedA = (state) => state.view.playUs - (frames(state)[0]?.captureUs ?? 
 /** Each frame, after the first hand is posed: the second posed at its time, both placed. */
 export function updateCompare(state) {
   const cmp = state.compare;
-  if (!cmp.hand || !frames(state).length) return;
+  if (!cmp.hand || cmp.sync === 'same' || !frames(state).length) return; // 'same': second_hand.js's
   const [first, last] = ends(cmp.frames);
   cmp.playUs = Math.min(last, Math.max(first, first + elapsedA(state) + cmp.offsetUs));
   applyPose(cmp.hand, ...pairAt(cmp.frames, cmp.playUs));
@@ -161,9 +161,9 @@ export function updateCompare(state) {
   showTimes(state, first, last);
 }
 
-// With the panel open, the pair is centred in the canvas beside it (the view offset), not under
-// it; at most a quarter of the canvas over, so a small screen keeps the pair in view.
-function besidePanel(state) {
+/** With the panel open, the pair is centred in the canvas beside it (the view offset), not under
+ * it; at most a quarter of the canvas over, so a small screen keeps the pair in view. */
+export function besidePanel(state) {
   const { camera, renderer } = state.scene;
   const { clientWidth: w, clientHeight: h } = renderer.domElement;
   const panel = $('panel');

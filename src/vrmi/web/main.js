@@ -12,7 +12,7 @@ import { loadKeyframes, updateMoment } from './moment.js';
 import { choose, display, loadRecording, onPose, settleLatencies } from './playback.js';
 import { exposeForTests } from './probe.js';
 import { createScene, fitToWindow, frameHand } from './scene.js';
-import { loadSecondModel, loadSecondRecording, showSecondHand } from './second_hand.js';
+import { loadSecondModel, loadSecondRecording, showSecondHand, updateSecondHand } from './second_hand.js';
 import { createState } from './state.js';
 import { PART, STATS_WINDOW, beginLaps, fail, lap, push } from './stats.js';
 import * as ui from './ui.js';
@@ -64,6 +64,7 @@ function frame(state) {
   display(state, choose(state, nowMs, dt));
   lap(laps, PART.pose);
   updateCompare(state);
+  updateSecondHand(state);
   lap(laps, PART.compare);
   frameHand(state, dt);
   lap(laps, PART.framing);

@@ -23,6 +23,8 @@ export function onPose(state, buffer) {
   // Capture to arrival: the patient's pipeline and the network; the rest of the latency is display.
   push(stats.arrivals, (serverNowUs(stats) - f.captureUs) / 1000, STATS_WINDOW);
   push(live, f, HISTORY);
+  // The second hand of the same camera frame (second_hand.js poses it at the first's time).
+  if (f.second) push(state.second.live, { ...f.second, seq: f.seq, captureUs: f.captureUs }, HISTORY);
   stats.received++;
   stats.lastBytes = buffer.byteLength;
   push(stats.seqs, f.seq, STATS_WINDOW);

@@ -38,7 +38,7 @@ function workspaceSnapshot(state) {
     handScreen: state.hand.mesh ? toScreen(state, handMiddle(state.hand)) : null,
     notes: state.notes.list.map((n) => noteSnapshot(state, n)),
     compare: compareSnapshot(state), compareError: state.compare.error,
-    secondHandLoaded: { model: state.second.glb !== null, frames: state.second.frames.length },
+    secondHandLoaded: { model: state.second.glb !== null, frames: state.second.frames.length, live: state.second.live.length },
   };
 }
 
@@ -47,7 +47,7 @@ function compareSnapshot(state) {
   const cmp = state.compare;
   if (!cmp.hand?.mesh) return null;
   return { playUs: cmp.playUs, firstUs: cmp.frames[0].captureUs, offsetUs: cmp.offsetUs, sync: cmp.sync,
-    frames: cmp.frames.length, recordingId: cmp.recording?.id ?? null, secondHand: cmp.hand === state.second.hand, flipped: cmp.hand.flipped, side: cmp.hand.side,
+    frames: cmp.frames.length, recordingId: cmp.recording?.id ?? null, secondHand: cmp.hand === state.second.hand, flipped: cmp.hand.flipped, side: cmp.hand.side, visible: cmp.hand.scene.visible,
     handScreen: toScreen(state, handMiddle(cmp.hand)), textureInfo: cmp.hand.textureInfo,
     boneQuats: cmp.hand.driven.map(({ bone }) => bone.quaternion.toArray()), rows: cmp.rows };
 }

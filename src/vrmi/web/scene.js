@@ -71,7 +71,9 @@ export function createHand() {
     scene: null, mesh: null, driven: [], rotations: 0, root: null, rootRest: new THREE.Vector3(), helper: null,
     base: null, texture: null, confidence: null, textureSha: null, textureInfo: null, textureLoads: 0,
     // radius: half the diagonal of its box when first centred, the room it takes whatever its pose.
-    centred: false, firstCentre: null, radius: 0 };
+    centred: false, firstCentre: null, radius: 0,
+    // together: drawn in the first hand's room (the patient's other hand; placeHands), its GLB.
+    together: false, glb: null };
 }
 
 /** The hands drawn: the page's, and a comparison's second one. */
@@ -146,12 +148,23 @@ function centre(hand) {
 
 const FOLLOW_S = 0.3; // how fast the view catches up with the hand (time constant)
 const _target = new THREE.Vector3();
+const _pair = new THREE.Vector3();
 
 /** Keeps the hands framed: eases each recenter so its hand's middle comes back to its slot as it
  * moves through the patient's room ('follow'); 'space' leaves it where the first frame put it. */
 export function frameHand(state, dtMs) {
   if (state.view.framing !== 'follow') return;
   const k = Math.min(1, 1 - Math.exp(-Math.max(0, dtMs) / 1000 / FOLLOW_S));
+  const [a, b] = hands(state);
+  if (b && b.together) { // the pair's middle kept at the slot, the second where it is beside the first
+    if (!a.mesh || !a.centred) return;
+    a.slot.updateMatrixWorld(true);
+    boneMean(a, _target);
+    if (b.mesh && b.centred && b.scene.visible) _target.add(boneMean(b, _pair)).multiplyScalar(0.5);
+    a.recenter.position.lerp(_target.negate(), k);
+    b.recenter.position.copy(a.recenter.position);
+    return;
+  }
   for (const hand of hands(state)) {
     if (!hand.mesh || !hand.centred) continue;
     hand.slot.updateMatrixWorld(true);
@@ -177,9 +190,16 @@ export function setMirror(state, on) {
 const GAP_M = 0.02; // between the two hands of a comparison
 
 /** Each hand in its own room, side by side (the first on the left), the pair about the middle:
- * none overlaps the other whatever its pose, each radius holding it. */
+ * none overlaps the other whatever its pose, each radius holding it. A second hand `together`
+ * (the patient's other hand, second_hand.js) is in the first's room instead: the same slot and
+ * recenter, so it stands where the camera saw it beside the first. */
 export function placeHands(state) {
   const [a, b] = hands(state);
+  if (b && b.together) {
+    a.slot.position.x = b.slot.position.x = 0;
+    b.recenter.position.copy(a.recenter.position);
+    return;
+  }
   const half = b ? (a.radius + b.radius + GAP_M) / 2 : 0;
   a.slot.position.x = -half;
   if (b) b.slot.position.x = half;

@@ -34,10 +34,11 @@ export function createState(token, scene) {
     // shifted: the view offset that keeps the pair beside the panel (null: none).
     compare: { hand: null, recording: null, frames: [], sync: 'time', offsetUs: 0, playUs: null, rows: [],
       viewDistance: null, shifted: null, error: null, loads: 0 },
-    // The recording's second hand (second_hand.js): the room's second_model (GLB bytes), the
-    // recording blob's SHA-256 its frames go with, the frames, and the hand drawn (as the
-    // comparison's hand, while no comparison is open).
-    second: { glb: null, recording: null, frames: [], hand: null, loads: 0 },
+    // The patient's second hand (second_hand.js): the room's second_model (GLB bytes), the
+    // recording blob's SHA-256 its frames go with, the frames, the live frames' second hands
+    // (playback.js onPose), and the hand drawn (as the comparison's hand, while no comparison
+    // is open); showing: its showing under way.
+    second: { glb: null, recording: null, frames: [], live: [], hand: null, loads: 0, showing: null },
     // Annotations (annotations.js): the visit's, as the API gives them, each with its marker;
     // pinning: the next click on the hand pins one; editing: the one whose form is open.
     notes: { list: [], pinning: false, editing: null, draft: null, raycaster: new THREE.Raycaster() },

@@ -7,6 +7,7 @@ export const CHUNK = 2;
 export const CONTROL = 3;
 export const LANDMARKS = 4;
 const HEAD = 23;
+const SECOND = 9; // a second hand's part before its rotations: flags, confidence, translation, n
 const LEVELS = 1023;
 const RANGE = Math.SQRT1_2;
 
@@ -35,10 +36,22 @@ export function unpackQuat(code, out, o) {
   for (let i = 0, k = 0; i < 4; i++) out[o + i] = i === largest ? big : rest[k++];
 }
 
+// A hand's confidence, translation and n rotations at o (the second hand's part of a frame
+// has them at its own offsets) -> {tracked, confidence, translation, quats}.
+function readHand(dv, flags, at) {
+  const n = dv.getUint8(at.n);
+  const quats = new Float32Array(4 * n);
+  for (let k = 0; k < n; k++) unpackQuat(dv.getUint32(at.n + 1 + 4 * k, true), quats, 4 * k);
+  const t = (i) => dv.getInt16(at.translation + 2 * i, true) / 1e4;
+  return { tracked: (flags & 1) === 1, confidence: dv.getUint8(at.confidence) / 255, translation: [t(0), t(1), t(2)], quats };
+}
+
 /**
  * A pose frame at byteOffset of buffer -> {seq, captureUs, tracked, confidence,
- * translation [3] metres, quats Float32Array(4n), size}. Throws WireError.
- * exact: the frame must fill the buffer (a live message); false inside a recording.
+ * translation [3] metres, quats Float32Array(4n), second, size}: second, the frame's second
+ * hand ({tracked, confidence, translation, quats}) when flag bit 1 says one follows, else
+ * null. Throws WireError. exact: the frame must fill the buffer (a live message); false
+ * inside a recording.
  */
 export function decodePose(buffer, byteOffset = 0, exact = true) {
   const dv = new DataView(buffer, byteOffset);
@@ -46,19 +59,21 @@ export function decodePose(buffer, byteOffset = 0, exact = true) {
   if (dv.getUint8(0) !== VERSION) throw new WireError(`pose frame: unsupported version ${dv.getUint8(0)}`);
   if (dv.getUint8(1) !== POSE) throw new WireError(`pose frame: message type ${dv.getUint8(1)} is not a pose`);
   const n = dv.getUint8(22);
-  const size = HEAD + 4 * n;
-  if (exact ? dv.byteLength !== size : dv.byteLength < size) {
-    throw new WireError(`pose frame: ${dv.byteLength} bytes, ${size} expected for ${n} joints`);
+  const flags = dv.getUint8(2);
+  const end = HEAD + 4 * n;
+  const two = (flags & 2) === 2;
+  if (two && dv.byteLength < end + SECOND) {
+    throw new WireError(`pose frame: ${dv.byteLength} bytes, too few for a second hand after ${n} joints`);
   }
-  const quats = new Float32Array(4 * n);
-  for (let k = 0; k < n; k++) unpackQuat(dv.getUint32(HEAD + 4 * k, true), quats, 4 * k);
+  const size = two ? end + SECOND + 4 * dv.getUint8(end + SECOND - 1) : end;
+  if (exact ? dv.byteLength !== size : dv.byteLength < size) {
+    throw new WireError(`pose frame: ${dv.byteLength} bytes, ${size} expected for ${n} joints${two ? ' and a second hand' : ''}`);
+  }
   return {
     seq: dv.getUint32(4, true),
     captureUs: Number(dv.getBigInt64(8, true)),
-    tracked: (dv.getUint8(2) & 1) === 1,
-    confidence: dv.getUint8(3) / 255,
-    translation: [dv.getInt16(16, true) / 1e4, dv.getInt16(18, true) / 1e4, dv.getInt16(20, true) / 1e4],
-    quats,
+    ...readHand(dv, flags, { confidence: 3, translation: 16, n: 22 }),
+    second: two ? readHand(dv, dv.getUint8(end), { confidence: end + 1, translation: end + 2, n: end + 8 }) : null,
     size,
   };
 }
@@ -103,24 +118,33 @@ export function encodeControl(msg) {
 }
 
 /** A browser's hand detection for the server to fit (streaming/landmarks.py, 444 bytes with a
- * hand, 24 without): {seq, captureUs, score, width, height, side ('right'|'left'), image: 21
- * [x, y] fractions of the frame, world: 21 [x, y, z] metres}, image null when no hand. */
+ * hand, 24 without, 868 with two): {seq, captureUs, score, width, height, side ('right'|'left'),
+ * image: 21 [x, y] fractions of the frame, world: 21 [x, y, z] metres, second}, image null when
+ * no hand; second (optional, with a first): the frame's other hand, {score, side, image, world}. */
 export function encodeLandmarks(m) {
   const found = m.image !== null;
-  const out = new ArrayBuffer(found ? 444 : 24);
+  const second = found && m.second ? m.second : null;
+  const out = new ArrayBuffer(second ? 868 : found ? 444 : 24);
   const dv = new DataView(out);
+  const score = (s) => Math.round(Math.min(1, Math.max(0, s)) * 255);
+  const points = (hand, at) => {
+    hand.image.forEach(([x, y], i) => { dv.setFloat32(at + 8 * i, x, true); dv.setFloat32(at + 4 + 8 * i, y, true); });
+    hand.world.forEach((p, i) => p.forEach((v, k) => dv.setFloat32(at + 168 + 12 * i + 4 * k, v, true)));
+  };
   dv.setUint8(0, VERSION);
   dv.setUint8(1, LANDMARKS);
-  dv.setUint8(2, found ? 1 : 0);
-  dv.setUint8(3, Math.round(Math.min(1, Math.max(0, m.score)) * 255));
+  dv.setUint8(2, (found ? 1 : 0) | (second ? 2 : 0));
+  dv.setUint8(3, score(m.score));
   dv.setUint32(4, m.seq >>> 0, true);
   dv.setBigInt64(8, BigInt(Math.round(m.captureUs)), true);
   dv.setUint16(16, m.width, true);
   dv.setUint16(18, m.height, true);
   dv.setUint8(20, m.side === 'left' ? 1 : 0);
-  if (found) {
-    m.image.forEach(([x, y], i) => { dv.setFloat32(24 + 8 * i, x, true); dv.setFloat32(28 + 8 * i, y, true); });
-    m.world.forEach((p, i) => p.forEach((v, k) => dv.setFloat32(192 + 12 * i + 4 * k, v, true)));
+  if (found) points(m, 24);
+  if (second) {
+    dv.setUint8(444, score(second.score));
+    dv.setUint8(445, second.side === 'left' ? 1 : 0);
+    points(second, 448);
   }
   return out;
 }

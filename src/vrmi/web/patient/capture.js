@@ -1,11 +1,11 @@
 // The guided capture: each frame of the camera goes to the detector, is measured (light in the
 // frame, sharpness in the hand's box), observed and advised on (guidance.js), moves the
 // protocol on (protocol.js), and the hand is drawn over the preview.
-import { sendHand } from './live.js';
+import { sendHands } from './live.js';
 import { advise, observe } from './guidance.js';
 import { grey, cropRect, laplacianVariance, LUMA_WIDTH, meanLuma, SHARPNESS_SIDE } from './image.js';
 import { CONNECTIONS } from './landmarks.js';
-import { detect } from './detector.js';
+import { detectHands } from './detector.js';
 import { currentStep, next } from './protocol.js';
 
 const work = { canvas: null };
@@ -36,13 +36,17 @@ export function measure(video, hand) {
   return { width, height, luma: meanLuma(levels), sharpness: laplacianVariance(levels, LUMA_WIDTH, h) };
 }
 
-/** Draw hand (or nothing) over the preview: canvas is the overlay, the video's size. */
-export function drawHand(canvas, video, hand, good) {
+/** Draw hands (a hand, a list of them, or null) over the preview: canvas is the overlay, the
+ * video's size. */
+export function drawHand(canvas, video, hands, good) {
   canvas.width = video.videoWidth;
   canvas.height = video.videoHeight;
   const ctx = canvas.getContext('2d');
   ctx.clearRect(0, 0, canvas.width, canvas.height);
-  if (!hand) return;
+  for (const hand of Array.isArray(hands) ? hands : hands ? [hands] : []) drawOne(ctx, canvas, hand, good);
+}
+
+function drawOne(ctx, canvas, hand, good) {
   const pts = hand.landmarks.map(([x, y]) => [x * canvas.width, y * canvas.height]);
   const unit = Math.max(2, canvas.width / 160);
   ctx.strokeStyle = good ? '#3ddc84' : '#ffb020';
@@ -72,8 +76,9 @@ const photo = (video) => jpegOf(frameCanvas(video));
 export async function captureFrame(state, video, overlay) {
   const c = state.capture;
   const t0 = performance.now();
-  const hand = await detect(state.detector, video);
-  sendHand(state.link, hand, video.videoWidth, video.videoHeight);
+  const hands = await detectHands(state.detector, video);
+  sendHands(state.link, hands, video.videoWidth, video.videoHeight);
+  const hand = hands[0] ?? null; // the guidance follows the most confident hand
   c.detectMs.push(performance.now() - t0);
   c.detections += 1;
   const obs = observe(hand, measure(video, hand), t0, c.last);
@@ -83,6 +88,6 @@ export async function captureFrame(state, video, overlay) {
   const { run, events } = next(c.run, obs);
   c.run = run;
   for (const e of events) if (e.photo) c.photos[e.photo] = await photo(video);
-  drawHand(overlay, video, hand, c.advice === 'guideGood');
+  drawHand(overlay, video, hands, c.advice === 'guideGood');
   return events;
 }

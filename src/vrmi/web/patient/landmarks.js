@@ -100,3 +100,13 @@ export function motion(before, after) {
   for (let i = 0; i < after.length; i++) total += Math.hypot(after[i][0] - before[i][0], after[i][1] - before[i][1]);
   return total / after.length / unit;
 }
+
+/** The landmarks message (wire.js encodeLandmarks's) of one frame's hands (detector.js's
+ * list; the first two with world landmarks go, the first of them first) of a width x height
+ * frame. MediaPipe labels an unmirrored frame as if mirrored (handSide). */
+export function landmarksMessage(hands, width, height, seq, captureUs) {
+  const [first, second] = hands.filter((h) => h && h.world && h.world.length === 21).slice(0, 2)
+    .map((h) => ({ score: h.score, side: handSide(h.label), image: h.landmarks.map(([x, y]) => [x, y]), world: h.world }));
+  return { seq, captureUs, width, height, score: first ? first.score : 0, side: first ? first.side : 'right',
+    image: first ? first.image : null, world: first ? first.world : null, second: second ?? null };
+}

@@ -1,8 +1,9 @@
-// Live: the page's hand landmarks (not the video) to the clinic's server, which fits the hand
+// Live: the page's hand landmarks (not the video; both hands when both are in view) to the clinic's server, which fits the hand
 // model and relays the pose frames to the doctor (streaming/landmarks.py). The device's
 // credential buys the room's patient token; capture times are put on the server's clock from
 // pings, as vrmi patient does, so that the doctor's latency figure means something.
 import { CONTROL, decodeControl, encodeControl, encodeLandmarks, messageType } from '/web/wire.js';
+import { landmarksMessage } from './landmarks.js';
 
 const PING_MS = 2000;
 
@@ -38,17 +39,12 @@ function onMessage(live, data) {
   }
 }
 
-/** One frame's detection (detector.js's {landmarks, world, label, score}, or null) of a width x
- * height frame, sent if the link is open and a doctor watches. MediaPipe labels an unmirrored
- * frame as if mirrored. */
-export function sendHand(live, hand, width, height) {
+/** One frame's hands (detector.js's list), sent if the link is open and a doctor watches. */
+export function sendHands(live, hands, width, height) {
   // Only while a doctor watches (the server's pongs say): the server fits what it is sent.
   if (!live.ws || live.ws.readyState !== WebSocket.OPEN || !live.viewers) return;
   const captureUs = (performance.timeOrigin + performance.now()) * 1000 + live.offsetUs;
-  const found = hand && hand.world && hand.world.length === 21;
-  live.ws.send(encodeLandmarks({ seq: live.seq++, captureUs, score: found ? hand.score : 0, width, height,
-    side: found && hand.label === 'Right' ? 'left' : 'right',
-    image: found ? hand.landmarks.map(([x, y]) => [x, y]) : null, world: found ? hand.world : null }));
+  live.ws.send(encodeLandmarks(landmarksMessage(hands, width, height, live.seq++, captureUs)));
 }
 
 export function stopLive(live) {
