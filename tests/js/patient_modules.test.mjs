@@ -7,7 +7,7 @@ import { test } from 'node:test';
 
 import { advise, LIMITS, observe } from '../../src/vrmi/web/patient/guidance.js';
 import { grey, laplacianVariance, meanLuma } from '../../src/vrmi/web/patient/image.js';
-import { facing, handSide, landmarksMessage, toPixels } from '../../src/vrmi/web/patient/landmarks.js';
+import { facing, followedHand, handSide, landmarksMessage, toPixels } from '../../src/vrmi/web/patient/landmarks.js';
 import { handsOf } from '../../src/vrmi/web/patient/detector.js';
 import { encodeLandmarks } from '../../src/vrmi/web/wire.js';
 import { DEFAULT_PROTOCOL, next, startRun } from '../../src/vrmi/web/patient/protocol.js';
@@ -268,4 +268,17 @@ test('both hands of a frame go to the server, each with its side, the one-hand m
   assert.equal(landmarksMessage([...hands, hands[0]], f.width, f.height, 11, 1e15).second.side, two.second.side);
   const bytes = new Uint8Array(encodeLandmarks(two));
   assert.deepEqual([bytes[2], bytes[445]], [3, two.second.side === 'left' ? 1 : 0]);
+});
+
+test('with both hands in view the guidance follows the one it watched, whichever MediaPipe lists first', () => {
+  const f = FIXTURE.open_palm;
+  const palm = f.hands[0];
+  const twin = turned('open_palm').hands[0];
+  assert.equal(followedHand([], null, f.width, f.height), null);
+  assert.equal(followedHand([twin, palm], null, f.width, f.height), twin); // nothing seen before: the first
+  const watched = seen('open_palm');
+  assert.equal(followedHand([twin, palm], watched, f.width, f.height), palm);
+  assert.equal(followedHand([palm, twin], watched, f.width, f.height), palm);
+  const watchedTwin = observe(twin, { width: f.width, height: f.height, ...LIT }, 0, null);
+  assert.equal(followedHand([palm, twin], watchedTwin, f.width, f.height), twin);
 });

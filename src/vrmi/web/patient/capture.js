@@ -4,7 +4,7 @@
 import { sendHands } from './live.js';
 import { advise, observe } from './guidance.js';
 import { grey, cropRect, laplacianVariance, LUMA_WIDTH, meanLuma, SHARPNESS_SIDE } from './image.js';
-import { CONNECTIONS } from './landmarks.js';
+import { CONNECTIONS, followedHand } from './landmarks.js';
 import { detectHands } from './detector.js';
 import { currentStep, next } from './protocol.js';
 
@@ -78,7 +78,7 @@ export async function captureFrame(state, video, overlay) {
   const t0 = performance.now();
   const hands = await detectHands(state.detector, video);
   sendHands(state.link, hands, video.videoWidth, video.videoHeight);
-  const hand = hands[0] ?? null; // the guidance follows the most confident hand
+  const hand = followedHand(hands, c.last, video.videoWidth, video.videoHeight);
   c.detectMs.push(performance.now() - t0);
   c.detections += 1;
   const obs = observe(hand, measure(video, hand), t0, c.last);

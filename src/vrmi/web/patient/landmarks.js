@@ -110,3 +110,13 @@ export function landmarksMessage(hands, width, height, seq, captureUs) {
   return { seq, captureUs, width, height, score: first ? first.score : 0, side: first ? first.side : 'right',
     image: first ? first.image : null, world: first ? first.world : null, second: second ?? null };
 }
+
+/** The hand the guidance follows among a frame's hands (detector.js's list) of a width x height
+ * frame: the one nearest the last observation's hand (previous: guidance.js's, its pixels), so
+ * that with both hands in view the steps watch one hand, not whichever MediaPipe lists first;
+ * the first when none was seen before; null when there is none. */
+export function followedHand(hands, previous, width, height) {
+  if (hands.length < 2 || !previous || !previous.hand) return hands[0] ?? null;
+  const away = (h) => motion(previous.pixels, toPixels(h.landmarks, width, height));
+  return hands.reduce((a, b) => (away(b) < away(a) ? b : a));
+}
