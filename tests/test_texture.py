@@ -664,6 +664,26 @@ def test_pose_refinement_pulls_the_fitted_hand_onto_the_photo(sample):
     assert max(a - b for a, b in zip(after, before)) < 2.0, "no frame made much worse"
 
 
+def test_segmentation_learning_its_colours_on_a_shrunk_crop_agrees_with_grabcut_at_full_size(sample):
+    """segment's colour models learnt on every other pixel (LEARN_PX) give the hand's mask that
+    GrabCut learning on the whole crop gives, on the sample's true poses."""
+    from vrmi.pose.refine import LEARN_PX, MAX_CROP_PX, segment
+    from vrmi.render.depth import silhouette
+
+    s, tr = sample, sample["truth"]
+    assert LEARN_PX < MAX_CROP_PX
+    for i in range(0, len(s["frames"]), 10):
+        v, _ = s["model"].pose(s["rest"], tr["quats"][i], tr["translations"][i])
+        # The prior a few pixels off, as a fitted pose's is.
+        prior = np.roll(silhouette(v, s["model"].faces, K, 640, 480), (3, -4), axis=(0, 1))
+        quick, full = segment(s["frames"][i], prior), segment(s["frames"][i], prior, learn_px=10_000)
+        assert quick is not None and full is not None
+        a, b = quick > 0, full > 0
+        assert (a & b).sum() / (a | b).sum() > 0.97
+        truth = silhouette(v, s["model"].faces, K, 640, 480) > 0
+        assert (a & truth).sum() / (a | truth).sum() > 0.9
+
+
 def test_track_refinement_carries_corrections_to_the_frames_between(sample):
     """A whole recording fitted 5 mm off: refining every 3rd frame corrects the others too."""
     from vrmi.hand import lbs

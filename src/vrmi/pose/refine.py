@@ -35,6 +35,7 @@ from vrmi.records import PoseFrame
 from vrmi.render.depth import silhouette
 
 MAX_CROP_PX = 320  # GrabCut runs on a crop at most this long (longer: sharper, slower)
+LEARN_PX = 160  # its colour models are learnt on the crop shrunk to at most this long
 PRIOR_PX_PER_RAD = 30.0  # a joint correction of 0.1 rad costs as much as 3 px of outline misfit
 MAX_RESIDUAL_PX = 15.0  # a wrong patch of segmentation must not pull far
 KEYPOINT_WEIGHT = 2.0  # a keypoint moved 1 px off the fit costs as much as 2 px of outline misfit
@@ -43,9 +44,35 @@ MIN_STEP = 1e-5  # 10 micro-rad / micrometres: far below a pixel
 IN_FLIGHT = 4  # refinements handed to a pool and not yet back: the frames they hold stay few
 
 
+def _graph_cut(crop: np.ndarray, seeds: np.ndarray, iterations: int, learn_px: int) -> np.ndarray:
+    """GrabCut's labels of crop (h, w, 3) from seeds (h, w) (cv2.GC_* labels).
+
+    Its colour models are learnt over `iterations` rounds on every few pixels of the crop (at
+    most learn_px long: colour statistics need no more, and nearest-pixel shrinking mixes no
+    colours across the outline), then one graph cut at the crop's own size with them held:
+    the rounds at full size cost 3.7 times as much (docs/processing_speed.md)."""
+    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    s = min(1.0, learn_px / max(crop.shape[:2]))
+    small, small_seeds = crop, seeds.copy()
+    if s < 1:
+        small = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST)
+        small_seeds = cv2.resize(seeds, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
+    # GrabCut's colour models start from OpenCV's random generator: seeded here, a frame's mask
+    # is the same whatever ran before it, in this process or a worker's.
+    cv2.setRNGSeed(0)
+    # No rectangle with GC_INIT_WITH_MASK; the stubs require one.
+    cv2.grabCut(small, small_seeds, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)  # type: ignore[call-overload]
+    if s == 1:
+        return small_seeds
+    labels = seeds.copy()
+    cv2.grabCut(crop, labels, None, bgd, fgd, 1, cv2.GC_EVAL_FREEZE_MODEL)  # type: ignore[call-overload]
+    return labels
+
+
 def segment(image: np.ndarray, prior: np.ndarray, iterations: int = 3,
-            crop_px: int = MAX_CROP_PX) -> np.ndarray | None:
-    """The hand's mask (H, W) uint8 by GrabCut, seeded by prior (the fitted mesh's silhouette)."""
+            crop_px: int = MAX_CROP_PX, learn_px: int = LEARN_PX) -> np.ndarray | None:
+    """The hand's mask (H, W) uint8 by GrabCut, seeded by prior (the fitted mesh's silhouette);
+    learn_px: the size its colour models are learnt at (_graph_cut)."""
     ys, xs = np.nonzero(prior)
     if len(xs) < 50:
         return None
@@ -64,13 +91,8 @@ def segment(image: np.ndarray, prior: np.ndarray, iterations: int = 3,
     gc = np.full(pri.shape, cv2.GC_BGD, np.uint8)
     gc[near] = cv2.GC_PR_BGD
     gc[pri > 0] = cv2.GC_PR_FGD
-    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
-    # GrabCut's colour models start from OpenCV's random generator: seeded here, a frame's mask
-    # is the same whatever ran before it, in this process or a worker's.
-    cv2.setRNGSeed(0)
     try:
-        # No rectangle with GC_INIT_WITH_MASK; the stubs require one.
-        cv2.grabCut(crop, gc, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)  # type: ignore[call-overload]
+        gc = _graph_cut(crop, gc, iterations, learn_px)
     except cv2.error:
         return None
     fg: np.ndarray = np.isin(gc, (cv2.GC_FGD, cv2.GC_PR_FGD)).astype(np.uint8) * 255
