@@ -115,6 +115,12 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
 
 
+# _LEVI_CIVITA[c, a, b]: the c-th component of e_a x e_b.
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+for _c, _a, _b in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _LEVI_CIVITA[_c, _a, _b], _LEVI_CIVITA[_c, _b, _a] = 1.0, -1.0
+
+
 def _signed_distance(mask: np.ndarray) -> np.ndarray:
     """Pixels from the mask's outline, negative inside, float32."""
     m = (mask > 0).astype(np.uint8)
@@ -151,33 +157,38 @@ def skinned_jacobian(local: np.ndarray, translation: np.ndarray, rest_joints: np
     R_j <- R_j exp([d]x)) turns everything that joint j's subtree carries about joint j's
     position, about the axis G_j d (G_j: j's world rotation).
     """
-    # 1. Each point as each joint alone would carry it: (M, J, 3), and its blend.
+    # 1. Each point as each joint alone would carry it, R_j p + (pos_j - R_j r_j): (M, J, 3) by
+    #    one product with the rotations stacked (not M x J small ones), and its blend.
     rots, pos = lbs.forward_kinematics(local, rest_joints, parents)
-    per_joint = (rots @ (points[:, None] - rest_joints)[..., None])[..., 0] + pos  # matmul: ~2x einsum
-    v = (weights[:, None, :] @ per_joint)[:, 0]
-    # 2. The moment of each corrected subtree's weighted points about its joint: (M, K, 3).
+    m, n = len(points), len(rots)
+    offset = pos - (rots @ rest_joints[..., None])[..., 0]
+    per_joint = (points @ rots.reshape(3 * n, 3).T).reshape(m, n, 3) + offset
+    weighted = weights[:, :, None] * per_joint  # (M, J, 3)
+    v = weighted.sum(1)
+    # 2. The moment of each corrected subtree's weighted points about its joint: (M, K, 3), one
+    #    product over the joints for every point and component.
     sub = subtree[joints].T.astype(weights.dtype)  # (J, K): joint k's subtree
-    weighted = np.transpose(weights[:, :, None] * per_joint, (0, 2, 1))  # (M, 3, J)
-    moment = np.transpose(weighted @ sub, (0, 2, 1)) - (weights @ sub)[..., None] * pos[joints]
-    # 3. d v / d d_{k,i} = G_k[:, i] x moment_k, component by component (np.cross is slower on
-    #    these small axes); the translation's derivative is the identity.
-    g = rots[joints][None]  # (1, K, 3 components, 3 axes)
-    mo = moment[..., None]  # (M, K, 3 components, 1)
-    m, k = len(points), len(joints)
+    k = len(joints)
+    summed = (np.transpose(weighted, (0, 2, 1)).reshape(3 * m, n) @ sub).reshape(m, 3, k)
+    moment = np.transpose(summed, (0, 2, 1)) - (weights @ sub)[..., None] * pos[joints]
+    # 3. d v / d d_{k,i} = G_k[:, i] x moment_k = sum_b moment_k[b] E_k[b, :, i], with E_k the
+    #    cross product's tensor turned by G_k: one batched product over the joints (K of them,
+    #    not M x K small crosses); the translation's derivative is the identity.
+    turned = np.einsum("cab,kai->kbci", _LEVI_CIVITA, rots[joints]).reshape(k, 3, 9)
+    blocks = np.transpose(moment, (1, 0, 2)) @ turned  # (K, M, 3 components x 3 axes)
     dv = np.empty((m, 3, 3 + 3 * k))
     dv[:, :, :3] = np.eye(3)
-    for c, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
-        dv[:, c, 3:] = (g[:, :, a] * mo[:, :, b] - g[:, :, b] * mo[:, :, a]).reshape(m, 3 * k)
+    dv[:, :, 3:] = np.transpose(blocks.reshape(k, m, 3, 3), (1, 2, 0, 3)).reshape(m, 3, 3 * k)
     return v + translation, dv
 
 
-def projection_jacobian(v: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """d pixel / d point of the pinhole projection at camera-space points v (M, 3) -> (M, 2, 3)."""
+def projected_rows(v: np.ndarray, dv: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pinhole projection's pixel derivatives from camera-space points v (M, 3) and their
+    derivatives dv (M, 3, n): (d x (M, n), d y (M, n)), term by term (no M small products)."""
     z = np.maximum(v[:, 2], 1e-6)
-    dq = np.zeros((len(v), 2, 3))
-    dq[:, 0, 0], dq[:, 0, 2] = K[0, 0] / z, -K[0, 0] * v[:, 0] / z ** 2
-    dq[:, 1, 1], dq[:, 1, 2] = K[1, 1] / z, -K[1, 1] * v[:, 1] / z ** 2
-    return dq
+    ax, ay = K[0, 0] / z, K[1, 1] / z
+    return (ax[:, None] * dv[:, 0] - (ax * v[:, 0] / z)[:, None] * dv[:, 2],
+            ay[:, None] * dv[:, 1] - (ay * v[:, 1] / z)[:, None] * dv[:, 2])
 
 
 class _OutlineFit:
@@ -250,12 +261,13 @@ class _OutlineFit:
         q = lbs.project(v, self.K)
         m = len(idx)
         d = _sample(self.sdf, q[:m])
-        dpix = projection_jacobian(v, self.K) @ dv  # (M, 2, n)
+        dx, dy = projected_rows(v, dv, self.K)
         # The outline's rows: the pixel's derivative along the distance field's gradient.
-        grad = np.column_stack([_sample(self.gx, q[:m]), _sample(self.gy, q[:m])])
-        grad *= (np.abs(d) < MAX_RESIDUAL_PX)[:, None]
-        jac = np.vstack([np.einsum("mc,mcp->mp", grad, dpix[:m]),
-                         KEYPOINT_WEIGHT * dpix[m:].reshape(-1, self.n), self.prior_rows])
+        live = np.abs(d) < MAX_RESIDUAL_PX
+        gx, gy = _sample(self.gx, q[:m]) * live, _sample(self.gy, q[:m]) * live
+        keypoint_rows = np.stack([dx[m:], dy[m:]], axis=1).reshape(-1, self.n)  # x, y per keypoint
+        jac = np.vstack([gx[:, None] * dx[:m] + gy[:, None] * dy[:m],
+                         KEYPOINT_WEIGHT * keypoint_rows, self.prior_rows])
         return self._stack(x, d, q[m:]), jac
 
 
