@@ -146,8 +146,8 @@ def _refiners(workers: int) -> Iterator[Executor | None]:
 
 @contextlib.contextmanager
 def _one_thread_each() -> Iterator[None]:
-    """The processes started meanwhile run their BLAS and OpenMP (Open3D's ray casting) on one
-    thread: they read it at their start, and the processes are the parallelism (two OpenBLAS
+    """The processes started meanwhile run their BLAS and OpenMP on one thread: they read it at
+    their start, and the processes are the parallelism (two OpenBLAS
     threads each on the refinement's small products took it 1.5 times as long under load)."""
     names = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
     before = {name: os.environ.get(name) for name in names}

@@ -2,10 +2,11 @@
 
 Every texel of the atlas is placed on the posed mesh and projected into the
 image. A texel counts as seen when it faces the camera and nothing lies in
-front of it: one ray per pixel of the hand's box (Open3D RaycastingScene)
-gives a depth map, the hand's silhouette with it, and a texel is hidden when
-the first hit along its pixel's ray is nearer than its own tangent plane
-there. Only texels on faces that turn towards the camera are looked at.
+front of it: the mesh's depth at each pixel centre of the hand's box
+(render/depth.py, the faces rasterised) gives a depth map, the hand's
+silhouette with it, and a texel is hidden when the surface along its pixel's
+ray is nearer than its own tangent plane there. Only texels on faces that
+turn towards the camera are looked at.
 Its weight says how much to trust it:
 
     weight = sampling * facing^1.5 * edge
