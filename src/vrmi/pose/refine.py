@@ -35,6 +35,7 @@ from vrmi.records import PoseFrame
 from vrmi.render.depth import silhouette
 
 MAX_CROP_PX = 320  # GrabCut runs on a crop at most this long (longer: sharper, slower)
+LEARN_PX = 160  # its colour models are learnt on the crop shrunk to at most this long
 PRIOR_PX_PER_RAD = 30.0  # a joint correction of 0.1 rad costs as much as 3 px of outline misfit
 MAX_RESIDUAL_PX = 15.0  # a wrong patch of segmentation must not pull far
 KEYPOINT_WEIGHT = 2.0  # a keypoint moved 1 px off the fit costs as much as 2 px of outline misfit
@@ -43,9 +44,35 @@ MIN_STEP = 1e-5  # 10 micro-rad / micrometres: far below a pixel
 IN_FLIGHT = 4  # refinements handed to a pool and not yet back: the frames they hold stay few
 
 
+def _graph_cut(crop: np.ndarray, seeds: np.ndarray, iterations: int, learn_px: int) -> np.ndarray:
+    """GrabCut's labels of crop (h, w, 3) from seeds (h, w) (cv2.GC_* labels).
+
+    Its colour models are learnt over `iterations` rounds on every few pixels of the crop (at
+    most learn_px long: colour statistics need no more, and nearest-pixel shrinking mixes no
+    colours across the outline), then one graph cut at the crop's own size with them held:
+    the rounds at full size cost 3.7 times as much (docs/processing_speed.md)."""
+    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    s = min(1.0, learn_px / max(crop.shape[:2]))
+    small, small_seeds = crop, seeds.copy()
+    if s < 1:
+        small = cv2.resize(crop, None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST)
+        small_seeds = cv2.resize(seeds, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST)
+    # GrabCut's colour models start from OpenCV's random generator: seeded here, a frame's mask
+    # is the same whatever ran before it, in this process or a worker's.
+    cv2.setRNGSeed(0)
+    # No rectangle with GC_INIT_WITH_MASK; the stubs require one.
+    cv2.grabCut(small, small_seeds, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)  # type: ignore[call-overload]
+    if s == 1:
+        return small_seeds
+    labels = seeds.copy()
+    cv2.grabCut(crop, labels, None, bgd, fgd, 1, cv2.GC_EVAL_FREEZE_MODEL)  # type: ignore[call-overload]
+    return labels
+
+
 def segment(image: np.ndarray, prior: np.ndarray, iterations: int = 3,
-            crop_px: int = MAX_CROP_PX) -> np.ndarray | None:
-    """The hand's mask (H, W) uint8 by GrabCut, seeded by prior (the fitted mesh's silhouette)."""
+            crop_px: int = MAX_CROP_PX, learn_px: int = LEARN_PX) -> np.ndarray | None:
+    """The hand's mask (H, W) uint8 by GrabCut, seeded by prior (the fitted mesh's silhouette);
+    learn_px: the size its colour models are learnt at (_graph_cut)."""
     ys, xs = np.nonzero(prior)
     if len(xs) < 50:
         return None
@@ -64,13 +91,8 @@ def segment(image: np.ndarray, prior: np.ndarray, iterations: int = 3,
     gc = np.full(pri.shape, cv2.GC_BGD, np.uint8)
     gc[near] = cv2.GC_PR_BGD
     gc[pri > 0] = cv2.GC_PR_FGD
-    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
-    # GrabCut's colour models start from OpenCV's random generator: seeded here, a frame's mask
-    # is the same whatever ran before it, in this process or a worker's.
-    cv2.setRNGSeed(0)
     try:
-        # No rectangle with GC_INIT_WITH_MASK; the stubs require one.
-        cv2.grabCut(crop, gc, None, bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)  # type: ignore[call-overload]
+        gc = _graph_cut(crop, gc, iterations, learn_px)
     except cv2.error:
         return None
     fg: np.ndarray = np.isin(gc, (cv2.GC_FGD, cv2.GC_PR_FGD)).astype(np.uint8) * 255
@@ -91,6 +113,12 @@ def segment(image: np.ndarray, prior: np.ndarray, iterations: int = 3,
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
     a, b = a > 0, b > 0
     return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+# _LEVI_CIVITA[c, a, b]: the c-th component of e_a x e_b.
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+for _c, _a, _b in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _LEVI_CIVITA[_c, _a, _b], _LEVI_CIVITA[_c, _b, _a] = 1.0, -1.0
 
 
 def _signed_distance(mask: np.ndarray) -> np.ndarray:
@@ -129,33 +157,38 @@ def skinned_jacobian(local: np.ndarray, translation: np.ndarray, rest_joints: np
     R_j <- R_j exp([d]x)) turns everything that joint j's subtree carries about joint j's
     position, about the axis G_j d (G_j: j's world rotation).
     """
-    # 1. Each point as each joint alone would carry it: (M, J, 3), and its blend.
+    # 1. Each point as each joint alone would carry it, R_j p + (pos_j - R_j r_j): (M, J, 3) by
+    #    one product with the rotations stacked (not M x J small ones), and its blend.
     rots, pos = lbs.forward_kinematics(local, rest_joints, parents)
-    per_joint = (rots @ (points[:, None] - rest_joints)[..., None])[..., 0] + pos  # matmul: ~2x einsum
-    v = (weights[:, None, :] @ per_joint)[:, 0]
-    # 2. The moment of each corrected subtree's weighted points about its joint: (M, K, 3).
+    m, n = len(points), len(rots)
+    offset = pos - (rots @ rest_joints[..., None])[..., 0]
+    per_joint = (points @ rots.reshape(3 * n, 3).T).reshape(m, n, 3) + offset
+    weighted = weights[:, :, None] * per_joint  # (M, J, 3)
+    v = weighted.sum(1)
+    # 2. The moment of each corrected subtree's weighted points about its joint: (M, K, 3), one
+    #    product over the joints for every point and component.
     sub = subtree[joints].T.astype(weights.dtype)  # (J, K): joint k's subtree
-    weighted = np.transpose(weights[:, :, None] * per_joint, (0, 2, 1))  # (M, 3, J)
-    moment = np.transpose(weighted @ sub, (0, 2, 1)) - (weights @ sub)[..., None] * pos[joints]
-    # 3. d v / d d_{k,i} = G_k[:, i] x moment_k, component by component (np.cross is slower on
-    #    these small axes); the translation's derivative is the identity.
-    g = rots[joints][None]  # (1, K, 3 components, 3 axes)
-    mo = moment[..., None]  # (M, K, 3 components, 1)
-    m, k = len(points), len(joints)
+    k = len(joints)
+    summed = (np.transpose(weighted, (0, 2, 1)).reshape(3 * m, n) @ sub).reshape(m, 3, k)
+    moment = np.transpose(summed, (0, 2, 1)) - (weights @ sub)[..., None] * pos[joints]
+    # 3. d v / d d_{k,i} = G_k[:, i] x moment_k = sum_b moment_k[b] E_k[b, :, i], with E_k the
+    #    cross product's tensor turned by G_k: one batched product over the joints (K of them,
+    #    not M x K small crosses); the translation's derivative is the identity.
+    turned = np.einsum("cab,kai->kbci", _LEVI_CIVITA, rots[joints]).reshape(k, 3, 9)
+    blocks = np.transpose(moment, (1, 0, 2)) @ turned  # (K, M, 3 components x 3 axes)
     dv = np.empty((m, 3, 3 + 3 * k))
     dv[:, :, :3] = np.eye(3)
-    for c, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
-        dv[:, c, 3:] = (g[:, :, a] * mo[:, :, b] - g[:, :, b] * mo[:, :, a]).reshape(m, 3 * k)
+    dv[:, :, 3:] = np.transpose(blocks.reshape(k, m, 3, 3), (1, 2, 0, 3)).reshape(m, 3, 3 * k)
     return v + translation, dv
 
 
-def projection_jacobian(v: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """d pixel / d point of the pinhole projection at camera-space points v (M, 3) -> (M, 2, 3)."""
+def projected_rows(v: np.ndarray, dv: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pinhole projection's pixel derivatives from camera-space points v (M, 3) and their
+    derivatives dv (M, 3, n): (d x (M, n), d y (M, n)), term by term (no M small products)."""
     z = np.maximum(v[:, 2], 1e-6)
-    dq = np.zeros((len(v), 2, 3))
-    dq[:, 0, 0], dq[:, 0, 2] = K[0, 0] / z, -K[0, 0] * v[:, 0] / z ** 2
-    dq[:, 1, 1], dq[:, 1, 2] = K[1, 1] / z, -K[1, 1] * v[:, 1] / z ** 2
-    return dq
+    ax, ay = K[0, 0] / z, K[1, 1] / z
+    return (ax[:, None] * dv[:, 0] - (ax * v[:, 0] / z)[:, None] * dv[:, 2],
+            ay[:, None] * dv[:, 1] - (ay * v[:, 1] / z)[:, None] * dv[:, 2])
 
 
 class _OutlineFit:
@@ -228,12 +261,13 @@ class _OutlineFit:
         q = lbs.project(v, self.K)
         m = len(idx)
         d = _sample(self.sdf, q[:m])
-        dpix = projection_jacobian(v, self.K) @ dv  # (M, 2, n)
+        dx, dy = projected_rows(v, dv, self.K)
         # The outline's rows: the pixel's derivative along the distance field's gradient.
-        grad = np.column_stack([_sample(self.gx, q[:m]), _sample(self.gy, q[:m])])
-        grad *= (np.abs(d) < MAX_RESIDUAL_PX)[:, None]
-        jac = np.vstack([np.einsum("mc,mcp->mp", grad, dpix[:m]),
-                         KEYPOINT_WEIGHT * dpix[m:].reshape(-1, self.n), self.prior_rows])
+        live = np.abs(d) < MAX_RESIDUAL_PX
+        gx, gy = _sample(self.gx, q[:m]) * live, _sample(self.gy, q[:m]) * live
+        keypoint_rows = np.stack([dx[m:], dy[m:]], axis=1).reshape(-1, self.n)  # x, y per keypoint
+        jac = np.vstack([gx[:, None] * dx[:m] + gy[:, None] * dy[:m],
+                         KEYPOINT_WEIGHT * keypoint_rows, self.prior_rows])
         return self._stack(x, d, q[m:]), jac
 
 
