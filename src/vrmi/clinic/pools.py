@@ -33,6 +33,7 @@ from urllib.parse import urlsplit
 
 from vrmi.clinic import jobwork
 from vrmi.errors import VrmiError
+from vrmi.pipeline.threads import one_thread_each
 
 ProgressSink = Callable[[str, float, str], None]  # job id, fraction 0-1, worker name
 RESOURCE = "vrmi"  # what a vrmi worker offers (one per job it runs at once): jobs go only there
@@ -141,7 +142,8 @@ class LocalPool:
         ready within timeout_s (the warm-ups go on after it)."""
         pool = self._ensure()
         # One warm-up a process: each submit while none is idle starts one more process.
-        self._warming = [asyncio.wrap_future(pool.submit(warm)) for _ in range(self.capacity)]
+        with one_thread_each():
+            self._warming = [asyncio.wrap_future(pool.submit(warm)) for _ in range(self.capacity)]
         for f in self._warming:  # a warm-up that failed: the job that follows says why
             f.add_done_callback(lambda f: f.cancelled() or f.exception())
         _, pending = await asyncio.wait(self._warming, timeout=timeout_s)
@@ -165,8 +167,9 @@ class LocalPool:
     async def run(self, job_id: str, video: Path, workdir: Path, options: dict[str, Any]) -> dict[str, Any]:
         pool = self._ensure()
         try:
-            return await asyncio.wrap_future(
-                pool.submit(jobwork.local_job, job_id, str(video), str(workdir), options))
+            with one_thread_each():  # a job's process starts at its submit, if none is idle
+                future = pool.submit(jobwork.local_job, job_id, str(video), str(workdir), options)
+            return await asyncio.wrap_future(future)
         except BrokenProcessPool:
             if self._pool is pool:  # the first of its jobs to see it makes the next pool
                 self._pool = None

@@ -13,7 +13,6 @@ import contextlib
 import dataclasses
 import json
 import multiprocessing
-import os
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
@@ -28,6 +27,7 @@ from vrmi.files import write_atomic
 from vrmi.hand import check_hand_length_mm
 from vrmi.hand.mano import load_mano
 from vrmi.measure.angles import angle_frames
+from vrmi.pipeline.threads import one_thread_each
 from vrmi.pose import Track, TrackOptions, track
 from vrmi.pose.refine import refine_track
 from vrmi.pose.smoothing import OneEuroSettings
@@ -136,30 +136,12 @@ def _refiners(workers: int) -> Iterator[Executor | None]:
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_refiner_ready)
     try:
-        with _one_thread_each():
+        with one_thread_each():
             for _ in range(workers):
                 pool.submit(_refiner_ready)  # each starts a worker, which imports the refinement
         yield pool
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
-
-
-@contextlib.contextmanager
-def _one_thread_each() -> Iterator[None]:
-    """The processes started meanwhile run their BLAS and OpenMP on one thread: they read it at
-    their start, and the processes are the parallelism (two OpenBLAS
-    threads each on the refinement's small products took it 1.5 times as long under load)."""
-    names = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
-    before = {name: os.environ.get(name) for name in names}
-    os.environ.update(dict.fromkeys(names, "1"))
-    try:
-        yield
-    finally:
-        for name, value in before.items():
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value
 
 
 def _refiner_ready() -> None:
