@@ -50,7 +50,7 @@ from vrmi.pose.refine import (  # noqa: E402
     _OutlineFit,
     _sample,
     levenberg_marquardt,
-    projection_jacobian,
+    projected_rows,
     segment,
     skinned_jacobian,
 )
@@ -82,7 +82,7 @@ class Term:
         local, t = fit.posed(x)
         v, dv = skinned_jacobian(local, t, fit.rest.joints, fit.model.parents, fit.rest.vertices[idx],
                                  fit.model.weights[idx], fit.subtree, fit.joints)
-        return lbs.project(v, fit.K), (projection_jacobian(v, fit.K) @ dv if jac else None)
+        return lbs.project(v, fit.K), (np.stack(projected_rows(v, dv, fit.K), axis=1) if jac else None)
 
 
 @dataclass
