@@ -38,7 +38,7 @@ from vrmi.hand import HandShape, lbs, load_hand_model
 from vrmi.hand.articulation import build_articulation
 from vrmi.pose import TrackOptions, track
 from vrmi.pose.detector import HandDetector
-from vrmi.pose.fit import KEYPOINT_SIGMA_2D, FitWeights, make_fitter
+from vrmi.pose.fit import FitWeights, make_fitter
 from vrmi.pose.temporal import TemporalWeights
 from vrmi.synth import synthesize
 
@@ -278,12 +278,12 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="one speed run, no silhouette refinement, "
                     "3 s of the real video")
     ap.add_argument("--real-photos", action="store_true", help="only the real photos' 2D error, "
-                    "fitted as in use and with KEYPOINT_SIGMA_2D's weights (pose.json left as it is)")
+                    "fitted as in use and with every keypoint alike (pose.json left as it is)")
     ap.add_argument("-o", "--output", default=str(ROOT / "out" / "bench" / "pose.json"))
     args = ap.parse_args()
     if args.real_photos:
         print(json.dumps({"in_use": real_photos(),
-                          "keypoint_sigma": real_photos(FitWeights(keypoint_sigma=KEYPOINT_SIGMA_2D))},
+                          "every_keypoint_alike": real_photos(FitWeights(keypoint_sigma=None))},
                          indent=2))
         return 0
     sample = ROOT / "out" / "bench" / f"pose-sample-{args.seconds:g}s"

@@ -7,7 +7,8 @@ from vrmi.pose.smoothing import OneEuroFilter, OneEuroSettings
 
 K = np.array([[560.0, 0, 320], [0, 560.0, 240], [0, 0, 1]])
 # Without priors the exact observation is the unique minimum: these tests check the solver.
-EXACT = FitWeights(prior=0.0, shape_prior=0.1)
+# Exact keypoints are all alike: MediaPipe's error sigmas do not apply to them.
+EXACT = FitWeights(prior=0.0, shape_prior=0.1, keypoint_sigma=None)
 
 
 def _random_poses(art, n, seed):

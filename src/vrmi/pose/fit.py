@@ -31,11 +31,12 @@ from vrmi.pose import solver
 PALM = [0, 5, 9, 13, 17]  # wrist and the four finger MCPs: a rigid-ish base
 # MediaPipe's median 2D error per keypoint (a fraction of the hand's box) against the model's
 # keypoints, on renders of other hands than the samples' and never the real photos
-# (bench/calibrate_keypoints.py --sigma 202 303 404 505 606): its wrist errs three times as
-# far as its finger joints, its knuckles twice, where the rigid palm knows better.
+# (bench/calibrate_keypoints.py --sigma 202 303 404 505 606, with the offsets in use): its
+# wrist errs over twice as far as its finger joints, its knuckles half as far again, where the
+# rigid palm knows better.
 KEYPOINT_SIGMA_2D = (
-    0.072, 0.036, 0.035, 0.024, 0.026, 0.048, 0.024, 0.021, 0.021, 0.040, 0.025, 0.020,
-    0.024, 0.033, 0.021, 0.018, 0.022, 0.036, 0.022, 0.020, 0.023,
+    0.043, 0.039, 0.035, 0.025, 0.029, 0.031, 0.020, 0.018, 0.016, 0.028, 0.020, 0.019,
+    0.022, 0.025, 0.019, 0.017, 0.019, 0.025, 0.017, 0.018, 0.023,
 )
 
 
@@ -44,9 +45,9 @@ class FitWeights:
     world: float = 100.0  # per metre: 1 cm of 3D disagreement costs as much as 1 px
     prior: float = 0.5  # per radian of joint angle
     shape_prior: float = 5.0  # per unit shape coefficient, against ~500 residuals
-    # Each keypoint's 2D error sigma (KEYPOINT_SIGMA_2D: real photos 0.0795 of the box, not
-    # 0.0834, at +0.1 px mesh error on the renders, docs/pose_accuracy.md); None: all alike.
-    keypoint_sigma: tuple[float, ...] | None = None
+    # Each keypoint's 2D error sigma (real photos 0.0804 of the box, not 0.0827, for ±0.1 px
+    # of refined mesh error on the renders, docs/pose_accuracy.md); None: all alike.
+    keypoint_sigma: tuple[float, ...] | None = KEYPOINT_SIGMA_2D
 
 
 class PoseFitter:
