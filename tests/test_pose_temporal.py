@@ -12,7 +12,7 @@ from vrmi.hand import lbs
 from vrmi.hand.articulation import NUM_PARAMS, build_articulation
 from vrmi.pose.detector import Detection
 from vrmi.pose.fit import PoseFitter, palm_aligned
-from vrmi.pose.temporal import TemporalWeights, fit_sequence, gaps_to_fill
+from vrmi.pose.temporal import TemporalWeights, _band_solve, fit_sequence, gaps_to_fill
 from vrmi.pose.tracking import FrameTracker
 
 K = np.array([[560.0, 0, 320], [0, 560.0, 240], [0, 0, 1]])
@@ -105,6 +105,27 @@ def test_palm_aligned_turns_the_landmarks_onto_the_palm_about_the_wrist():
     world -= world[0]
     turn = Rotation.from_rotvec([0.3, -0.5, 0.2])
     assert np.allclose(palm_aligned(world, turn.apply(world)), turn.apply(world), atol=1e-12)
+    # A batch of frames at once is each frame on its own, to the bit (the joint fit's poses).
+    worlds = rng.normal(0, 0.03, (7, 21, 3))
+    posed = rng.normal(0, 0.03, (7, 21, 3))
+    assert np.array_equal(palm_aligned(worlds, posed),
+                          np.stack([palm_aligned(w, p) for w, p in zip(worlds, posed)]))
+
+
+def test_the_banded_solve_solves_and_refuses_a_matrix_not_positive_definite():
+    rng = np.random.default_rng(1)
+    for n, w in ((7, 84), (50, 9), (203, 12), (3, 3)):  # rows beyond the band, and not
+        a = rng.normal(size=(n, n))
+        dense = a @ a.T + n * np.eye(n)
+        dense[np.abs(np.subtract.outer(np.arange(n), np.arange(n))) >= w] = 0.0
+        dense += n * np.eye(n)  # still positive definite once cut to the band
+        band = np.zeros((n, w))
+        for d in range(min(w, n)):
+            band[d:, d] = np.diagonal(dense, -d)
+        b = rng.normal(size=n)
+        assert np.allclose(_band_solve(band, b), np.linalg.solve(dense, b), atol=1e-10)
+        band[n // 2, 0] = -1.0
+        assert _band_solve(band, b) is None
 
 
 def test_only_gaps_between_seen_frames_within_the_limit_are_filled():

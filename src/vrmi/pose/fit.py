@@ -164,10 +164,15 @@ class PoseFitter:
         x, jx = solver.keypoints_jacobian(p, *self._kernel)
         if align_palm and world_rel is not None:
             world_rel = palm_aligned(world_rel, x - x[0])
-        r, jr = solver.terms(x, jx, p, np.asarray(kp2d, dtype=float), self.w2d,
-                             world_rel if world_rel is not None else np.zeros((21, 3)),
-                             world_rel is not None, self.K, self.w.world, self.w.prior)
-        return r, jr, x, jx
+        return (*self.posed_terms(p, x, jx, kp2d, world_rel), x, jx)
+
+    def posed_terms(self, params: np.ndarray, x: np.ndarray, jx: np.ndarray, kp2d: np.ndarray,
+                    world_rel: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """frame_terms' r and jacobian at keypoints already posed (x, jx of keypoints_jacobian,
+        world_rel already aligned): the joint fit over time poses and aligns all frames at once."""
+        return solver.terms(x, jx, params, np.asarray(kp2d, dtype=float), self.w2d,
+                            world_rel if world_rel is not None else np.zeros((21, 3)),
+                            world_rel is not None, self.K, self.w.world, self.w.prior)
 
     def keypoints_jacobian(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(P,) -> keypoints (21, 3) camera space and their Jacobian (P, 21, 3)."""
@@ -190,15 +195,18 @@ def make_fitter(model: HandModel, K: np.ndarray, length_m: float | None = None,
 
 
 def palm_aligned(world_rel: np.ndarray, keypoints_rel: np.ndarray) -> np.ndarray:
-    """world_rel (21, 3) turned about the wrist so that its palm (PALM) lies best on that of
-    keypoints_rel (21, 3), both relative to the wrist. MediaPipe's world landmarks get the
-    hand's orientation wrong by 14 and 32 degrees (median, bench/pose.py's two samples) while
-    their fingers relative to the palm are the depth cue the fit needs."""
-    h = world_rel[PALM].T @ keypoints_rel[PALM]
+    """world_rel (..., 21, 3) turned about the wrist so that its palm (PALM) lies best on that
+    of keypoints_rel (..., 21, 3), both relative to the wrist (a batch of frames at once).
+    MediaPipe's world landmarks get the hand's orientation wrong by 14 and 32 degrees (median,
+    bench/pose.py's two samples) while their fingers relative to the palm are the depth cue
+    the fit needs."""
+    h = np.swapaxes(world_rel[..., PALM, :], -1, -2) @ keypoints_rel[..., PALM, :]
     u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return world_rel @ rot.T
+    v, ut = np.swapaxes(vt, -1, -2), np.swapaxes(u, -1, -2)
+    flip = np.zeros(h.shape)  # diag(1, 1, d): a reflection undone
+    flip[..., 0, 0] = flip[..., 1, 1] = 1.0
+    flip[..., 2, 2] = np.sign(np.linalg.det(v @ ut))
+    return world_rel @ np.swapaxes(v @ flip @ ut, -1, -2)
 
 
 def keypoint_weights(sigma: tuple[float, ...] | None) -> np.ndarray:

@@ -28,13 +28,14 @@ marked as filled; longer gaps and the recording's ends stay lost.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
 from scipy.spatial.transform import Rotation, Slerp
 
-from vrmi.pose.fit import PoseFitter
+from vrmi.pose.fit import PoseFitter, palm_aligned
 
 DEFAULT_DT = 1 / 30  # seconds between frames whose times do not increase (an image folder)
 ANGLE_PER_ACCEL = 50.0  # rad/s^2 of a finger angle counted as 1 m/s^2 by the robust loss's scale
@@ -114,29 +115,38 @@ class _Problem:
         self.fitter, self.w = fitter, w
         self.kp2d = kp2d[active]
         self.seen = seen[active]
-        self.world = [fitter.world_target(w) if s and np.isfinite(w).all() else None
-                      for w, s in zip(world[active], self.seen)]
+        self.world: list[np.ndarray | None] = [
+            fitter.world_target(w) if s and np.isfinite(w).all() else None
+            for w, s in zip(world[active], self.seen)]
+        targets = [(j, w) for j, w in enumerate(self.world) if w is not None]
+        self._has_world = [j for j, _ in targets]
+        self._world_stack = np.stack([w for _, w in targets]) if targets else None
         idx = np.flatnonzero(active)
         # A triple (j-1, j, j+1) of active frames that are neighbours in the recording too.
         centre = (np.diff(idx[:-1]) == 1) & (np.diff(idx[1:]) == 1)
         self.centres = np.flatnonzero(centre) + 1
         self.coef = _accel_coefficients(times)[idx[self.centres]]
 
+    def _aligned_world(self, x: np.ndarray) -> list[np.ndarray | None]:
+        """The world targets, each turned onto its frame's posed palm (x (M, 21, 3)) when the
+        weights ask for it: all frames in one batch (fit.palm_aligned)."""
+        if not self.w.world_palm_aligned or self._world_stack is None:
+            return self.world
+        has = self._has_world
+        aligned = palm_aligned(self._world_stack, x[has] - x[has, :1])
+        world = list(self.world)
+        for i, j in enumerate(has):
+            world[j] = aligned[i]
+        return world
+
     def evaluate(self, params: np.ndarray) -> dict:
         m, P = params.shape
-        kp = np.zeros((m, 63))
-        jac = np.zeros((m, P, 63))
-        data: list[tuple[np.ndarray, np.ndarray] | None] = []
-        for j in range(m):
-            if self.seen[j]:
-                r, jr, x, jx = self.fitter.frame_terms(params[j], self.kp2d[j], self.world[j],
-                                                       self.w.world_palm_aligned)
-                data.append((r, jr))
-            else:
-                x, jx = self.fitter.keypoints_jacobian(params[j])
-                data.append(None)
-            kp[j], jac[j] = x.ravel(), jx.reshape(P, 63)
-        return {"params": params, "kp": kp, "jac": jac, "data": data}
+        posed = [self.fitter.keypoints_jacobian(p) for p in params]
+        x, jx = np.stack([x for x, _ in posed]), np.stack([jx for _, jx in posed])
+        world = self._aligned_world(x)
+        data = [self.fitter.posed_terms(params[j], x[j], jx[j], self.kp2d[j], world[j])
+                if self.seen[j] else None for j in range(m)]
+        return {"params": params, "kp": x.reshape(m, 63), "jac": jx.reshape(m, P, 63), "data": data}
 
     def huber_scale(self, state: dict) -> list[np.ndarray | None]:
         """Per data frame, the row scale making its squared reprojection Huber's loss (IRLS)."""
@@ -189,34 +199,57 @@ class _Problem:
             total += float(np.sum(ra ** 2) + np.sum(rf ** 2))
         return total
 
+    @staticmethod
+    def _data_equations(data: list, scale: list, blocks: np.ndarray, grad: np.ndarray) -> None:
+        """The data terms' J^T J and J^T r added into blocks and grad, the frames with as
+        many rows (with world landmarks or without) in one batched product."""
+        frames: dict[int, list[int]] = {}
+        for j, d in enumerate(data):
+            if d is not None:
+                frames.setdefault(len(d[0]), []).append(j)
+        for idx in frames.values():
+            r = np.stack([data[j][0] * scale[j] for j in idx])
+            jr = np.stack([data[j][1] * scale[j] for j in idx])
+            blocks[idx, 0] += jr @ jr.transpose(0, 2, 1)
+            grad[idx] += (jr @ r[:, :, None])[:, :, 0]
+
     def normal_equations(self, state: dict, scales: tuple) -> tuple[np.ndarray, np.ndarray]:
         """Blocks (M, 3, P, P) of J^T J ([j, d]: frame j with frame j + d) and J^T r (M, P)."""
         scale, robust = scales
         m, P = state["params"].shape
         blocks = np.zeros((m, 3, P, P))
         grad = np.zeros((m, P))
-        for j, (d, s) in enumerate(zip(state["data"], scale)):
-            if d is not None:
-                r, jr = d[0] * s, d[1] * s
-                blocks[j, 0] += jr @ jr.T
-                grad[j] += jr @ r
+        self._data_equations(state["data"], scale, blocks, grad)
         if not len(self.centres):
             return blocks, grad
         ra, rf = self._accel(state, robust)
         c, k, wa, wf = self.coef, self.centres, self.w.accel, self.w.finger_accel
         sa, sf = robust if robust is not None else (np.ones_like(ra), np.ones_like(rf))
-        jac = state["jac"]
+        # Each neighbour's rows of the keypoints' acceleration, (M', P, 63), built once.
+        ja = [wa * c[:, a, None, None] * state["jac"][k - 1 + a] * sa[:, None, :] for a in range(3)]
+        f = 6 + np.arange(P - 6)
         for a in range(3):
-            ja = wa * c[:, a, None, None] * jac[k - 1 + a] * sa[:, None, :]
-            grad[k - 1 + a] += (ja @ ra[:, :, None])[:, :, 0]
+            grad[k - 1 + a] += (ja[a] @ ra[:, :, None])[:, :, 0]
             grad[k - 1 + a, 6:] += wf * c[:, a, None] * sf * rf
             for b in range(a, 3):
-                jb = wa * c[:, b, None, None] * jac[k - 1 + b] * sa[:, None, :]
-                blocks[k - 1 + a, b - a] += ja @ jb.transpose(0, 2, 1)
+                blocks[k - 1 + a, b - a] += ja[a] @ ja[b].transpose(0, 2, 1)
                 diag = wf ** 2 * c[:, a, None] * c[:, b, None] * sf ** 2
-                f = 6 + np.arange(P - 6)
                 blocks[(k - 1 + a)[:, None], b - a, f, f] += diag
         return blocks, grad
+
+
+@functools.lru_cache(maxsize=4)
+def _band_places(m: int, P: int) -> tuple[tuple[np.ndarray, ...], ...]:
+    """Per block diagonal d (0..2), where _banded puts its entries: (band rows, band columns,
+    block rows, block columns). The same for every iteration of a solve: built once."""
+    r, c = np.meshgrid(np.arange(P), np.arange(P), indexing="ij")
+    places = []
+    for d in range(3):
+        keep = (c >= r) if d == 0 else np.ones((P, P), dtype=bool)
+        rows, cols = r[keep], c[keep]  # block (j, j + d): entry (P j + r, P (j + d) + c)
+        j = np.arange(m - d)[:, None]
+        places.append((P * (j + d) + cols, P * d + cols - rows, rows, cols))
+    return tuple(places)
 
 
 def _banded(blocks: np.ndarray) -> np.ndarray:
@@ -224,13 +257,60 @@ def _banded(blocks: np.ndarray) -> np.ndarray:
     the entry (i, i - d)."""
     m, _, P, _ = blocks.shape
     band = np.zeros((m * P, 3 * P))
-    r, c = np.meshgrid(np.arange(P), np.arange(P), indexing="ij")
-    for d in range(3):
-        keep = (c >= r) if d == 0 else np.ones((P, P), dtype=bool)
-        rows, cols = r[keep], c[keep]  # block (j, j + d): entry (P j + r, P (j + d) + c)
-        j = np.arange(m - d)[:, None]
-        band[P * (j + d) + cols, P * d + cols - rows] = blocks[:m - d, d][:, rows, cols]
+    for d, (band_rows, band_cols, rows, cols) in enumerate(_band_places(m, P)):
+        band[band_rows, band_cols] = blocks[:m - d, d][:, rows, cols]
     return band
+
+
+@njit(cache=True)
+def _band_factor(band):
+    """The Cholesky factor L of a symmetric positive definite A given as its lower band (n, w),
+    row by row: low[i, m + w - 1 - i] = L[i, m] (a row's entries side by side, for the inner
+    products). Four columns of a row are summed side by side (independent chains, each in
+    the order of the one-column form, so the factor is the same to the bit) and then finished
+    in turn: the sum alone waits on each add. -> low, or None when A is not positive definite."""
+    n, w = band.shape
+    low = np.zeros((n, w))
+    for i in range(n):
+        start, o = max(0, i - w + 1), w - 1 - i
+        row = low[i, start + o:]
+        k = start
+        while k <= i:
+            c0 = low[k, start + w - 1 - k:]
+            if k + 3 < i:
+                c1, c2, c3 = (low[k + 1, start + w - 2 - k:], low[k + 2, start + w - 3 - k:],
+                              low[k + 3, start + w - 4 - k:])
+                s0, s1, s2, s3 = band[i, i - k], band[i, i - k - 1], band[i, i - k - 2], band[i, i - k - 3]
+                for m in range(k - start):
+                    a = row[m]
+                    s0 -= a * c0[m]
+                    s1 -= a * c1[m]
+                    s2 -= a * c2[m]
+                    s3 -= a * c3[m]
+                d = k - start  # the four new entries' places in row
+                row[d] = s0 / c0[d]
+                s1 -= row[d] * c1[d]
+                row[d + 1] = s1 / c1[d + 1]
+                s2 -= row[d] * c2[d]
+                s2 -= row[d + 1] * c2[d + 1]
+                row[d + 2] = s2 / c2[d + 2]
+                s3 -= row[d] * c3[d]
+                s3 -= row[d + 1] * c3[d + 1]
+                s3 -= row[d + 2] * c3[d + 2]
+                row[d + 3] = s3 / c3[d + 3]
+                k += 4
+                continue
+            s = band[i, i - k]
+            for m in range(k - start):
+                s -= row[m] * c0[m]
+            if k == i:
+                if s <= 0:
+                    return None
+                low[i, w - 1] = np.sqrt(s)
+            else:
+                row[k - start] = s / c0[k - start]
+            k += 1
+    return low
 
 
 @njit(cache=True)
@@ -239,28 +319,18 @@ def _band_solve(band, b):
     banded Cholesky, O(n w^2) (LAPACK's pbsv is 30x slower here). -> x, or None when A is
     not positive definite."""
     n, w = band.shape
-    low = np.zeros((n, w))  # low[i, d] = L[i, i - d]
-    for i in range(n):
-        for d in range(min(i, w - 1), -1, -1):
-            k = i - d
-            s = band[i, d]
-            for m in range(max(i - w + 1, k - w + 1), k):
-                s -= low[i, i - m] * low[k, k - m]
-            if d == 0:
-                if s <= 0:
-                    return None
-                low[i, 0] = np.sqrt(s)
-            else:
-                low[i, d] = s / low[k, 0]
+    low = _band_factor(band)
+    if low is None:
+        return None
     y = b.copy()
     for i in range(n):
         for d in range(1, min(i, w - 1) + 1):
-            y[i] -= low[i, d] * y[i - d]
-        y[i] /= low[i, 0]
+            y[i] -= low[i, w - 1 - d] * y[i - d]
+        y[i] /= low[i, w - 1]
     for i in range(n - 1, -1, -1):
         for d in range(1, min(n - 1 - i, w - 1) + 1):
-            y[i] -= low[i + d, d] * y[i + d]
-        y[i] /= low[i, 0]
+            y[i] -= low[i + d, w - 1 - d] * y[i + d]
+        y[i] /= low[i, w - 1]
     return y
 
 
