@@ -15,18 +15,21 @@ run by run, back to back. process_realtime_factor is video seconds over wall sec
 session against the sample's truth: the stored poses' mesh error in the image (px, as
 bench/pose.py's mesh_px_error_est) and the texture's PSNR over the texels seen (dB, after
 one exposure gain per channel, as bench/texture.py's), so that a faster job is seen to be
-as good.
+as good. Each run also gives the CPU seconds of its stages (stage_cpu: pose_pass_cpu_s,
+refine_cpu_s, texture_cpu_s), the figure that two cores bound whatever the load.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
 import statistics
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import cv2
@@ -36,6 +39,7 @@ os.environ.setdefault("GLOG_minloglevel", "2")
 
 from vrmi.capture import open_source
 from vrmi.hand import HandShape, lbs, load_hand_model
+from vrmi.pipeline import offline
 from vrmi.pipeline.offline import ProcessOptions, ProcessResult, process_recording
 from vrmi.pose.detector import HandDetector
 from vrmi.recording import open_session
@@ -47,12 +51,45 @@ ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "out" / "bench"
 STAGES = ("pose_seconds", "detect_seconds", "refine_seconds", "texture_seconds", "write_seconds")
 SCORES = ("mesh_px_error", "texture_psnr_db")
+STAGE_CPU = ("pose_pass_cpu_s", "refine_cpu_s", "texture_cpu_s")  # stage_cpu()
 
 
 def _cpu_seconds() -> float:
     """This process's CPU time and that of its children waited for (the refining pool's)."""
     own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+@contextlib.contextmanager
+def stage_cpu() -> Iterator[dict]:
+    """The job's CPU seconds per stage, filled in as process_recording runs: pose_pass_cpu_s
+    (vrmi.pose.track in this process, MediaPipe's threads included), refine_cpu_s (from the
+    pose pass's end to the texture's start: the refining processes' whole CPU, their start-up
+    during the pose pass included, reaped when their pool closes) and texture_cpu_s
+    (fuse_texture, its encoding threads included). offline's own functions are timed where it
+    calls them, and put back after."""
+    cpu: dict = {}
+
+    def timed(name: str, f: Callable) -> Callable:
+        def run(*args, **kwargs):
+            cpu[name + "_start"] = _cpu_seconds()
+            try:
+                return f(*args, **kwargs)
+            finally:
+                cpu[name + "_end"] = _cpu_seconds()
+        return run
+
+    saved = offline.track, offline.fuse_texture
+    offline.track, offline.fuse_texture = timed("pose", saved[0]), timed("texture", saved[1])
+    try:
+        yield cpu
+    finally:
+        offline.track, offline.fuse_texture = saved
+        if "pose_end" in cpu:
+            cpu["pose_pass_cpu_s"] = cpu["pose_end"] - cpu["pose_start"]
+        if "texture_end" in cpu:
+            cpu["refine_cpu_s"] = cpu["texture_start"] - cpu["pose_end"]
+            cpu["texture_cpu_s"] = cpu["texture_end"] - cpu["texture_start"]
 
 
 def mediapipe_seconds(video: Path) -> float:
@@ -95,12 +132,14 @@ def one_run(sample: Path, workers: int, hand_length_mm: float, session: Path,
                              hand_length_mm=hand_length_mm, keep_video=True, workers=workers)
     load = os.getloadavg()[0]
     cpu, start = _cpu_seconds(), time.perf_counter()
-    result = process_recording(str(sample / "video.mp4"), options)
+    with stage_cpu() as stages:
+        result = process_recording(str(sample / "video.mp4"), options)
     wall = time.perf_counter() - start
     report = result.report
     return {"workers": workers, "wall_seconds": wall, "cpu_seconds": _cpu_seconds() - cpu,
             "load_before": load, "load_after": os.getloadavg()[0],
-            **{k: report[k] for k in STAGES}, "frames_refined": report["frames_refined"],
+            **{k: report[k] for k in STAGES}, **{k: stages[k] for k in STAGE_CPU},
+            "frames_refined": report["frames_refined"],
             **(scores(sample, result) if score else {})}
 
 
@@ -109,7 +148,8 @@ def summary(runs: list[dict], video_seconds: float) -> dict:
     wall = statistics.median(r["wall_seconds"] for r in runs)
     return {"process_realtime_factor": video_seconds / wall, "wall_seconds": wall,
             "cpu_seconds": statistics.median(r["cpu_seconds"] for r in runs),
-            **{k: statistics.median(r[k] for r in runs) for k in STAGES + SCORES if k in runs[0]}}
+            **{k: statistics.median(r[k] for r in runs) for k in STAGES + STAGE_CPU + SCORES
+               if k in runs[0]}}
 
 
 def record_in_pose_json(path: Path, factor: float, seconds: float) -> None:
@@ -167,7 +207,9 @@ def main() -> int:
     print(f"vrmi process: {result['process_realtime_factor']:.2f}x real time "
           f"({result['wall_seconds']:.1f} s for {video_seconds:g} s of video, {args.workers[0]} "
           f"workers); MediaPipe alone {result['mediapipe_realtime_factor']:.2f}x; stages "
-          + ", ".join(f"{k.removesuffix('_seconds')} {result[k]:.1f} s" for k in STAGES))
+          + ", ".join(f"{k.removesuffix('_seconds')} {result[k]:.1f} s" for k in STAGES)
+          + "; CPU s a video second: " + ", ".join(
+              f"{k.removesuffix('_cpu_s')} {result[k] / video_seconds:.2f}" for k in STAGE_CPU))
     return 0
 
 

@@ -6,9 +6,11 @@ landmarks); with room for one, only when the hand is lost. So a video is detecte
 hand, with a still-image search for two every PROBE_S; once it finds two, a two-hand tracker
 takes over from the last search that found one (its frames, kept, are detected again) to the
 end. A second hand seen for less than PROBE_S between two searches is missed. Still images
-are searched for two each. On the shared one-hand video the searches cost 13 % more CPU time
-than room for one alone (4.3 against 3.8 CPU s for 202 frames, decoding included; medians of
-3, load 14-21); TrackOptions(hands=1) does without them.
+are searched for two each. A search (a still image's palm search and landmarks) costs about
+twice a tracked frame: on the shared one-hand video the searches every 1 s cost 2 % more CPU
+time than room for one alone, every 0.5 s 11 % (3.65 and 3.98 against 3.59 CPU s for 202
+frames, decoding included; medians of 3, load 6.5); a one-hand recording's poses are the
+same either way. TrackOptions(hands=1) does without them.
 
 The detections are then split into at most two tracks ("slots"): a lone detection belongs
 to the first slot until a frame has shown two; after that each goes where it is nearest the
@@ -28,7 +30,7 @@ import numpy as np
 from vrmi.capture import FrameSource
 from vrmi.pose.detector import Detection, HandDetector
 
-PROBE_S = 0.5  # seconds between the searches for a second hand in a video
+PROBE_S = 1.0  # seconds between the searches for a second hand in a video
 MAX_GAP_S = 0.5  # a slot last seen longer ago than this is matched by label only
 MIN_SECOND = 3  # detections a second hand needs to be kept (fewer: a false find), or all frames
 SAME_HAND_IOU = 0.5  # two detections whose boxes overlap this much are one hand
