@@ -316,8 +316,8 @@ def _band_factor(band):
 @njit(cache=True)
 def _band_solve(band, b):
     """Solve A x = b for a symmetric positive definite A given as its lower band (n, w):
-    banded Cholesky, O(n w^2) (LAPACK's pbsv is 30x slower here). -> x, or None when A is
-    not positive definite."""
+    banded Cholesky, O(n w^2) (scipy's solveh_banded, LAPACK pbsv, takes 87 ms to its 9 on
+    the demo). -> x, or None when A is not positive definite."""
     n, w = band.shape
     low = _band_factor(band)
     if low is None:
