@@ -425,9 +425,9 @@ def rerender_real(video: Path, quick: bool) -> dict:
         # of the normals where the fitted shading peaks renders too dark or tinted.
         albedo = fu.atlas.gather(tex)[view.texels].astype(np.float32)
         against_texture, photo_alone = Lighting(), Lighting()
-        against_texture.add((view.colour / np.maximum(albedo, 10) * albedo[saw].mean(0))[saw],
-                            view.normal[saw], view.weight[saw])
-        photo_alone.add(view.colour, view.normal, view.weight)
+        flat = (view.colour / np.maximum(albedo, 10) * albedo[saw].mean(0))[saw]
+        against_texture.add(view.texels[saw], flat, view.normal[saw], view.weight[saw])
+        photo_alone.add(view.texels, view.colour, view.normal, view.weight)
         img, mask = Q.render(K, w, h, v, tr.model.faces, tr.model.uvs, tex, against_texture.refit())
         mask = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         if mask.sum() < 500:

@@ -160,7 +160,7 @@ def _skin_under_light(rng, count=20000, highlight=0.0):
 def test_lighting_recovers_shading_despite_freckles():
     n, _, true_s, _, colour = _skin_under_light(np.random.default_rng(0))
     lit = Lighting()
-    lit.add(colour, n)
+    lit.add(np.arange(len(n)), colour, n)
     model = lit.refit()
     ratio = true_s / model.shading(n)[:, 1]
     # One unknown scale (the light level); up to it, shading within a few percent.
@@ -175,7 +175,7 @@ def test_lighting_takes_a_white_highlight_out_of_the_albedo():
     colour = colour + rng.normal(0, 4.0, colour.shape)  # a camera's noise
     lit = Lighting()
     for part in np.array_split(np.arange(len(n)), 4):  # four views
-        lit.add(colour[part], n[part])
+        lit.add(part, colour[part], n[part])
     model = lit.refit()
     assert np.degrees(np.arccos(np.clip(model.h @ half, -1, 1))) < 4
     assert 15 <= model.p <= 40 and 20 <= model.ks <= 40
@@ -216,14 +216,71 @@ def test_lighting_refits_when_asked_and_only_then():
     lit = Lighting()
     with pytest.raises(ValueError, match="no view"):
         lit.refit()
-    lit.add(colour[:2000], n[:2000])
+    lit.add(np.arange(2000), colour[:2000], n[:2000])
     first = lit.refit()
-    lit.add(colour[2000:2100], n[2000:2100])
+    lit.add(np.arange(2000, 2100), colour[2000:2100], n[2000:2100])
     assert lit.refit() is not first, "refit() takes every sample in"
     assert lit.refit() is lit.refit(), "and only once"
     for part in np.array_split(np.arange(4000, 40000), 6):
-        lit.add(colour[part], n[part])
+        lit.add(part, colour[part], n[part])
     assert len(lit._weight) == SAMPLES  # a bounded sample of all the views
+
+
+def test_lighting_is_steady_when_a_view_sees_one_texel_less():
+    """The light's sample is chosen texel by texel (shading.sample_keys), not drawn per view:
+    a view that sees one texel less (its visibility flipped at an occlusion's edge) moves
+    the light by one sample's worth. A draw per view took a new sample every time (shading
+    up to 3e-3 apart here, the highlight found in one fit and not in another)."""
+    from vrmi.texture.shading import sample_keys
+
+    rng = np.random.default_rng(7)
+    n, _, _, _, colour = _skin_under_light(rng, highlight=30.0, count=60000)
+    colour = colour + rng.normal(0, 4.0, colour.shape)
+    views = [np.sort(rng.choice(len(n), 20000, replace=False)) for _ in range(6)]  # overlapping
+
+    def fitted(drop: int | None):
+        lit = Lighting()
+        for i, v in enumerate(views):
+            v = v[v != drop] if i == 1 else v
+            lit.add(v, colour[v], n[v])
+        return lit.refit()
+
+    kept = int(views[1][np.argmin(sample_keys(views[1], 1))])  # surely in the sample
+    probe = n[rng.choice(len(n), 5000, replace=False)]
+    light = fitted(None)
+    assert light.ks > 0
+    for drop in (kept, int(views[1][7])):
+        other = fitted(drop)
+        assert np.abs(other.shading(probe) - light.shading(probe)).max() < 1e-4
+        assert other.p == light.p and abs(other.ks - light.ks) < 0.05
+
+
+def test_fused_texture_is_steady_under_a_depth_moved_by_1e_7(sample, monkeypatch):
+    """Depths scaled by 1 + 2e-7 flip the visibility of a texel here and there, and the fused
+    texture must change there only: nothing global (the light, a view's level) may jump. (One
+    texel flipped in one view of ten here; with the light's sample drawn per view, the albedo
+    moved by 1.8 grey levels at the median texel.)"""
+    import vrmi.texture.view as view_module
+
+    s, tr = sample, sample["truth"]
+    depth_map = view_module.depth_map
+
+    def fused(scale: float):
+        monkeypatch.setattr(view_module, "depth_map", lambda *a: (
+            lambda d, box: (d * np.float32(scale), box))(*depth_map(*a)))
+        fu = TextureFuser(s["model"], s["rest"], K, 640, 480, size=512)  # 256: no texel flips
+        for f, q, t, ts in list(zip(s["frames"], tr["quats"], tr["translations"], tr["times"]))[::3]:
+            fu.add_view(f, s["model"].pose(s["rest"], q, t)[0], ts)
+        return fu.state.lighting.refit(), fu.state.albedo(), fu.state.seen()
+
+    (light, albedo, seen), (light2, albedo2, seen2) = fused(1.0), fused(1 + 2e-7)
+    both = seen & seen2
+    assert both.sum() > 0.99 * seen.sum()
+    probe = np.random.default_rng(0).normal(size=(4000, 3))
+    probe /= np.linalg.norm(probe, axis=1, keepdims=True)
+    assert np.abs(light.shading(probe) - light2.shading(probe)).max() < 1e-3
+    diff = np.abs(albedo[both] - albedo2[both]).max(1)
+    assert np.median(diff) < 0.01 and np.mean(diff > 0.5) < 0.005, (np.median(diff), np.mean(diff > 0.5))
 
 
 def test_fusion_matches_each_views_level_before_averaging(monkeypatch):
@@ -346,7 +403,7 @@ def test_fusion_ground_truth_poses(sample):
     assert np.array_equal(view.texels, kf[0].texels)
     whole = np.clip(fu.state.lighting.refit().albedo(view.colour, view.normal), 0, 255)
     alone = Lighting()
-    alone.add(view.colour, view.normal, view.weight)
+    alone.add(view.texels, view.colour, view.normal, view.weight)
     own = np.clip(alone.refit().albedo(view.colour, view.normal), 0, 255)
     err, err_own = np.abs(kf[0].albedo - whole).mean(), np.abs(kf[0].albedo - own).mean()
     assert err < 1.0 and err < 0.2 * err_own, (err, err_own)

@@ -23,7 +23,8 @@ the SH fit, whose division then leaves the highlight's white in the albedo
 
 Lighting fits over all the views of a session (the light stays with the
 camera: a room lamp and a phone, a webcam), from a bounded uniform sample of
-their texels, so every view is delit by the same function and the views agree.
+their texels (chosen by a hash of each texel and view, see Lighting), so every
+view is delit by the same function and the views agree.
 Albedo = (colour - highlight) / shading, in units of "the brightest light of
 the session": the diffuse fit's maximum over the normals that face the camera
 counts as 1. The overall level of an albedo is unknowable without a colour
@@ -56,8 +57,11 @@ MAX_HIGHLIGHT_DEG = 50.0
 # real test video).
 MIN_WHITENESS = 0.7
 MAX_EXPONENT = 128.0
-SAMPLES = 8000  # texels the fit keeps (uniform over every view added)
-SAMPLES_PER_VIEW = 8000  # one view alone (a held-out frame, a photo) is fitted as well
+# Texels the fit keeps (uniform over every view added). Which ones is a draw, and the texture
+# depends on it: over 5 seeds the sample's estimated-pose PSNR spans 0.75 dB with 8000, 0.36
+# with 32000 and 0.23 with 64000 (bench/texture_steady.py), the fit taking 0.09, 0.5, 1.1 s.
+SAMPLES = 32000
+SAMPLES_PER_VIEW = 8000  # a view offers about this many; one alone (a photo) is fitted as well
 LUT_SIZE = 256  # the evaluation table's side (1.4 degrees of normal per cell)
 
 
@@ -303,55 +307,82 @@ def fit_light(colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | Non
                       float(ks), order)
 
 
+def sample_keys(texels: np.ndarray, view: int, seed: int = 0) -> np.ndarray:
+    """(M,) texel indices of one view -> (M,) keys uniform in [0, 1), a hash of the texel, the
+    view and the seed (splitmix64's finaliser): a texel's key is its own, whatever else the view
+    saw, so one texel more or less seen moves no other texel in or out of the light's sample."""
+    x = (np.asarray(texels).astype(np.uint64) | (np.uint64(view) << np.uint64(32)))
+    x += np.uint64((seed + 1) * 0x9E3779B97F4A7C15 % 2 ** 64)
+    x ^= x >> np.uint64(30)
+    x *= np.uint64(0xBF58476D1CE4E5B9)
+    x ^= x >> np.uint64(27)
+    x *= np.uint64(0x94D049BB133111EB)
+    x ^= x >> np.uint64(31)
+    return (x >> np.uint64(11)).astype(np.float64) * 2.0 ** -53
+
+
 class Lighting:
     """One session's light, fitted over every view added so far (see the module docstring):
-    `refit()` brings it up to date when a texture or key-frame partial is asked for."""
+    `refit()` brings it up to date when a texture or key-frame partial is asked for.
+
+    The fit's sample is the `samples` (texel, view) pairs of smallest key (sample_keys), a
+    view's keys stretched by its texels / SAMPLES_PER_VIEW when it saw more: so each view
+    weighs as if it had offered at most SAMPLES_PER_VIEW texels, and the sample is uniform
+    over those (as reservoir sampling would keep), but which texels it holds depends on each
+    texel alone. A random draw per view made the whole sample, and the light, change when any
+    view saw one texel more or less (+-0.2 dB of texture PSNR under depths moved by 1e-7)."""
 
     def __init__(self, order: int = ORDER, samples: int = SAMPLES, seed: int = 0):
-        self.order, self.samples = order, samples
-        self._rng = np.random.default_rng(seed)
+        self.order, self.samples, self.seed = order, samples, seed
+        self._key = np.zeros(0)
         self._colour = np.zeros((0, 3), np.float32)
         self._normal = np.zeros((0, 3), np.float32)
         self._weight = np.zeros(0, np.float32)
-        self._offered = 0
+        self._views = 0
         self._fitted_at = 0
         self._model: LightModel | None = None
 
-    def add(self, colour: np.ndarray, normals: np.ndarray, weights: np.ndarray | None = None) -> None:
-        """One view's observed colour (M, 3) 0-255 at unit normals (M, 3), camera space;
-        weights (M,): how well each was seen (view.py's weight), which the fit takes squared.
+    def add(self, texels: np.ndarray, colour: np.ndarray, normals: np.ndarray,
+            weights: np.ndarray | None = None) -> None:
+        """One view's observed colour (M, 3) 0-255 at unit normals (M, 3), camera space, of the
+        atlas texels (M,) (distinct); weights (M,): how well each was seen (view.py's weight),
+        which the fit takes squared.
 
         Squared because a texel seen obliquely or near the outline has the least reliable
         normal, and a wrong normal misleads the light itself, not only its own texel
         (measured, against the weight as it is: +1.4 dB re-rendered on the real video; on the
         sample +1.4 dB of texture PSNR with unrefined estimated poses, none once the key
         frames are refined, +0.05 dB with true poses)."""
-        pick = np.arange(len(colour))
-        if len(pick) > SAMPLES_PER_VIEW:  # a dozen numbers need no 10^5 samples
-            pick = np.sort(self._rng.choice(len(pick), SAMPLES_PER_VIEW, replace=False))
+        # A pair is offered when its stretched key is under 1 (about SAMPLES_PER_VIEW of a view),
+        # and enters when it is also under the largest key kept in a full sample.
+        key = sample_keys(texels, self._views, self.seed) * max(1.0, len(texels) / SAMPLES_PER_VIEW)
+        self._views += 1
+        pick = _smallest(key, self.samples, self._key[-1] if len(self._key) == self.samples else 1.0)
         c = np.asarray(colour, np.float32)[pick]
         n = np.asarray(normals, np.float32)[pick]
         w = np.ones(len(c), np.float32) if weights is None else np.asarray(weights, np.float32)[pick] ** 2
-        room = self.samples - len(self._weight)
-        if room > 0:
-            self._colour = np.concatenate([self._colour, c[:room]])
-            self._normal = np.concatenate([self._normal, n[:room]])
-            self._weight = np.concatenate([self._weight, w[:room]])
-        # Reservoir sampling: each sample offered so far is kept with the same chance.
-        rest = np.arange(max(room, 0), len(c))
-        slot = self._rng.integers(0, self._offered + rest + 1)
-        keep = slot < self.samples
-        self._colour[slot[keep]] = c[rest[keep]]
-        self._normal[slot[keep]] = n[rest[keep]]
-        self._weight[slot[keep]] = w[rest[keep]]
-        self._offered += len(c)
+        key = np.concatenate([self._key, key[pick]])
+        keep = _smallest(key, self.samples, np.inf)
+        keep = keep[np.argsort(key[keep])]  # in order of key: the last is the bar to enter
+        self._key = key[keep]
+        self._colour = np.concatenate([self._colour, c])[keep]
+        self._normal = np.concatenate([self._normal, n])[keep]
+        self._weight = np.concatenate([self._weight, w])[keep]
 
     def refit(self) -> LightModel:
         """Fit over every sample kept (a no-op when nothing was added since the last fit)."""
-        if self._model is None or self._offered != self._fitted_at:
+        if self._model is None or self._views != self._fitted_at:
             if len(self._weight) == 0:
                 raise ValueError("Lighting: no view was added")
             n = self._normal / np.maximum(np.linalg.norm(self._normal, axis=1, keepdims=True), 1e-9)
             self._model = fit_light(self._colour, n, self._weight, self.order)
-            self._fitted_at = self._offered
+            self._fitted_at = self._views
         return self._model
+
+
+def _smallest(key: np.ndarray, count: int, below: float) -> np.ndarray:
+    """Indices of the (at most) count smallest of key (M,) that are under below, in no order."""
+    under = np.flatnonzero(key < below)
+    if len(under) <= count:
+        return under
+    return under[np.argpartition(key[under], count - 1)[:count]]

@@ -65,7 +65,7 @@ class TextureState:
         self.colour[t, s] = colour[rows].astype(np.float16)
         self.normal[t, s] = normal[rows].astype(np.float16)
         self.view[t, s] = self.views % 65536
-        self.lighting.add(colour, normal, weight)
+        self.lighting.add(texels, colour, normal, weight)
         self.views += 1
 
     def albedo(self) -> np.ndarray:
