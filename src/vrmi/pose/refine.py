@@ -35,7 +35,9 @@ from vrmi.records import PoseFrame
 from vrmi.render.depth import silhouette
 
 MAX_CROP_PX = 320  # GrabCut runs on a crop at most this long (longer: sharper, slower)
-LEARN_PX = 160  # its colour models are learnt on the crop shrunk to at most this long
+# GrabCut's colour models are learnt on the crop shrunk to at most LEARN_PX (at 160 one frame in
+# three of the demo's sample came out at IoU 0.950 with the truth, where full GrabCut gives 0.972).
+LEARN_PX = 200
 PRIOR_PX_PER_RAD = 30.0  # a joint correction of 0.1 rad costs as much as 3 px of outline misfit
 MAX_RESIDUAL_PX = 15.0  # a wrong patch of segmentation must not pull far
 KEYPOINT_WEIGHT = 2.0  # a keypoint moved 1 px off the fit costs as much as 2 px of outline misfit
