@@ -714,6 +714,29 @@ def test_track_refinement_carries_corrections_to_the_frames_between(sample):
     assert before > 3.0 and after < 0.6 * before, (before, after)
 
 
+def test_pose_refinement_pulls_back_a_hand_fitted_farther_off_than_the_tight_clip(sample):
+    """The true poses 8 mm off (10 px, beyond TIGHT_RESIDUAL_PX): the first round's wide clip
+    still pulls the hand most of the way back (clipped at TIGHT_RESIDUAL_PX from the start, the
+    error falls only to 0.75 of where it was)."""
+    from vrmi.hand import lbs
+    from vrmi.hand.articulation import build_articulation
+    from vrmi.pose.refine import TIGHT_RESIDUAL_PX, refine_pose
+
+    s, tr = sample, sample["truth"]
+    model, rest = s["model"], s["rest"]
+    moving = build_articulation(model).moving_joints
+    off = np.array([0.0064, -0.0048, 0.0])
+    before, after = [], []
+    for i in range(0, len(s["frames"]), 3):
+        true_px = lbs.project(model.pose(rest, tr["quats"][i], tr["translations"][i])[0], K)
+        r = refine_pose(model, rest, tr["quats"][i], tr["translations"][i] + off, K, s["frames"][i], moving)
+        start = model.pose(rest, tr["quats"][i], tr["translations"][i] + off)[0]
+        before.append(np.linalg.norm(lbs.project(start, K) - true_px, axis=1).mean())
+        after.append(np.linalg.norm(lbs.project(r.vertices, K) - true_px, axis=1).mean())
+    assert np.median(before) > 1.5 * TIGHT_RESIDUAL_PX
+    assert np.median(after) < 0.65 * np.median(before), (before, after)
+
+
 def test_track_refinement_in_worker_processes_gives_the_same_poses(sample):
     """Frames refined side by side by a pool of spawned processes come out exactly as refined
     one after another here: GrabCut is seeded per frame, so no refinement depends on which

@@ -38,6 +38,9 @@ MAX_CROP_PX = 320  # GrabCut runs on a crop at most this long (longer: sharper, 
 LEARN_PX = 160  # its colour models are learnt on the crop shrunk to at most this long
 PRIOR_PX_PER_RAD = 30.0  # a joint correction of 0.1 rad costs as much as 3 px of outline misfit
 MAX_RESIDUAL_PX = 15.0  # a wrong patch of segmentation must not pull far
+# After the first round, an outline vertex farther than this from the segmentation's outline is
+# taken as mis-segmented (it neither pulls nor counts): the samples' mesh error -0.1..0.2 px.
+TIGHT_RESIDUAL_PX = 6.0
 KEYPOINT_WEIGHT = 2.0  # a keypoint moved 1 px off the fit costs as much as 2 px of outline misfit
 MIN_OUTLINE = 20  # fewer outline vertices in the image than this: the refinement stops
 MIN_STEP = 1e-5  # 10 micro-rad / micrometres: far below a pixel
@@ -240,20 +243,21 @@ class _OutlineFit:
         return (np.concatenate([self.rest.vertices[idx], self.rest.keypoints]),
                 np.concatenate([self.model.weights[idx], self.kp_weights]))
 
-    def _stack(self, x: np.ndarray, d: np.ndarray, q_kp: np.ndarray) -> np.ndarray:
-        return np.concatenate([np.clip(d, -MAX_RESIDUAL_PX, MAX_RESIDUAL_PX),
+    def _stack(self, x: np.ndarray, d: np.ndarray, q_kp: np.ndarray, clip: float) -> np.ndarray:
+        return np.concatenate([np.clip(d, -clip, clip),
                                KEYPOINT_WEIGHT * (q_kp - self.kp0).ravel(), PRIOR_PX_PER_RAD * x[3:]])
 
-    def residual(self, x: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """x (n,), outline vertices idx (O,) -> residuals (O + 42 + n - 3,) in pixels."""
+    def residual(self, x: np.ndarray, idx: np.ndarray, clip: float) -> np.ndarray:
+        """x (n,), outline vertices idx (O,) -> residuals (O + 42 + n - 3,) in pixels, the
+        outline's clipped at clip."""
         local, t = self.posed(x)
         points, weights = self._points(idx)
         rots, pos = lbs.forward_kinematics(local, self.rest.joints, self.model.parents)
         q = lbs.project(lbs.skin(points, weights, rots, pos, self.rest.joints) + t, self.K)
-        return self._stack(x, _sample(self.sdf, q[:len(idx)]), q[len(idx):])
+        return self._stack(x, _sample(self.sdf, q[:len(idx)]), q[len(idx):], clip)
 
-    def linearised(self, x: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """x (n,), idx (O,) -> (residuals as residual() gives, their Jacobian (O + 42 + n - 3, n))."""
+    def linearised(self, x: np.ndarray, idx: np.ndarray, clip: float) -> tuple[np.ndarray, np.ndarray]:
+        """x (n,), idx (O,), clip -> (residuals as residual() gives, their Jacobian (O + 42 + n - 3, n))."""
         local, t = self.posed(x)
         points, weights = self._points(idx)
         v, dv = skinned_jacobian(local, t, self.rest.joints, self.model.parents, points, weights,
@@ -263,12 +267,12 @@ class _OutlineFit:
         d = _sample(self.sdf, q[:m])
         dx, dy = projected_rows(v, dv, self.K)
         # The outline's rows: the pixel's derivative along the distance field's gradient.
-        live = np.abs(d) < MAX_RESIDUAL_PX
+        live = np.abs(d) < clip
         gx, gy = _sample(self.gx, q[:m]) * live, _sample(self.gy, q[:m]) * live
         keypoint_rows = np.stack([dx[m:], dy[m:]], axis=1).reshape(-1, self.n)  # x, y per keypoint
         jac = np.vstack([gx[:, None] * dx[:m] + gy[:, None] * dy[:m],
                          KEYPOINT_WEIGHT * keypoint_rows, self.prior_rows])
-        return self._stack(x, d, q[m:]), jac
+        return self._stack(x, d, q[m:], clip), jac
 
 
 # Not scipy's least_squares: MINPACK's step schedule moves the refinement's figures (docs/texture.md,
@@ -309,15 +313,17 @@ class Refinement:
 
 def refine_pose(model: HandModel, rest: RestHand, quats: np.ndarray, translation: np.ndarray,
                 K: np.ndarray, image: np.ndarray, joints: np.ndarray, rounds: int = 2,
-                iterations: int = 8, crop_px: int = MAX_CROP_PX) -> Refinement:
+                iterations: int = 5, crop_px: int = MAX_CROP_PX) -> Refinement:
     """A posed hand, tightened on the hand's silhouette in image.
 
     quats: (J, 4) local joint rotations (x, y, z, w); translation: (3,) metres; K: (3, 3);
     image: (H, W, 3) uint8 BGR; joints: the joints that may be corrected (the articulation's
     moving joints: the others are never streamed or animated, so a correction there would be
     lost on the way to the viewer); rounds: times the outline vertices are picked anew (two:
-    a third left the demo's mesh error and texture PSNR as they were),
-    iterations: Levenberg-Marquardt steps per round, crop_px: the segmentation's resolution
+    a third left the demo's mesh error and texture PSNR as they were; the first round's outline
+    residuals clipped at MAX_RESIDUAL_PX, the later ones' at TIGHT_RESIDUAL_PX),
+    iterations: Levenberg-Marquardt steps per round (8 left the samples' mesh error as 5 does,
+    at more CPU), crop_px: the segmentation's resolution
     (segment). The mask is the segmentation where it agrees with the (refined) silhouette, for
     the texture's distance-from-the-outline weight.
     """
@@ -332,12 +338,13 @@ def refine_pose(model: HandModel, rest: RestHand, quats: np.ndarray, translation
     # 2. Per round, the outline vertices as the mesh now lies, then the solver's steps.
     fit = _OutlineFit(model, rest, quats, translation, keypoints, K, seg, np.asarray(joints, np.intp))
     x = np.zeros(fit.n)
-    for _ in range(rounds):
+    for round_ in range(rounds):
         outline = fit.outline(x)
         if len(outline) < MIN_OUTLINE:
             break
-        x = levenberg_marquardt(partial(fit.residual, idx=outline),
-                                partial(fit.linearised, idx=outline), x, iterations)
+        clip = MAX_RESIDUAL_PX if round_ == 0 else TIGHT_RESIDUAL_PX
+        x = levenberg_marquardt(partial(fit.residual, idx=outline, clip=clip),
+                                partial(fit.linearised, idx=outline, clip=clip), x, iterations)
     # 3. Kept only if the overlap with the segmentation grew.
     refined, refined_quats, t = fit.vertices(x)
     after = silhouette(refined, model.faces, K, w, h)
