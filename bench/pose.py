@@ -9,8 +9,10 @@ against the truth's, PA-MPJPE, lag; and jitter on a real video against MediaPipe
 landmarks.
 
 Writes out/bench/pose.json. Speed is measured on the same in-memory frames in
-the same run, alternating MediaPipe alone and the whole pipeline, and the
-figure is the ratio of the medians: this machine is shared and noisy.
+the same run, alternating MediaPipe alone, the live path (fps_ratio: LiveTracker)
+and the offline pose pass (fps_ratio_offline_pose_pass: the joint fit over time
+included), and the figure is the ratio of the medians: this machine is shared
+and noisy.
 Real-photo accuracy uses ../shared/testdata (FreiHAND and OneHand10K samples
 with 2D ground truth) when present: the fitted model's 2D keypoints and
 MediaPipe's own against the truth, as a fraction of the hand's bounding box.
@@ -36,6 +38,7 @@ from vrmi.capture.source import Frame
 from vrmi.evaluate import pa_mpjpe
 from vrmi.hand import HandShape, lbs, load_hand_model
 from vrmi.hand.articulation import build_articulation
+from vrmi.pipeline.tracker import LiveTracker
 from vrmi.pose import TrackOptions, track
 from vrmi.pose.detector import HandDetector
 from vrmi.pose.fit import FitWeights, make_fitter
@@ -172,25 +175,46 @@ def accuracy(sample: Path, refine: bool) -> dict:
             "per_frame": pose_figures(track_sample(sample, False, images), sample, refine)}
 
 
+def _live_fps(images: list[np.ndarray], intrinsics, hand_length_mm: float, fps: float) -> float:
+    """Frames a second of the live path (LiveTracker: MediaPipe, the per-frame fit, the causal
+    filter, the shape fitted off the frame loop) over images."""
+    tracker = LiveTracker(intrinsics, hand_length_mm)
+    try:
+        start = time.perf_counter()
+        for i, im in enumerate(images):
+            tracker.step(im, i / fps)
+        return len(images) / (time.perf_counter() - start)
+    finally:
+        tracker.close()
+
+
 def speed(sample: Path, runs: int) -> dict:
+    """The live path's fps and the offline pose pass's (its joint fit over time included),
+    each beside MediaPipe alone on the same frames in the same run."""
     images = [f.image for f in open_source(sample / "video.mp4")]
-    fps_alone, fps_pipe, t = [], [], None
+    meta = json.loads((sample / "truth.json").read_text())
+    intr = load_intrinsics(sample / "intrinsics.json", images[0].shape[1], images[0].shape[0])
+    fps_alone, fps_live, fps_pass, t = [], [], [], None
     for _ in range(runs):
         with HandDetector(video=True) as det:
             start = time.perf_counter()
             for im in images:
                 det.detect(im)
             fps_alone.append(len(images) / (time.perf_counter() - start))
+        fps_live.append(_live_fps(images, intr, meta["hand_length_mm"], meta["fps"]))
         t = track_sample(sample, True, images)
-        fps_pipe.append(t.fps)
+        fps_pass.append(t.fps)
     from vrmi.pipeline.offline import pose_bytes_per_frame
 
+    alone = statistics.median(fps_alone)
     return {
         "frames": len(images),
-        "fps_pipeline": statistics.median(fps_pipe),
-        "fps_mediapipe_alone": statistics.median(fps_alone),
-        "fps_ratio": statistics.median(fps_pipe) / statistics.median(fps_alone),
-        "fps_pipeline_runs": fps_pipe,
+        "fps_pipeline": statistics.median(fps_live),
+        "fps_mediapipe_alone": alone,
+        "fps_ratio": statistics.median(fps_live) / alone,
+        "fps_ratio_offline_pose_pass": statistics.median(fps_pass) / alone,
+        "fps_pipeline_runs": fps_live,
+        "fps_offline_pose_pass_runs": fps_pass,
         "fps_mediapipe_alone_runs": fps_alone,
         "pose_bytes_per_frame": pose_bytes_per_frame(t),
         "reprojection_px_mean": float(np.nanmean(t.reprojection_px)),
