@@ -64,18 +64,29 @@ const broken = (valid) => fc.tuple(valid, fc.array(fc.tuple(fc.nat(), byte), { m
 const input = (valid) => fc.oneof({ arbitrary: valid, weight: 2 }, { arbitrary: broken(valid), weight: 2 },
   { arbitrary: fc.uint8Array({ maxLength: 256 }), weight: 1 });
 
+const translation = fc.array(fc.integer({ min: -32768, max: 32767 }), { minLength: 3, maxLength: 3 });
+// A second hand's part (flag bit 1): flags, confidence, translation, n, then n rotations.
+const secondHand = fc.record({ flags: byte, confidence: byte, translation, codes: fc.array(u32, { maxLength: 24 }) });
 const poseFrame = fc.record({
   version: mostly(wire.VERSION, byte), type: mostly(wire.POSE, byte), flags: byte, confidence: byte, seq: u32,
-  captureUs: i64, translation: fc.array(fc.integer({ min: -32768, max: 32767 }), { minLength: 3, maxLength: 3 }),
-  codes: fc.array(u32, { maxLength: 24 }),
-}).map((f) => bytesOf(23 + 4 * f.codes.length, (dv) => {
-  [f.version, f.type, f.flags, f.confidence].forEach((v, i) => dv.setUint8(i, v));
-  dv.setUint32(4, f.seq, true);
-  dv.setBigInt64(8, f.captureUs, true);
-  f.translation.forEach((v, i) => dv.setInt16(16 + 2 * i, v, true));
-  dv.setUint8(22, f.codes.length);
-  f.codes.forEach((c, k) => dv.setUint32(23 + 4 * k, c, true));
-}));
+  captureUs: i64, translation, codes: fc.array(u32, { maxLength: 24 }), second: fc.option(secondHand),
+}).map((f) => {
+  const end = 23 + 4 * f.codes.length;
+  return bytesOf(end + (f.second ? 9 + 4 * f.second.codes.length : 0), (dv) => {
+    [f.version, f.type, f.second ? f.flags | 2 : f.flags, f.confidence].forEach((v, i) => dv.setUint8(i, v));
+    dv.setUint32(4, f.seq, true);
+    dv.setBigInt64(8, f.captureUs, true);
+    f.translation.forEach((v, i) => dv.setInt16(16 + 2 * i, v, true));
+    dv.setUint8(22, f.codes.length);
+    f.codes.forEach((c, k) => dv.setUint32(23 + 4 * k, c, true));
+    if (!f.second) return;
+    dv.setUint8(end, f.second.flags);
+    dv.setUint8(end + 1, f.second.confidence);
+    f.second.translation.forEach((v, i) => dv.setInt16(end + 2 + 2 * i, v, true));
+    dv.setUint8(end + 8, f.second.codes.length);
+    f.second.codes.forEach((c, k) => dv.setUint32(end + 9 + 4 * k, c, true));
+  });
+});
 
 const timedItems = fc.array(fc.tuple(i64, fc.uint8Array({ maxLength: 40 })), { maxLength: 6 })
   .map((items) => concat(items.flatMap(([us, data]) => [bytesOf(12, (dv) => {
@@ -138,15 +149,21 @@ function check(ok, what) {
   if (!ok) throw new Error(`invalid value: ${what}`);
 }
 
-function validPose(f) {
-  check(Number.isInteger(f.seq) && f.seq >= 0 && f.seq < 2 ** 32, 'seq');
-  check(Number.isFinite(f.captureUs) && typeof f.tracked === 'boolean', 'captureUs, tracked');
-  check(f.confidence >= 0 && f.confidence <= 1 && f.translation.every(Number.isFinite), 'confidence, translation');
-  check(f.size === 23 + f.quats.length, 'size');
-  for (let k = 0; k < f.quats.length; k += 4) {
-    const q = f.quats.subarray(k, k + 4);
+function validHand(h) {
+  check(typeof h.tracked === 'boolean', 'tracked');
+  check(h.confidence >= 0 && h.confidence <= 1 && h.translation.every(Number.isFinite), 'confidence, translation');
+  for (let k = 0; k < h.quats.length; k += 4) {
+    const q = h.quats.subarray(k, k + 4);
     check(Math.abs(Math.hypot(...q) - 1) < 1e-5, `rotation ${k / 4} is not unit: ${Array.from(q)}`);
   }
+}
+
+function validPose(f) {
+  check(Number.isInteger(f.seq) && f.seq >= 0 && f.seq < 2 ** 32, 'seq');
+  check(Number.isFinite(f.captureUs), 'captureUs');
+  validHand(f);
+  if (f.second !== null) validHand(f.second);
+  check(f.size === 23 + f.quats.length + (f.second === null ? 0 : 9 + f.second.quats.length), 'size');
 }
 
 function validState({ patient, stream: s, blobs: named }) {
