@@ -1,6 +1,7 @@
 """The main job end to end, through the real `vrmi` command."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -58,6 +59,23 @@ def test_evaluate_against_ground_truth(processed, sample):
     assert ev["frames_tracked_ratio"] >= 0.9
     assert ev["pa_mpjpe_mm"] < 12.0 and ev["keypoints2d_px_mean"] < 8.0
     assert ev["mpjpe_mm"] >= ev["pa_mpjpe_mm"]
+
+
+def test_evaluate_takes_the_true_keypoints_from_the_true_poses(sample, tmp_path):
+    """A sample rendered before a recalibration of the keypoint offsets stores keypoints by the
+    old ones: evaluate poses the truth by the model as it is now."""
+    from vrmi.evaluate.metrics import true_keypoints
+
+    truth = dict(np.load(sample / "truth.npz"))
+    kp3d, kp2d = true_keypoints(sample, truth)
+    assert np.allclose(kp3d, truth["keypoints3d"], atol=1e-9)
+    assert np.allclose(kp2d, truth["keypoints2d"], atol=1e-6)
+    old = tmp_path / "old"
+    shutil.copytree(sample, old)
+    stale = dict(truth, keypoints3d=truth["keypoints3d"] + 0.008, keypoints2d=truth["keypoints2d"] + 9)
+    np.savez(old / "truth.npz", **stale)
+    again = true_keypoints(old, dict(np.load(old / "truth.npz")))
+    assert np.allclose(again[0], kp3d) and np.allclose(again[1], kp2d)
 
 
 def test_export_glb_json_and_overlay(processed, sample):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +48,24 @@ def session_keypoints(session: Session, mano_path: str | None = None) -> tuple[n
     return kp3d, lbs.project(kp3d, h.intrinsics.K)
 
 
+def true_keypoints(folder: Path, truth) -> tuple[np.ndarray, np.ndarray]:
+    """A rendered sample's true keypoints, (N, 21, 3) and (N, 21, 2) px, from its true poses by
+    the hand model as it is now: the stored ones hold the keypoint offsets (hand/anny_hand.py)
+    of when the sample was rendered, and a recalibration moves them. Stored ones are kept
+    for a sample of another model or without its intrinsics."""
+    meta = json.loads((folder / "truth.json").read_text()) if (folder / "truth.json").exists() else {}
+    if not {"side", "hand_model"} <= meta.keys() or not (folder / "intrinsics.json").exists():
+        return truth["keypoints3d"], truth["keypoints2d"]
+    model = load_hand_model(meta["side"])
+    if model.name != meta["hand_model"]:
+        return truth["keypoints3d"], truth["keypoints2d"]
+    rest = model.rest(HandShape(truth["betas"], float(truth["scale"])))
+    kp3d = np.stack([model.pose(rest, q, t)[1] for q, t in zip(truth["quats"], truth["translations"])])
+    c = json.loads((folder / "intrinsics.json").read_text())
+    K = np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1]])
+    return kp3d, lbs.project(kp3d, K)
+
+
 def evaluate(session: Session, truth_dir: str | Path) -> dict:
     """mpjpe_mm, pa_mpjpe_mm, keypoints2d_px_mean (over every frame with a pose, filled ones
     included: what the user gets), frames_tracked_ratio (frames the hand was seen in: a frame
@@ -59,14 +78,15 @@ def evaluate(session: Session, truth_dir: str | Path) -> dict:
     if len(truth["times"]) != len(session):
         raise VrmiError(f"{path}: {len(truth['times'])} frames of truth, session has {len(session)}")
     kp3d, kp2d = session_keypoints(session)
+    true3d, true2d = true_keypoints(Path(truth_dir), truth)
     ok = session.tracked
     filled = np.array([f.filled for f in session.frames], dtype=bool)
     if not ok.any():
         raise VrmiError(f"{session.path}: no tracked frame to evaluate")
     return {
-        "mpjpe_mm": 1000 * mpjpe(kp3d[ok], truth["keypoints3d"][ok]),
-        "pa_mpjpe_mm": 1000 * pa_mpjpe(kp3d[ok], truth["keypoints3d"][ok]),
-        "keypoints2d_px_mean": float(np.linalg.norm(kp2d[ok] - truth["keypoints2d"][ok], axis=-1).mean()),
+        "mpjpe_mm": 1000 * mpjpe(kp3d[ok], true3d[ok]),
+        "pa_mpjpe_mm": 1000 * pa_mpjpe(kp3d[ok], true3d[ok]),
+        "keypoints2d_px_mean": float(np.linalg.norm(kp2d[ok] - true2d[ok], axis=-1).mean()),
         "frames_tracked_ratio": float((ok & ~filled).mean()),
         "frames_filled_ratio": float(filled.mean()),
         "frames": int(len(ok)),
