@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +49,7 @@ def session_keypoints(session: Session, mano_path: str | None = None) -> tuple[n
     return kp3d, lbs.project(kp3d, h.intrinsics.K)
 
 
-def true_keypoints(folder: Path, truth) -> tuple[np.ndarray, np.ndarray]:
+def true_keypoints(folder: Path, truth: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """A rendered sample's true keypoints, (N, 21, 3) and (N, 21, 2) px, from its true poses by
     the hand model as it is now: the stored ones hold the keypoint offsets (hand/anny_hand.py)
     of when the sample was rendered, and a recalibration moves them. Stored ones are kept
