@@ -45,6 +45,7 @@ from vrmi.capture import open_source  # noqa: E402
 from vrmi.evaluate import pa_mpjpe  # noqa: E402
 from vrmi.hand import HandShape, lbs, load_hand_model  # noqa: E402
 from vrmi.pose.refine import (  # noqa: E402
+    MAX_RESIDUAL_PX,
     MIN_OUTLINE,
     _iou,
     _OutlineFit,
@@ -211,16 +212,18 @@ def flow_targets(prev_verts, faces, K, prev_image, image) -> tuple[np.ndarray, n
 
 
 class EvidenceFit(_OutlineFit):
-    """refine.py's outline problem with one more term's rows (none: the problem as it is)."""
+    """refine.py's outline problem with one more term's rows (none: the problem as it is).
+    Every round's outline clipped at MAX_RESIDUAL_PX by default: the refinement as it was when
+    docs/pose_evidence.md's figures were measured (before its tighter later rounds)."""
 
     term: Term | None = None
 
-    def residual(self, x, idx):
-        r = super().residual(x, idx)
+    def residual(self, x, idx, clip=MAX_RESIDUAL_PX):
+        r = super().residual(x, idx, clip)
         return r if self.term is None else np.concatenate([r, self.term.rows(self, x, False)[0]])
 
-    def linearised(self, x, idx):
-        r, jac = super().linearised(x, idx)
+    def linearised(self, x, idx, clip=MAX_RESIDUAL_PX):
+        r, jac = super().linearised(x, idx, clip)
         if self.term is None:
             return r, jac
         r2, j2 = self.term.rows(self, x, True)
