@@ -16,7 +16,7 @@ from vrmi.capture.intrinsics import default_intrinsics
 from vrmi.measure.angles import angle_frames
 from vrmi.pipeline.handmodel import model_glb, stream_info
 from vrmi.pipeline.tracker import LiveTracker
-from vrmi.pose.detector import Detection
+from vrmi.pose.detector import Detection, other_side
 from vrmi.pose.hands import Slot, assign, distinct
 from vrmi.records import AngleFrame
 from vrmi.streaming import wire
@@ -91,8 +91,7 @@ class RemoteFit:
         if first.pose is None:
             return Fitted(None)
         if self.trackers[1] is None and placed[1] is not None:
-            side = {"left": "right", "right": "left"}[first_tracker.fitter.model.side]
-            self.trackers[1] = self._tracker(side)
+            self.trackers[1] = self._tracker(other_side(first_tracker.fitter.model.side))
         second = _HandStep(None) if self.trackers[1] is None else self._hand(
             self.trackers[1], placed[1], now, m.capture_us)
         pose = wire.encode_pose(dataclasses.replace(first.pose, second=second.pose))

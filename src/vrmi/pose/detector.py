@@ -29,6 +29,11 @@ def _quiet_native_stderr():
         os.close(devnull)
 
 
+def other_side(side: str) -> str:
+    """"left" -> "right" and back."""
+    return {"left": "right", "right": "left"}[side]
+
+
 @dataclass(frozen=True)
 class Detection:
     keypoints2d: np.ndarray  # (21, 2) pixels
@@ -89,7 +94,7 @@ class HandDetector:
         # MediaPipe labels as if the image were mirrored; a plain camera sees the opposite hand.
         label = cls.label.lower()
         if not self._mirrored:
-            label = {"left": "right", "right": "left"}[label]
+            label = other_side(label)
         return Detection(
             keypoints2d=np.array([[p.x * w, p.y * h] for p in lm]),
             world=np.array([[p.x, p.y, p.z] for p in wl]),

@@ -9,7 +9,7 @@ Each frame solves, within anatomical limits (articulation.py),
 where rel() is relative to the wrist and world are MediaPipe's metric
 landmarks: a monocular 2D fit alone cannot tell a finger bending towards the
 camera from one bending away. w_k (root mean square 1) is the inverse of how far
-MediaPipe's landmark k errs (FitWeights.keypoint_sigma; all 1 by default).
+MediaPipe's landmark k errs (FitWeights.keypoint_sigma; None: all 1).
 Per frame, the solver (pose/solver.py) is a compiled projected
 Levenberg-Marquardt with the exact Jacobian: about a millisecond a frame. The
 shape, once per recording, is fitted here in numpy with finite differences over

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from vrmi.capture import FrameSource
-from vrmi.pose.detector import Detection, HandDetector
+from vrmi.pose.detector import Detection, HandDetector, other_side
 
 PROBE_S = 1.0  # seconds between the searches for a second hand in a video
 MAX_GAP_S = 0.5  # a slot last seen longer ago than this is matched by label only
@@ -174,5 +174,5 @@ def hand_sides(tracks: Sequence[Sequence[Detection | None]]) -> list[str]:
     mostly is the other side (two hands in view are a left and a right)."""
     sides = [Counter(d.side for d in tr if d is not None).most_common(1)[0][0] for tr in tracks]
     if len(sides) == 2 and sides[0] == sides[1]:
-        sides[1] = {"left": "right", "right": "left"}[sides[0]]
+        sides[1] = other_side(sides[0])
     return sides
